@@ -1,0 +1,125 @@
+"""Error-coordinate attitude dynamics relative to a circular orbit frame.
+
+These are the corrected equations of ``model-notes.md`` (corrections 1-4);
+the paper's eqs. 12, 15 and 25 are wrong as printed. With ``x = [sigma, omega_e]``:
+
+- orbit rate in body axes: ``w = R(sigma) omega_io^o`` with ``omega_io^o = [0, -n, 0]``;
+- DCM rate: ``Rdot = -S(omega_e) R`` (correction 1), so ``d/dt w = -S(omega_e) w``;
+- truth plant with the true inertia ``I_t`` (correction 2):
+  ``I_t omegadot_ib = -S(omega_ib) I_t omega_ib + tau``, ``omega_ib = omega_e + w``,
+  ``omegadot_e = omegadot_ib + S(omega_e) w``;
+- SDC form (paper eqs. 21-22): ``xdot = A(x) x + B u`` with
+  ``A = [[0, G(sigma)], [0, -I^-1 S(omega_e) I]]``, ``B = [0; I^-1]``, exact when the
+  virtual input is (correction 3)
+  ``u = tau - S(omega_e) I w - S(w) I omega_e - S(w) I w + I S(omega_e) w``;
+- applied torque for ``u = -K(x) x`` (correction 4, replaces eq. 25):
+  ``tau = -K(x) x + S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w``.
+
+The controller always uses its own (nominal) inertia ``I``; the plant uses ``I_t``.
+Units: rad/s, kg m^2, N m.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from sdre_cli.core.attitude import cross, mrp_G, mrp_kinematics, mrp_rotate, skew
+
+
+@njit(cache=True, inline="always")
+def mat_vec(M: np.ndarray, v):
+    """``M v`` for a 3x3 array and a 3-vector, as a tuple (no allocation)."""
+    return (
+        M[0, 0] * v[0] + M[0, 1] * v[1] + M[0, 2] * v[2],
+        M[1, 0] * v[0] + M[1, 1] * v[1] + M[1, 2] * v[2],
+        M[2, 0] * v[0] + M[2, 1] * v[1] + M[2, 2] * v[2],
+    )
+
+
+@njit(cache=True, inline="always")
+def orbit_rate_body(sigma, n: float):
+    """Orbit-frame rate in body axes, ``w = R(sigma) [0, -n, 0]`` (rad/s), as a tuple."""
+    return mrp_rotate(sigma, (0.0, -n, 0.0))
+
+
+@njit(cache=True)
+def sdc_A(sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, I_inv: np.ndarray) -> np.ndarray:
+    """State-dependent coefficient matrix ``A(x)`` of paper eq. 22 (6x6)."""
+    A = np.zeros((6, 6))
+    A[0:3, 3:6] = mrp_G(sigma)
+    A[3:6, 3:6] = -(I_inv @ skew(omega_e) @ I)
+    return A
+
+
+@njit(cache=True)
+def sdc_B(I_inv: np.ndarray) -> np.ndarray:
+    """Input matrix ``B = [0; I^-1]`` of paper eq. 22 (6x3)."""
+    B = np.zeros((6, 3))
+    B[3:6, :] = I_inv
+    return B
+
+
+@njit(cache=True, inline="always")
+def feedforward_torque(omega_e, w, I: np.ndarray):
+    """Torque that turns the virtual input into the applied one, ``tau = u + this`` (N m).
+
+    ``S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w`` (model-notes
+    correction 4), with the controller's inertia ``I``. Returns a tuple.
+    """
+    Iw = mat_vec(I, w)
+    a = cross(omega_e, Iw)
+    b = cross(w, mat_vec(I, omega_e))
+    c = cross(w, Iw)
+    d = mat_vec(I, cross(omega_e, w))
+    return (a[0] + b[0] + c[0] - d[0], a[1] + b[1] + c[1] - d[1], a[2] + b[2] + c[2] - d[2])
+
+
+@njit(cache=True)
+def applied_torque(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, n: float) -> np.ndarray:
+    """Applied torque ``tau`` (N m) for the gain ``K`` (3x6) at ``x = [sigma, omega_e]``.
+
+    ``tau = -K x + S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w``
+    (model-notes correction 4), with the controller's inertia ``I``.
+    """
+    ff = feedforward_torque(omega_e, orbit_rate_body(sigma, n), I)
+    tau = np.empty(3)
+    for i in range(3):
+        acc = ff[i]
+        for j in range(3):
+            acc -= K[i, j] * sigma[j] + K[i, 3 + j] * omega_e[j]
+        tau[i] = acc
+    return tau
+
+
+@njit(cache=True, inline="always")
+def error_dynamics(sigma, omega_e, tau, I_t: np.ndarray, I_t_inv: np.ndarray, n: float):
+    """Truth-plant derivatives ``(sigma_dot, omegadot_e)`` in error coordinates, as tuples.
+
+    Parameters
+    ----------
+    sigma : 3-vector
+        MRP of body relative to orbit frame.
+    omega_e : 3-vector
+        ``omega_ob^b`` (rad/s).
+    tau : 3-vector
+        Applied torque (N m).
+    I_t, I_t_inv : ndarray, shape (3, 3)
+        True inertia (kg m^2) and its inverse.
+    n : float
+        Orbit mean motion (rad/s).
+
+    Returns
+    -------
+    sigma_dot : tuple
+        Paper eq. 9, ``G(sigma) omega_e`` (1/s).
+    omegadot_e : tuple
+        Model-notes correction 2: ``I_t^-1 (tau - omega_ib x I_t omega_ib) + omega_e x w``
+        (rad/s^2).
+    """
+    w = orbit_rate_body(sigma, n)
+    omega_ib = (omega_e[0] + w[0], omega_e[1] + w[1], omega_e[2] + w[2])
+    gyro = cross(omega_ib, mat_vec(I_t, omega_ib))
+    wdot_ib = mat_vec(I_t_inv, (tau[0] - gyro[0], tau[1] - gyro[1], tau[2] - gyro[2]))
+    t = cross(omega_e, w)
+    return mrp_kinematics(sigma, omega_e), (wdot_ib[0] + t[0], wdot_ib[1] + t[1], wdot_ib[2] + t[2])

@@ -1,0 +1,234 @@
+"""SDRE gain tables over a 6-D rectangular grid, and their interpolation.
+
+The SDRE (paper eqs. 19-22, model-notes correction 5) is solved at every
+breakpoint ``x = [sigma_1, sigma_2, sigma_3, omega_1, omega_2, omega_3]`` of a
+rectangular grid (omega in rad/s). In flight the 18 gains ``k_ij`` (paper
+eq. 24) are interpolated multilinearly.
+
+Outside the grid the interpolation clamps each coordinate to the grid's edge:
+the gain is the one at the nearest point of the grid's box. Clamping keeps the
+gain a solved, validated SDRE gain instead of extrapolating into gains that no
+Riccati solution backs.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from sdre_cli.core.dynamics import sdc_A, sdc_B
+from sdre_cli.core.riccati import CareCheck, check_care, check_care_batch, check_problem, solve_care, solve_care_batch
+from sdre_cli.errors import RiccatiError
+
+AXES = ("sigma_1", "sigma_2", "sigma_3", "omega_1", "omega_2", "omega_3")
+"""Grid coordinates, in order; omega in rad/s."""
+
+GAIN_COLUMNS = tuple(f"k_{i}{j}" for i in range(1, 4) for j in range(1, 7))
+"""Names of the 18 gains, row i and column j of ``K`` (paper eq. 24)."""
+
+
+@dataclass(frozen=True)
+class GainTable:
+    """Solved SDRE gains at every breakpoint of a 6-D grid.
+
+    Attributes
+    ----------
+    breakpoints : tuple of 6 ndarrays
+        Strictly increasing breakpoints of each axis of :data:`AXES`
+        (sigma dimensionless, omega in rad/s).
+    gains : ndarray, shape (N, 3, 6)
+        ``K`` at each of the ``N`` grid points, in C order of the axes
+        (``sigma_1`` slowest, ``omega_3`` fastest).
+    p_min_eig, care_residual, closed_loop_max_real : ndarray, shape (N,)
+        Validation figures of each point (see :class:`~sdre_cli.core.riccati.CareCheck`).
+    """
+
+    breakpoints: tuple[np.ndarray, ...]
+    gains: np.ndarray
+    p_min_eig: np.ndarray
+    care_residual: np.ndarray
+    closed_loop_max_real: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Number of breakpoints on each axis."""
+        return tuple(len(b) for b in self.breakpoints)
+
+    def points(self) -> np.ndarray:
+        """All grid points, shape (N, 6), in the order of :attr:`gains`."""
+        return grid_points(self.breakpoints)
+
+    def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flat arrays ``(bp_flat, bp_offsets, values)`` for :func:`interp_gains`."""
+        return flatten_breakpoints(self.breakpoints) + (np.ascontiguousarray(self.gains.reshape(-1, 18)),)
+
+    def gain(self, x: np.ndarray) -> np.ndarray:
+        """Interpolated gain ``K(x)`` (3x6) at the state ``x = [sigma, omega_e]``."""
+        bp, off, values = self.kernel_args()
+        out = np.empty(18)
+        interp_gains(np.asarray(x, dtype=float), bp, off, values, out, *interp_workspace())
+        return out.reshape(3, 6)
+
+
+def grid_points(breakpoints: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Cartesian product of the breakpoints, shape (N, 6), C order."""
+    return np.array(list(itertools.product(*breakpoints)), dtype=float)
+
+
+def flatten_breakpoints(breakpoints: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenated breakpoints and the offsets of each axis (length 7)."""
+    sizes = [len(b) for b in breakpoints]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    return np.concatenate([np.asarray(b, dtype=float) for b in breakpoints]), offsets
+
+
+def weights(q1: float, q2: float, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weight matrices of paper eq. 26: ``Q = diag(q1 I3, q2 I3)``, ``R = r I3``."""
+    return np.diag([q1] * 3 + [q2] * 3), r * np.eye(3)
+
+
+def build_gain_table(
+    inertia: np.ndarray, q1: float, q2: float, r: float, breakpoints: tuple[np.ndarray, ...]
+) -> GainTable:
+    """Solve and validate the SDRE at every breakpoint.
+
+    Parameters
+    ----------
+    inertia : ndarray, shape (3, 3)
+        The controller's (nominal) inertia, kg m^2.
+    q1, q2, r : float
+        Weights of paper eq. 26 (Table 1).
+    breakpoints : tuple of 6 ndarrays
+        See :attr:`GainTable.breakpoints`.
+
+    Raises
+    ------
+    RiccatiError
+        Naming the first breakpoint whose solution fails validation.
+    """
+    I = np.asarray(inertia, dtype=float)
+    I_inv = np.linalg.inv(I)
+    Q, R = weights(q1, q2, r)
+    B = sdc_B(I_inv)
+    pts = grid_points(breakpoints)
+    A = np.stack([sdc_A(x[:3], x[3:], I, I_inv) for x in pts])
+    P = solve_care_batch(A, B, Q, R)
+    checks = check_care_batch(A, B, Q, R, P)
+    for k in range(len(pts)):
+        check = CareCheck(*checks[k])
+        if check_problem(check, P[k]) is None:
+            continue
+        # The batched solver missed this point: solve it alone with the Schur method.
+        where = "breakpoint " + ", ".join(f"{a}={v:.6g}" for a, v in zip(AXES, pts[k]))
+        try:
+            P[k] = solve_care(A[k], B, Q, R)
+        except (RiccatiError, np.linalg.LinAlgError, ValueError) as exc:
+            raise RiccatiError(f"{where}: {exc}") from None
+        check = check_care(A[k], B, Q, R, P[k])
+        problem = check_problem(check, P[k])
+        if problem is not None:
+            raise RiccatiError(f"{where}: {problem}")
+        checks[k] = (check.p_min_eig, check.care_residual, check.closed_loop_max_real)
+    gains = np.linalg.solve(R, B.T @ P)
+    return GainTable(
+        breakpoints=tuple(np.asarray(b, dtype=float) for b in breakpoints),
+        gains=gains,
+        p_min_eig=checks[:, 0],
+        care_residual=checks[:, 1],
+        closed_loop_max_real=checks[:, 2],
+    )
+
+
+_FAST = {"contract", "arcp", "reassoc"}  # no nnan/ninf: NaN must still propagate
+
+
+@njit(cache=True)
+def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Work buffers ``(wts, block, key)`` for :func:`interp_gains` with ``m`` values.
+
+    ``block`` caches the values at the 64 corners of the last cell used, and
+    ``key`` that cell's index (-1: none yet).
+    """
+    key = np.empty(1, np.int64)
+    key[0] = -1
+    return np.empty(64), np.empty((m, 64)), key
+
+
+@njit(cache=True, fastmath=_FAST)
+def interp_gains(
+    x, bp: np.ndarray, off: np.ndarray, values: np.ndarray, out: np.ndarray,
+    wts: np.ndarray, block: np.ndarray, key: np.ndarray,
+) -> None:
+    """Multilinear interpolation of the gains at ``x``, clamped to the grid's box.
+
+    Parameters
+    ----------
+    x : 6-vector
+        State ``[sigma, omega_e]`` (omega in rad/s).
+    bp, off : ndarray
+        Concatenated breakpoints and axis offsets (:func:`flatten_breakpoints`).
+    values : ndarray, shape (N, m)
+        Values at the grid points in C order of the axes.
+    out : ndarray, shape (m,)
+        Receives the interpolated values.
+    wts, block, key : ndarray
+        Work buffers from :func:`interp_workspace`.
+    """
+    # Tensor-product weights of the 64 corners of the cell; corner c has bit k
+    # set when it lies on the upper side of axis 5 - k.
+    wts[0] = 1.0
+    n_c = 1
+    cell = 0
+    cell_stride = 1
+    for k in range(5, -1, -1):
+        lo = off[k]
+        nk = off[k + 1] - lo
+        xk = x[k]
+        if xk <= bp[lo]:
+            i = 0
+            f = 0.0
+        elif xk >= bp[lo + nk - 1]:
+            i = nk - 2
+            f = 1.0
+        else:
+            i = 0
+            while bp[lo + i + 1] <= xk:
+                i += 1
+            f = (xk - bp[lo + i]) / (bp[lo + i + 1] - bp[lo + i])
+        for c in range(n_c):
+            w = wts[c]
+            wts[c] = w * (1.0 - f)
+            wts[c + n_c] = w * f
+        n_c *= 2
+        cell += i * cell_stride
+        cell_stride *= nk - 1
+    m = values.shape[1]
+    if cell != key[0]:
+        # Gather the cell's corner values into a contiguous block, so that the
+        # weighted sum below is a set of contiguous dot products (SIMD).
+        rem = cell
+        base = 0
+        stride = 1
+        strides = np.empty(6, np.int64)
+        for k in range(5, -1, -1):
+            nk = off[k + 1] - off[k]
+            strides[k] = stride
+            base += (rem % (nk - 1)) * stride
+            rem //= nk - 1
+            stride *= nk
+        for c in range(64):
+            row = base
+            for b in range(6):
+                if (c >> b) & 1:
+                    row += strides[5 - b]
+            for g in range(m):
+                block[g, c] = values[row, g]
+        key[0] = cell
+    for g in range(m):
+        acc = 0.0
+        for c in range(64):
+            acc += wts[c] * block[g, c]
+        out[g] = acc

@@ -1,0 +1,1 @@
+"""Storage: Parquet files with provenance, written atomically."""

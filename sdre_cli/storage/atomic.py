@@ -1,0 +1,61 @@
+"""Atomic file output: write under a temporary name, then rename.
+
+A crash or Ctrl-C never leaves a half-written file under a final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+from sdre_cli.errors import StorageError
+
+
+def temp_name(final: Path) -> Path:
+    """Hidden temporary sibling of ``final``, unique to this process."""
+    return final.with_name(f".{final.name}.tmp-{os.getpid()}")
+
+
+@contextlib.contextmanager
+def atomic_path(final: Path) -> Iterator[Path]:
+    """Yield a temporary path; on success rename it to ``final``, otherwise delete it."""
+    final = Path(final)
+    tmp = temp_name(final)
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    finally:
+        remove(tmp)
+
+
+def remove(path: Path) -> None:
+    """Delete a file or directory tree if it exists."""
+    path = Path(path)
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+def ensure_dir(path: Path) -> Path:
+    """Create ``path`` (and parents) and check it is writable.
+
+    Raises
+    ------
+    StorageError
+        Naming the directory when it cannot be created or written.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise StorageError(f"{path}: output directory is not writable")
+    return path

@@ -1,0 +1,76 @@
+"""Parquet helpers: zstd, provenance metadata, clear errors on bad files."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from sdre_cli import __version__
+from sdre_cli.errors import StorageError
+from sdre_cli.storage.atomic import atomic_path
+
+META_KEY = b"sdre"
+COMPRESSION = "zstd"
+
+
+def provenance(**fields: Any) -> dict[str, Any]:
+    """Provenance record: the given fields plus package version and creation time (UTC)."""
+    return {
+        "package_version": __version__,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        **fields,
+    }
+
+
+def with_meta(table: pa.Table, meta: dict[str, Any]) -> pa.Table:
+    """``table`` with ``meta`` stored as JSON in its schema metadata."""
+    return table.replace_schema_metadata({**(table.schema.metadata or {}), META_KEY: json.dumps(meta).encode()})
+
+
+def write_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = None) -> None:
+    """Write ``table`` to ``path`` atomically with zstd compression."""
+    if meta is not None:
+        table = with_meta(table, meta)
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression=COMPRESSION, use_dictionary=["case", "level", "status", "reason"])
+
+
+def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:
+    """The sdre provenance record of a file's schema."""
+    raw = (schema.metadata or {}).get(META_KEY)
+    if raw is None:
+        raise StorageError(f"{path}: not an sdre file (no sdre metadata)")
+    try:
+        return json.loads(raw)
+    except ValueError:
+        raise StorageError(f"{path}: corrupt sdre metadata") from None
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
+    """Read a Parquet file and its provenance record.
+
+    Raises
+    ------
+    StorageError
+        When the file is missing, does not parse, or lacks sdre metadata.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"{path}: file not found")
+    try:
+        table = pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as exc:
+        raise StorageError(f"{path}: not a readable Parquet file ({str(exc).splitlines()[0]})") from None
+    return table, read_meta(table.schema, path)
+
+
+def require_columns(table: pa.Table, columns: list[str] | tuple[str, ...], path: Path) -> None:
+    """Raise :class:`StorageError` naming the first missing column."""
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise StorageError(f"{path}: wrong schema: missing column {missing[0]!r}")

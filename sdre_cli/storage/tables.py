@@ -1,0 +1,127 @@
+"""Gain tables as Parquet: ``DIR/tables/<case>.parquet``.
+
+One row per breakpoint: the six coordinates ``sigma_1 sigma_2 sigma_3 omega_1
+omega_2 omega_3`` (omega in rad/s), the 18 gains ``k_11 ... k_36`` (row i,
+column j of ``K``), ``p_min_eig``, ``care_residual`` and ``closed_loop_max_real``
+(1/s). The metadata records the weights, inertia, grid, the table key (hash of
+what the table depends on), a content hash and the package version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS, GainTable
+from sdre_cli.errors import StorageError
+from sdre_cli.storage.parquet import provenance, read_parquet, require_columns, write_parquet
+from sdre_cli.study.config import Case, StudyConfig
+
+CHECK_COLUMNS = ("p_min_eig", "care_residual", "closed_loop_max_real")
+TABLE_COLUMNS = AXES + GAIN_COLUMNS + CHECK_COLUMNS
+
+
+def content_hash(table: GainTable) -> str:
+    """16 hex digits of the SHA-256 of the breakpoints and gains (float64 bytes)."""
+    h = hashlib.sha256()
+    for b in table.breakpoints:
+        h.update(np.ascontiguousarray(b, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(table.gains, dtype="<f8").tobytes())
+    return h.hexdigest()[:16]
+
+
+def table_path(out_dir: Path, case_name: str) -> Path:
+    """Where a case's table lives under a study directory."""
+    return Path(out_dir) / "tables" / f"{case_name}.parquet"
+
+
+def write_table(path: Path, table: GainTable, cfg: StudyConfig, case: Case) -> str:
+    """Write a case's gain table atomically; returns its content hash."""
+    pts = table.points()
+    cols = {a: pts[:, i] for i, a in enumerate(AXES)}
+    flat = table.gains.reshape(len(pts), 18)
+    cols.update({g: flat[:, i] for i, g in enumerate(GAIN_COLUMNS)})
+    cols.update(
+        p_min_eig=table.p_min_eig, care_residual=table.care_residual, closed_loop_max_real=table.closed_loop_max_real
+    )
+    digest = content_hash(table)
+    meta = provenance(
+        kind="gain_table",
+        case=case.name,
+        weights={"q1": case.q1, "q2": case.q2, "r": case.r},
+        inertia_kg_m2=cfg.inertia.tolist(),
+        breakpoints={a: b.tolist() for a, b in zip(AXES, table.breakpoints)},
+        table_key=cfg.table_key(case),
+        content_hash=digest,
+        config_hash=cfg.config_hash,
+    )
+    write_parquet(path, pa.table(cols), meta)
+    return digest
+
+
+def read_table(path: Path) -> tuple[GainTable, dict]:
+    """Read a gain table and its metadata, checking its content hash.
+
+    Raises
+    ------
+    StorageError
+        When the file is missing, corrupt, of the wrong schema, or its content
+        does not match its recorded hash.
+    """
+    arrow, meta = read_parquet(path)
+    require_columns(arrow, TABLE_COLUMNS, path)
+    if meta.get("kind") != "gain_table":
+        raise StorageError(f"{path}: not a gain table")
+    try:
+        breakpoints = tuple(np.array(meta["breakpoints"][a], dtype=float) for a in AXES)
+    except (KeyError, TypeError):
+        raise StorageError(f"{path}: gain-table metadata lacks the breakpoints") from None
+    n = int(np.prod([len(b) for b in breakpoints]))
+    if arrow.num_rows != n:
+        raise StorageError(f"{path}: has {arrow.num_rows} rows, its grid has {n} points")
+    col = {c: arrow.column(c).to_numpy() for c in TABLE_COLUMNS}
+    table = GainTable(
+        breakpoints=breakpoints,
+        gains=np.stack([col[g] for g in GAIN_COLUMNS], axis=1).reshape(n, 3, 6),
+        p_min_eig=col["p_min_eig"],
+        care_residual=col["care_residual"],
+        closed_loop_max_real=col["closed_loop_max_real"],
+    )
+    if content_hash(table) != meta.get("content_hash"):
+        raise StorageError(f"{path}: content does not match its recorded hash (modified or corrupt)")
+    return table, meta
+
+
+def load_matching_table(out_dir: Path, cfg: StudyConfig, case: Case) -> GainTable | None:
+    """The stored table of ``case`` if it exists and was built from the same inputs, else None."""
+    path = table_path(out_dir, case.name)
+    if not path.is_file():
+        return None
+    try:
+        table, meta = read_table(path)
+    except StorageError:
+        return None
+    return table if meta.get("table_key") == cfg.table_key(case) else None
+
+
+def obtain_tables(cfg: StudyConfig, out_dir: Path, say=print) -> dict[str, GainTable]:
+    """Every case's table: reused from ``out_dir/tables`` when it matches ``cfg``, else built and written.
+
+    ``say`` receives one line per case telling which happened.
+    """
+    from sdre_cli.study.tables import build_case_table
+
+    tables = {}
+    for case in cfg.cases:
+        table = load_matching_table(out_dir, cfg, case)
+        if table is None:
+            table = build_case_table(cfg, case)
+            write_table(table_path(out_dir, case.name), table, cfg, case)
+            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints) -> {table_path(out_dir, case.name)}")
+        else:
+            say(f"{case.name}: gain table reused from {table_path(out_dir, case.name)} (hash matches config)")
+        tables[case.name] = table
+    return tables
