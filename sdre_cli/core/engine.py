@@ -71,8 +71,18 @@ NY = 8  # sigma, omega_e, J, E
 
 @njit(cache=True, inline="always")
 def controller_torque(
-    sigma, omega_e, I_c: np.ndarray, n: float, bp: np.ndarray, off: np.ndarray, values: np.ndarray,
-    x: np.ndarray, k: np.ndarray, wts: np.ndarray, block: np.ndarray, key: np.ndarray,
+    sigma,
+    omega_e,
+    I_c: np.ndarray,
+    n: float,
+    bp: np.ndarray,
+    off: np.ndarray,
+    values: np.ndarray,
+    x: np.ndarray,
+    k: np.ndarray,
+    wts: np.ndarray,
+    block: np.ndarray,
+    key: np.ndarray,
 ):
     """Gain-table SDRE controller at the state ``(sigma, omega_e)``: ``(tau, u)`` in N m.
 

@@ -159,8 +159,14 @@ def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 @njit(cache=True, fastmath=_FAST)
 def interp_gains(
-    x, bp: np.ndarray, off: np.ndarray, values: np.ndarray, out: np.ndarray,
-    wts: np.ndarray, block: np.ndarray, key: np.ndarray,
+    x,
+    bp: np.ndarray,
+    off: np.ndarray,
+    values: np.ndarray,
+    out: np.ndarray,
+    wts: np.ndarray,
+    block: np.ndarray,
+    key: np.ndarray,
 ) -> None:
     """Multilinear interpolation of the gains at ``x``, clamped to the grid's box.
 

@@ -22,7 +22,7 @@ def provenance(**fields: Any) -> dict[str, Any]:
     """Provenance record: the given fields plus package version and creation time (UTC)."""
     return {
         "package_version": __version__,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **fields,
     }
 

@@ -186,8 +186,9 @@ class _Fields:
             return default
         self.fail(self.sub(key), "is required")
 
-    def number(self, key: str, default: Any = ..., *, gt: float | None = None, ge: float | None = None,
-               lt: float | None = None) -> float:
+    def number(
+        self, key: str, default: Any = ..., *, gt: float | None = None, ge: float | None = None, lt: float | None = None
+    ) -> float:
         value = self.get(key, default)
         path = self.sub(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -438,7 +439,9 @@ def with_runs(cfg: StudyConfig, runs: int) -> StudyConfig:
     """The same study with ``montecarlo.runs`` replaced (CLI ``--runs``)."""
     if cfg.montecarlo is None:
         raise ConfigError(f"{cfg.source}: montecarlo: section is required for a Monte Carlo study")
-    mc = MonteCarlo(runs=runs, seed=cfg.montecarlo.seed, levels=cfg.montecarlo.levels, batch_size=cfg.montecarlo.batch_size)
+    mc = MonteCarlo(
+        runs=runs, seed=cfg.montecarlo.seed, levels=cfg.montecarlo.levels, batch_size=cfg.montecarlo.batch_size
+    )
     new = StudyConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "montecarlo": mc})
     object.__setattr__(new, "normalized", _normalized(new))
     return new

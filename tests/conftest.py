@@ -1,0 +1,29 @@
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "configs" / "paper.yaml"
+
+
+@pytest.fixture(scope="session")
+def paper_cfg():
+    from sdre_cli.study.config import load_config
+
+    return load_config(PAPER)
+
+
+@pytest.fixture(scope="session")
+def paper_tables(paper_cfg):
+    from sdre_cli.study.tables import build_case_table
+
+    return {c.name: build_case_table(paper_cfg, c) for c in paper_cfg.cases}
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)

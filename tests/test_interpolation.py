@@ -1,0 +1,45 @@
+"""Multilinear gain interpolation: exact at nodes, linear along edges, equal to scipy's
+RegularGridInterpolator inside, clamped outside."""
+
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+
+
+def test_exact_at_every_node(paper_tables):
+    table = paper_tables["case1"]
+    for k, x in enumerate(table.points()):
+        np.testing.assert_array_equal(table.gain(x), table.gains[k])
+
+
+def test_linear_along_grid_edges(paper_tables, rng):
+    table = paper_tables["case3"]
+    shape = table.shape
+    g = table.gains.reshape(*shape, 3, 6)
+    bps = table.breakpoints
+    for _ in range(50):
+        idx = [int(rng.integers(0, n)) for n in shape]
+        axis = int(rng.integers(0, 6))
+        idx[axis] = int(rng.integers(0, shape[axis] - 1))
+        hi = list(idx)
+        hi[axis] += 1
+        f = rng.uniform()
+        x = np.array([bps[a][i] for a, i in enumerate(idx)])
+        x[axis] = (1 - f) * bps[axis][idx[axis]] + f * bps[axis][hi[axis]]
+        np.testing.assert_allclose(table.gain(x), (1 - f) * g[tuple(idx)] + f * g[tuple(hi)], rtol=1e-12, atol=1e-15)
+
+
+def test_interior_equals_scipy_regular_grid(paper_tables, rng):
+    table = paper_tables["case2"]
+    interp = RegularGridInterpolator(table.breakpoints, table.gains.reshape(*table.shape, 18), method="linear")
+    lo = np.array([b[0] for b in table.breakpoints])
+    hi = np.array([b[-1] for b in table.breakpoints])
+    for _ in range(200):
+        x = rng.uniform(lo, hi)
+        np.testing.assert_allclose(table.gain(x).ravel(), interp(x)[0], rtol=1e-12, atol=1e-14)
+
+
+def test_clamped_outside_the_grid(paper_tables):
+    table = paper_tables["case2"]
+    x_out = np.array([1.7, -3.0, 0.2, 0.5, -0.01, -0.9])
+    x_edge = np.array([1.0, -1.0, 0.2, np.radians(5), -0.01, -np.radians(5)])
+    np.testing.assert_array_equal(table.gain(x_out), table.gain(x_edge))
