@@ -7,6 +7,7 @@ Bad input (a :class:`~sdre_cli.errors.SdreError`) prints one line,
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import time
 from pathlib import Path
@@ -111,6 +112,136 @@ def simulate(config: Path = typer.Argument(..., help="Study config (YAML).")) ->
     print(_format_table(["case", "status"] + [f"{m} [{u}]" for m, u in METRIC_UNITS.items()], rows))
 
 
+@app.command("montecarlo")
+@_guarded
+def montecarlo(
+    config: Path = typer.Argument(..., help="Study config (YAML) with a montecarlo section."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
+    jobs: Optional[int] = typer.Option(None, "--jobs", help="Worker processes [default: all cores]."),
+    runs: Optional[int] = typer.Option(None, "--runs", help="Perturbed runs per scenario (overrides the config)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing result in the directory."),
+) -> None:
+    """Run every case x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
+    from sdre_cli.study.config import load_config
+    from sdre_cli.study.montecarlo import default_jobs, start_workers
+
+    if jobs is not None and jobs < 1:
+        raise SdreError(f"--jobs: must be >= 1, got {jobs}")
+    if runs is not None and runs < 0:
+        raise SdreError(f"--runs: must be >= 0, got {runs}")
+    t0 = time.perf_counter()
+    cfg = load_config(config)
+    n_jobs = jobs or default_jobs()
+    workers = start_workers(n_jobs)  # boots while the tables load
+
+    from sdre_cli.storage.results import run_study
+    from sdre_cli.study.summary import scenario_summary
+
+    out_dir = _study_dir(cfg, out)
+    with _Progress() as progress:
+        runs_df = run_study(
+            cfg,
+            out_dir,
+            n_jobs,
+            runs=runs,
+            overwrite=overwrite,
+            say=_say,
+            progress=progress.advance,
+            on_start=progress.start,
+            workers=workers,
+        )
+    summary = scenario_summary(runs_df, cfg.requirements)
+    print(_summary_text(summary, cfg.requirements))
+    _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {n_jobs} job(s)")
+
+
+class _Progress:
+    """Progress of a study: a rich bar with ETA on a terminal, plain lines otherwise."""
+
+    def __init__(self) -> None:
+        self.total = 0
+        self.done = 0
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def start(self, total: int) -> None:
+        self.total = total
+        self.t0 = time.perf_counter()
+        if sys.stderr.isatty():
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                "runs",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                "ETA",
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task("runs", total=total)
+        else:
+            _say(f"running {total} runs")
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        if self.bar is not None:
+            self.bar.update(self.task, completed=self.done)
+            return
+        now = time.perf_counter()
+        if now - self.last >= 5.0 or self.done == self.total:
+            self.last = now
+            elapsed = now - self.t0
+            eta = elapsed / self.done * (self.total - self.done) if self.done else float("nan")
+            _say(
+                f"{self.done}/{self.total} runs ({100 * self.done / max(self.total, 1):.0f} %), "
+                f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s"
+            )
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _fmt(v: float, spec: str = ".4g") -> str:
+    if v != v:
+        return "nan"
+    if v == float("inf"):
+        return "never"
+    return format(v, spec)
+
+
+def _summary_text(summary, req) -> str:
+    rows = []
+    for r in summary.itertuples():
+        rows.append(
+            [r.case, r.level, f"{r.ok}/{r.failed}"]
+            + [_fmt(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "p95", "max")]
+            + [_fmt(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "p95", "max")]
+            + [f"{100 * r.frac_within_torque_limit:.0f} %"]
+        )
+    header = [
+        "case",
+        "level",
+        "ok/failed",
+        "torque p50 [N m]",
+        "p95 [N m]",
+        "max [N m]",
+        "settle p50 [s]",
+        "p95 [s]",
+        "max [s]",
+        f"<= {req.torque_limit_Nm:g} N m",
+    ]
+    return _format_table(header, rows)
+
+
 def _format_table(header: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
@@ -120,7 +251,16 @@ def _format_table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def main() -> None:  # pragma: no cover - console-script entry point
-    app()
+    try:
+        app()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    # Interpreter teardown of numba's JIT engines costs ~0.5 s; everything is
+    # written and renamed by now, so flush and leave at once.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
 
 from sdre_cli.core.dynamics import sdc_A, sdc_B
-from sdre_cli.core.riccati import CareCheck, check_care, check_care_batch, check_problem, solve_care, solve_care_batch
 from sdre_cli.errors import RiccatiError
 
 AXES = ("sigma_1", "sigma_2", "sigma_3", "omega_1", "omega_2", "omega_3")
@@ -61,9 +61,13 @@ class GainTable:
         """All grid points, shape (N, 6), in the order of :attr:`gains`."""
         return grid_points(self.breakpoints)
 
-    def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Flat arrays ``(bp_flat, bp_offsets, values)`` for :func:`interp_gains`."""
+    @cached_property
+    def _kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return flatten_breakpoints(self.breakpoints) + (np.ascontiguousarray(self.gains.reshape(-1, 18)),)
+
+    def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flat arrays ``(bp_flat, bp_offsets, values)`` for :func:`interp_gains` (computed once)."""
+        return self._kernel_args
 
     def gain(self, x: np.ndarray) -> np.ndarray:
         """Interpolated gain ``K(x)`` (3x6) at the state ``x = [sigma, omega_e]``."""
@@ -109,6 +113,16 @@ def build_gain_table(
     RiccatiError
         Naming the first breakpoint whose solution fails validation.
     """
+    # Imported here: the integrator's workers need the tables, not scipy.
+    from sdre_cli.core.riccati import (
+        CareCheck,
+        check_care,
+        check_care_batch,
+        check_problem,
+        solve_care,
+        solve_care_batch,
+    )
+
     I = np.asarray(inertia, dtype=float)
     I_inv = np.linalg.inv(I)
     Q, R = weights(q1, q2, r)

@@ -36,8 +36,14 @@ def write_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = Non
     """Write ``table`` to ``path`` atomically with zstd compression."""
     if meta is not None:
         table = with_meta(table, meta)
+    # Byte-stream split makes float columns compress (zstd alone barely does) and
+    # writes about 3x faster; dictionaries only pay off for strings.
+    floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
+    strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     with atomic_path(Path(path)) as tmp:
-        pq.write_table(table, tmp, compression=COMPRESSION, use_dictionary=["case", "level", "status", "reason"])
+        pq.write_table(
+            table, tmp, compression=COMPRESSION, use_dictionary=strings or False, use_byte_stream_split=floats or False
+        )
 
 
 def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:
