@@ -155,6 +155,20 @@ def montecarlo(
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {n_jobs} job(s)")
 
 
+@app.command("report")
+@_guarded
+def report(
+    study_dir: Path = typer.Argument(..., help="Study directory written by `sdre montecarlo`."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Report directory [default: DIR/report]."),
+) -> None:
+    """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
+    from sdre_cli.report.build import build_report
+
+    t0 = time.perf_counter()
+    path = build_report(study_dir, out, say=_say)
+    _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
+
+
 class _Progress:
     """Progress of a study: a rich bar with ETA on a terminal, plain lines otherwise."""
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 METRIC_UNITS = {
     "max_torque_Nm": "N m",
@@ -30,30 +31,42 @@ METRIC_UNITS = {
 """Every metric of a run and its unit."""
 
 
+@njit(cache=True)
 def settling_time(t: np.ndarray, angle_deg: np.ndarray, threshold_deg: float) -> float:
     """Earliest sample time after which ``angle_deg`` stays below ``threshold_deg`` (s).
 
     0 when every sample is below the threshold; NaN when the last one is not.
     """
-    above = np.nonzero(~(angle_deg < threshold_deg))[0]
-    if above.size == 0:
-        return 0.0
-    last = int(above[-1])
-    if last == len(t) - 1:
-        return math.nan
-    return float(t[last + 1])
+    n = len(t)
+    for k in range(n - 1, -1, -1):
+        if not angle_deg[k] < threshold_deg:
+            return math.nan if k == n - 1 else t[k + 1]
+    return 0.0
+
+
+@njit(cache=True)
+def _sample_metrics(t, sigma, tau, threshold_deg):
+    n = len(t)
+    angle = np.empty(n)
+    max_abs = 0.0
+    max_norm = 0.0
+    for k in range(n):
+        angle[k] = math.degrees(4.0 * math.atan(math.sqrt(sigma[k, 0] ** 2 + sigma[k, 1] ** 2 + sigma[k, 2] ** 2)))
+        max_abs = max(max_abs, abs(tau[k, 0]), abs(tau[k, 1]), abs(tau[k, 2]))
+        max_norm = max(max_norm, math.sqrt(tau[k, 0] ** 2 + tau[k, 1] ** 2 + tau[k, 2] ** 2))
+    return max_abs, max_norm, settling_time(t, angle, threshold_deg), angle[n - 1]
 
 
 def run_metrics(
     t: np.ndarray, sigma: np.ndarray, tau: np.ndarray, effort_Ns: float, cost_J: float, threshold_deg: float
 ) -> dict[str, float]:
-    """All metrics of :data:`METRIC_UNITS` for one run's samples (see module docstring)."""
-    angle_deg = np.degrees(4.0 * np.arctan(np.linalg.norm(sigma, axis=1)))
+    """All metrics of :data:`METRIC_UNITS` for one run's (finite) samples (see module docstring)."""
+    max_abs, max_norm, settle, final = _sample_metrics(t, sigma, tau, threshold_deg)
     return {
-        "max_torque_Nm": float(np.max(np.abs(tau))),
-        "max_torque_norm_Nm": float(np.max(np.linalg.norm(tau, axis=1))),
-        "settling_time_s": settling_time(t, angle_deg, threshold_deg),
-        "final_angle_deg": float(angle_deg[-1]),
+        "max_torque_Nm": float(max_abs),
+        "max_torque_norm_Nm": float(max_norm),
+        "settling_time_s": float(settle),
+        "final_angle_deg": float(final),
         "effort_Ns": float(effort_Ns),
         "cost_J": float(cost_J),
     }

@@ -144,13 +144,12 @@ class GainTableController:
             omega,
             tau,
         )
-        finite = bool(np.all(np.isfinite(sigma)) and np.all(np.isfinite(tau)) and np.isfinite(cost + effort))
-        if status == STATUS_OK and not finite:
+        ok = status == STATUS_OK and bool(np.isfinite(tau[-1]).all() and np.isfinite(sigma[-1]).all())
+        if status == STATUS_OK and not ok:
             status = STATUS_NONFINITE
-        ok = status == STATUS_OK
         reason = "" if ok else f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-        good = np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
-        if good.any():
+        good = slice(None) if ok else np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
+        if ok or good.any():
             metrics = run_metrics(t[good], sigma[good], tau[good], effort, cost, scenario.settle_threshold_deg)
         else:
             metrics = {k: float("nan") for k in METRIC_UNITS}

@@ -1,0 +1,189 @@
+"""Figures of a study: the paper's Figs. 1-10 and metric distributions.
+
+Every function returns a matplotlib ``Figure`` (Agg backend, no display needed)
+with a title, axis labels with units and a legend wherever more than one line
+is drawn. Lines with more points than a figure has pixels are decimated for
+drawing only; percentile bands are computed from every sample.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+MAX_POINTS = 1000
+"""Most points drawn per line; more than the figure's width in pixels (880 px)."""
+
+NOMINAL_COLOR = "#d62728"
+COMPONENT_COLORS = ("#1f77b4", "#2ca02c", "#9467bd")
+LINE_STYLES = ("-", "--", ":")  # components often coincide: keep each visible
+plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 10})
+
+
+def _stride(n: int) -> int:
+    return max(1, int(np.ceil(n / MAX_POINTS)))
+
+
+def principal_angle_deg(sigma: np.ndarray) -> np.ndarray:
+    """Principal angle ``4 atan(|sigma|)`` in deg, over the last axis."""
+    return np.degrees(4.0 * np.arctan(np.linalg.norm(sigma, axis=-1)))
+
+
+def nominal_attitude(run: pd.DataFrame, case: str, threshold_deg: float, fig_no: int | None = None) -> Figure:
+    """Attitude error of the nominal run: MRP components and principal angle (paper Figs. 1, 3, 5, 7)."""
+    t = run["t"].to_numpy()
+    k = _stride(len(t))
+    sigma = run[["sigma_1", "sigma_2", "sigma_3"]].to_numpy()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for i in range(3):
+        a1.plot(t[::k], sigma[::k, i], color=COMPONENT_COLORS[i], ls=LINE_STYLES[i], label=f"$\\sigma_{i + 1}$")
+    a1.set_ylabel("MRP $\\sigma$ [-]")
+    a1.legend(loc="upper right")
+    a2.plot(t[::k], principal_angle_deg(sigma)[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
+    a2.axhline(threshold_deg, color="grey", ls="--", label=f"settling threshold {threshold_deg:g} deg")
+    a2.set_yscale("log")
+    a2.set_ylabel("principal angle [deg]")
+    a2.set_xlabel("time [s]")
+    a2.legend(loc="upper right")
+    fig.suptitle(_title(f"Attitude error, {case}, nominal inertia", fig_no))
+    return fig
+
+
+def nominal_torque(run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | None = None) -> Figure:
+    """Torque components of the nominal run with the advisory limit (paper Figs. 2, 4, 6, 8)."""
+    t = run["t"].to_numpy()
+    k = _stride(len(t))
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    for i in range(3):
+        ax.plot(
+            t[::k],
+            run[f"tau_{i + 1}"].to_numpy()[::k],
+            color=COMPONENT_COLORS[i],
+            ls=LINE_STYLES[i],
+            label=f"$\\tau_{i + 1}$",
+        )
+    ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
+    ax.axhline(-limit_Nm, color="k", ls="--", lw=1)
+    peak = float(np.abs(run[["tau_1", "tau_2", "tau_3"]].to_numpy()).max())
+    ax.set_ylim(-1.15 * max(peak, limit_Nm), 1.15 * max(peak, limit_Nm))
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("torque [N m]")
+    ax.legend(loc="upper right")
+    ax.set_title(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {peak:.3g} N m)", fig_no))
+    return fig
+
+
+def _overlay(ax, t: np.ndarray, values: np.ndarray, nominal: np.ndarray, ylabel: str) -> None:
+    """All runs (rows of ``values``) in grey, the 5-95 % band, and the nominal run."""
+    k = _stride(len(t))
+    ts = t[::k]
+    segs = np.stack([np.broadcast_to(ts, (len(values), len(ts))), values[:, ::k]], axis=-1)
+    ax.add_collection(LineCollection(segs, colors="0.55", linewidths=0.5, alpha=0.35, label="Monte Carlo runs"))
+    pct = np.percentile if np.isfinite(values).all() else np.nanpercentile  # nan-aware only when needed: 10x slower
+    lo, hi = pct(values, [5, 95], axis=0)
+    ax.fill_between(ts, lo[::k], hi[::k], color="#1f77b4", alpha=0.25, label="5-95 % band")
+    ax.plot(ts, nominal[::k], color=NOMINAL_COLOR, lw=1.4, label="nominal (run 0)")
+    ax.set_ylabel(ylabel)
+    ax.autoscale_view()
+
+
+def _pivot(traj: pd.DataFrame, column: str, runs: np.ndarray, n_t: int) -> np.ndarray:
+    return traj[column].to_numpy().reshape(len(runs), n_t)
+
+
+def montecarlo_attitude(traj: pd.DataFrame, case: str, level: str, fig_no: int | None = None) -> Figure:
+    """All Monte Carlo runs of a scenario: MRP components and principal angle (paper Fig. 9)."""
+    runs = traj["run"].unique()
+    t = traj.loc[traj["run"] == runs[0], "t"].to_numpy()
+    n_t = len(t)
+    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else 0
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
+    sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, n_t) for i in range(3)], axis=-1)
+    for i in range(3):
+        _overlay(axes[i], t, sig[:, :, i], sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
+    ang = principal_angle_deg(sig)
+    _overlay(axes[3], t, ang, ang[i0], "principal angle [deg]")
+    axes[3].set_yscale("log")
+    axes[3].set_xlabel("time [s]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.suptitle(_title(f"Attitude error, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
+    return fig
+
+
+def montecarlo_torque(traj: pd.DataFrame, case: str, level: str, limit_Nm: float, fig_no: int | None = None) -> Figure:
+    """All Monte Carlo runs of a scenario: torque components with the limit (paper Fig. 10)."""
+    runs = traj["run"].unique()
+    t = traj.loc[traj["run"] == runs[0], "t"].to_numpy()
+    n_t = len(t)
+    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else 0
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True, constrained_layout=True)
+    for i in range(3):
+        tau = _pivot(traj, f"tau_{i + 1}", runs, n_t)
+        _overlay(axes[i], t, tau, tau[i0], f"$\\tau_{i + 1}$ [N m]")
+        axes[i].axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
+        axes[i].axhline(-limit_Nm, color="k", ls="--", lw=1)
+        top = max(float(np.nanmax(np.abs(tau))), 0.0)
+        if top < limit_Nm / 3:  # keep small torques readable: the limit is far off-scale
+            axes[i].set_ylim(-1.2 * top, 1.2 * top)
+            axes[i].text(
+                0.99,
+                0.04,
+                f"limit $\\pm${limit_Nm:g} N m off scale",
+                transform=axes[i].transAxes,
+                ha="right",
+                va="bottom",
+                fontsize=8,
+                color="0.3",
+            )
+    axes[-1].set_xlabel("time [s]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.suptitle(_title(f"Torque, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
+    return fig
+
+
+def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> Figure:
+    """Box plots of settling time, peak torque and effort per scenario, side by side."""
+    ok = runs[runs["status"] == "ok"]
+    groups = list(ok.groupby(["case", "level"], sort=False, observed=True))
+    labels = [f"{c}\n{lv}" for (c, lv), _ in groups]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 5), constrained_layout=True)
+    spec = [
+        ("settling_time_s", "settling time [s]", settle_max_s, "settling requirement (s)"),
+        ("max_torque_Nm", "peak torque max|tau_i| [N m]", limit_Nm, "advisory limit (N m)"),
+        ("effort_Ns", "effort integral ||tau|| dt [N m s]", None, None),
+    ]
+    for ax, (col, label, line, line_label) in zip(axes, spec):
+        data = [g[col].dropna().to_numpy() for _, g in groups]
+        ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
+        ax.set_yscale("log")
+        ax.set_ylabel(label)
+        ax.set_xlabel("scenario (case, level)")
+        ax.set_title(label.split(" [")[0])
+        if line is not None:
+            ax.axhline(line, color=NOMINAL_COLOR, ls="--", lw=1, label=f"{line_label} {line:g}")
+            ax.legend(loc="best", fontsize=8)
+    fig.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
+    return fig
+
+
+def _title(text: str, fig_no: int | None) -> str:
+    return f"{text}  (cf. paper Fig. {fig_no})" if fig_no else text
+
+
+def save(fig: Figure, path_png, svg: bool = False) -> list:
+    """Save ``fig`` as PNG (and SVG when asked); close it; return the paths written."""
+    paths = [path_png]
+    fig.savefig(path_png)
+    if svg:
+        svg_path = path_png.with_suffix(".svg")
+        fig.savefig(svg_path)
+        paths.append(svg_path)
+    plt.close(fig)
+    return paths
