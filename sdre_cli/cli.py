@@ -169,6 +169,63 @@ def report(
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
 
 
+@app.command("regress")
+@_guarded
+def regress(
+    golden: Path = typer.Option(Path("results/golden"), "--golden", help="Stored golden study directory."),
+    config: Path = typer.Option(Path("configs/regression.yaml"), "--config", help="The golden study's config."),
+    update: bool = typer.Option(False, "--update", help="Regenerate the golden files (review the diff after)."),
+    max_rows: int = typer.Option(40, "--max-rows", help="Most differences to print."),
+) -> None:
+    """Rerun the golden study and compare every gain, metric and sample with the stored files.
+
+    Exits 0 when everything is within tolerance, 1 when anything differs or the
+    golden files are stale, 2 on bad input.
+    """
+    from sdre_cli import regression
+    from sdre_cli.study.config import load_config
+
+    t0 = time.perf_counter()
+    cfg = load_config(config)
+    if update:
+        outcome = regression.update(cfg, golden, say=_say)
+        if outcome is None:
+            print(f"golden files written to {golden} (there were none before)")
+        elif outcome.stale:
+            print(f"golden files regenerated in {golden}; the old ones were stale:")
+            for line in outcome.stale:
+                print(f"  {line}")
+        else:
+            print(
+                f"golden files regenerated in {golden}: {len(outcome.differences)} of {outcome.compared} "
+                "values changed beyond tolerance"
+            )
+            if outcome.differences:
+                print(_differences_text(outcome.differences, max_rows))
+        _say(f"done in {time.perf_counter() - t0:.1f} s; review with `git diff --stat {golden}`")
+        return
+    outcome = regression.check(cfg, golden, say=_say)
+    if outcome.stale:
+        print("golden files are stale (regenerate with `sdre regress --update`):")
+        for line in outcome.stale:
+            print(f"  {line}")
+        raise typer.Exit(1)
+    if outcome.differences:
+        print(f"{len(outcome.differences)} of {outcome.compared} values out of tolerance:")
+        print(_differences_text(outcome.differences, max_rows))
+        raise typer.Exit(1)
+    print(f"regression ok: {outcome.compared} values within tolerance ({time.perf_counter() - t0:.1f} s)")
+
+
+def _differences_text(diffs, max_rows: int) -> str:
+    header = ["scenario", "run", "column", "time [s]", "stored", "new", "difference", "tolerance"]
+    rows = [[d.where, d.run, d.column, d.time, d.stored, d.new, d.difference, d.tolerance] for d in diffs[:max_rows]]
+    text = _format_table(header, rows)
+    if len(diffs) > max_rows:
+        text += f"\n... and {len(diffs) - max_rows} more"
+    return text
+
+
 class _Progress:
     """Progress of a study: a rich bar with ETA on a terminal, plain lines otherwise."""
 

@@ -1,0 +1,268 @@
+"""Regression check of stored golden results (``sdre regress``).
+
+The golden study (``configs/regression.yaml``) is rerun into a temporary
+directory and compared with the files under ``results/golden/``: every gain,
+every metric of every run, every trajectory sample, each column with the
+tolerance of :data:`TOLERANCES` (the one place they are stated). Golden files
+whose provenance says they came from another config (a different config hash)
+or whose schema is not the current one are *stale*.
+
+This layer sits on top of study and storage, beside the report.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sdre_cli.core.gain_table import GAIN_COLUMNS
+from sdre_cli.core.metrics import METRIC_UNITS
+from sdre_cli.errors import StorageError
+from sdre_cli.storage.atomic import remove
+from sdre_cli.storage.results import TRAJ_DIR, read_runs, read_trajectories, run_study, trajectory_dataset
+from sdre_cli.storage.tables import read_table, table_path
+from sdre_cli.study.config import StudyConfig
+from sdre_cli.study.montecarlo import INERTIA_COLUMNS
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """``|new - stored| <= atol + rtol |stored|``, in the column's unit."""
+
+    atol: float = 0.0
+    rtol: float = 0.0
+
+    def limit(self, stored: np.ndarray) -> np.ndarray:
+        return self.atol + self.rtol * np.abs(stored)
+
+    def __str__(self) -> str:
+        parts = [f"atol {self.atol:g}" if self.atol else "", f"rtol {self.rtol:g}" if self.rtol else ""]
+        return " + ".join(p for p in parts if p) or "exact"
+
+
+TOLERANCES: dict[str, Tolerance] = {
+    **{g: Tolerance(atol=1e-15, rtol=1e-9) for g in GAIN_COLUMNS},
+    "p_min_eig": Tolerance(rtol=1e-9),
+    "care_residual": Tolerance(atol=1e-9),
+    "closed_loop_max_real": Tolerance(atol=1e-12, rtol=1e-9),
+    **{c: Tolerance(atol=1e-12) for c in INERTIA_COLUMNS},  # kg m^2
+    "max_torque_Nm": Tolerance(atol=1e-9),  # N m
+    "max_torque_norm_Nm": Tolerance(atol=1e-9),  # N m
+    "settling_time_s": Tolerance(atol=0.5),  # s
+    "final_angle_deg": Tolerance(atol=1e-4),  # deg
+    "effort_Ns": Tolerance(atol=1e-9, rtol=1e-6),  # N m s
+    "cost_J": Tolerance(atol=1e-9, rtol=1e-6),
+    "t": Tolerance(atol=1e-9),  # s
+    **{f"sigma_{i}": Tolerance(atol=1e-7) for i in (1, 2, 3)},
+    **{f"omega_{i}": Tolerance(atol=1e-9) for i in (1, 2, 3)},  # rad/s
+    **{f"tau_{i}": Tolerance(atol=1e-9) for i in (1, 2, 3)},  # N m
+}
+"""Tolerance of every compared column. Columns not listed (status, redraws, ...) must be equal."""
+
+EXACT_RUN_COLUMNS = ("status", "redraws")
+
+
+@dataclass
+class Difference:
+    """One value out of tolerance."""
+
+    where: str  # file or scenario
+    run: str
+    column: str
+    time: str
+    stored: str
+    new: str
+    difference: str
+    tolerance: str
+
+
+@dataclass
+class Outcome:
+    """What a regression check found."""
+
+    differences: list[Difference]
+    stale: list[str]
+    compared: int
+
+    @property
+    def ok(self) -> bool:
+        return not self.differences and not self.stale
+
+
+def _num(v: float) -> str:
+    return f"{v:.10g}"
+
+
+def _compare_columns(where: str, old: pd.DataFrame, new: pd.DataFrame, columns, run_col=None, time_col=None):
+    diffs = []
+    count = 0
+    for col in columns:
+        a = old[col].to_numpy(dtype=float)
+        b = new[col].to_numpy(dtype=float)
+        tol = TOLERANCES[col]
+        both_nan = np.isnan(a) & np.isnan(b)
+        bad = ~both_nan & ~(np.abs(b - a) <= tol.limit(a))
+        count += len(a)
+        for i in np.nonzero(bad)[0]:
+            diffs.append(
+                Difference(
+                    where,
+                    str(old[run_col].iloc[i]) if run_col else "-",
+                    col,
+                    _num(old[time_col].iloc[i]) if time_col else "-",
+                    _num(a[i]),
+                    _num(b[i]),
+                    _num(b[i] - a[i]),
+                    str(tol),
+                )
+            )
+    return diffs, count
+
+
+def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
+    """Compare a fresh study directory ``new`` with the stored ``golden`` one.
+
+    Raises
+    ------
+    StorageError
+        When a golden file is missing or does not parse.
+    """
+    old_runs, meta = read_runs(golden)
+    stale = []
+    if meta.get("config_hash") != cfg.config_hash:
+        stale.append(
+            f"{golden / 'runs.parquet'}: config hash {meta.get('config_hash')} differs from "
+            f"{cfg.source} ({cfg.config_hash})"
+        )
+    for case in cfg.cases:
+        _, tmeta = read_table(table_path(golden, case.name))
+        if tmeta.get("table_key") != cfg.table_key(case):
+            stale.append(f"{table_path(golden, case.name)}: built for other weights, inertia or grid than {cfg.source}")
+    trajectory_dataset(golden)  # schema check
+    if stale:
+        return Outcome([], stale, 0)
+
+    diffs: list[Difference] = []
+    compared = 0
+    for case in cfg.cases:
+        a, _ = read_table(table_path(golden, case.name))
+        b, _ = read_table(table_path(new, case.name))
+        cols = {g: a.gains.reshape(-1, 18)[:, i] for i, g in enumerate(GAIN_COLUMNS)}
+        cols_new = {g: b.gains.reshape(-1, 18)[:, i] for i, g in enumerate(GAIN_COLUMNS)}
+        for c in ("p_min_eig", "care_residual", "closed_loop_max_real"):
+            cols[c], cols_new[c] = getattr(a, c), getattr(b, c)
+        old_df, new_df = pd.DataFrame(cols), pd.DataFrame(cols_new)
+        old_df["point"] = np.arange(len(old_df))
+        d, n = _compare_columns(f"tables/{case.name}", old_df, new_df, list(cols), run_col="point")
+        diffs += d
+        compared += n
+
+    new_runs, _ = read_runs(new)
+    key = ["case", "level", "run"]
+    if not old_runs[key].equals(new_runs[key]):
+        diffs.append(
+            Difference(
+                "runs.parquet",
+                "-",
+                "case/level/run",
+                "-",
+                f"{len(old_runs)} rows",
+                f"{len(new_runs)} rows",
+                "different runs",
+                "exact",
+            )
+        )
+        return Outcome(diffs, [], compared)
+    for col in EXACT_RUN_COLUMNS:
+        for i in np.nonzero(old_runs[col].to_numpy() != new_runs[col].to_numpy())[0]:
+            r = old_runs.iloc[i]
+            diffs.append(
+                Difference(
+                    f"{r['case']}/{r['level']}",
+                    str(r["run"]),
+                    col,
+                    "-",
+                    str(r[col]),
+                    str(new_runs[col].iloc[i]),
+                    "differs",
+                    "exact",
+                )
+            )
+    metric_cols = list(INERTIA_COLUMNS) + list(METRIC_UNITS)
+    for (c, lv), g in old_runs.groupby(["case", "level"], sort=False):
+        d, n = _compare_columns(f"{c}/{lv}", g, new_runs.loc[g.index], metric_cols, run_col="run")
+        diffs += d
+        compared += n
+        old_t = read_trajectories(golden, c, lv)
+        new_t = read_trajectories(new, c, lv)
+        if len(old_t) != len(new_t) or not (old_t["run"].to_numpy() == new_t["run"].to_numpy()).all():
+            diffs.append(
+                Difference(
+                    f"{c}/{lv}",
+                    "-",
+                    "trajectory rows",
+                    "-",
+                    str(len(old_t)),
+                    str(len(new_t)),
+                    "different samples",
+                    "exact",
+                )
+            )
+            continue
+        cols = [k for k in TOLERANCES if k == "t" or k[:-2] in ("sigma", "omega", "tau")]
+        d, n = _compare_columns(f"{c}/{lv}", old_t, new_t, cols, run_col="run", time_col="t")
+        diffs += d
+        compared += n
+    return Outcome(diffs, [], compared)
+
+
+def _check_golden_files(golden: Path, cfg: StudyConfig) -> None:
+    if not golden.is_dir():
+        raise StorageError(f"{golden}: golden directory not found (create it with `sdre regress --update`)")
+    needed = [golden / "runs.parquet", golden / TRAJ_DIR] + [table_path(golden, c.name) for c in cfg.cases]
+    for p in needed:
+        if not p.exists():
+            raise StorageError(f"{p}: golden file missing (regenerate with `sdre regress --update`)")
+
+
+def rerun(cfg: StudyConfig, into: Path, say: Callable[[str], None]) -> None:
+    """Run the golden study afresh into ``into`` (building its gain tables there)."""
+    run_study(cfg, into, jobs=1, say=lambda m: None)
+
+
+def check(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -> Outcome:
+    """Rerun the golden study and compare it with ``golden``."""
+    golden = Path(golden)
+    _check_golden_files(golden, cfg)
+    read_runs(golden)  # parse errors are bad input, found before the rerun
+    with tempfile.TemporaryDirectory(prefix="sdre-regress-") as tmp:
+        new = Path(tmp) / cfg.name
+        rerun(cfg, new, say)
+        return compare_studies(golden, new, cfg)
+
+
+def update(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -> Outcome | None:
+    """Regenerate ``golden`` from ``cfg``; returns what changed against the old files (None if there were none)."""
+    golden = Path(golden)
+    golden.parent.mkdir(parents=True, exist_ok=True)
+    staging = golden.with_name(f".{golden.name}.staging-{os.getpid()}")
+    remove(staging)
+    try:
+        rerun(cfg, staging, say)
+        outcome = None
+        if golden.is_dir():
+            try:
+                outcome = compare_studies(golden, staging, cfg)
+            except StorageError as exc:
+                say(f"old golden files unreadable ({exc}); replacing them")
+        remove(golden)
+        os.replace(staging, golden)
+    finally:
+        remove(staging)
+    return outcome
