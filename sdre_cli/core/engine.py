@@ -23,7 +23,7 @@ from numba import njit
 
 from sdre_cli.core.attitude import shadow_set
 from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
-from sdre_cli.core.gain_table import _FAST, interp_gains, interp_workspace
+from sdre_cli.core.gain_table import interp_gains, interp_workspace
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
@@ -153,7 +153,7 @@ def _error_norm(err: np.ndarray, y: np.ndarray, y_new: np.ndarray, rtol: float, 
     return math.sqrt(acc / 6.0)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def simulate_kernel(
     sigma0: np.ndarray,
     omega_e0: np.ndarray,

@@ -171,7 +171,7 @@ def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.empty(64), np.empty((m, 64)), key
 
 
-@njit(cache=True, fastmath=_FAST, inline="always")
+@njit(cache=True, fastmath=_FAST)
 def interp_gains(
     x,
     bp: np.ndarray,

@@ -1,0 +1,102 @@
+"""Whole-command timings, from process start to exit, side by side in one run.
+
+- ``sdre simulate configs/paper.yaml`` cold (empty numba cache: compiles) and warm;
+- ``sdre build-table configs/paper.yaml`` warm (2916 Riccati solves);
+- ``sdre montecarlo configs/paper.yaml`` warm (4 cases x 2 levels x 101 runs), with a
+  breakdown into start-up, simulation and writing;
+- ``sdre report`` of that study.
+
+Run: ``python benchmarks/bench_cli.py [--repeats 3]``; prints medians (wall, s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "configs" / "paper.yaml"
+
+
+def wall(cmd: list[str], env: dict | None = None) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def sdre(*args: str) -> list[str]:
+    return [sys.executable, "-c", "from sdre_cli.cli import main; main()", *args]
+
+
+class NullSink:
+    def write(self, *args, **kwargs) -> None:
+        pass
+
+
+def breakdown(out: Path, jobs: int) -> dict[str, float]:
+    """In-process phases of the Monte Carlo study, workers already warm."""
+    from sdre_cli.storage.results import ParquetTrajectorySink
+    from sdre_cli.storage.tables import obtain_tables
+    from sdre_cli.study.config import load_config
+    from sdre_cli.study.montecarlo import execute, plan_tasks, start_workers
+    from sdre_cli.study.simulate import GainTableController
+
+    cfg = load_config(PAPER)
+    tables = obtain_tables(cfg, out, say=lambda m: None)
+    ctl = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
+    tasks = plan_tasks(cfg, ctl, cfg.montecarlo.runs, cfg.montecarlo.batch_size)
+    t0 = time.perf_counter()
+    execute(tasks, NullSink(), jobs, workers=start_workers(jobs))
+    t_boot_sim = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    execute(tasks[:jobs], NullSink(), jobs, workers=start_workers(jobs))
+    t_boot = time.perf_counter() - t0 - 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        execute(tasks, ParquetTrajectorySink(Path(tmp), {}), jobs, workers=start_workers(jobs))
+        t_all = time.perf_counter() - t0
+    return {"pool start + first tasks": t_boot, "simulation (incl. pool start)": t_boot_sim,
+            "simulation + writing (incl. pool start)": t_all}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    r = args.repeats
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(Path(tmp) / "numba")}
+        cold = wall(sdre("simulate", str(PAPER)), env)
+        warm = statistics.median(wall(sdre("simulate", str(PAPER)), env) for _ in range(r))
+        out = Path(tmp) / "paper"
+        build = statistics.median(wall(sdre("build-table", str(PAPER), "--out", str(out)), env) for _ in range(r))
+        mc = statistics.median(
+            wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite"), env) for _ in range(r)
+        )
+        mc1 = statistics.median(
+            wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite", "--jobs", "1"), env)
+            for _ in range(r)
+        )
+        startup = statistics.median(
+            wall([sys.executable, "-c", "import sdre_cli.cli, sdre_cli.storage.results"], env) for _ in range(r)
+        )
+        rep = statistics.median(wall(sdre("report", str(out)), env) for _ in range(r))
+        os.environ["NUMBA_CACHE_DIR"] = env["NUMBA_CACHE_DIR"]
+        phases = breakdown(out, os.cpu_count() or 1)
+    print(f"sdre simulate (4 nominal runs)  cold {cold:6.2f} s   warm {warm:6.2f} s")
+    print(f"sdre build-table (2916 CAREs)   warm {build:6.2f} s")
+    print(f"sdre montecarlo (808 runs)      warm {mc:6.2f} s with all cores, {mc1:6.2f} s with --jobs 1")
+    print(f"  start-up (interpreter + imports)        {startup:6.2f} s")
+    for k, v in phases.items():
+        print(f"  {k:40s}{v:6.2f} s")
+    print(f"sdre report (24 figures + tables)  {rep:6.2f} s")
+
+
+if __name__ == "__main__":
+    main()
