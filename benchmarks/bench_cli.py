@@ -61,8 +61,11 @@ def breakdown(out: Path, jobs: int) -> dict[str, float]:
         t0 = time.perf_counter()
         execute(tasks, ParquetTrajectorySink(Path(tmp), {}), jobs, workers=start_workers(jobs))
         t_all = time.perf_counter() - t0
-    return {"pool start + first tasks": t_boot, "simulation (incl. pool start)": t_boot_sim,
-            "simulation + writing (incl. pool start)": t_all}
+    return {
+        "pool start + first tasks": t_boot,
+        "simulation (incl. pool start)": t_boot_sim,
+        "simulation + writing (incl. pool start)": t_all,
+    }
 
 
 def main() -> None:
@@ -80,8 +83,7 @@ def main() -> None:
             wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite"), env) for _ in range(r)
         )
         mc1 = statistics.median(
-            wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite", "--jobs", "1"), env)
-            for _ in range(r)
+            wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite", "--jobs", "1"), env) for _ in range(r)
         )
         startup = statistics.median(
             wall([sys.executable, "-c", "import sdre_cli.cli, sdre_cli.storage.results"], env) for _ in range(r)
