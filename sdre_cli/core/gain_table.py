@@ -156,9 +156,6 @@ def build_gain_table(
     )
 
 
-_FAST = {"contract", "arcp", "reassoc"}  # no nnan/ninf: NaN must still propagate
-
-
 @njit(cache=True)
 def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Work buffers ``(wts, block, key)`` for :func:`interp_gains` with ``m`` values.
@@ -168,10 +165,10 @@ def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     key = np.empty(1, np.int64)
     key[0] = -1
-    return np.empty(64), np.empty((m, 64)), key
+    return np.empty(64), np.empty((64, m)), key
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def interp_gains(
     x,
     bp: np.ndarray,
@@ -227,8 +224,7 @@ def interp_gains(
         cell_stride *= nk - 1
     m = values.shape[1]
     if cell != key[0]:
-        # Gather the cell's corner values into a contiguous block, so that the
-        # weighted sum below is a set of contiguous dot products (SIMD).
+        # Gather the cell's corner values into a contiguous block.
         rem = cell
         base = 0
         stride = 1
@@ -245,10 +241,15 @@ def interp_gains(
                 if (c >> b) & 1:
                     row += strides[5 - b]
             for g in range(m):
-                block[g, c] = values[row, g]
+                block[c, g] = values[row, g]
         key[0] = cell
+    # Lanes run over the gains, each summed over the corners in one fixed order.
+    # No fastmath anywhere in the kernel: with it, a freshly compiled kernel and
+    # the one loaded from numba's cache differed in the last bit, which broke
+    # exact reproducibility.
     for g in range(m):
-        acc = 0.0
-        for c in range(64):
-            acc += wts[c] * block[g, c]
-        out[g] = acc
+        out[g] = 0.0
+    for c in range(64):
+        w = wts[c]
+        for g in range(m):
+            out[g] += w * block[c, g]
