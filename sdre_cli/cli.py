@@ -6,6 +6,7 @@ Bad input (a :class:`~sdre_cli.errors.SdreError`) prints one line,
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
 import sys
@@ -327,8 +328,10 @@ def main() -> None:  # pragma: no cover - console-script entry point
         code = 0
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    # Interpreter teardown of numba's JIT engines costs ~0.5 s; everything is
-    # written and renamed by now, so flush and leave at once.
+    # Interpreter teardown of numba's JIT engines costs ~0.5 s. Everything is
+    # written and renamed by now: run the exit handlers (joblib's clean-up among
+    # them), flush, and skip the teardown.
+    atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

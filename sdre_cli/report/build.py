@@ -117,9 +117,12 @@ def _parallel_map(fn, arg_list: list[tuple]) -> list:
         return [fn(*a) for a in arg_list]
     from joblib import Parallel, delayed
 
-    from sdre_cli.study.montecarlo import default_jobs
+    from sdre_cli.study.montecarlo import default_jobs, stop_workers
 
-    return Parallel(n_jobs=default_jobs(), backend="loky")(delayed(fn)(*a) for a in arg_list)
+    try:
+        return Parallel(n_jobs=default_jobs(), backend="loky", max_nbytes=None)(delayed(fn)(*a) for a in arg_list)
+    finally:
+        stop_workers()
 
 
 def _flatten(t1: pd.DataFrame) -> pd.DataFrame:

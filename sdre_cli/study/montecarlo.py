@@ -174,7 +174,9 @@ def start_workers(jobs: int):
     from joblib import Parallel, delayed
 
     with _parallel_config():
-        return Parallel(n_jobs=jobs, return_as="generator_unordered")(delayed(_warm_up)() for _ in range(jobs))
+        return Parallel(n_jobs=jobs, return_as="generator_unordered", max_nbytes=None)(
+            delayed(_warm_up)() for _ in range(jobs)
+        )
 
 
 def _iterate(tasks: list[Task], sink: TrajectorySink, jobs: int, workers=None) -> Iterator[list[dict[str, Any]]]:
@@ -189,7 +191,10 @@ def _iterate(tasks: list[Task], sink: TrajectorySink, jobs: int, workers=None) -
             pass
     try:
         with _parallel_config():
-            parallel = Parallel(n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="2*n_jobs")
+            # max_nbytes=None: tasks are small, and no memmapping folder is left to clean up.
+            parallel = Parallel(
+                n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="2*n_jobs", max_nbytes=None
+            )
             yield from parallel(delayed(run_task)(t, sink) for t in tasks)
     finally:
         stop_workers()
