@@ -40,31 +40,35 @@ class NullSink:
 
 
 def breakdown(out: Path, jobs: int) -> dict[str, float]:
-    """In-process phases of the Monte Carlo study, workers already warm."""
+    """In-process phases of the Monte Carlo study (each phase starts its own worker pool)."""
     from sdre_cli.storage.results import ParquetTrajectorySink
     from sdre_cli.storage.tables import obtain_tables
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.montecarlo import execute, plan_tasks, start_workers
+    from sdre_cli.study.montecarlo import execute, plan_tasks, start_workers, stop_workers
     from sdre_cli.study.simulate import GainTableController
 
     cfg = load_config(PAPER)
+    t0 = time.perf_counter()
     tables = obtain_tables(cfg, out, say=lambda m: None)
+    t_tables = time.perf_counter() - t0
     ctl = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
     tasks = plan_tasks(cfg, ctl, cfg.montecarlo.runs, cfg.montecarlo.batch_size)
     t0 = time.perf_counter()
-    execute(tasks, NullSink(), jobs, workers=start_workers(jobs))
-    t_boot_sim = time.perf_counter() - t0
+    list(start_workers(jobs))
+    stop_workers()
+    t_pool = time.perf_counter() - t0
     t0 = time.perf_counter()
-    execute(tasks[:jobs], NullSink(), jobs, workers=start_workers(jobs))
-    t_boot = time.perf_counter() - t0 - 0.0
+    execute(tasks, NullSink(), jobs, workers=start_workers(jobs))
+    t_sim = time.perf_counter() - t0 - t_pool
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         execute(tasks, ParquetTrajectorySink(Path(tmp), {}), jobs, workers=start_workers(jobs))
-        t_all = time.perf_counter() - t0
+        t_write = time.perf_counter() - t0 - t_pool - t_sim
     return {
-        "pool start + first tasks": t_boot,
-        "simulation (incl. pool start)": t_boot_sim,
-        "simulation + writing (incl. pool start)": t_all,
+        "gain tables (reused from disk)": t_tables,
+        f"worker pool start ({jobs} workers)": t_pool,
+        "simulation (808 runs, all workers)": t_sim,
+        "writing trajectories (zstd Parquet)": t_write,
     }
 
 
