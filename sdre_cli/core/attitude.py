@@ -83,25 +83,28 @@ def mrp_rotate(sigma, v):
 
 
 @njit(cache=True)
-def mrp_G(sigma: np.ndarray) -> np.ndarray:
-    """Kinematic matrix ``G(sigma)`` of paper eq. 3 (3x3): columns of :func:`mrp_kinematics`."""
+def _columns(sigma: np.ndarray, rotate: bool) -> np.ndarray:
+    """The 3x3 matrix of the linear map ``v -> R(sigma) v`` (rotate) or ``v -> G(sigma) v``."""
     out = np.empty((3, 3))
     for j in range(3):
         e = np.zeros(3)
         e[j] = 1.0
-        out[:, j] = np.array(mrp_kinematics(sigma, e))
+        col = mrp_rotate(sigma, e) if rotate else mrp_kinematics(sigma, e)
+        for i in range(3):
+            out[i, j] = col[i]
     return out
+
+
+@njit(cache=True)
+def mrp_G(sigma: np.ndarray) -> np.ndarray:
+    """Kinematic matrix ``G(sigma)`` of paper eq. 3 (3x3): columns of :func:`mrp_kinematics`."""
+    return _columns(sigma, False)
 
 
 @njit(cache=True)
 def mrp_to_dcm(sigma: np.ndarray) -> np.ndarray:
     """Passive DCM ``R(sigma) = C_bo`` of paper eq. 6 (3x3): columns of :func:`mrp_rotate`."""
-    out = np.empty((3, 3))
-    for j in range(3):
-        e = np.zeros(3)
-        e[j] = 1.0
-        out[:, j] = np.array(mrp_rotate(sigma, e))
-    return out
+    return _columns(sigma, True)
 
 
 @njit(cache=True, inline="always")

@@ -69,15 +69,34 @@ def nominal_torque(run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | 
             ls=LINE_STYLES[i],
             label=f"$\\tau_{i + 1}$",
         )
-    ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
-    ax.axhline(-limit_Nm, color="k", ls="--", lw=1)
     peak = float(np.abs(run[["tau_1", "tau_2", "tau_3"]].to_numpy()).max())
-    ax.set_ylim(-1.15 * max(peak, limit_Nm), 1.15 * max(peak, limit_Nm))
+    _limit_lines(ax, limit_Nm, peak)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("torque [N m]")
     ax.legend(loc="upper right")
     ax.set_title(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {peak:.3g} N m)", fig_no))
     return fig
+
+
+def _limit_lines(ax, limit_Nm: float, peak_Nm: float) -> None:
+    """Draw the +/- torque limit; when the torques are far below it, scale to them and say so."""
+    ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
+    ax.axhline(-limit_Nm, color="k", ls="--", lw=1)
+    if peak_Nm < limit_Nm / 3:  # keep small torques readable: the limit is far off scale
+        ax.set_ylim(-1.2 * peak_Nm, 1.2 * peak_Nm)
+        ax.text(
+            0.99,
+            0.04,
+            f"limit $\\pm${limit_Nm:g} N m is off scale",
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize=8,
+            color="0.3",
+        )
+    else:
+        top = 1.15 * max(peak_Nm, limit_Nm)
+        ax.set_ylim(-top, top)
 
 
 def _overlay(ax, t: np.ndarray, values: np.ndarray, nominal: np.ndarray, ylabel: str) -> None:
@@ -127,21 +146,7 @@ def montecarlo_torque(traj: pd.DataFrame, case: str, level: str, limit_Nm: float
     for i in range(3):
         tau = _pivot(traj, f"tau_{i + 1}", runs, n_t)
         _overlay(axes[i], t, tau, tau[i0], f"$\\tau_{i + 1}$ [N m]")
-        axes[i].axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
-        axes[i].axhline(-limit_Nm, color="k", ls="--", lw=1)
-        top = max(float(np.nanmax(np.abs(tau))), 0.0)
-        if top < limit_Nm / 3:  # keep small torques readable: the limit is far off-scale
-            axes[i].set_ylim(-1.2 * top, 1.2 * top)
-            axes[i].text(
-                0.99,
-                0.04,
-                f"limit $\\pm${limit_Nm:g} N m off scale",
-                transform=axes[i].transAxes,
-                ha="right",
-                va="bottom",
-                fontsize=8,
-                color="0.3",
-            )
+        _limit_lines(axes[i], limit_Nm, float(np.nanmax(np.abs(tau))))
     axes[-1].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize=8)
     fig.suptitle(_title(f"Torque, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
