@@ -149,8 +149,11 @@ def test_existing_result_refused_then_overwritten(tmp_path):
     run_study(cfg, out, jobs=1, say=lambda m: None)
     with pytest.raises(StorageError, match="--overwrite"):
         run_study(cfg, out, jobs=1, say=lambda m: None)
+    (out / "report").mkdir()  # a report of the old result
+    (out / ".staging-999999").mkdir()  # left by a study that was killed outright
     cfg2 = parse_config(small_config(runs=2), "small.yaml")
     run_study(cfg2, out, jobs=1, say=lambda m: None, overwrite=True)
+    assert not (out / "report").exists()
     runs, meta = read_runs(out)
     assert len(runs) == 4 * 2 * 3 and meta["config_hash"] == cfg2.config_hash
     assert len(read_trajectories(out, "case1", "20pct")["run"].unique()) == 3

@@ -90,6 +90,7 @@ def run_study(
     if on_start is not None:
         on_start(sum(t.n_runs for t in tasks))
 
+    _remove_dead_staging(out_dir)
     staging = out_dir / f".staging-{os.getpid()}"
     remove(staging)
     try:
@@ -106,11 +107,23 @@ def run_study(
         # then move the new one in, runs.parquet last.
         remove(out_dir / RUNS_FILE)
         remove(out_dir / TRAJ_DIR)
+        remove(out_dir / "report")  # rendered from the old result: never mix two studies
         os.replace(staging / TRAJ_DIR, out_dir / TRAJ_DIR)
         os.replace(staging / RUNS_FILE, out_dir / RUNS_FILE)
     finally:
         remove(staging)
     return runs_df
+
+
+def _remove_dead_staging(out_dir: Path) -> None:
+    """Delete staging directories left by a study that was killed outright (its process is gone)."""
+    for p in out_dir.glob(".staging-*"):
+        try:
+            os.kill(int(p.name.rsplit("-", 1)[1]), 0)
+        except (ValueError, ProcessLookupError):
+            remove(p)
+        except PermissionError:  # pragma: no cover - alive, another user's
+            pass
 
 
 def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:

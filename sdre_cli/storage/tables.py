@@ -19,6 +19,7 @@ from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS, GainTable
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import provenance, read_parquet, require_columns, write_parquet
 from sdre_cli.study.config import Case, StudyConfig
+from sdre_cli.study.tables import build_case_table
 
 CHECK_COLUMNS = ("p_min_eig", "care_residual", "closed_loop_max_real")
 TABLE_COLUMNS = AXES + GAIN_COLUMNS + CHECK_COLUMNS
@@ -112,8 +113,6 @@ def obtain_tables(cfg: StudyConfig, out_dir: Path, say=print) -> dict[str, GainT
 
     ``say`` receives one line per case telling which happened.
     """
-    from sdre_cli.study.tables import build_case_table
-
     tables = {}
     for case in cfg.cases:
         table = load_matching_table(out_dir, cfg, case)

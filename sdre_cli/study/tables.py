@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from sdre_cli.core.gain_table import GainTable, build_gain_table
+from sdre_cli.errors import RiccatiError
 from sdre_cli.study.config import Case, StudyConfig
 
 
@@ -14,8 +15,6 @@ def build_case_table(cfg: StudyConfig, case: Case) -> GainTable:
     RiccatiError
         Naming the case and the first breakpoint that fails validation.
     """
-    from sdre_cli.errors import RiccatiError
-
     try:
         return build_gain_table(cfg.inertia, case.q1, case.q2, case.r, cfg.breakpoints)
     except RiccatiError as exc:
