@@ -124,7 +124,7 @@ def montecarlo(
 ) -> None:
     """Run every case x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.montecarlo import default_jobs, start_workers
+    from sdre_cli.study.montecarlo import default_jobs, discard_workers, start_workers
 
     if jobs is not None and jobs < 1:
         raise SdreError(f"--jobs: must be >= 1, got {jobs}")
@@ -134,23 +134,26 @@ def montecarlo(
     cfg = load_config(config)
     n_jobs = jobs or default_jobs()
     workers = start_workers(n_jobs)  # boots while the tables load
+    try:
+        from sdre_cli.storage.results import run_study
+        from sdre_cli.study.summary import scenario_summary
 
-    from sdre_cli.storage.results import run_study
-    from sdre_cli.study.summary import scenario_summary
-
-    out_dir = _study_dir(cfg, out)
-    with _Progress() as progress:
-        runs_df = run_study(
-            cfg,
-            out_dir,
-            n_jobs,
-            runs=runs,
-            overwrite=overwrite,
-            say=_say,
-            progress=progress.advance,
-            on_start=progress.start,
-            workers=workers,
-        )
+        out_dir = _study_dir(cfg, out)
+        with _Progress() as progress:
+            runs_df = run_study(
+                cfg,
+                out_dir,
+                n_jobs,
+                runs=runs,
+                overwrite=overwrite,
+                say=_say,
+                progress=progress.advance,
+                on_start=progress.start,
+                workers=workers,
+            )
+    except BaseException:
+        discard_workers(workers)
+        raise
     summary = scenario_summary(runs_df, cfg.requirements)
     print(_summary_text(summary, cfg.requirements))
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {n_jobs} job(s)")

@@ -271,3 +271,16 @@ def test_fresh_compile_and_cached_kernel_agree_bit_for_bit(tmp_path):
     for name in ("compiled", "cached"):
         subprocess.run([sys.executable, str(script), str(tmp_path / name)], check=True, env=env)
     assert (tmp_path / "compiled.npy").read_bytes() == (tmp_path / "cached.npy").read_bytes()
+
+
+def test_existing_result_refused_by_cli_in_one_line(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(small_config(runs=1)))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(p), "--out", str(out), "--jobs", "2"]
+    assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
+    before = (out / "runs.parquet").read_bytes()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"error: {out}: already holds a study result; pass --overwrite to replace it"
+    assert (out / "runs.parquet").read_bytes() == before

@@ -200,6 +200,18 @@ def _iterate(tasks: list[Task], sink: TrajectorySink, jobs: int, workers=None) -
         stop_workers()
 
 
+def discard_workers(workers) -> None:
+    """Abandon a pool from :func:`start_workers` that will not be used (the study failed early)."""
+    import warnings
+
+    if workers is None:
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # joblib warns that the warm-up tasks were cancelled
+        workers.close()
+        stop_workers()
+
+
 def stop_workers() -> None:
     """End the worker pool now (joblib keeps loky workers alive for reuse otherwise)."""
     from joblib.externals.loky import reusable_executor
