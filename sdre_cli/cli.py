@@ -208,7 +208,7 @@ def regress(
                 print(_differences_text(outcome.differences, max_rows))
         _say(f"done in {time.perf_counter() - t0:.1f} s; review with `git diff --stat {golden}`")
         return
-    outcome = regression.check(cfg, golden, say=_say)
+    outcome = regression.check(cfg, golden)
     if outcome.stale:
         print("golden files are stale (regenerate with `sdre regress --update`):")
         for line in outcome.stale:

@@ -25,7 +25,14 @@ from sdre_cli.core.gain_table import GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import remove
-from sdre_cli.storage.results import TRAJ_DIR, read_runs, read_trajectories, run_study, trajectory_dataset
+from sdre_cli.storage.results import (
+    TRAJ_DIR,
+    TRAJECTORY_COLUMNS,
+    read_runs,
+    read_trajectories,
+    run_study,
+    trajectory_dataset,
+)
 from sdre_cli.storage.tables import read_table, table_path
 from sdre_cli.study.config import StudyConfig
 from sdre_cli.study.montecarlo import INERTIA_COLUMNS
@@ -140,8 +147,9 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
             f"{golden / 'runs.parquet'}: config hash {meta.get('config_hash')} differs from "
             f"{cfg.source} ({cfg.config_hash})"
         )
+    golden_tables = {}
     for case in cfg.cases:
-        _, tmeta = read_table(table_path(golden, case.name))
+        golden_tables[case.name], tmeta = read_table(table_path(golden, case.name))
         if tmeta.get("table_key") != cfg.table_key(case):
             stale.append(f"{table_path(golden, case.name)}: built for other weights, inertia or grid than {cfg.source}")
     trajectory_dataset(golden)  # schema check
@@ -151,7 +159,7 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
     diffs: list[Difference] = []
     compared = 0
     for case in cfg.cases:
-        a, _ = read_table(table_path(golden, case.name))
+        a = golden_tables[case.name]
         b, _ = read_table(table_path(new, case.name))
         cols = {g: a.gains.reshape(-1, 18)[:, i] for i, g in enumerate(GAIN_COLUMNS)}
         cols_new = {g: b.gains.reshape(-1, 18)[:, i] for i, g in enumerate(GAIN_COLUMNS)}
@@ -215,7 +223,7 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
                 )
             )
             continue
-        cols = [k for k in TOLERANCES if k == "t" or k[:-2] in ("sigma", "omega", "tau")]
+        cols = [k for k in TRAJECTORY_COLUMNS if k != "run"]
         d, n = _compare_columns(f"{c}/{lv}", old_t, new_t, cols, run_col="run", time_col="t")
         diffs += d
         compared += n
@@ -231,19 +239,19 @@ def _check_golden_files(golden: Path, cfg: StudyConfig) -> None:
             raise StorageError(f"{p}: golden file missing (regenerate with `sdre regress --update`)")
 
 
-def rerun(cfg: StudyConfig, into: Path, say: Callable[[str], None]) -> None:
+def rerun(cfg: StudyConfig, into: Path) -> None:
     """Run the golden study afresh into ``into`` (building its gain tables there)."""
     run_study(cfg, into, jobs=1, say=lambda m: None)
 
 
-def check(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -> Outcome:
+def check(cfg: StudyConfig, golden: Path) -> Outcome:
     """Rerun the golden study and compare it with ``golden``."""
     golden = Path(golden)
     _check_golden_files(golden, cfg)
     read_runs(golden)  # parse errors are bad input, found before the rerun
     with tempfile.TemporaryDirectory(prefix="sdre-regress-") as tmp:
         new = Path(tmp) / cfg.name
-        rerun(cfg, new, say)
+        rerun(cfg, new)
         return compare_studies(golden, new, cfg)
 
 
@@ -254,7 +262,7 @@ def update(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -
     staging = golden.with_name(f".{golden.name}.staging-{os.getpid()}")
     remove(staging)
     try:
-        rerun(cfg, staging, say)
+        rerun(cfg, staging)
         outcome = None
         if golden.is_dir():
             try:
