@@ -58,20 +58,19 @@ def build_table(
     out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
 ) -> None:
     """Solve and validate the SDRE gain table of every case; write DIR/tables/<case>.parquet."""
-    from sdre_cli.storage.atomic import ensure_dir
-    from sdre_cli.storage.tables import table_path, write_table
+    from sdre_cli.storage.results import build_tables
+    from sdre_cli.storage.tables import content_hash
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.tables import build_case_table
 
     t0 = time.perf_counter()
     cfg = load_config(config)
     out_dir = _study_dir(cfg, out)
-    tables_dir = ensure_dir(out_dir / "tables")
-    tables = {case.name: build_case_table(cfg, case) for case in cfg.cases}
+    tables = build_tables(cfg, out_dir, say=lambda m: None)
+    tables_dir = out_dir / "tables"
     rows = []
     for case in cfg.cases:
         table = tables[case.name]
-        digest = write_table(table_path(out_dir, case.name), table, cfg, case)
+        digest = content_hash(table)
         rows.append(
             [
                 case.name,
@@ -124,7 +123,8 @@ def montecarlo(
 ) -> None:
     """Run every case x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.montecarlo import default_jobs, discard_workers, start_workers
+    from sdre_cli.study.executors import make_executor, usable_cores
+    from sdre_cli.study.montecarlo import warm_up
 
     if jobs is not None and jobs < 1:
         raise SdreError(f"--jobs: must be >= 1, got {jobs}")
@@ -132,28 +132,27 @@ def montecarlo(
         raise SdreError(f"--runs: must be >= 0, got {runs}")
     t0 = time.perf_counter()
     cfg = load_config(config)
-    n_jobs = jobs or default_jobs()
-    workers = start_workers(n_jobs)  # boots while the tables load
-    try:
-        from sdre_cli.storage.results import run_study
-        from sdre_cli.study.summary import scenario_summary
+    cores = usable_cores()
+    n_jobs = jobs or cores
+    if n_jobs > cores:
+        _say(f"warning: --jobs {jobs} is more than the {cores} usable cores; using {cores}")
+        n_jobs = cores
+    out_dir = _study_dir(cfg, out)
+    executor = make_executor(n_jobs, warm_up)  # the workers boot while the tables load
+    from sdre_cli.storage.results import run_study
+    from sdre_cli.study.summary import scenario_summary
 
-        out_dir = _study_dir(cfg, out)
-        with _Progress() as progress:
-            runs_df = run_study(
-                cfg,
-                out_dir,
-                n_jobs,
-                runs=runs,
-                overwrite=overwrite,
-                say=_say,
-                progress=progress.advance,
-                on_start=progress.start,
-                workers=workers,
-            )
-    except BaseException:
-        discard_workers(workers)
-        raise
+    with _Progress() as progress:
+        runs_df = run_study(
+            cfg,
+            out_dir,
+            runs=runs,
+            overwrite=overwrite,
+            say=_say,
+            progress=progress.advance,
+            on_start=progress.start,
+            executor=executor,
+        )
     summary = scenario_summary(runs_df, cfg.requirements)
     print(_summary_text(summary, cfg.requirements))
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {n_jobs} job(s)")

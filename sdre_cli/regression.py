@@ -12,7 +12,6 @@ This layer sits on top of study and storage, beside the report.
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,12 +23,13 @@ import pandas as pd
 from sdre_cli.core.gain_table import GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import remove
+from sdre_cli.storage.directory import check_target
 from sdre_cli.storage.results import (
     TRAJ_DIR,
     TRAJECTORY_COLUMNS,
     read_runs,
     read_trajectories,
+    result_state,
     run_study,
     trajectory_dataset,
 )
@@ -256,21 +256,26 @@ def check(cfg: StudyConfig, golden: Path) -> Outcome:
 
 
 def update(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -> Outcome | None:
-    """Regenerate ``golden`` from ``cfg``; returns what changed against the old files (None if there were none)."""
+    """Regenerate ``golden`` from ``cfg``; returns what changed against the old files (None if there were none).
+
+    The golden directory is replaced like any study result: only the tool's
+    own entries, committed together, under the directory's lock.
+
+    Raises
+    ------
+    StorageError
+        When ``golden`` is not a directory sdre wrote, or cannot be written.
+    """
     golden = Path(golden)
-    golden.parent.mkdir(parents=True, exist_ok=True)
-    staging = golden.with_name(f".{golden.name}.staging-{os.getpid()}")
-    remove(staging)
-    try:
-        rerun(cfg, staging)
-        outcome = None
-        if golden.is_dir():
+    check_target(golden, ("study", "golden"), "golden set")
+    outcome = None
+    if result_state(golden) is not None:
+        with tempfile.TemporaryDirectory(prefix="sdre-regress-") as tmp:
+            new = Path(tmp) / cfg.name
+            rerun(cfg, new)
             try:
-                outcome = compare_studies(golden, staging, cfg)
+                outcome = compare_studies(golden, new, cfg)
             except StorageError as exc:
                 say(f"old golden files unreadable ({exc}); replacing them")
-        remove(golden)
-        os.replace(staging, golden)
-    finally:
-        remove(staging)
+    run_study(cfg, golden, jobs=1, overwrite=True, say=lambda m: None, kind="golden")
     return outcome

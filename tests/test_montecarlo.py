@@ -15,6 +15,7 @@ from conftest import PAPER
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import StorageError
 from sdre_cli.storage import results
+from sdre_cli.storage.directory import write_marker
 from sdre_cli.storage.results import read_runs, read_trajectories, run_study
 from sdre_cli.study.config import Level, parse_config
 from sdre_cli.study.dispersion import sample_inertia
@@ -149,15 +150,29 @@ def test_existing_result_refused_then_overwritten(tmp_path):
     run_study(cfg, out, jobs=1, say=lambda m: None)
     with pytest.raises(StorageError, match="--overwrite"):
         run_study(cfg, out, jobs=1, say=lambda m: None)
-    (out / "report").mkdir()  # a report of the old result
+    (out / "report").mkdir()  # a report of the old result, written by sdre
+    write_marker(out / "report", "report", files=[])
+    (out / "notes").mkdir()  # the user's own
+    (out / "notes" / "n.txt").write_text("mine")
     (out / ".staging-999999").mkdir()  # left by a study that was killed outright
     cfg2 = parse_config(small_config(runs=2), "small.yaml")
     run_study(cfg2, out, jobs=1, say=lambda m: None, overwrite=True)
     assert not (out / "report").exists()
+    assert (out / "notes" / "n.txt").read_text() == "mine"
     runs, meta = read_runs(out)
     assert len(runs) == 4 * 2 * 3 and meta["config_hash"] == cfg2.config_hash
     assert len(read_trajectories(out, "case1", "20pct")["run"].unique()) == 3
     assert not any(p.name.startswith(".staging") for p in out.iterdir())
+
+
+def test_overwrite_keeps_a_report_directory_sdre_did_not_write(tmp_path):
+    cfg = parse_config(small_config(runs=1), "small.yaml")
+    out = tmp_path / "s"
+    run_study(cfg, out, jobs=1, say=lambda m: None)
+    (out / "report").mkdir()
+    (out / "report" / "draft.tex").write_text("my thesis")
+    run_study(cfg, out, jobs=1, say=lambda m: None, overwrite=True)
+    assert (out / "report" / "draft.tex").read_text() == "my thesis"
 
 
 def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
@@ -175,9 +190,13 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     monkeypatch.setattr(results.ParquetTrajectorySink, "write", flaky)
     with pytest.raises(KeyboardInterrupt):
         run_study(cfg, out, jobs=1, say=lambda m: None)
-    assert not (out / "runs.parquet").exists()
-    assert not (out / "trajectories").exists()
-    assert [p.name for p in out.iterdir()] == ["tables"]
+    assert not out.exists()  # the study created it, and nothing of it is left
+    # Into an existing directory: it is left as it was (tables are committed with the runs, not before).
+    out.mkdir()
+    calls["n"] = 0
+    with pytest.raises(KeyboardInterrupt):
+        run_study(cfg, out, jobs=1, say=lambda m: None)
+    assert sorted(p.name for p in out.iterdir()) == [".sdre.lock"]
 
 
 def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path):
@@ -203,8 +222,7 @@ def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err
-    assert not (out / "runs.parquet").exists() and not (out / "trajectories").exists()
-    assert not any(p.name.startswith(".staging") for p in out.iterdir())
+    assert not out.exists()  # created by the study, removed with everything in it
 
 
 @pytest.mark.parametrize(

@@ -8,14 +8,14 @@ Layout under the study directory ``DIR``:
 - ``tables/<case>.parquet``: the gain tables used.
 
 A study is written into a staging directory ``DIR/.staging-<pid>`` and moved
-into place only when complete, ``trajectories/`` first and ``runs.parquet``
-last: ``runs.parquet`` present means the study is whole. A crash or Ctrl-C
-leaves no partial result under the final names.
+into place only when complete, ``tables/`` and ``trajectories/`` first and
+``runs.parquet`` last: ``runs.parquet`` present means the study is whole. A
+crash or Ctrl-C leaves no partial result under the final names. See
+:mod:`sdre_cli.storage.directory` for the marker, the lock and the commit.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,13 +23,24 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 
+from sdre_cli.core.gain_table import GainTable
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import ensure_dir, remove
+from sdre_cli.storage.atomic import remove
+from sdre_cli.storage.directory import (
+    claimed,
+    commit_entries,
+    owner_kind,
+    read_marker,
+    remove_dead_staging,
+    staging_dir,
+    storage_errors,
+)
 from sdre_cli.storage.parquet import provenance, read_meta, read_parquet, require_columns, write_parquet
 from sdre_cli.storage.tables import content_hash, obtain_tables
 from sdre_cli.storage.trajectories import TRAJECTORY_COLUMNS, ParquetTrajectorySink
 from sdre_cli.study.config import StudyConfig, with_runs
-from sdre_cli.study.montecarlo import RUN_COLUMNS, execute, plan_tasks
+from sdre_cli.study.executors import Executor, make_executor
+from sdre_cli.study.montecarlo import RUN_COLUMNS, count_runs, execute, warm_up
 from sdre_cli.study.simulate import GainTableController
 
 RUNS_FILE = "runs.parquet"
@@ -48,82 +59,135 @@ def study_provenance(cfg: StudyConfig, table_hashes: dict[str, str], kind: str) 
     )
 
 
-def has_result(out_dir: Path) -> bool:
-    """True when ``out_dir`` holds (part of) a Monte Carlo result."""
-    return (Path(out_dir) / RUNS_FILE).exists() or (Path(out_dir) / TRAJ_DIR).exists()
+INCOMPLETE = "holds an incomplete study result (trajectories/ without runs.parquet: a commit was cut short)"
+"""How every command describes a study directory whose commit did not finish."""
+
+
+def result_state(out_dir: Path) -> str | None:
+    """``"whole"`` when ``out_dir`` holds a study result, ``"incomplete"`` when only part of one, else None."""
+    out_dir = Path(out_dir)
+    if (out_dir / RUNS_FILE).exists():
+        return "whole"
+    if (out_dir / TRAJ_DIR).exists():
+        return "incomplete"
+    return None
 
 
 def run_study(
     cfg: StudyConfig,
     out_dir: Path,
-    jobs: int,
+    jobs: int = 1,
     runs: int | None = None,
     overwrite: bool = False,
     say: Callable[[str], None] = print,
     progress: Callable[[int], None] | None = None,
     on_start: Callable[[int], None] | None = None,
-    workers=None,
+    executor: Executor | None = None,
+    kind: str = "study",
 ) -> pd.DataFrame:
     """Run a whole Monte Carlo study into ``out_dir``; returns the runs table.
 
-    ``workers`` is the handle of :func:`sdre_cli.study.montecarlo.start_workers`.
+    The tables, runs and trajectories are built in ``out_dir/.staging-<pid>``
+    and committed together (:func:`~sdre_cli.storage.directory.commit_entries`).
+    ``executor`` runs the tasks (default: one made for ``jobs``; it is closed
+    when the study ends). ``kind`` is the directory's marker kind (``study``,
+    or ``golden`` for the regression set).
 
     Raises
     ------
     StorageError
-        When ``out_dir`` already holds a result and ``overwrite`` is false, or
-        cannot be written.
+        When ``out_dir`` is not the tool's own, already holds a result and
+        ``overwrite`` is false, is in use by another sdre process, or cannot be
+        written.
     """
-    if cfg.montecarlo is None:
-        raise StorageError(f"{cfg.source}: montecarlo: section is required for a Monte Carlo study")
-    if runs is not None:
-        cfg = with_runs(cfg, runs)
-    out_dir = Path(out_dir)
-    if has_result(out_dir) and not overwrite:
-        raise StorageError(f"{out_dir}: already holds a study result; pass --overwrite to replace it")
-    ensure_dir(out_dir)
-    ensure_dir(out_dir / "tables")
-    tables = obtain_tables(cfg, out_dir, say)
-    table_hashes = {name: content_hash(t) for name, t in tables.items()}
-    controllers = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
-    tasks = plan_tasks(cfg, controllers, cfg.montecarlo.runs, cfg.montecarlo.batch_size)
-    if on_start is not None:
-        on_start(sum(t.n_runs for t in tasks))
-
-    _remove_dead_staging(out_dir)
-    staging = out_dir / f".staging-{os.getpid()}"
-    remove(staging)
     try:
-        staging.mkdir()
-        sink = ParquetTrajectorySink(staging / TRAJ_DIR, study_provenance(cfg, table_hashes, "trajectories"))
-        rows = execute(tasks, sink, jobs, progress, workers)
-        runs_df = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
-        write_parquet(
-            staging / RUNS_FILE,
-            pa.Table.from_pandas(runs_df, preserve_index=False),
-            study_provenance(cfg, table_hashes, "runs"),
-        )
-        # Commit: drop the old result (runs.parquet first, so it never looks whole),
-        # then move the new one in, runs.parquet last.
-        remove(out_dir / RUNS_FILE)
-        remove(out_dir / TRAJ_DIR)
-        remove(out_dir / "report")  # rendered from the old result: never mix two studies
-        os.replace(staging / TRAJ_DIR, out_dir / TRAJ_DIR)
-        os.replace(staging / RUNS_FILE, out_dir / RUNS_FILE)
+        if cfg.montecarlo is None:
+            raise StorageError(f"{cfg.source}: montecarlo: section is required for a Monte Carlo study")
+        if runs is not None:
+            cfg = with_runs(cfg, runs)
+        out_dir = Path(out_dir)
+        executor = executor if executor is not None else make_executor(jobs, warm_up)
+        with claimed(out_dir, ("study", "golden"), "study result"), storage_errors(out_dir):
+            state = result_state(out_dir)
+            if state == "whole" and not overwrite:
+                raise StorageError(f"{out_dir}: already holds a study result; pass --overwrite to replace it")
+            if state == "incomplete" and not overwrite:
+                raise StorageError(f"{out_dir}: {INCOMPLETE}; pass --overwrite to replace it")
+            remove_dead_staging(out_dir)
+            staging = staging_dir(out_dir)
+            try:
+                tables = obtain_tables(cfg, out_dir, staging, say)
+                table_hashes = {name: content_hash(t) for name, t in tables.items()}
+                controllers = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
+                if on_start is not None:
+                    on_start(count_runs(cfg))
+                sink = ParquetTrajectorySink(staging / TRAJ_DIR, study_provenance(cfg, table_hashes, "trajectories"))
+                with executor:  # leaving it ends the workers: none may still write into the staging directory
+                    rows = execute(cfg, controllers, sink, executor, progress)
+                runs_df = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+                write_parquet(
+                    staging / RUNS_FILE,
+                    pa.Table.from_pandas(runs_df, preserve_index=False),
+                    study_provenance(cfg, table_hashes, "runs"),
+                )
+                (staging / TRAJ_DIR).mkdir(exist_ok=True)
+                report = out_dir / "report"  # rendered from the old result: never mix two studies
+                commit_entries(
+                    out_dir,
+                    staging,
+                    ["tables", TRAJ_DIR, RUNS_FILE],
+                    last=RUNS_FILE,
+                    drop=["report"] if owner_kind(report) == "report" else [],
+                    marker={"kind": kind, "study": cfg.name, "config_hash": cfg.config_hash},
+                )
+            finally:
+                remove(staging)
     finally:
-        remove(staging)
+        if executor is not None:
+            executor.close()
     return runs_df
 
 
-def _remove_dead_staging(out_dir: Path) -> None:
-    """Delete staging directories left by a study that was killed outright (its process is gone)."""
-    for p in out_dir.glob(".staging-*"):
+def build_tables(cfg: StudyConfig, out_dir: Path, say: Callable[[str], None] = print) -> dict[str, GainTable]:
+    """Solve every case's gain table and commit them together to ``out_dir/tables`` (``sdre build-table``).
+
+    Raises
+    ------
+    StorageError
+        When ``out_dir`` is not the tool's own, is in use, or holds a study
+        result whose tables differ from the new ones (replacing them would mix
+        two studies).
+    RiccatiError
+        When a case cannot be solved; nothing is written.
+    """
+    out_dir = Path(out_dir)
+    with claimed(out_dir, ("study",), "gain tables"), storage_errors(out_dir):
+        remove_dead_staging(out_dir)
+        staging = staging_dir(out_dir)
         try:
-            os.kill(int(p.name.rsplit("-", 1)[1]), 0)
-        except (ValueError, ProcessLookupError):
-            remove(p)
-        except PermissionError:  # pragma: no cover - alive, another user's
-            pass
+            tables = obtain_tables(cfg, staging, staging, say)  # always solve afresh
+            if result_state(out_dir) is not None:
+                stored = _stored_table_hashes(out_dir)
+                new = {name: content_hash(t) for name, t in tables.items()}
+                if stored != new:
+                    raise StorageError(
+                        f"{out_dir}: holds a study result built from other gain tables; writing these would mix two "
+                        "studies: choose another --out, or rerun `sdre montecarlo --overwrite`"
+                    )
+            marker = read_marker(out_dir) or {"kind": "study", "study": cfg.name, "config_hash": cfg.config_hash}
+            fields = {k: v for k, v in marker.items() if k not in ("package_version", "created_utc")}
+            commit_entries(out_dir, staging, ["tables"], marker=fields)
+        finally:
+            remove(staging)
+    return tables
+
+
+def _stored_table_hashes(out_dir: Path) -> dict | None:
+    try:
+        _, meta = read_runs(out_dir)
+    except StorageError:
+        return None
+    return meta.get("table_hashes")
 
 
 def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
@@ -139,6 +203,8 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
         raise StorageError(f"{study_dir}: not a directory")
     path = study_dir / RUNS_FILE
     if not path.exists():
+        if result_state(study_dir) == "incomplete":
+            raise StorageError(f"{study_dir}: {INCOMPLETE}; rerun `sdre montecarlo` with --overwrite")
         raise StorageError(f"{study_dir}: not a study result (no {RUNS_FILE})")
     table, meta = read_parquet(path)
     require_columns(table, RUN_COLUMNS, path)

@@ -10,6 +10,7 @@ what the table depends on), a content hash and the package version.
 from __future__ import annotations
 
 import hashlib
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -108,19 +109,29 @@ def load_matching_table(out_dir: Path, cfg: StudyConfig, case: Case) -> GainTabl
     return table if meta.get("table_key") == cfg.table_key(case) else None
 
 
-def obtain_tables(cfg: StudyConfig, out_dir: Path, say=print) -> dict[str, GainTable]:
-    """Every case's table: reused from ``out_dir/tables`` when it matches ``cfg``, else built and written.
+def obtain_tables(cfg: StudyConfig, reuse_from: Path, into: Path, say=print) -> dict[str, GainTable]:
+    """Every case's table, written under ``into/tables``: reused from ``reuse_from/tables`` when it
+    matches ``cfg``, else built. Every table is built before any is written.
 
     ``say`` receives one line per case telling which happened.
+
+    Raises
+    ------
+    RiccatiError
+        When a case's table cannot be solved (nothing is written).
     """
-    tables = {}
+    tables, reused = {}, {}
     for case in cfg.cases:
-        table = load_matching_table(out_dir, cfg, case)
-        if table is None:
-            table = build_case_table(cfg, case)
-            write_table(table_path(out_dir, case.name), table, cfg, case)
-            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints) -> {table_path(out_dir, case.name)}")
+        table = load_matching_table(reuse_from, cfg, case)
+        reused[case.name] = table is not None
+        tables[case.name] = table if table is not None else build_case_table(cfg, case)
+    (Path(into) / "tables").mkdir(exist_ok=True)
+    for case in cfg.cases:
+        table, dst = tables[case.name], table_path(into, case.name)
+        if reused[case.name]:
+            shutil.copyfile(table_path(reuse_from, case.name), dst)
+            say(f"{case.name}: gain table reused from {table_path(reuse_from, case.name)} (hash matches config)")
         else:
-            say(f"{case.name}: gain table reused from {table_path(out_dir, case.name)} (hash matches config)")
-        tables[case.name] = table
+            write_table(dst, table, cfg, case)
+            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints)")
     return tables

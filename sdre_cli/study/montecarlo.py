@@ -3,7 +3,7 @@
 Each (case, level) pair is a *scenario* of run 0 (nominal inertia) plus N
 perturbed runs. The work is cut into :class:`Task` batches; a task carries
 everything it needs (controller, scenario, seed) and is small and picklable, so
-any joblib backend can run it. A task hands its trajectories to a *sink* (the
+any executor (:mod:`sdre_cli.study.executors`) can run it. A task hands its trajectories to a *sink* (the
 storage layer's writer) and returns only the per-run rows, so memory stays
 bounded whatever the study's size.
 
@@ -14,6 +14,7 @@ and rows are sorted before they are returned.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ import numpy as np
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.study.config import Case, Level, StudyConfig
 from sdre_cli.study.dispersion import sample_inertia
+from sdre_cli.study.executors import Executor
 from sdre_cli.study.simulate import GainTableController, RunResult, Scenario
 
 INERTIA_COLUMNS = ("Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
@@ -70,28 +72,31 @@ class Task:
         return self.stop - self.start
 
 
-def plan_tasks(cfg: StudyConfig, controllers: dict[str, GainTableController], runs: int, batch_size: int) -> list[Task]:
-    """Cut the study into tasks of at most ``batch_size`` runs (runs 0..runs per scenario)."""
+def count_runs(cfg: StudyConfig) -> int:
+    """Runs of a study: every case x level, runs 0..``montecarlo.runs``."""
     assert cfg.montecarlo is not None
+    return len(cfg.cases) * len(cfg.montecarlo.levels) * (cfg.montecarlo.runs + 1)
+
+
+def plan_tasks(cfg: StudyConfig, controllers: dict[str, GainTableController]) -> Iterator[Task]:
+    """Cut the study into tasks of at most ``montecarlo.batch_size`` runs (runs 0..runs per scenario), lazily."""
+    assert cfg.montecarlo is not None
+    runs, batch_size = cfg.montecarlo.runs, cfg.montecarlo.batch_size
     scenario = Scenario.from_config(cfg)
-    tasks = []
     for case in cfg.cases:
         for level in cfg.montecarlo.levels:
             for batch, start in enumerate(range(0, runs + 1, batch_size)):
-                tasks.append(
-                    Task(
-                        case,
-                        level,
-                        batch,
-                        start,
-                        min(start + batch_size, runs + 1),
-                        cfg.montecarlo.seed,
-                        cfg.inertia,
-                        controllers[case.name],
-                        scenario,
-                    )
+                yield Task(
+                    case,
+                    level,
+                    batch,
+                    start,
+                    min(start + batch_size, runs + 1),
+                    cfg.montecarlo.seed,
+                    cfg.inertia,
+                    controllers[case.name],
+                    scenario,
                 )
-    return tasks
 
 
 def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
@@ -119,40 +124,30 @@ def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
 
 
 def execute(
-    tasks: list[Task],
+    cfg: StudyConfig,
+    controllers: dict[str, GainTableController],
     sink: TrajectorySink,
-    jobs: int,
+    executor: Executor,
     progress: Callable[[int], None] | None = None,
-    workers=None,
 ) -> list[dict[str, Any]]:
-    """Run every task on ``jobs`` workers (joblib, loky backend); rows sorted by case, level, run.
+    """Run every task of the study on ``executor``; rows sorted by case, level, run (config order).
 
-    ``progress`` is called with the number of runs of each finished task;
-    ``workers`` is the handle of :func:`start_workers`, if it was called.
+    ``progress`` is called with the number of runs of each finished task.
     """
-    order_case = {}
-    order_level = {}
-    for t in tasks:
-        order_case.setdefault(t.case.name, len(order_case))
-        order_level.setdefault(t.level.name, len(order_level))
+    assert cfg.montecarlo is not None
     rows: list[dict[str, Any]] = []
-    for task_rows in _iterate(tasks, sink, jobs, workers):
+    for task_rows in executor.map_unordered(functools.partial(run_task, sink=sink), plan_tasks(cfg, controllers)):
         rows.extend(task_rows)
         if progress is not None:
             progress(len(task_rows))
+    order_case = {c.name: i for i, c in enumerate(cfg.cases)}
+    order_level = {lv.name: i for i, lv in enumerate(cfg.montecarlo.levels)}
     rows.sort(key=lambda r: (order_case[r["case"]], order_level[r["level"]], r["run"]))
     return rows
 
 
-def _parallel_config():
-    from joblib import parallel_config
-
-    # One BLAS/OpenMP thread per worker: the workers themselves use every core.
-    return parallel_config(backend="loky", inner_max_num_threads=1)
-
-
-def _warm_up() -> int:
-    """Load the compiled kernel in a worker (from numba's on-disk cache)."""
+def warm_up() -> int:
+    """Load the compiled kernel in a worker (from numba's on-disk cache); returns the worker's PID."""
     from sdre_cli.core.engine import simulate_kernel
     from sdre_cli.core.gain_table import flatten_breakpoints
 
@@ -161,69 +156,3 @@ def _warm_up() -> int:
     args = (np.zeros(3), np.zeros(3), np.eye(3), np.eye(3), 0.001, bp, off, np.zeros((64, 18)), np.ones(3))
     simulate_kernel(*args, np.array([0.0, 1.0]), 1e-6, 1e-9, 1e-11, 100, 10.0, out, out.copy(), out.copy())
     return os.getpid()
-
-
-def start_workers(jobs: int):
-    """Start the worker pool in the background, so that it boots while the caller
-    prepares the study; :func:`execute` with the same ``jobs`` reuses it.
-
-    Returns a handle to pass to :func:`execute`, or None when ``jobs == 1``.
-    """
-    if jobs == 1:
-        return None
-    from joblib import Parallel, delayed
-
-    with _parallel_config():
-        return Parallel(n_jobs=jobs, return_as="generator_unordered", max_nbytes=None)(
-            delayed(_warm_up)() for _ in range(jobs)
-        )
-
-
-def _iterate(tasks: list[Task], sink: TrajectorySink, jobs: int, workers=None) -> Iterator[list[dict[str, Any]]]:
-    if jobs == 1:
-        for t in tasks:
-            yield run_task(t, sink)
-        return
-    from joblib import Parallel, delayed
-
-    if workers is not None:
-        for _ in workers:  # the warm-up must finish before the pool takes new work
-            pass
-    try:
-        with _parallel_config():
-            # max_nbytes=None: tasks are small, and no memmapping folder is left to clean up.
-            parallel = Parallel(
-                n_jobs=jobs, return_as="generator_unordered", batch_size=1, pre_dispatch="2*n_jobs", max_nbytes=None
-            )
-            yield from parallel(delayed(run_task)(t, sink) for t in tasks)
-    finally:
-        stop_workers()
-
-
-def discard_workers(workers) -> None:
-    """Abandon a pool from :func:`start_workers` that will not be used (the study failed early)."""
-    import warnings
-
-    if workers is None:
-        return
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # joblib warns that the warm-up tasks were cancelled
-        workers.close()
-        stop_workers()
-
-
-def stop_workers() -> None:
-    """End the worker pool now (joblib keeps loky workers alive for reuse otherwise)."""
-    from joblib.externals.loky import reusable_executor
-
-    executor = getattr(reusable_executor, "_executor", None)
-    if executor is not None:
-        executor.shutdown(wait=True, kill_workers=True)
-
-
-def default_jobs() -> int:
-    """All cores this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
