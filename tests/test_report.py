@@ -79,12 +79,12 @@ def test_table1_comments_follow_the_rule(study, tmp_path):
             "settling_time_s": [10.0, 100.0, 301.0, float("nan")],
         }
     )
-    # fastest within the limit is b (100 s): c at 301 s > 3x is slow; d never settles: slow.
+    # fastest within the limit is b (100 s): c at 301 s > 3x is slow; d never settles.
     assert comments(nominal, 0.02) == {
         "a": "exceeds 0.02 N m",
         "b": "normal",
         "c": "low torque but slow",
-        "d": "low torque but slow",
+        "d": "does not settle",
     }
 
 
@@ -127,7 +127,7 @@ def test_bad_study_dirs_exit_2_and_write_nothing(study, tmp_path):
     part.write_bytes(part.read_bytes()[:200])
     cases = [
         (missing, "not a directory"),
-        (no_runs, "no runs.parquet"),
+        (no_runs, "holds an incomplete study result (trajectories/ without runs.parquet"),
         (wrong, "missing column 'max_torque_Nm'"),
         (corrupt, "Parquet"),
     ]

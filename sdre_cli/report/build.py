@@ -7,9 +7,9 @@ anything is written. Trajectories are read one scenario at a time.
 
 from __future__ import annotations
 
+import functools
 import html
 import math
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -17,65 +17,144 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from sdre_cli.errors import StorageError
 from sdre_cli.report import figures as F
 from sdre_cli.report.table1 import RULE, table1
-from sdre_cli.storage.atomic import ensure_dir, remove
+from sdre_cli.storage.atomic import remove
+from sdre_cli.storage.consistency import TrajectoryIndex, check_consistent, run_ranges
+from sdre_cli.storage.directory import (
+    DirectoryLock,
+    claimed,
+    commit_entries,
+    read_marker,
+    remove_dead_staging,
+    staging_dir,
+    storage_errors,
+)
 from sdre_cli.storage.parquet import write_parquet
-from sdre_cli.storage.results import dataset_meta, read_runs, read_trajectories
+from sdre_cli.storage.results import RUNS_FILE, TRAJ_DIR, dataset_meta, read_runs, read_trajectories
 from sdre_cli.study.config import Requirements
-from sdre_cli.study.summary import scenario_summary
+from sdre_cli.study.executors import make_executor, map_ordered, usable_cores
+from sdre_cli.study.summary import failed_runs, scenario_summary
+
+REPORT_FILES = ("index.html", "summary.md", "summary.csv", "summary.parquet", "table1.csv", "fig_*.png", "fig_*.svg")
+"""What a report written before markers existed holds of the tool's own (file patterns)."""
 
 
 def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[str], None] = print) -> Path:
     """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``).
 
+    The study is read under a shared lock (no ``sdre montecarlo`` can replace
+    it meanwhile). The report is rendered into ``out_dir/.staging-<pid>`` and
+    then replaces only the files an earlier report wrote there
+    (``index.html`` last); anything else in ``out_dir`` is left alone.
+
     Raises
     ------
     StorageError
-        When ``study_dir`` is not a study result, or a file of it is corrupt.
+        When ``study_dir`` is not a study result, a file of it is corrupt, its
+        files come from different study runs, or ``out_dir`` is not a place the
+        report may be written (the study itself, a parent of it, one of its
+        data entries, or a directory sdre did not write).
     """
     study_dir = Path(study_dir)
-    runs, meta = read_runs(study_dir)
-    dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
-    config = meta.get("config") or {}
-    req = Requirements(**config.get("requirements", {}))
     out_dir = Path(out_dir) if out_dir is not None else study_dir / "report"
+    if not study_dir.is_dir():
+        raise StorageError(f"{study_dir}: not a directory")
+    _check_out_dir(study_dir, out_dir)
+    with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
+        runs, meta = read_runs(study_dir)
+        dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
+        index = check_consistent(study_dir)  # files of one study run, before anything is written
+        config = meta.get("config") or {}
+        req = Requirements(**config.get("requirements", {}))
 
-    expected = [
-        (c["name"], lv["name"])
-        for c in config.get("cases", [])
-        for lv in (config.get("montecarlo") or {}).get("levels", [])
-    ]
-    present = list(dict.fromkeys(zip(runs["case"], runs["level"])))
-    missing = [s for s in expected if s not in present]
-    if missing:
-        say("missing scenarios (reported without them): " + ", ".join(f"{c}/{lv}" for c, lv in missing))
+        expected = [
+            (c["name"], lv["name"])
+            for c in config.get("cases", [])
+            for lv in (config.get("montecarlo") or {}).get("levels", [])
+        ]
+        present = list(dict.fromkeys(zip(runs["case"], runs["level"])))
+        missing = [s for s in expected if s not in present]
+        if missing:
+            say("missing scenarios (reported without them): " + ", ".join(f"{c}/{lv}" for c, lv in missing))
 
-    ensure_dir(out_dir.parent if out_dir.parent != Path("") else Path("."))
-    staging = out_dir.with_name(f".{out_dir.name}.staging-{os.getpid()}")
-    remove(staging)
-    try:
-        staging.mkdir(parents=True)
-        _render(staging, study_dir, runs, meta, config, req, present, missing, say)
-        remove(out_dir)
-        os.replace(staging, out_dir)
-    finally:
-        remove(staging)
+        # A report killed outright left its staging beside the report (older versions) or in it.
+        remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
+        with claimed(out_dir, ("report",), "report"), storage_errors(out_dir):
+            remove_dead_staging(out_dir)
+            old = _tool_files(out_dir)
+            staging = staging_dir(out_dir)
+            try:
+                _render(staging, study_dir, runs, meta, config, req, present, missing, say, index)
+                new = sorted(p.name for p in staging.iterdir())
+                commit_entries(
+                    out_dir,
+                    staging,
+                    new,
+                    last="index.html",
+                    drop=[f for f in old if f not in new],
+                    marker={
+                        "kind": "report",
+                        "study": meta.get("study"),
+                        "config_hash": meta.get("config_hash"),
+                        "files": new,
+                    },
+                )
+            finally:
+                remove(staging)
     return out_dir
 
 
-def _render(out, study_dir, runs, meta, config, req, present, missing, say) -> None:
+def _check_out_dir(study_dir: Path, out_dir: Path) -> None:
+    """Refuse a report directory that is the study itself, a parent of it, or inside its data entries."""
+    study, out = study_dir.resolve(), out_dir.resolve()
+    if out == study or out in study.parents:
+        raise StorageError(f"{out_dir}: is the study directory {study_dir} or holds it; choose another --out")
+    for entry in (RUNS_FILE, TRAJ_DIR, "tables"):
+        data = study / entry
+        if out == data or data in out.parents:
+            raise StorageError(f"{out_dir}: is inside the study's {entry}; choose another --out")
+
+
+def _tool_files(out_dir: Path) -> list[str]:
+    """The files of ``out_dir`` that an earlier report wrote (from its marker, or by name for old reports)."""
+    marker = read_marker(out_dir)
+    if marker is not None and isinstance(marker.get("files"), list):
+        return [f for f in marker["files"] if isinstance(f, str) and "/" not in f and f not in ("", ".", "..")]
+    if not out_dir.is_dir():
+        return []
+    return sorted({p.name for pattern in REPORT_FILES for p in out_dir.glob(pattern) if p.is_file()})
+
+
+def _render(
+    out, study_dir, runs, meta, config, req, present, missing, say, index: TrajectoryIndex | None = None
+) -> None:
+    """Write every file of the report into ``out``.
+
+    ``index`` is the result of :func:`~sdre_cli.storage.consistency.check_consistent`
+    (computed here when not given): the runs whose trajectories are on disk.
+    Failed runs and runs whose trajectories are missing are listed in the report
+    and noted on their figures, never dropped silently.
+    """
+    if index is None:
+        index = check_consistent(study_dir)
     summary = scenario_summary(runs, req)
     t1 = table1(runs, summary, config, req.torque_limit_Nm)
+    failed = failed_runs(runs)
+    gaps = _missing_runs(runs, present, index)
+    for line in _gap_lines(gaps):
+        say(line)
 
     cases = list(dict.fromkeys(runs["case"]))
-    first_level = {c: next(lv for cc, lv in present if cc == c) for c in cases}
-    jobs = [("nominal", k, case, first_level[case]) for k, case in enumerate(cases)]
-    jobs += [("montecarlo", 0, case, level) for case, level in present]
+    jobs = [("nominal", k, case, *_nominal_source(runs, present, index, case)) for k, case in enumerate(cases)]
+    jobs += [("montecarlo", 0, case, level, _scenario_note(runs, gaps, case, level)) for case, level in present]
     done = _parallel_map(_render_job, [(study_dir, out, req, *j) for j in jobs])
     nominal_figs = [d[1:] for d in done if d[0] == "nominal"]
     mc_figs = [d[1:] for d in done if d[0] == "montecarlo"]
     say(f"rendered {2 * len(nominal_figs)} nominal-run and {2 * len(mc_figs)} Monte Carlo figures")
+    if len(failed):
+        say(f"{len(failed)} failed run(s), listed in the report")
     F.save(F.distributions(runs, req.torque_limit_Nm, req.settling_time_max_s), out / "fig_distributions.png", svg=True)
 
     # Tables for other tools.
@@ -87,42 +166,113 @@ def _render(out, study_dir, runs, meta, config, req, present, missing, say) -> N
     )
     t1_flat = _flatten(t1)
     t1_flat.to_csv(out / "table1.csv", index=False)
+    failed.to_csv(out / "failed_runs.csv", index=False)
 
-    md = _markdown(meta, t1_flat, summary, req, missing)
+    honesty = _Honesty(failed, _gap_lines(gaps))
+    md = _markdown(meta, t1_flat, summary, req, missing, honesty)
     (out / "summary.md").write_text(md)
-    (out / "index.html").write_text(_html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs))
+    (out / "index.html").write_text(_html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty))
 
 
-def _render_job(study_dir: Path, out: Path, req: Requirements, kind: str, k: int, case: str, level: str) -> tuple:
+MAX_LISTED = 200
+"""Most failed runs listed in index.html and summary.md; ``failed_runs.csv`` has them all."""
+
+
+class _Honesty:
+    """What the report must show besides the statistics: failed runs and missing trajectories."""
+
+    def __init__(self, failed: pd.DataFrame, gap_lines: list[str]):
+        self.failed = failed
+        self.gap_lines = gap_lines
+
+    @property
+    def shown(self) -> pd.DataFrame:
+        return self.failed.head(MAX_LISTED)
+
+    @property
+    def more(self) -> str:
+        n = len(self.failed) - MAX_LISTED
+        return f"... and {n} more failed runs: see failed_runs.csv." if n > 0 else ""
+
+
+def _missing_runs(runs: pd.DataFrame, present: list, index: TrajectoryIndex) -> dict[tuple[str, str], list[int]]:
+    """Per scenario of ``present``, the runs of ``runs.parquet`` whose trajectories are not on disk."""
+    gaps = {}
+    for (case, level), g in runs.groupby(["case", "level"], sort=False, observed=True):
+        if (case, level) not in present:
+            continue
+        lacking = sorted(set(int(r) for r in g["run"]) - index.present(case, level))
+        if lacking:
+            gaps[(case, level)] = lacking
+    return gaps
+
+
+def _gap_lines(gaps: dict[tuple[str, str], list[int]]) -> list[str]:
+    return [f"{c}/{lv}: trajectories missing for runs {run_ranges(r)}" for (c, lv), r in gaps.items()]
+
+
+def _nominal_source(runs: pd.DataFrame, present: list, index: TrajectoryIndex, case: str) -> tuple[str, str | None]:
+    """The level whose run 0 draws ``case``'s nominal figures, and the note to show on them.
+
+    The first level of the case, or the first whose run-0 trajectory is on disk
+    (run 0 has the nominal inertia at every level).
+    """
+    levels = [lv for c, lv in present if c == case]
+    first = levels[0]
+    level = next((lv for lv in levels if 0 in index.present(case, lv)), first)
+    notes = []
+    row = runs[(runs["case"] == case) & (runs["level"] == level) & (runs["run"] == 0)]
+    if len(row) and row["status"].iloc[0] != "ok":
+        notes.append(f"run 0 failed: {row['reason'].iloc[0] or row['status'].iloc[0]}")
+    if 0 not in index.present(case, level):
+        notes.append(f"trajectory of run 0 missing ({case}/{level}: part file absent)")
+    elif level != first:
+        notes.append(f"drawn from {case}/{level}: the run-0 trajectory of {case}/{first} is missing")
+    return level, "; ".join(notes) or None
+
+
+def _scenario_note(runs: pd.DataFrame, gaps: dict, case: str, level: str) -> str | None:
+    """Failed and missing runs of one scenario, for its Monte Carlo figures."""
+    g = runs[(runs["case"] == case) & (runs["level"] == level)]
+    bad = g.loc[g["status"] != "ok", "run"]
+    notes = []
+    if len(bad):
+        notes.append(f"{len(bad)} of {len(g)} runs failed (drawn up to the failure): runs {run_ranges(set(bad))}")
+    if (case, level) in gaps:
+        notes.append(f"trajectories missing for runs {run_ranges(gaps[(case, level)])}")
+    return "; ".join(notes) or None
+
+
+def _render_job(
+    study_dir: Path, out: Path, req: Requirements, kind: str, k: int, case: str, level: str, note: str | None
+) -> tuple:
     """Render the figures of one case's nominal run, or of one scenario's Monte Carlo runs.
 
     Each job reads only the trajectories it draws, so memory stays bounded.
+    ``note`` (failed or missing runs) is shown on the figures.
     """
     if kind == "nominal":
         run0 = read_trajectories(study_dir, case, level, runs=[0])
         a, b = f"fig_attitude_{case}.png", f"fig_torque_{case}.png"
-        F.save(F.nominal_attitude(run0, case, req.settle_threshold_deg, 2 * k + 1), out / a, svg=True)
-        F.save(F.nominal_torque(run0, case, req.torque_limit_Nm, 2 * k + 2), out / b, svg=True)
+        F.save(F.nominal_attitude(run0, case, req.settle_threshold_deg, 2 * k + 1, note), out / a, svg=True)
+        F.save(F.nominal_torque(run0, case, req.torque_limit_Nm, 2 * k + 2, note), out / b, svg=True)
         return ("nominal", case, a, b)
     traj = read_trajectories(study_dir, case, level)
     a, b = f"fig_mc_attitude_{case}_{level}.png", f"fig_mc_torque_{case}_{level}.png"
-    F.save(F.montecarlo_attitude(traj, case, level, 9), out / a)
-    F.save(F.montecarlo_torque(traj, case, level, req.torque_limit_Nm, 10), out / b)
+    F.save(F.montecarlo_attitude(traj, case, level, 9, note), out / a)
+    F.save(F.montecarlo_torque(traj, case, level, req.torque_limit_Nm, 10, note), out / b)
     return ("montecarlo", case, level, a, b)
 
 
 def _parallel_map(fn, arg_list: list[tuple]) -> list:
-    """``fn(*args)`` for each entry, in order, on all cores (joblib) when there is enough work."""
-    if len(arg_list) < 4:
-        return [fn(*a) for a in arg_list]
-    from joblib import Parallel, delayed
+    """``fn(*args)`` for each entry, in order, on all cores when there is enough work."""
+    jobs = usable_cores() if len(arg_list) >= 4 else 1
+    with make_executor(jobs) as executor:
+        return map_ordered(executor, functools.partial(_star, fn), arg_list)
 
-    from sdre_cli.study.montecarlo import default_jobs, stop_workers
 
-    try:
-        return Parallel(n_jobs=default_jobs(), backend="loky", max_nbytes=None)(delayed(fn)(*a) for a in arg_list)
-    finally:
-        stop_workers()
+def _star(fn, args: tuple):
+    return fn(*args)
 
 
 def _flatten(t1: pd.DataFrame) -> pd.DataFrame:
@@ -197,11 +347,18 @@ def _md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _markdown(meta, t1, summary, req, missing) -> str:
+def _markdown(meta, t1, summary, req, missing, honesty: _Honesty) -> str:
     parts = [f"# SDRE study report: {meta.get('study')}", ""]
     parts += [f"- {k}: {v}" for k, v in _provenance_rows(meta)]
     if missing:
         parts += ["", "Missing scenarios: " + ", ".join(f"{c}/{lv}" for c, lv in missing)]
+    parts += ["", "## Missing trajectories", ""]
+    parts += [f"- {line}" for line in honesty.gap_lines] or ["Trajectories of every run are present."]
+    parts += ["", "## Failed runs", ""]
+    if len(honesty.failed):
+        parts += [_md_table(honesty.shown)] + ([honesty.more] if honesty.more else [])
+    else:
+        parts += ["no failed runs"]
     parts += [
         "",
         "## Table 1, reproduced",
@@ -229,7 +386,7 @@ def _html_table(df: pd.DataFrame) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _html(meta, t1, summary, req, missing, nominal_figs, mc_figs) -> str:
+def _html(meta, t1, summary, req, missing, nominal_figs, mc_figs, honesty: _Honesty) -> str:
     esc = html.escape
     prov = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in _provenance_rows(meta))
     fig = '<figure><img src="{0}" alt="{1}"><figcaption>{1}</figcaption></figure>'
@@ -246,6 +403,14 @@ def _html(meta, t1, summary, req, missing, nominal_figs, mc_figs) -> str:
     miss = (
         f"<p class='warn'>Missing scenarios: {esc(', '.join(f'{c}/{lv}' for c, lv in missing))}</p>" if missing else ""
     )
+    if honesty.gap_lines:
+        gaps = "<ul class='warn'>" + "".join(f"<li>{esc(line)}</li>" for line in honesty.gap_lines) + "</ul>"
+    else:
+        gaps = "<p>Trajectories of every run are present.</p>"
+    if len(honesty.failed):
+        failed = _html_table(honesty.shown) + (f"<p>{esc(honesty.more)}</p>" if honesty.more else "")
+    else:
+        failed = "<p>no failed runs</p>"
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>SDRE study report: {esc(str(meta.get("study")))}</title>
@@ -260,6 +425,10 @@ figure {{ margin: 1em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 <h1>SDRE study report: {esc(str(meta.get("study")))}</h1>
 <h2>Provenance</h2><table>{prov}</table>
 {miss}
+<h2>Missing trajectories</h2>
+{gaps}
+<h2>Failed runs</h2>
+{failed}
 <h2>Table 1, reproduced from the results</h2>
 {_html_table(t1)}
 <p>{esc(RULE.format(limit=req.torque_limit_Nm))}</p>
@@ -274,6 +443,7 @@ figure {{ margin: 1em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 {_html_table(_summary_display(summary))}
 <p>Percentiles over the runs with status ok; a run that never settles counts as an infinite settling time.
 Files: <a href="summary.md">summary.md</a>, <a href="summary.csv">summary.csv</a>,
-<a href="summary.parquet">summary.parquet</a>, <a href="table1.csv">table1.csv</a>.</p>
+<a href="summary.parquet">summary.parquet</a>, <a href="table1.csv">table1.csv</a>,
+<a href="failed_runs.csv">failed_runs.csv</a>.</p>
 </body></html>
 """

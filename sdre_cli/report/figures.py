@@ -4,9 +4,16 @@ Every function returns a matplotlib ``Figure`` (Agg backend, no display needed)
 with a title, axis labels with units and a legend wherever more than one line
 is drawn. Lines with more points than a figure has pixels are decimated for
 drawing only; percentile bands are computed from every sample.
+
+Failed runs have NaN samples after their failure time: they are drawn up to it,
+and ``note`` (e.g. the failure's reason, or the runs whose trajectories are
+missing) is shown in red above the plot. With no finite sample at all a figure
+is replaced by :func:`placeholder`, which says why.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import matplotlib
 
@@ -22,6 +29,7 @@ MAX_POINTS = 1000
 """Most points drawn per line; more than the figure's width in pixels (880 px)."""
 
 NOMINAL_COLOR = "#d62728"
+NOTE_COLOR = "#a00000"
 COMPONENT_COLORS = ("#1f77b4", "#2ca02c", "#9467bd")
 LINE_STYLES = ("-", "--", ":")  # components often coincide: keep each visible
 plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 10})
@@ -36,30 +44,90 @@ def principal_angle_deg(sigma: np.ndarray) -> np.ndarray:
     return np.degrees(4.0 * np.arctan(np.linalg.norm(sigma, axis=-1)))
 
 
-def nominal_attitude(run: pd.DataFrame, case: str, threshold_deg: float, fig_no: int | None = None) -> Figure:
-    """Attitude error of the nominal run: MRP components and principal angle (paper Figs. 1, 3, 5, 7)."""
-    t = run["t"].to_numpy()
-    k = _stride(len(t))
-    sigma = run[["sigma_1", "sigma_2", "sigma_3"]].to_numpy()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    for i in range(3):
-        a1.plot(t[::k], sigma[::k, i], color=COMPONENT_COLORS[i], ls=LINE_STYLES[i], label=f"$\\sigma_{i + 1}$")
-    a1.set_ylabel("MRP $\\sigma$ [-]")
-    a1.legend(loc="upper right")
-    a2.plot(t[::k], principal_angle_deg(sigma)[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
-    a2.axhline(threshold_deg, color="grey", ls="--", label=f"settling threshold {threshold_deg:g} deg")
-    a2.set_yscale("log")
-    a2.set_ylabel("principal angle [deg]")
-    a2.set_xlabel("time [s]")
-    a2.legend(loc="upper right")
-    fig.suptitle(_title(f"Attitude error, {case}, nominal inertia", fig_no))
+def placeholder(title: str, message: str, figsize: tuple[float, float] = (8, 4.5)) -> Figure:
+    """A figure that says, in place of a plot, why there is nothing to draw."""
+    fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+    ax.set_axis_off()
+    ax.text(0.5, 0.5, message, ha="center", va="center", wrap=True, fontsize=12, color=NOTE_COLOR)
+    fig.suptitle(title)
     return fig
 
 
-def nominal_torque(run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | None = None) -> Figure:
-    """Torque components of the nominal run with the advisory limit (paper Figs. 2, 4, 6, 8)."""
+def _has_data(run: pd.DataFrame, columns: list[str]) -> bool:
+    return len(run) > 0 and bool(np.isfinite(run[columns].to_numpy()).any())
+
+
+def _last_finite_time(t: np.ndarray, values: np.ndarray) -> float | None:
+    """Time of the last sample with every value finite, or None when the samples are finite to the end."""
+    good = np.isfinite(values).all(axis=1)
+    if good.all() or not good.any():
+        return None
+    return float(t[np.nonzero(good)[0][-1]])
+
+
+def _note(ax, note: str | None) -> None:
+    if note:
+        ax.set_title(note, color=NOTE_COLOR, fontsize=9, loc="left")
+
+
+def _mark_failure(ax, t_fail: float | None) -> None:
+    if t_fail is not None:
+        ax.axvline(t_fail, color=NOTE_COLOR, ls=":", lw=1.2, label=f"last finite sample t = {t_fail:g} s")
+
+
+SIGMA_COLUMNS = ["sigma_1", "sigma_2", "sigma_3"]
+TAU_COLUMNS = ["tau_1", "tau_2", "tau_3"]
+
+
+def nominal_attitude(
+    run: pd.DataFrame, case: str, threshold_deg: float, fig_no: int | None = None, note: str | None = None
+) -> Figure:
+    """Attitude error of the nominal run: MRP components and principal angle (paper Figs. 1, 3, 5, 7).
+
+    ``note`` (e.g. why the run failed) is shown above the plot; without any
+    finite sample the figure is a :func:`placeholder`.
+    """
+    title = _title(f"Attitude error, {case}, nominal inertia", fig_no)
+    if not _has_data(run, SIGMA_COLUMNS):
+        return placeholder(title, note or "no trajectory samples for the nominal run", figsize=(8, 6))
     t = run["t"].to_numpy()
     k = _stride(len(t))
+    sigma = run[SIGMA_COLUMNS].to_numpy()
+    t_fail = _last_finite_time(t, sigma)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for i in range(3):
+        a1.plot(t[::k], sigma[::k, i], color=COMPONENT_COLORS[i], ls=LINE_STYLES[i], label=f"$\\sigma_{i + 1}$")
+    _mark_failure(a1, t_fail)
+    a1.set_ylabel("MRP $\\sigma$ [-]")
+    a1.legend(loc="upper right")
+    _note(a1, note)
+    a2.plot(t[::k], principal_angle_deg(sigma)[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
+    a2.axhline(threshold_deg, color="grey", ls="--", label=f"settling threshold {threshold_deg:g} deg")
+    _mark_failure(a2, t_fail)
+    a2.set_yscale("log")
+    a2.set_xlim(t[0], t[-1])  # the whole run, also after a failure
+    a2.set_ylabel("principal angle [deg]")
+    a2.set_xlabel("time [s]")
+    a2.legend(loc="upper right")
+    fig.suptitle(title)
+    return fig
+
+
+def nominal_torque(
+    run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | None = None, note: str | None = None
+) -> Figure:
+    """Torque components of the nominal run with the advisory limit (paper Figs. 2, 4, 6, 8).
+
+    ``note`` (e.g. why the run failed) is shown above the plot; without any
+    finite sample the figure is a :func:`placeholder`.
+    """
+    if not _has_data(run, TAU_COLUMNS):
+        title = _title(f"Torque, {case}, nominal inertia", fig_no)
+        return placeholder(title, note or "no trajectory samples for the nominal run")
+    t = run["t"].to_numpy()
+    k = _stride(len(t))
+    tau = run[TAU_COLUMNS].to_numpy()
+    t_fail = _last_finite_time(t, tau)
     fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
     for i in range(3):
         ax.plot(
@@ -69,20 +137,29 @@ def nominal_torque(run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | 
             ls=LINE_STYLES[i],
             label=f"$\\tau_{i + 1}$",
         )
-    peak = float(np.abs(run[["tau_1", "tau_2", "tau_3"]].to_numpy()).max())
+    peak = _peak(tau)
     _limit_lines(ax, limit_Nm, peak)
+    _mark_failure(ax, t_fail)
+    ax.set_xlim(t[0], t[-1])  # the whole run, also after a failure
     ax.set_xlabel("time [s]")
     ax.set_ylabel("torque [N m]")
     ax.legend(loc="upper right")
-    ax.set_title(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {peak:.3g} N m)", fig_no))
+    _note(ax, note)
+    fig.suptitle(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {peak:.3g} N m)", fig_no))
     return fig
+
+
+def _peak(values: np.ndarray) -> float:
+    """Largest finite ``|value|`` (0 when there is none)."""
+    finite = np.abs(values[np.isfinite(values)])
+    return float(finite.max()) if finite.size else 0.0
 
 
 def _limit_lines(ax, limit_Nm: float, peak_Nm: float) -> None:
     """Draw the +/- torque limit; when the torques are far below it, scale to them and say so."""
     ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
     ax.axhline(-limit_Nm, color="k", ls="--", lw=1)
-    if peak_Nm < limit_Nm / 3:  # keep small torques readable: the limit is far off scale
+    if 0 < peak_Nm < limit_Nm / 3:  # keep small torques readable: the limit is far off scale
         ax.set_ylim(-1.2 * peak_Nm, 1.2 * peak_Nm)
         ax.text(
             0.99,
@@ -99,16 +176,29 @@ def _limit_lines(ax, limit_Nm: float, peak_Nm: float) -> None:
         ax.set_ylim(-top, top)
 
 
-def _overlay(ax, t: np.ndarray, values: np.ndarray, nominal: np.ndarray, ylabel: str) -> None:
-    """All runs (rows of ``values``) in grey, the 5-95 % band, and the nominal run."""
+def _overlay(ax, t: np.ndarray, values: np.ndarray, nominal: np.ndarray | None, ylabel: str) -> None:
+    """All runs (rows of ``values``) in grey, the 5-95 % band, and the nominal run (when given).
+
+    NaN samples (after a run's failure) are left out of lines, band and axis limits.
+    """
     k = _stride(len(t))
     ts = t[::k]
     segs = np.stack([np.broadcast_to(ts, (len(values), len(ts))), values[:, ::k]], axis=-1)
-    ax.add_collection(LineCollection(segs, colors="0.55", linewidths=0.5, alpha=0.35, label="Monte Carlo runs"))
-    pct = np.percentile if np.isfinite(values).all() else np.nanpercentile  # nan-aware only when needed: 10x slower
-    lo, hi = pct(values, [5, 95], axis=0)
+    ax.add_collection(
+        LineCollection(segs, colors="0.55", linewidths=0.5, alpha=0.35, label="Monte Carlo runs"), autolim=False
+    )
+    if np.isfinite(values).all():
+        lo, hi = np.percentile(values, [5, 95], axis=0)
+    else:  # nan-aware only when needed: 10x slower
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN time steps: no band there
+            lo, hi = np.nanpercentile(values, [5, 95], axis=0)
     ax.fill_between(ts, lo[::k], hi[::k], color="#1f77b4", alpha=0.25, label="5-95 % band")
-    ax.plot(ts, nominal[::k], color=NOMINAL_COLOR, lw=1.4, label="nominal (run 0)")
+    if nominal is not None:
+        ax.plot(ts, nominal[::k], color=NOMINAL_COLOR, lw=1.4, label="nominal (run 0)")
+    finite = values[:, ::k][np.isfinite(values[:, ::k])]
+    if finite.size:  # data limits from the finite samples of every run, not only the band
+        ax.update_datalim(np.column_stack([[ts[0], ts[-1]], [finite.min(), finite.max()]]))
     ax.set_ylabel(ylabel)
     ax.autoscale_view()
 
@@ -117,47 +207,79 @@ def _pivot(traj: pd.DataFrame, column: str, runs: np.ndarray, n_t: int) -> np.nd
     return traj[column].to_numpy().reshape(len(runs), n_t)
 
 
-def montecarlo_attitude(traj: pd.DataFrame, case: str, level: str, fig_no: int | None = None) -> Figure:
-    """All Monte Carlo runs of a scenario: MRP components and principal angle (paper Fig. 9)."""
+def _runs_and_times(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, int | None]:
+    """Run numbers, the time grid, and the row of run 0 (None when its trajectory is absent)."""
     runs = traj["run"].unique()
     t = traj.loc[traj["run"] == runs[0], "t"].to_numpy()
+    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else None
+    return runs, t, i0
+
+
+def montecarlo_attitude(
+    traj: pd.DataFrame, case: str, level: str, fig_no: int | None = None, note: str | None = None
+) -> Figure:
+    """All Monte Carlo runs of a scenario: MRP components and principal angle (paper Fig. 9).
+
+    ``note`` (e.g. failed or missing runs) is shown above the plot; without any
+    finite sample the figure is a :func:`placeholder`.
+    """
+    if not _has_data(traj, SIGMA_COLUMNS):
+        title = _title(f"Attitude error, {case}, {level} inertia uncertainty", fig_no)
+        return placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=(8, 9))
+    runs, t, i0 = _runs_and_times(traj)
     n_t = len(t)
-    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else 0
     fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
     sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, n_t) for i in range(3)], axis=-1)
     for i in range(3):
-        _overlay(axes[i], t, sig[:, :, i], sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
+        _overlay(axes[i], t, sig[:, :, i], None if i0 is None else sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
     ang = principal_angle_deg(sig)
-    _overlay(axes[3], t, ang, ang[i0], "principal angle [deg]")
+    _overlay(axes[3], t, ang, None if i0 is None else ang[i0], "principal angle [deg]")
     axes[3].set_yscale("log")
     axes[3].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize=8)
+    _note(axes[0], note)
     fig.suptitle(_title(f"Attitude error, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
     return fig
 
 
-def montecarlo_torque(traj: pd.DataFrame, case: str, level: str, limit_Nm: float, fig_no: int | None = None) -> Figure:
-    """All Monte Carlo runs of a scenario: torque components with the limit (paper Fig. 10)."""
-    runs = traj["run"].unique()
-    t = traj.loc[traj["run"] == runs[0], "t"].to_numpy()
+def montecarlo_torque(
+    traj: pd.DataFrame, case: str, level: str, limit_Nm: float, fig_no: int | None = None, note: str | None = None
+) -> Figure:
+    """All Monte Carlo runs of a scenario: torque components with the limit (paper Fig. 10).
+
+    ``note`` (e.g. failed or missing runs) is shown above the plot; without any
+    finite sample the figure is a :func:`placeholder`.
+    """
+    if not _has_data(traj, TAU_COLUMNS):
+        title = _title(f"Torque, {case}, {level} inertia uncertainty", fig_no)
+        return placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=(8, 8))
+    runs, t, i0 = _runs_and_times(traj)
     n_t = len(t)
-    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else 0
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True, constrained_layout=True)
     for i in range(3):
         tau = _pivot(traj, f"tau_{i + 1}", runs, n_t)
-        _overlay(axes[i], t, tau, tau[i0], f"$\\tau_{i + 1}$ [N m]")
-        _limit_lines(axes[i], limit_Nm, float(np.nanmax(np.abs(tau))))
+        _overlay(axes[i], t, tau, None if i0 is None else tau[i0], f"$\\tau_{i + 1}$ [N m]")
+        _limit_lines(axes[i], limit_Nm, _peak(tau))
     axes[-1].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize=8)
+    _note(axes[0], note)
     fig.suptitle(_title(f"Torque, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
     return fig
 
 
 def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> Figure:
-    """Box plots of settling time, peak torque and effort per scenario, side by side."""
-    ok = runs[runs["status"] == "ok"]
-    groups = list(ok.groupby(["case", "level"], sort=False, observed=True))
-    labels = [f"{c}\n{lv}" for (c, lv), _ in groups]
+    """Box plots of settling time, peak torque and effort per scenario, side by side.
+
+    Over the ok runs of each scenario; every scenario gets a box, labelled with
+    its count of failed runs when it has any (no box when none is ok).
+    """
+    groups = []
+    labels = []
+    for (c, lv), g in runs.groupby(["case", "level"], sort=False, observed=True):
+        ok = g[g["status"] == "ok"]
+        groups.append(((c, lv), ok))
+        n_failed = len(g) - len(ok)
+        labels.append(f"{c}\n{lv}" + (f"\n{n_failed} of {len(g)} failed" if n_failed else ""))
     fig, axes = plt.subplots(1, 3, figsize=(14, 5), constrained_layout=True)
     spec = [
         ("settling_time_s", "settling time [s]", settle_max_s, "settling requirement (s)"),
@@ -165,9 +287,12 @@ def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> F
         ("effort_Ns", "effort integral ||tau|| dt [N m s]", None, None),
     ]
     for ax, (col, label, line, line_label) in zip(axes, spec):
-        data = [g[col].dropna().to_numpy() for _, g in groups]
+        data = [_finite(g[col]) for _, g in groups]
         ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
-        ax.set_yscale("log")
+        if any((d > 0).any() for d in data):
+            ax.set_yscale("log")
+        else:  # nothing a log axis can show (e.g. every run failed)
+            ax.text(0.5, 0.7, "no ok run with a value", transform=ax.transAxes, ha="center", color=NOTE_COLOR)
         ax.set_ylabel(label)
         ax.set_xlabel("scenario (case, level)")
         ax.set_title(label.split(" [")[0])
@@ -176,6 +301,12 @@ def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> F
             ax.legend(loc="best", fontsize=8)
     fig.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
     return fig
+
+
+def _finite(values: pd.Series) -> np.ndarray:
+    """The finite values (a run that never settles has no settling time to box)."""
+    v = values.to_numpy(dtype=float)
+    return v[np.isfinite(v)]
 
 
 def _title(text: str, fig_no: int | None) -> str:

@@ -1,13 +1,19 @@
 """Paper Table 1, reproduced from the results.
 
-Comment rule (applied to the nominal runs, run 0):
+Comment rule (applied to the nominal runs, run 0), first match wins:
 
 1. ``"exceeds 0.02 N m"`` when the peak torque ``max_torque_Nm`` exceeds the
    torque limit (the value of ``requirements.torque_limit_Nm``);
-2. otherwise ``"low torque but slow"`` when the settling time is more than 3x
-   that of the fastest case whose peak torque is within the limit (a case that
-   never settles is slow);
-3. otherwise ``"normal"``.
+2. otherwise ``"does not settle"`` when it never settles: its settling time is
+   NaN or infinite (the principal angle is not below the threshold at the
+   end of the run, or the run failed);
+3. otherwise ``"low torque but slow"`` when the settling time is more than 3x
+   that of the fastest case whose peak torque is within the limit and which
+   settles;
+4. otherwise ``"normal"``.
+
+:func:`table1` appends ``" (run 0 failed)"`` to the comment of a case whose
+nominal run failed: its metrics then cover only the samples before the failure.
 """
 
 from __future__ import annotations
@@ -20,22 +26,41 @@ import pandas as pd
 SLOW_FACTOR = 3.0
 
 RULE = (
-    "Comment rule, on the nominal run of each case: 'exceeds {limit:g} N m' when its peak torque "
-    "max|tau_i| exceeds {limit:g} N m; otherwise 'low torque but slow' when its settling time is more than "
-    f"{SLOW_FACTOR:g}x that of the fastest case within the torque limit; otherwise 'normal'."
+    "Comment rule, on the nominal run of each case, first match wins: 'exceeds {limit:g} N m' when its peak "
+    "torque max|tau_i| exceeds {limit:g} N m; otherwise 'does not settle' when it never settles (no settling "
+    "time within the run, or the run failed); otherwise 'low torque but slow' when its settling time is more than "
+    f"{SLOW_FACTOR:g}x that of the fastest case within the torque limit that settles; otherwise 'normal'. "
+    "'(run 0 failed)' marks a case whose nominal run failed (metrics up to the failure)."
 )
 
 
 def comments(nominal: pd.DataFrame, limit_Nm: float) -> dict[str, str]:
-    """Table 1 comment per case from the nominal runs (columns case, max_torque_Nm, settling_time_s)."""
-    exceeds = nominal["max_torque_Nm"] > limit_Nm
-    settle = nominal["settling_time_s"].fillna(math.inf)
-    within = settle[~exceeds]
+    """Table 1 comment per case from the nominal runs, by the rule of the module docstring.
+
+    Parameters
+    ----------
+    nominal : pandas.DataFrame
+        One row per case: ``case``, ``max_torque_Nm`` (N m) and ``settling_time_s``
+        (s; NaN or inf when the run never settles).
+    limit_Nm : float
+        The torque limit (N m).
+
+    Returns
+    -------
+    dict[str, str]
+        Case name -> comment.
+    """
+    exceeds = (nominal["max_torque_Nm"] > limit_Nm).to_numpy()
+    settle = nominal["settling_time_s"].to_numpy(dtype=float)
+    settles = np.isfinite(settle)
+    within = settle[~exceeds & settles]
     fastest = float(within.min()) if len(within) else math.inf
     out = {}
-    for case, ex, st in zip(nominal["case"], exceeds, settle):
+    for case, ex, ok, st in zip(nominal["case"], exceeds, settles, settle):
         if ex:
             out[case] = f"exceeds {limit_Nm:g} N m"
+        elif not ok:
+            out[case] = "does not settle"
         elif st > SLOW_FACTOR * fastest:
             out[case] = "low torque but slow"
         else:
@@ -46,7 +71,8 @@ def comments(nominal: pd.DataFrame, limit_Nm: float) -> dict[str, str]:
 def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: float) -> pd.DataFrame:
     """One row per case: weights, nominal metrics, per-level Monte Carlo p50/p95 and fractions, comment."""
     weights = {c["name"]: c for c in config["cases"]}
-    nominal = runs[runs["run"] == 0].drop_duplicates("case")[["case", "max_torque_Nm", "settling_time_s", "effort_Ns"]]
+    cols = ["case", "status", "max_torque_Nm", "settling_time_s", "effort_Ns"]
+    nominal = runs[runs["run"] == 0].drop_duplicates("case")[cols]
     notes = comments(nominal, limit_Nm)
     rows = []
     for r in nominal.itertuples():
@@ -57,7 +83,10 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
             "q2": w.get("q2", np.nan),
             "r": w.get("r", np.nan),
             "nominal peak torque [N m]": r.max_torque_Nm,
-            "nominal settling time [s]": r.settling_time_s,
+            # An ok run with no settling time never settles (shown "never"); a failed one has none (n/a).
+            "nominal settling time [s]": math.inf
+            if r.status == "ok" and math.isnan(r.settling_time_s)
+            else r.settling_time_s,
             "nominal effort [N m s]": r.effort_Ns,
         }
         for s in summary[summary["case"] == r.case].itertuples():
@@ -66,6 +95,6 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
             row[f"{lv} settling p50/p95 [s]"] = (s.settling_time_s_p50, s.settling_time_s_p95)
             row[f"{lv} effort p50/p95 [N m s]"] = (s.effort_Ns_p50, s.effort_Ns_p95)
             row[f"{lv} meeting requirements"] = s.frac_meets_requirements
-        row["comment"] = notes[r.case]
+        row["comment"] = notes[r.case] + ("" if r.status == "ok" else " (run 0 failed)")
         rows.append(row)
     return pd.DataFrame(rows)

@@ -5,6 +5,9 @@ Percentiles are over the runs of a scenario whose status is ``ok``
 infinite settling time. A run *meets the requirements* when it
 is ok, its ``max_torque_Nm`` is at most ``torque_limit_Nm`` and its
 ``settling_time_s`` is at most ``settling_time_max_s`` (never for NaN).
+The nominal value of a metric is run 0's; a failed run 0 has NaN metrics in
+the summary (it has no settling time, not an infinite one).
+Failed runs are listed with their reasons by :func:`failed_runs`.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import pandas as pd
 from sdre_cli.study.config import Requirements
 
 STAT_METRICS = ("max_torque_Nm", "settling_time_s", "effort_Ns")
+FAILED_COLUMNS = ("case", "level", "run", "reason")
 
 
 def requirement_flags(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
@@ -42,10 +46,12 @@ def scenario_summary(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
         ok = g[g["status"] == "ok"]
         row = {"case": case, "level": level, "runs": len(g), "ok": len(ok), "failed": len(g) - len(ok)}
         nominal = g[g["run"] == 0]
+        nominal_ok = len(nominal) > 0 and nominal["status"].iloc[0] == "ok"
         for m in STAT_METRICS:
-            # A run that never settles counts as an infinite settling time.
-            vals = np.nan_to_num(ok[m].to_numpy(dtype=float), nan=np.inf)
-            row[f"{m}_nominal"] = float(np.nan_to_num(nominal[m].iloc[0], nan=np.inf)) if len(nominal) else np.nan
+            # An ok run that never settles counts as an infinite settling time.
+            never = np.inf if m == "settling_time_s" else np.nan
+            vals = np.nan_to_num(ok[m].to_numpy(dtype=float), nan=never)
+            row[f"{m}_nominal"] = float(np.nan_to_num(nominal[m].iloc[0], nan=never)) if nominal_ok else np.nan
             for name, q in (("p50", 50), ("p95", 95)):
                 row[f"{m}_{name}"] = _percentile(vals, q)
             row[f"{m}_max"] = float(np.max(vals)) if len(vals) else np.nan
@@ -54,6 +60,15 @@ def scenario_summary(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
         row["frac_meets_requirements"] = float(g["meets_requirements"].mean())
         out.append(row)
     return pd.DataFrame(out)
+
+
+def failed_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """The runs whose status is not ``ok``: columns :data:`FAILED_COLUMNS`, in the order of ``runs``."""
+    bad = runs[runs["status"] != "ok"]
+    out = bad[list(FAILED_COLUMNS)].reset_index(drop=True)
+    out["run"] = out["run"].astype(int)
+    out["reason"] = [r if isinstance(r, str) and r else f"status {s}" for r, s in zip(bad["reason"], bad["status"])]
+    return out
 
 
 def _percentile(vals: np.ndarray, q: float) -> float:
