@@ -58,7 +58,7 @@ def build_table(
     out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
 ) -> None:
     """Solve and validate the SDRE gain table of every case; write DIR/tables/<case>.parquet."""
-    from sdre_cli.storage.results import build_tables
+    from sdre_cli.pipeline import build_tables
     from sdre_cli.storage.tables import content_hash
     from sdre_cli.study.config import load_config
 
@@ -139,7 +139,7 @@ def montecarlo(
         n_jobs = cores
     out_dir = _study_dir(cfg, out)
     executor = make_executor(n_jobs, warm_up)  # the workers boot while the tables load
-    from sdre_cli.storage.results import run_study
+    from sdre_cli.pipeline import run_study
     from sdre_cli.study.summary import scenario_summary
 
     with _Progress() as progress:

@@ -23,19 +23,19 @@ import pandas as pd
 from sdre_cli.core.gain_table import GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
+from sdre_cli.pipeline import run_study
 from sdre_cli.storage.directory import check_target
 from sdre_cli.storage.results import (
     TRAJ_DIR,
-    TRAJECTORY_COLUMNS,
     read_runs,
     read_trajectories,
     result_state,
-    run_study,
     trajectory_dataset,
 )
+from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
 from sdre_cli.storage.tables import read_table, table_path
 from sdre_cli.study.config import StudyConfig
-from sdre_cli.study.montecarlo import INERTIA_COLUMNS
+from sdre_cli.study.dispersion import INERTIA_ENTRIES
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ TOLERANCES: dict[str, Tolerance] = {
     "p_min_eig": Tolerance(rtol=1e-9),
     "care_residual": Tolerance(atol=1e-9),
     "closed_loop_max_real": Tolerance(atol=1e-12, rtol=1e-9),
-    **{c: Tolerance(atol=1e-12) for c in INERTIA_COLUMNS},  # kg m^2
+    **{c: Tolerance(atol=1e-12) for c, _ in INERTIA_ENTRIES},  # kg m^2
     "max_torque_Nm": Tolerance(atol=1e-9),  # N m
     "max_torque_norm_Nm": Tolerance(atol=1e-9),  # N m
     "settling_time_s": Tolerance(atol=0.5),  # s
@@ -202,7 +202,7 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
                     "exact",
                 )
             )
-    metric_cols = list(INERTIA_COLUMNS) + list(METRIC_UNITS)
+    metric_cols = [c for c, _ in INERTIA_ENTRIES] + list(METRIC_UNITS)
     for (c, lv), g in old_runs.groupby(["case", "level"], sort=False):
         d, n = _compare_columns(f"{c}/{lv}", g, new_runs.loc[g.index], metric_cols, run_col="run")
         diffs += d

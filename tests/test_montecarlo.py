@@ -14,12 +14,14 @@ from conftest import PAPER
 
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import StorageError
+from sdre_cli.pipeline import run_study
 from sdre_cli.storage import results
 from sdre_cli.storage.directory import write_marker
-from sdre_cli.storage.results import read_runs, read_trajectories, run_study
+from sdre_cli.storage.results import read_runs, read_trajectories
+from sdre_cli.storage.schema import RUN_COLUMNS, TRAJECTORY_COLUMNS
+from sdre_cli.storage.trajectories import ParquetTrajectorySink
 from sdre_cli.study.config import Level, parse_config
 from sdre_cli.study.dispersion import sample_inertia
-from sdre_cli.study.montecarlo import RUN_COLUMNS
 
 
 def small_config(runs=6, levels=None, step=20.0, horizon=600.0):
@@ -137,7 +139,7 @@ def test_output_schema_and_provenance(tmp_path):
     tmeta = results.dataset_meta(out)
     assert tmeta["config_hash"] == cfg.config_hash and tmeta["kind"] == "trajectories"
     tr = read_trajectories(out, "case2", "10pct")
-    assert list(tr.columns) == list(results.TRAJECTORY_COLUMNS)
+    assert list(tr.columns) == list(TRAJECTORY_COLUMNS)
     assert len(tr) == 4 * 31 and tr["t"].max() == 600.0
     # The stored nominal trajectory is the engine's run.
     ds = results.trajectory_dataset(out).to_table().to_pandas()
@@ -179,7 +181,7 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     cfg = parse_config(small_config(runs=12), "small.yaml")
     out = tmp_path / "s"
     calls = {"n": 0}
-    original = results.ParquetTrajectorySink.write
+    original = ParquetTrajectorySink.write
 
     def flaky(self, *a, **k):
         calls["n"] += 1
@@ -187,7 +189,7 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return original(self, *a, **k)
 
-    monkeypatch.setattr(results.ParquetTrajectorySink, "write", flaky)
+    monkeypatch.setattr(ParquetTrajectorySink, "write", flaky)
     with pytest.raises(KeyboardInterrupt):
         run_study(cfg, out, jobs=1, say=lambda m: None)
     assert not out.exists()  # the study created it, and nothing of it is left

@@ -10,10 +10,10 @@ import pyarrow.parquet as pq
 import pytest
 from test_montecarlo import small_config
 
+from sdre_cli.pipeline import run_study
 from sdre_cli.report.build import build_report
 from sdre_cli.report.table1 import comments
 from sdre_cli.storage.parquet import write_parquet
-from sdre_cli.storage.results import run_study
 from sdre_cli.study.config import parse_config
 
 

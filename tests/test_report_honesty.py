@@ -13,9 +13,10 @@ import pytest
 from test_montecarlo import small_config
 
 from sdre_cli.errors import StorageError
+from sdre_cli.pipeline import run_study
 from sdre_cli.report.build import build_report
 from sdre_cli.report.table1 import RULE, comments
-from sdre_cli.storage.results import read_runs, run_study
+from sdre_cli.storage.results import read_runs
 from sdre_cli.storage.tables import read_table, write_table
 from sdre_cli.study.config import parse_config
 

@@ -15,11 +15,14 @@ import pytest
 import yaml
 from test_montecarlo import small_config
 
+from sdre_cli import pipeline
 from sdre_cli.errors import RiccatiError, StorageError
+from sdre_cli.pipeline import build_tables, run_study
 from sdre_cli.report.build import build_report
-from sdre_cli.storage import results, tables
+from sdre_cli.storage import tables
 from sdre_cli.storage.directory import LOCK, MARKER, DirectoryLock, owner_kind, read_marker
-from sdre_cli.storage.results import INCOMPLETE, build_tables, read_runs, run_study
+from sdre_cli.storage.results import INCOMPLETE, read_runs
+from sdre_cli.storage.trajectories import ParquetTrajectorySink
 from sdre_cli.study.config import parse_config
 
 QUIET = {"say": lambda m: None}
@@ -159,7 +162,7 @@ def yaml_config(tmp_path, **kw):
 
 def test_interrupted_overwrite_keeps_the_old_result_whole(study, monkeypatch):
     before = _tree(study)
-    original = results.ParquetTrajectorySink.write
+    original = ParquetTrajectorySink.write
     calls = {"n": 0}
 
     def flaky(self, *a, **k):
@@ -168,7 +171,7 @@ def test_interrupted_overwrite_keeps_the_old_result_whole(study, monkeypatch):
             raise KeyboardInterrupt
         return original(self, *a, **k)
 
-    monkeypatch.setattr(results.ParquetTrajectorySink, "write", flaky)
+    monkeypatch.setattr(ParquetTrajectorySink, "write", flaky)
     changed = _small(runs=2)
     changed["cases"][0]["q1"] = 0.5  # another table for case1
     with pytest.raises(KeyboardInterrupt):
@@ -191,14 +194,14 @@ def test_half_committed_directory_is_described_alike(study, tmp_path):
 
 
 def test_failed_riccati_solve_writes_no_table(tmp_path, monkeypatch):
-    real = tables.build_case_table
+    real = pipeline.build_case_table
 
     def fail_case2(cfg, case):
         if case.name == "case2":
             raise RiccatiError("case case2: breakpoint 7: no stabilising solution")
         return real(cfg, case)
 
-    monkeypatch.setattr(tables, "build_case_table", fail_case2)
+    monkeypatch.setattr(pipeline, "build_case_table", fail_case2)
     out = tmp_path / "s"
     with pytest.raises(RiccatiError):
         build_tables(_cfg(), out, **QUIET)
@@ -323,7 +326,7 @@ def _raise(code):
 
 
 def test_full_disk_in_montecarlo_leaves_nothing(tmp_path, monkeypatch):
-    monkeypatch.setattr(results.ParquetTrajectorySink, "write", _raise(errno.ENOSPC))
+    monkeypatch.setattr(ParquetTrajectorySink, "write", _raise(errno.ENOSPC))
     out = tmp_path / "s"
     with pytest.raises(StorageError, match="No space left on device") as exc:
         run_study(_cfg(runs=2), out, jobs=1, **QUIET)
@@ -358,7 +361,7 @@ def test_regress_update_onto_read_only_golden_is_one_line(study, monkeypatch):
     from sdre_cli import regression
 
     before = _tree(study)
-    monkeypatch.setattr(results, "write_parquet", _raise(errno.EROFS))
+    monkeypatch.setattr(pipeline, "write_parquet", _raise(errno.EROFS))
     with pytest.raises(StorageError, match="Read-only file system"):
         regression.update(_cfg(runs=2), study, **QUIET)
     assert _tree(study) == before

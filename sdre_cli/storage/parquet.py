@@ -13,14 +13,16 @@ import pyarrow.parquet as pq
 from sdre_cli import __version__
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path
+from sdre_cli.storage.schema import SCHEMA_VERSION, check_version
 
 META_KEY = b"sdre"
 COMPRESSION = "zstd"
 
 
 def provenance(**fields: Any) -> dict[str, Any]:
-    """Provenance record: the given fields plus package version and creation time (UTC)."""
+    """Provenance record: the given fields plus schema version, package version and creation time (UTC)."""
     return {
+        "schema_version": SCHEMA_VERSION,
         "package_version": __version__,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **fields,
@@ -52,9 +54,13 @@ def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:
     if raw is None:
         raise StorageError(f"{path}: not an sdre file (no sdre metadata)")
     try:
-        return json.loads(raw)
+        meta = json.loads(raw)
     except ValueError:
         raise StorageError(f"{path}: corrupt sdre metadata") from None
+    if not isinstance(meta, dict):
+        raise StorageError(f"{path}: corrupt sdre metadata")
+    check_version(meta, path)
+    return meta
 
 
 def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:

@@ -10,7 +10,6 @@ what the table depends on), a content hash and the package version.
 from __future__ import annotations
 
 import hashlib
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +18,8 @@ import pyarrow as pa
 from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS, GainTable
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import provenance, read_parquet, require_columns, write_parquet
+from sdre_cli.storage.schema import TABLE_COLUMNS
 from sdre_cli.study.config import Case, StudyConfig
-from sdre_cli.study.tables import build_case_table
-
-CHECK_COLUMNS = ("p_min_eig", "care_residual", "closed_loop_max_real")
-TABLE_COLUMNS = AXES + GAIN_COLUMNS + CHECK_COLUMNS
 
 
 def content_hash(table: GainTable) -> str:
@@ -74,7 +70,7 @@ def read_table(path: Path) -> tuple[GainTable, dict]:
         does not match its recorded hash.
     """
     arrow, meta = read_parquet(path)
-    require_columns(arrow, TABLE_COLUMNS, path)
+    require_columns(arrow, list(TABLE_COLUMNS), path)
     if meta.get("kind") != "gain_table":
         raise StorageError(f"{path}: not a gain table")
     try:
@@ -107,31 +103,3 @@ def load_matching_table(out_dir: Path, cfg: StudyConfig, case: Case) -> GainTabl
     except StorageError:
         return None
     return table if meta.get("table_key") == cfg.table_key(case) else None
-
-
-def obtain_tables(cfg: StudyConfig, reuse_from: Path, into: Path, say=print) -> dict[str, GainTable]:
-    """Every case's table, written under ``into/tables``: reused from ``reuse_from/tables`` when it
-    matches ``cfg``, else built. Every table is built before any is written.
-
-    ``say`` receives one line per case telling which happened.
-
-    Raises
-    ------
-    RiccatiError
-        When a case's table cannot be solved (nothing is written).
-    """
-    tables, reused = {}, {}
-    for case in cfg.cases:
-        table = load_matching_table(reuse_from, cfg, case)
-        reused[case.name] = table is not None
-        tables[case.name] = table if table is not None else build_case_table(cfg, case)
-    (Path(into) / "tables").mkdir(exist_ok=True)
-    for case in cfg.cases:
-        table, dst = tables[case.name], table_path(into, case.name)
-        if reused[case.name]:
-            shutil.copyfile(table_path(reuse_from, case.name), dst)
-            say(f"{case.name}: gain table reused from {table_path(reuse_from, case.name)} (hash matches config)")
-        else:
-            write_table(dst, table, cfg, case)
-            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints)")
-    return tables

@@ -14,21 +14,6 @@ import pyarrow as pa
 from sdre_cli.storage.parquet import write_parquet
 from sdre_cli.study.simulate import RunResult
 
-TRAJECTORY_COLUMNS = (
-    "run",
-    "t",
-    "sigma_1",
-    "sigma_2",
-    "sigma_3",
-    "omega_1",
-    "omega_2",
-    "omega_3",
-    "tau_1",
-    "tau_2",
-    "tau_3",
-)
-"""Columns of a trajectory part file: run, t (s), sigma (-), omega_e (rad/s), tau (N m)."""
-
 
 class ParquetTrajectorySink:
     """Writes each task's trajectories as one zstd Parquet part file (picklable)."""

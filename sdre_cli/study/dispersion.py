@@ -30,6 +30,9 @@ from sdre_cli.study.config import Level
 
 MAX_REDRAWS = 1000
 
+INERTIA_ENTRIES = (("Ixx", (0, 0)), ("Iyy", (1, 1)), ("Izz", (2, 2)), ("Ixy", (0, 1)), ("Ixz", (0, 2)), ("Iyz", (1, 2)))
+"""The six independent inertia entries and their (row, column), paper eq. 11 layout: ``Ixy`` is entry (1,2)."""
+
 
 def level_key(level_name: str) -> int:
     """Stable integer key of a level's name, used in the seed's spawn key."""
@@ -52,7 +55,7 @@ def _draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> np.nda
     if level.mode == "elementwise":
         f = 1.0 + rng.uniform(-p, p, size=6)
         I = nominal.copy()
-        for k, (i, j) in enumerate([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]):
+        for k, (_, (i, j)) in enumerate(INERTIA_ENTRIES):
             I[i, j] = I[j, i] = nominal[i, j] * f[k]
         return I
     moments, V = np.linalg.eigh(nominal)

@@ -22,29 +22,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.study.config import Case, Level, StudyConfig
-from sdre_cli.study.dispersion import sample_inertia
+from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_inertia
 from sdre_cli.study.executors import Executor
 from sdre_cli.study.simulate import GainTableController, RunResult, Scenario
-
-INERTIA_COLUMNS = ("Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
-"""True-inertia entries (kg m^2), paper eq. 11 layout: ``Ixy`` is entry (1,2)."""
-_INERTIA_INDEX = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-
-RUN_COLUMNS = (
-    "case",
-    "level",
-    "run",
-    "status",
-    "reason",
-    "redraws",
-    *INERTIA_COLUMNS,
-    *METRIC_UNITS,
-    "n_steps",
-    "n_rejected",
-)
-"""Columns of ``runs.parquet``, in order."""
 
 
 class TrajectorySink(Protocol):
@@ -108,13 +89,14 @@ def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
         res = task.controller.simulate(task.scenario, I_t)
         row = {
             "case": task.case.name,
+            "controller": getattr(task.controller, "name", "sdre-table"),
             "level": task.level.name,
             "run": run,
             "status": res.status,
             "reason": res.reason,
             "redraws": redraws,
         }
-        row.update({c: float(I_t[i, j]) for c, (i, j) in zip(INERTIA_COLUMNS, _INERTIA_INDEX)})
+        row.update({name: float(I_t[i, j]) for name, (i, j) in INERTIA_ENTRIES})
         row.update(res.metrics)
         row.update(n_steps=res.n_steps, n_rejected=res.n_rejected)
         rows.append(row)
