@@ -3,6 +3,13 @@
 Every error names the file and the field's path (``cases[2].r: must be > 0``);
 unknown keys are errors, so a typo is never silently ignored. Rates are given
 in deg/s where the key says so (``omega_deg_s``) and held in rad/s here.
+
+Hostile input gets one line, never a traceback or a hang: the file is read
+with a size limit and must be UTF-8; the YAML is composed into a node graph
+whose depth, node count and alias expansion are bounded before any Python
+object is built; duplicate keys are errors; every number is finite and within
+physical bounds (see the ``MAX_*``/``MIN_*`` constants); every quoted value is
+cut to about 80 characters (:func:`short_repr`).
 """
 
 from __future__ import annotations
@@ -10,6 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +32,71 @@ from sdre_cli.core.orbit import MU_EARTH_M3_S2, R_EARTH_M, mean_motion
 from sdre_cli.errors import ConfigError
 
 DISPERSION_MODES = ("principal", "elementwise")
+
+MAX_CONFIG_BYTES = 1_000_000
+"""Largest config file (bytes) that is read at all."""
+
+MAX_YAML_NODES = 100_000
+"""Most nodes of the YAML tree, counting every alias as a full copy of its anchor."""
+
+MAX_YAML_DEPTH = 100
+"""Deepest nesting of YAML collections."""
+
+MAX_INT_DIGITS = 1000
+"""Longest integer literal (characters) the YAML loader converts."""
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9._-]{1,100}")
+"""Study, case and level names: 1 to 100 ASCII letters, digits, '.', '_', '-' (and not '.' or '..').
+They become path components (``case=<name>``) and file names (``tables/<case>.parquet``)."""
+
+MIN_MOMENT_KG_M2 = 1e-6
+"""Smallest principal moment of inertia (kg m^2)."""
+
+MAX_MOMENT_KG_M2 = 1e9
+"""Largest principal moment of inertia (kg m^2); also bounds every entry of the tensor."""
+
+MAX_ALTITUDE_KM = 1e6
+"""Highest orbit altitude (km)."""
+
+MIN_HORIZON_S = 1e-3
+"""Shortest horizon (s)."""
+
+MAX_HORIZON_S = 1e12
+"""Longest horizon (s); what a run's samples cost is judged by :mod:`sdre_cli.study.resources`."""
+
+MAX_SAMPLES_PER_RUN = 10**12
+"""Most output samples per run (``horizon_s / output_step_s``) a config may ask for at all."""
+
+MIN_RTOL = 1e-14
+"""Smallest relative tolerance: below about 50 ulp the step-size control cannot meet it."""
+
+MIN_ATOL = 1e-20
+"""Smallest absolute tolerance (in the state's units)."""
+
+MAX_ATOL = 1.0
+"""Largest absolute tolerance (in the state's units)."""
+
+MAX_STEPS = 100_000_000
+"""Largest ``simulation.max_steps`` (integrator steps, accepted plus rejected)."""
+
+MAX_OMEGA_LIMIT_RAD_S = 1e3
+"""Largest ``simulation.omega_limit_rad_s`` (rad/s)."""
+
+MIN_WEIGHT = 1e-12
+"""Smallest weight ``q1``, ``q2``, ``r``."""
+
+MAX_WEIGHT = 1e12
+"""Largest weight ``q1``, ``q2``, ``r``."""
+
+MAX_RUNS = 2**31 - 2
+"""Largest ``montecarlo.runs``: run numbers ``0..runs`` are stored as int32. Whether a study of that
+size fits the machine is judged by :mod:`sdre_cli.study.resources`."""
+
+MAX_BATCH_SIZE = 2**31 - 1
+"""Largest ``montecarlo.batch_size`` (runs)."""
+
+MAX_SEED = 2**128 - 1
+"""Largest master seed: 128 bits, the entropy of a :class:`numpy.random.SeedSequence`."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +139,37 @@ class Simulation:
     max_steps: int = 200_000
     omega_limit_rad_s: float = 10.0
 
+    @property
+    def n_samples(self) -> int:
+        """Number of samples :meth:`output_times` returns, computed without allocating them.
+
+        Capped at ``2**62`` when ``horizon_s / output_step_s`` is not even finite; a loaded
+        config never gets near (:data:`MAX_SAMPLES_PER_RUN`).
+        """
+        n = self._n_steps()
+        if n is None:
+            return 2**62
+        return n + 1 + (1 if self.horizon_s - self.output_step_s * n > 1e-9 * self.horizon_s else 0)
+
+    def _n_steps(self) -> int | None:
+        """Whole output steps within the horizon, or None when the ratio is not finite."""
+        ratio = self.horizon_s / self.output_step_s + 1e-9
+        if not ratio < 2.0**62:
+            return None
+        return int(math.floor(ratio))
+
     def output_times(self) -> np.ndarray:
-        """Sample times ``0, dt, 2 dt, ...`` up to the horizon, which is always the last (s)."""
-        n = int(math.floor(self.horizon_s / self.output_step_s + 1e-9))
+        """Sample times ``0, dt, 2 dt, ...`` up to the horizon, which is always the last (s).
+
+        Allocates :attr:`n_samples` floats: check that figure first
+        (:func:`sdre_cli.study.resources.check_resources`) for a config that did not come from
+        :func:`load_config`.
+        """
+        n = self._n_steps()
+        if n is None:
+            raise ConfigError(
+                f"simulation: horizon_s / output_step_s = {self.horizon_s / self.output_step_s:g} samples"
+            )
         t = self.output_step_s * np.arange(n + 1, dtype=float)
         if self.horizon_s - t[-1] > 1e-9 * self.horizon_s:
             t = np.append(t, self.horizon_s)
@@ -139,7 +241,7 @@ class StudyConfig:
         for c in self.cases:
             if c.name == name:
                 return c
-        raise ConfigError(f"{self.source}: no case named {name!r}")
+        raise ConfigError(f"{self.source}: no case named {short_repr(name)}")
 
     def table_key(self, case: Case) -> str:
         """Hash of everything a case's gain table depends on: inertia, weights, grid."""
@@ -161,6 +263,58 @@ def stable_hash(obj: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+class _ShortRepr(reprlib.Repr):
+    """:mod:`reprlib` with small limits and no giant integers (``repr`` of one raises past 4300 digits)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxlevel = 3
+        self.maxstring = 60
+        self.maxother = 60
+        self.maxlong = 40
+        self.maxlist = self.maxtuple = 6
+        self.maxdict = self.maxset = self.maxfrozenset = 4
+
+    def repr_int(self, x: int, level: int) -> str:
+        if x.bit_length() > 128:
+            return f"<integer of about {int(x.bit_length() * math.log10(2)) + 1} digits>"
+        return super().repr_int(x, level)
+
+
+_SHORT_REPR = _ShortRepr()
+SHORT_REPR_CHARS = 80
+"""Longest quoted value in an error message (characters)."""
+
+
+def short_repr(value: Any, limit: int = SHORT_REPR_CHARS) -> str:
+    """``repr(value)`` cut to about ``limit`` characters, on one line, in bounded time.
+
+    Use it wherever an error message quotes a user's value: a 1 MB string, a
+    400-digit integer or a list of 100,000 items gives a short, single line.
+    """
+    return _cut(_SHORT_REPR.repr(value), limit)
+
+
+def _cut(text: str, limit: int) -> str:
+    text = " ".join(str(text).splitlines())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_.-]{1,60}")
+
+
+def _key_text(key: Any) -> str:
+    """A mapping key as a component of a field path (quoted and cut unless it is a plain name)."""
+    if isinstance(key, str) and _PLAIN_KEY.fullmatch(key):
+        return key
+    return short_repr(key, 60)
+
+
+def _join(path: str, key: Any) -> str:
+    k = _key_text(key)
+    return f"{path}.{k}" if path else k
+
+
 class _Fields:
     """Reads one mapping of the YAML, naming every problem by its path."""
 
@@ -168,7 +322,7 @@ class _Fields:
         self.path = path
         self.source = source
         if not isinstance(data, dict):
-            self.fail(path, "must be a mapping")
+            self.fail(path, f"must be a mapping, got {short_repr(data)}")
         self.data = data
         self.used: set[str] = set()
 
@@ -176,7 +330,7 @@ class _Fields:
         raise ConfigError(f"{self.source}: {path or '<top>'}: {msg}")
 
     def sub(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
+        return _join(self.path, key)
 
     def get(self, key: str, default: Any = ..., required: bool = True) -> Any:
         self.used.add(key)
@@ -187,38 +341,39 @@ class _Fields:
         self.fail(self.sub(key), "is required")
 
     def number(
-        self, key: str, default: Any = ..., *, gt: float | None = None, ge: float | None = None, lt: float | None = None
+        self,
+        key: str,
+        default: Any = ...,
+        *,
+        gt: float | None = None,
+        ge: float | None = None,
+        lt: float | None = None,
+        le: float | None = None,
     ) -> float:
-        value = self.get(key, default)
-        path = self.sub(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            self.fail(path, f"must be a finite number, got {value!r}")
-        if gt is not None and not value > gt:
-            self.fail(path, f"must be > {gt:g}")
-        if ge is not None and not value >= ge:
-            self.fail(path, f"must be >= {ge:g}")
-        if lt is not None and not value < lt:
-            self.fail(path, f"must be < {lt:g}")
-        return float(value)
+        return _number(self.get(key, default), self.sub(key), self.fail, gt=gt, ge=ge, lt=lt, le=le)
 
-    def integer(self, key: str, default: Any = ..., *, ge: int | None = None) -> int:
+    def integer(self, key: str, default: Any = ..., *, ge: int | None = None, le: int | None = None) -> int:
         value = self.get(key, default)
         path = self.sub(key)
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(path, f"must be an integer, got {value!r}")
+            self.fail(path, f"must be an integer, got {short_repr(value)}")
         if ge is not None and value < ge:
             self.fail(path, f"must be >= {ge}")
+        if le is not None and value > le:
+            self.fail(path, f"must be <= {le:_}, got {short_repr(value)}")
         return int(value)
 
     def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
         value = self.get(key, default)
         path = self.sub(key)
         if not isinstance(value, str) or not value.strip():
-            self.fail(path, f"must be a non-empty string, got {value!r}")
+            self.fail(path, f"must be a non-empty string, got {short_repr(value)}")
         if choices is not None and value not in choices:
-            self.fail(path, f"must be one of {', '.join(choices)}; got {value!r}")
-        if choices is None and not all(ch.isalnum() or ch in "-_." for ch in value):
-            self.fail(path, f"may hold only letters, digits, '-', '_' and '.'; got {value!r}")
+            self.fail(path, f"must be one of {', '.join(choices)}; got {short_repr(value)}")
+        if choices is None:
+            problem = name_problem(value)
+            if problem is not None:
+                self.fail(path, problem)
         return value
 
     def vector(self, key: str, length: int | None = None, default: Any = ...) -> np.ndarray:
@@ -229,24 +384,64 @@ class _Fields:
         return _Fields(self.get(key, default), self.sub(key), self.source)
 
     def done(self) -> None:
-        extra = sorted(set(self.data) - self.used, key=str)
+        extra = sorted(set(self.data) - self.used, key=short_repr)
         if extra:
-            self.fail(self.sub(str(extra[0])), "unknown key")
+            self.fail(self.sub(extra[0]), "unknown key")
+
+
+def name_problem(name: str) -> str | None:
+    """Say why ``name`` is not a safe study, case or level name, or ``None`` if it is.
+
+    A safe name matches :data:`NAME_PATTERN` (1 to 100 ASCII letters, digits,
+    ``.``, ``_``, ``-``) and is not ``.`` or ``..``: it is used as a directory
+    and file name.
+    """
+    if not NAME_PATTERN.fullmatch(name) or name in (".", ".."):
+        return f"must be 1 to 100 ASCII letters, digits, '.', '_' or '-' (and not '.' or '..'); got {short_repr(name)}"
+    return None
+
+
+def _number(
+    value: Any,
+    path: str,
+    fail,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+) -> float:
+    """``value`` as a finite float within the given bounds (checked in that order), or ``fail``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        fail(path, f"must be a finite number, got {short_repr(value)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        fail(path, f"must be a finite number, got {short_repr(value)}")
+    if gt is not None and not x > gt:
+        fail(path, f"must be > {gt:g}")
+    if ge is not None and not x >= ge:
+        fail(path, f"must be >= {ge:g}")
+    if lt is not None and not x < lt:
+        fail(path, f"must be < {lt:g}")
+    if le is not None and not x <= le:
+        fail(path, f"must be <= {le:g}, got {x:g}")
+    return x
 
 
 def _vector(value: Any, path: str, length: int | None, fail) -> np.ndarray:
     if not isinstance(value, (list, tuple)):
-        fail(path, "must be a list of numbers")
-    for i, v in enumerate(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            fail(f"{path}[{i}]", f"must be a finite number, got {v!r}")
-    if length is not None and len(value) != length:
-        fail(path, f"must have {length} entries, got {len(value)}")
-    return np.array(value, dtype=float)
+        fail(path, f"must be a list of numbers, got {short_repr(value)}")
+    out = [_number(v, f"{path}[{i}]", fail) for i, v in enumerate(value)]
+    if length is not None and len(out) != length:
+        fail(path, f"must have {length} entries, got {len(out)}")
+    return np.array(out, dtype=float)
 
 
-def _breakpoints(f: _Fields, key: str, scale: float) -> list[np.ndarray]:
-    """One list for all three axes, or a list of three lists."""
+def _breakpoints(f: _Fields, key: str, scale: float, bound: float, what: str) -> list[np.ndarray]:
+    """One list for all three axes, or a list of three lists, each within ``[-bound, bound]`` (file units)."""
     value = f.get(key)
     path = f.sub(key)
     if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
@@ -260,6 +455,8 @@ def _breakpoints(f: _Fields, key: str, scale: float) -> list[np.ndarray]:
     for b, p in zip(axes, paths):
         if len(b) < 2:
             f.fail(p, f"needs at least 2 breakpoints, got {len(b)}")
+        if np.any(np.abs(b) > bound):
+            f.fail(p, f"must lie within +-{bound:g} ({what}), got {b.min():g} to {b.max():g}")
         if np.any(np.diff(b) <= 0):
             f.fail(p, "must be strictly increasing")
     return [b * scale for b in axes]
@@ -267,6 +464,23 @@ def _breakpoints(f: _Fields, key: str, scale: float) -> list[np.ndarray]:
 
 def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     """Validate a parsed YAML document and build the :class:`StudyConfig`.
+
+    Bounds beyond the obvious ones (each named by its constant in this module):
+
+    - inertia: every entry within ``+-MAX_MOMENT_KG_M2`` and the principal moments
+      within ``[MIN_MOMENT_KG_M2, MAX_MOMENT_KG_M2]`` = [1e-6, 1e9] kg m^2;
+    - ``orbit.altitude_km`` within (0, 1e6] km;
+    - ``initial_state.omega_deg_s``: ``|omega| <= simulation.omega_limit_rad_s``;
+    - ``simulation.horizon_s`` within [1e-3, 1e12] s, ``horizon_s / output_step_s <= 1e12``
+      samples, ``rtol`` within [1e-14, 1), ``atol_*`` within [1e-20, 1],
+      ``max_steps`` within [1, 1e8], ``omega_limit_rad_s`` within (0, 1e3] rad/s;
+    - sigma breakpoints within [-1, 1] (a shadow-switched MRP has ``|sigma_i| <= 1``, so a
+      wider grid is never used); omega breakpoints within ``+-omega_limit_rad_s``;
+    - weights ``q1``, ``q2``, ``r`` within [1e-12, 1e12];
+    - ``montecarlo.runs`` within [0, 2**31 - 2] (run numbers are int32), ``batch_size``
+      within [1, 2**31 - 1], ``seed`` within [0, 2**128 - 1];
+    - names: see :func:`name_problem`; case names (and level names) must differ in more
+      than letter case.
 
     Raises
     ------
@@ -282,36 +496,67 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if not isinstance(rows, list) or len(rows) != 3:
         sc.fail(ipath, "must be a 3x3 matrix (three rows of three numbers)")
     inertia = np.array([_vector(r, f"{ipath}[{i}]", 3, sc.fail) for i, r in enumerate(rows)])
+    for (i, j), v in np.ndenumerate(inertia):
+        if abs(v) > MAX_MOMENT_KG_M2:
+            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{MAX_MOMENT_KG_M2:g} kg m^2, got {v:g}")
     problem = inertia_problem(inertia)
     if problem is not None:
         sc.fail(ipath, problem)
+    moments = np.linalg.eigvalsh(inertia)
+    if moments[0] < MIN_MOMENT_KG_M2 or moments[2] > MAX_MOMENT_KG_M2:
+        sc.fail(
+            ipath,
+            f"principal moments must lie within [{MIN_MOMENT_KG_M2:g}, {MAX_MOMENT_KG_M2:g}] kg m^2, "
+            f"got {moments[0]:.4g} to {moments[2]:.4g}",
+        )
     sc.done()
 
     orbit = top.section("orbit")
-    altitude_km = orbit.number("altitude_km", gt=0.0)
+    altitude_km = orbit.number("altitude_km", gt=0.0, le=MAX_ALTITUDE_KM)
     orbit.done()
 
     init = top.section("initial_state")
     sigma0 = init.vector("sigma", 3)
-    omega0 = np.radians(init.vector("omega_deg_s", 3, default=[0.0, 0.0, 0.0]))
+    omega0_deg_s = init.vector("omega_deg_s", 3, default=[0.0, 0.0, 0.0])
+    omega0 = np.radians(omega0_deg_s)
     init.done()
 
     sim = top.section("simulation")
     simulation = Simulation(
-        horizon_s=sim.number("horizon_s", gt=0.0),
+        horizon_s=sim.number("horizon_s", gt=0.0, ge=MIN_HORIZON_S, le=MAX_HORIZON_S),
         output_step_s=sim.number("output_step_s", gt=0.0),
-        rtol=sim.number("rtol", Simulation.rtol, gt=0.0, lt=1.0),
-        atol_sigma=sim.number("atol_sigma", Simulation.atol_sigma, gt=0.0),
-        atol_omega_rad_s=sim.number("atol_omega_rad_s", Simulation.atol_omega_rad_s, gt=0.0),
-        max_steps=sim.integer("max_steps", Simulation.max_steps, ge=1),
-        omega_limit_rad_s=sim.number("omega_limit_rad_s", Simulation.omega_limit_rad_s, gt=0.0),
+        rtol=sim.number("rtol", Simulation.rtol, gt=0.0, ge=MIN_RTOL, lt=1.0),
+        atol_sigma=sim.number("atol_sigma", Simulation.atol_sigma, gt=0.0, ge=MIN_ATOL, le=MAX_ATOL),
+        atol_omega_rad_s=sim.number("atol_omega_rad_s", Simulation.atol_omega_rad_s, gt=0.0, ge=MIN_ATOL, le=MAX_ATOL),
+        max_steps=sim.integer("max_steps", Simulation.max_steps, ge=1, le=MAX_STEPS),
+        omega_limit_rad_s=sim.number(
+            "omega_limit_rad_s", Simulation.omega_limit_rad_s, gt=0.0, le=MAX_OMEGA_LIMIT_RAD_S
+        ),
     )
     if simulation.output_step_s > simulation.horizon_s:
         sim.fail(sim.sub("output_step_s"), "must not be longer than simulation.horizon_s")
+    ratio = simulation.horizon_s / simulation.output_step_s
+    if not ratio <= MAX_SAMPLES_PER_RUN:
+        sim.fail(
+            sim.sub("output_step_s"),
+            f"gives {ratio:.3g} samples per run (horizon_s / output_step_s), more than {MAX_SAMPLES_PER_RUN:.0e}",
+        )
     sim.done()
+    omega_limit_deg_s = math.degrees(simulation.omega_limit_rad_s)
+    omega0_norm = math.hypot(*omega0_deg_s)  # no overflow for huge entries
+    if omega0_norm > omega_limit_deg_s:
+        init.fail(
+            init.sub("omega_deg_s"),
+            f"|omega| = {omega0_norm:.4g} deg/s exceeds simulation.omega_limit_rad_s ({omega_limit_deg_s:.4g} deg/s)",
+        )
 
     bp = top.section("breakpoints")
-    breakpoints = tuple(_breakpoints(bp, "sigma", 1.0) + _breakpoints(bp, "omega_deg_s", math.pi / 180.0))
+    breakpoints = tuple(
+        _breakpoints(bp, "sigma", 1.0, 1.0, "a shadow-switched MRP has |sigma_i| <= 1")
+        + _breakpoints(
+            bp, "omega_deg_s", math.pi / 180.0, omega_limit_deg_s * (1 + 1e-12), "simulation.omega_limit_rad_s"
+        )
+    )
     bp.done()
 
     raw_cases = top.get("cases")
@@ -320,7 +565,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     cases = []
     for i, rc in enumerate(raw_cases):
         c = _Fields(rc, f"cases[{i}]", source)
-        cases.append(Case(c.string("name"), c.number("q1", gt=0.0), c.number("q2", gt=0.0), c.number("r", gt=0.0)))
+        w = {"gt": 0.0, "ge": MIN_WEIGHT, "le": MAX_WEIGHT}
+        cases.append(Case(c.string("name"), c.number("q1", **w), c.number("q2", **w), c.number("r", **w)))
         c.done()
     _unique([c.name for c in cases], "cases", top)
 
@@ -336,8 +582,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if "montecarlo" in top.data:
         mc = top.section("montecarlo")
         seed = mc.get("seed")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            mc.fail(mc.sub("seed"), f"must be a non-negative integer, got {seed!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed > MAX_SEED:
+            mc.fail(mc.sub("seed"), f"must be a non-negative integer below 2**128, got {short_repr(seed)}")
         raw_levels = mc.get("levels")
         if not isinstance(raw_levels, list) or not raw_levels:
             mc.fail(mc.sub("levels"), "must be a non-empty list")
@@ -358,10 +604,10 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
             lv.done()
         _unique([lv.name for lv in levels], "montecarlo.levels", top)
         montecarlo = MonteCarlo(
-            runs=mc.integer("runs", ge=0),
+            runs=mc.integer("runs", ge=0, le=MAX_RUNS),
             seed=int(seed),
             levels=tuple(levels),
-            batch_size=mc.integer("batch_size", MonteCarlo.batch_size, ge=1),
+            batch_size=mc.integer("batch_size", MonteCarlo.batch_size, ge=1, le=MAX_BATCH_SIZE),
         )
         mc.done()
     top.done()
@@ -384,11 +630,19 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
 
 
 def _unique(names: list[str], path: str, f: _Fields) -> None:
-    seen = set()
+    """Names must differ, and differ in more than letter case (they become file names)."""
+    seen: dict[str, str] = {}
     for i, n in enumerate(names):
-        if n in seen:
-            f.fail(f"{path}[{i}].name", f"duplicate name {n!r}")
-        seen.add(n)
+        folded = n.lower()
+        if folded in seen:
+            if seen[folded] == n:
+                f.fail(f"{path}[{i}].name", f"duplicate name {short_repr(n)}")
+            f.fail(
+                f"{path}[{i}].name",
+                f"{short_repr(n)} differs from {short_repr(seen[folded])} only in letter case "
+                "(their files would clash on a case-insensitive file system)",
+            )
+        seen[folded] = n
 
 
 def _normalized(cfg: StudyConfig) -> dict:
@@ -410,35 +664,261 @@ def _normalized(cfg: StudyConfig) -> dict:
     }
 
 
-def load_config(path: str | Path) -> StudyConfig:
-    """Read and validate a study config file.
+_BAD_VALUE_ERRORS = (ValueError, TypeError, ArithmeticError, AttributeError, LookupError)
+"""What PyYAML's safe constructors raise on a malformed value besides :class:`yaml.YAMLError`
+(``!!int zz``: ValueError, ``!!timestamp x``: AttributeError, ``2001-13-45``: ValueError)."""
+
+_FLOAT_WITHOUT_DOT = re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$")
+"""YAML 1.2 floats that YAML 1.1 (PyYAML) reads as strings: ``1e-7``, ``2E5``, ``1.0e300``."""
+
+
+try:  # libyaml's event parser (with this module's Python composer) is ten times faster
+    from yaml._yaml import CParser as _CParser
+except ImportError:  # pragma: no cover - PyYAML without libyaml
+    _CParser = None
+
+_PARSER_BASES = (_CParser,) if _CParser is not None else (yaml.reader.Reader, yaml.scanner.Scanner, yaml.parser.Parser)
+
+
+class _Loader(yaml.composer.Composer, *_PARSER_BASES, yaml.constructor.SafeConstructor, yaml.resolver.Resolver):
+    """A bounded safe YAML loader: libyaml's (or PyYAML's) event parser, PyYAML's Python
+    composer, :class:`yaml.constructor.SafeConstructor`.
+
+    Composition stops past :data:`MAX_YAML_DEPTH` levels of nesting or
+    :data:`MAX_YAML_NODES` composed nodes; :meth:`check_tree` then walks the node
+    graph once (each distinct node once, however many aliases point at it) to
+    refuse alias expansions past :data:`MAX_YAML_NODES` nodes, recursive aliases
+    and duplicate keys, before any Python object is built. Integer literals
+    longer than :data:`MAX_INT_DIGITS` characters are refused, and YAML 1.2
+    floats without a dot (``1e-7``) are floats.
+    """
+
+    def __init__(self, text: str, source: str):
+        if _CParser is not None:
+            _CParser.__init__(self, text)
+        else:  # pragma: no cover
+            yaml.reader.Reader.__init__(self, text)
+            yaml.scanner.Scanner.__init__(self)
+            yaml.parser.Parser.__init__(self)
+        yaml.composer.Composer.__init__(self)
+        yaml.constructor.SafeConstructor.__init__(self)
+        yaml.resolver.Resolver.__init__(self)
+        self.source = source
+        self._depth = 0
+        self._composed = 0
+
+    def compose_node(self, parent, index):
+        self._composed += 1
+        if self._composed > MAX_YAML_NODES:
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(None, None, f"more than {MAX_YAML_NODES} nodes", mark)
+        if self._depth >= MAX_YAML_DEPTH:
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep", mark)
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_object(self, node, deep=False):
+        try:
+            return super().construct_object(node, deep=deep)
+        except yaml.YAMLError:
+            raise
+        except _BAD_VALUE_ERRORS:
+            kind = _cut(str(node.tag).rsplit(":", 1)[-1], 40)
+            value = f" {short_repr(node.value, 60)}" if isinstance(node, yaml.ScalarNode) else ""
+            raise yaml.constructor.ConstructorError(None, None, f"not a valid {kind}{value}", node.start_mark) from None
+
+    def construct_yaml_int(self, node):
+        if len(node.value) > MAX_INT_DIGITS:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"integer of {len(node.value)} characters (at most {MAX_INT_DIGITS})", node.start_mark
+            )
+        return yaml.constructor.SafeConstructor.construct_yaml_int(self, node)
+
+    def fail(self, path: str, msg: str):
+        raise ConfigError(f"{self.source}: {path or '<top>'}: {msg}")
+
+    def check_tree(self, root: yaml.Node) -> None:
+        """Refuse alias expansion past :data:`MAX_YAML_NODES`, recursive aliases and duplicate keys.
+
+        Iterative depth-first walk with one count per distinct node, so its
+        cost is linear in the size of the file whatever the aliases expand to.
+        """
+        counts: dict[int, int] = {}
+        open_nodes: set[int] = set()
+        stack: list[tuple[yaml.Node, str, bool]] = [(root, "", False)]
+        while stack:
+            node, path, closing = stack.pop()
+            nid = id(node)
+            if closing:
+                open_nodes.discard(nid)
+                total = 1 + sum(counts[id(c)] for _, c in _children(node, path))
+                if total > MAX_YAML_NODES:
+                    self.fail(path, f"YAML aliases expand this value to more than {MAX_YAML_NODES} nodes")
+                counts[nid] = total
+                continue
+            if nid in counts:
+                continue
+            open_nodes.add(nid)
+            stack.append((node, path, True))
+            if isinstance(node, yaml.MappingNode):
+                self._check_keys(node, path)
+            for child_path, child in reversed(_children(node, path)):  # reversed: visit in file order
+                if id(child) in open_nodes:
+                    self.fail(child_path, "recursive YAML alias (a value that contains itself)")
+                if id(child) not in counts:
+                    stack.append((child, child_path, False))
+
+    def _check_keys(self, node: yaml.MappingNode, path: str) -> None:
+        seen: dict[Any, yaml.Node] = {}
+        for key_node, _ in node.value:
+            if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node)
+            except TypeError:  # unhashable: the constructor reports it
+                continue
+            if first is not key_node:
+                self.fail(
+                    _join(path, key),
+                    f"duplicate key at {_where(key_node.start_mark)} (first at {_where(first.start_mark)})",
+                )
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int", _Loader.construct_yaml_int)
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_WITHOUT_DOT, list("-+0123456789"))
+
+
+def _where(mark) -> str:
+    return f"line {mark.line + 1}, column {mark.column + 1}"
+
+
+def _children(node: yaml.Node, path: str):
+    """``(path, child)`` of every child node (mapping keys share the mapping's path)."""
+    if isinstance(node, yaml.SequenceNode):
+        return [(f"{path}[{i}]", c) for i, c in enumerate(node.value)]
+    if isinstance(node, yaml.MappingNode):
+        out = []
+        for k, v in node.value:
+            out.append((path, k))
+            key = k.value if isinstance(k, yaml.ScalarNode) else "?"
+            out.append((_join(path, key), v))
+        return out
+    return []
+
+
+def parse_yaml(text: str, source: str = "<config>") -> Any:
+    """Parse one YAML document within the limits of this module (see :class:`_Loader`).
 
     Raises
     ------
     ConfigError
-        When the file is missing, unreadable, not YAML, or has an invalid field.
+        ``<source>: not valid YAML at line L, column C: <problem>``, or naming the
+        field path of an alias bomb, a recursive alias or a duplicate key.
+    """
+    loader = None
+    try:
+        loader = _Loader(text, source)  # PyYAML's reader checks the characters here
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        loader.check_tree(node)
+        return loader.construct_document(node)
+    except yaml.reader.ReaderError as exc:
+        # libyaml counts the position in bytes of UTF-8, PyYAML in characters.
+        before = text.encode("utf-8", "surrogatepass")[: exc.position] if _CParser is not None else text[: exc.position]
+        line = before.count(b"\n" if _CParser is not None else "\n") + 1
+        raise ConfigError(
+            f"{source}: not valid YAML at line {line}: unacceptable character #x{exc.character:04x}"
+        ) from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = exc.problem or exc.context or "malformed"
+        if exc.problem and exc.context:
+            started = f" at line {exc.context_mark.line + 1}" if exc.context_mark else ""
+            if exc.problem == "second occurrence":  # the composer's duplicate anchor
+                problem = f"{exc.context.removesuffix('; first occurrence')} (first{started})"
+            else:
+                problem = f"{exc.problem} ({exc.context}{started})"
+        raise ConfigError(f"{source}: not valid YAML{where}: {_cut(problem, 150)}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML: {_cut(str(exc), 150)}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
+    except _BAD_VALUE_ERRORS as exc:
+        raise ConfigError(f"{source}: not valid YAML: bad value: {_cut(str(exc), 150)}") from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+
+
+def load_config(path: str | Path) -> StudyConfig:
+    """Read and validate a study config file.
+
+    The file must be at most :data:`MAX_CONFIG_BYTES` (1 MB) of UTF-8 holding one
+    YAML document within the limits of :func:`parse_yaml`.
+
+    Raises
+    ------
+    ConfigError
+        When the file is missing, unreadable, too large, not UTF-8, not YAML, or has
+        an invalid field.
     """
     p = Path(path)
     try:
-        text = p.read_text()
+        with open(p, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found") from None
     except OSError as exc:
-        raise ConfigError(f"{p}: cannot read config file: {exc.strerror}") from None
+        raise ConfigError(f"{p}: cannot read config file: {exc.strerror or exc}") from None
+    except ValueError as exc:  # e.g. a NUL in the path
+        raise ConfigError(f"{p}: cannot read config file: {_cut(str(exc), 80)}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: config file is larger than {MAX_CONFIG_BYTES:_} bytes (1 MB); refusing to read it")
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"{p}: not valid YAML{where}: {problem}") from None
-    return parse_config(data, str(p))
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise ConfigError(
+            f"{p}: not valid UTF-8 at line {line} (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})"
+        ) from None
+    return parse_config(parse_yaml(text, str(p)), str(p))
+
+
+def validate_runs(runs: Any, what: str = "--runs") -> int:
+    """``runs`` (perturbed runs per scenario) as an int within [0, :data:`MAX_RUNS`].
+
+    Raises
+    ------
+    ConfigError
+        ``<what>: must be ...``, e.g. for ``--runs 2**70``.
+    """
+    if isinstance(runs, bool) or not isinstance(runs, int):
+        raise ConfigError(f"{what}: must be an integer, got {short_repr(runs)}")
+    if runs < 0:
+        raise ConfigError(f"{what}: must be >= 0, got {short_repr(runs)}")
+    if runs > MAX_RUNS:
+        raise ConfigError(f"{what}: must be <= {MAX_RUNS:_} (run numbers are int32), got {short_repr(runs)}")
+    return int(runs)
 
 
 def with_runs(cfg: StudyConfig, runs: int) -> StudyConfig:
-    """The same study with ``montecarlo.runs`` replaced (CLI ``--runs``)."""
+    """The same study with ``montecarlo.runs`` replaced (CLI ``--runs``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--runs`` when ``runs`` is not an integer within [0, :data:`MAX_RUNS`].
+    """
     if cfg.montecarlo is None:
         raise ConfigError(f"{cfg.source}: montecarlo: section is required for a Monte Carlo study")
+    runs = validate_runs(runs, "--runs")
     mc = MonteCarlo(
         runs=runs, seed=cfg.montecarlo.seed, levels=cfg.montecarlo.levels, batch_size=cfg.montecarlo.batch_size
     )

@@ -1,0 +1,350 @@
+"""What a study will cost, and a refusal before any work starts when the machine cannot pay.
+
+:func:`estimate_study` turns a config into figures (runs, samples, bytes);
+:func:`check_resources` compares them with the free disk space of the output
+directory and the memory available, and raises one line naming the field to
+change, e.g. ``paper.yaml: simulation: 3.0e+10 samples per run need about
+2.2 TiB of memory for samples, 22.1 GiB available``. All arithmetic is on
+Python integers: ``--runs 2**70`` is estimated, and refused, in microseconds,
+without building any task list or array.
+
+Every figure is an estimate from the constants below; each constant says
+where it comes from.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from sdre_cli.errors import ConfigError, SdreError
+from sdre_cli.study.config import StudyConfig, short_repr
+from sdre_cli.study.executors import usable_cores
+
+TRAJECTORY_COLUMNS = 11
+"""Columns of a trajectory part file: run, t, sigma_1..3, omega_1..3, tau_1..3 (storage layer)."""
+
+TRAJECTORY_BYTES_PER_SAMPLE = TRAJECTORY_COLUMNS * 8
+"""Uncompressed bytes of one trajectory row (every column counted as 8 bytes): 88."""
+
+RUN_ROW_DISK_BYTES = 256
+"""Uncompressed bytes of one row of ``runs.parquet``: about 30 columns of 8 bytes."""
+
+TABLE_FILE_BYTES_PER_POINT = 27 * 8
+"""Uncompressed bytes of one row of a gain-table file: 6 coordinates, 18 gains, 3 checks (float64)."""
+
+SAMPLE_BYTES = 10 * 8
+"""Memory of one sample of one run: t, sigma (3), omega (3), tau (3) as float64 = 80 bytes."""
+
+ARROW_COPY_FACTOR = 3
+"""A worker holds one task's results (1x), their concatenated Arrow columns (1x) and the
+Parquet encoder's buffers (up to 1x) at once."""
+
+RUN_COPY_FACTOR = 2
+"""One run's samples (1x) plus the temporaries of its metrics (up to 1x), for ``simulate``."""
+
+TABLE_BUILD_BYTES_PER_POINT = 40_000
+"""Peak memory of building one gain table, per grid point (bytes). Measured: peak RSS minus the
+RSS before :func:`~sdre_cli.core.gain_table.build_gain_table`, 37.8 / 37.9 / 37.9 kB per point for
+4^6, 5^6 and 6^6 grids (numpy 2.4, LAPACK). The batched solver holds per point the 12x12
+Hamiltonian, its complex eigenvectors (12x12) and eigenvalues, the 6x6 stable subspace, and for each
+Newton-Kleinman step the 36x36 Kronecker matrix of the Lyapunov equation (10.4 kB), its einsum
+temporary and LAPACK's copy of it: about 35 kB. A 7^6 = 117,649-point grid needs about 4.7 GB."""
+
+TABLE_HELD_BYTES_PER_POINT = 320
+"""Memory of a built gain table, per grid point: the 3x6 gains (144 B), the interpolation kernel's
+contiguous copy of them (144 B) and three validation figures (24 B)."""
+
+RUN_ROW_MEMORY_BYTES = 2_500
+"""Memory of one run's row in the main process: a dict of about 30 entries (1.2 kB), its float
+objects (0.5 kB) and its share of the final DataFrame."""
+
+WORKER_BASE_BYTES = 150 * 2**20
+"""Memory of one worker process before any task: Python, numpy, numba, pyarrow and the compiled
+kernel (measured 127 MiB of RSS after the imports)."""
+
+WHAT = ("table", "simulate", "montecarlo")
+"""What :func:`check_resources` checks for: ``build-table``, ``simulate`` or ``montecarlo``."""
+
+
+class ResourceError(SdreError):
+    """A study would not fit the machine: not enough disk space or memory."""
+
+
+@dataclass(frozen=True)
+class StudyEstimate:
+    """Estimated cost of a study (every byte figure uncompressed).
+
+    Attributes
+    ----------
+    n_runs : int
+        Runs of the Monte Carlo study: cases x levels x (runs + 1); 0 without a montecarlo section.
+    samples_per_run : int
+        Output samples of one run (:attr:`~sdre_cli.study.config.Simulation.n_samples`).
+    grid_points : int
+        Points of one gain table (product of the breakpoint counts).
+    output_bytes : int
+        Trajectories (``n_runs x samples_per_run x`` :data:`TRAJECTORY_BYTES_PER_SAMPLE`) plus the runs
+        table (``n_runs x`` :data:`RUN_ROW_DISK_BYTES`), bytes.
+    table_output_bytes : int
+        The gain-table files of every case, bytes.
+    run_memory_bytes : int
+        One run's samples and their metrics' temporaries (``simulate``), bytes.
+    peak_memory_bytes : int
+        What the processes of a Monte Carlo study hold at once, bytes: per worker, one task's runs of
+        samples times :data:`ARROW_COPY_FACTOR`, the gain tables and the process itself, times ``jobs``;
+        plus the gain tables and every run's row in the main process.
+    table_memory_bytes : int
+        Peak memory of building one gain table (``grid_points x`` :data:`TABLE_BUILD_BYTES_PER_POINT`), bytes.
+    jobs : int
+        Worker processes the estimate assumes.
+    batch_runs : int
+        Runs of one task (``min(batch_size, runs + 1)``).
+    tables_held_bytes : int
+        The built gain tables of every case, as one process holds them, bytes.
+    """
+
+    n_runs: int
+    samples_per_run: int
+    grid_points: int
+    output_bytes: int
+    table_output_bytes: int
+    run_memory_bytes: int
+    peak_memory_bytes: int
+    table_memory_bytes: int
+    jobs: int
+    batch_runs: int
+    tables_held_bytes: int
+
+
+def estimate_study(cfg: StudyConfig, runs: int | None = None, jobs: int = 1) -> StudyEstimate:
+    """Estimate what a study costs, without allocating anything in proportion to it.
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        The study.
+    runs : int, optional
+        Perturbed runs per scenario (CLI ``--runs``); default ``cfg.montecarlo.runs`` (0 without a
+        montecarlo section).
+    jobs : int
+        Worker processes (>= 1).
+
+    Raises
+    ------
+    ConfigError
+        When ``runs`` is not a non-negative integer (naming ``--runs``).
+    """
+    if runs is not None and (isinstance(runs, bool) or not isinstance(runs, int) or runs < 0):
+        raise ConfigError(f"--runs: must be a non-negative integer, got {short_repr(runs)}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ResourceError(f"--jobs: must be an integer >= 1, got {short_repr(jobs)}")
+    mc = cfg.montecarlo
+    per_scenario = runs if runs is not None else (mc.runs if mc is not None else 0)
+    n_cases = len(cfg.cases)
+    n_levels = len(mc.levels) if mc is not None else 0
+    n_runs = n_cases * n_levels * (per_scenario + 1) if mc is not None else 0
+    batch = min(mc.batch_size, per_scenario + 1) if mc is not None else 1
+    samples = cfg.simulation.n_samples
+    points = math.prod(len(b) for b in cfg.breakpoints)
+    tables_held = n_cases * points * TABLE_HELD_BYTES_PER_POINT
+    worker = batch * samples * SAMPLE_BYTES * ARROW_COPY_FACTOR + tables_held + WORKER_BASE_BYTES
+    return StudyEstimate(
+        n_runs=n_runs,
+        samples_per_run=samples,
+        grid_points=points,
+        output_bytes=n_runs * (samples * TRAJECTORY_BYTES_PER_SAMPLE + RUN_ROW_DISK_BYTES),
+        table_output_bytes=n_cases * points * TABLE_FILE_BYTES_PER_POINT,
+        run_memory_bytes=samples * SAMPLE_BYTES * RUN_COPY_FACTOR,
+        peak_memory_bytes=jobs * worker + tables_held + n_runs * RUN_ROW_MEMORY_BYTES,
+        table_memory_bytes=points * TABLE_BUILD_BYTES_PER_POINT,
+        jobs=jobs,
+        batch_runs=batch,
+        tables_held_bytes=tables_held,
+    )
+
+
+def check_resources(
+    cfg: StudyConfig,
+    out_dir: Path | None,
+    jobs: int = 1,
+    runs: int | None = None,
+    what: str = "montecarlo",
+) -> StudyEstimate:
+    """Refuse, before any work starts, a study the machine cannot hold.
+
+    Checks, in this order, for ``what``:
+
+    - ``"table"`` (``build-table``): one gain table can be built in the available memory; the
+      table files fit the free disk space of ``out_dir``;
+    - ``"simulate"``: one gain table can be built, and one run's samples fit in memory;
+    - ``"montecarlo"``: one gain table can be built; the results
+      (:attr:`StudyEstimate.output_bytes` plus the table files) fit the free disk space; the
+      study's peak memory (:attr:`StudyEstimate.peak_memory_bytes`) fits.
+
+    The disk check uses the nearest existing ancestor of ``out_dir`` and is skipped when
+    ``out_dir`` is None (nothing is written); the memory checks use ``MemAvailable`` of
+    ``/proc/meminfo`` and are skipped when it cannot be read.
+
+    Parameters
+    ----------
+    cfg : StudyConfig
+        The study.
+    out_dir : Path or None
+        The study directory that will be written.
+    jobs : int
+        Worker processes.
+    runs : int, optional
+        Perturbed runs per scenario (CLI ``--runs``), default from the config.
+    what : {"table", "simulate", "montecarlo"}
+        The command.
+
+    Returns
+    -------
+    StudyEstimate
+
+    Raises
+    ------
+    ResourceError
+        One line: ``<file>: <field>: <what> needs about <size> of <disk|memory>, <size> <free|available>``.
+    ConfigError
+        When ``runs`` is not a non-negative integer.
+    """
+    if what not in WHAT:
+        raise ValueError(f"what must be one of {WHAT}, got {what!r}")
+    est = estimate_study(cfg, runs=runs, jobs=jobs)
+    src = cfg.source or "<config>"
+    runs_field = "--runs" if runs is not None else "montecarlo.runs"
+    run_bytes = est.samples_per_run * TRAJECTORY_BYTES_PER_SAMPLE
+    available = available_memory()
+    if available is not None and est.table_memory_bytes > available:
+        raise ResourceError(
+            f"{src}: breakpoints: a gain table of {_count(est.grid_points)} points needs about "
+            f"{format_bytes(est.table_memory_bytes)} of memory to build, {format_bytes(available)} available"
+        )
+    if out_dir is not None and what in ("table", "montecarlo"):
+        free, where = _free_disk(Path(out_dir))
+        if what == "table":
+            need, field, label = est.table_output_bytes, "breakpoints", f"{len(cfg.cases)} gain table(s)"
+        else:
+            need = est.output_bytes + est.table_output_bytes
+            field = "simulation" if free is not None and run_bytes > free else runs_field
+            label = f"the results ({_count(est.n_runs)} runs x {_count(est.samples_per_run)} samples)"
+        if free is not None and need > free:
+            raise ResourceError(
+                f"{src}: {field}: {label} need about {format_bytes(need)} of disk, "
+                f"{format_bytes(free)} free in {short_repr(str(where), 60)}"
+            )
+    if available is None:
+        return est
+    if what == "simulate" and est.run_memory_bytes > available:
+        raise ResourceError(
+            f"{src}: simulation: {_count(est.samples_per_run)} samples per run need about "
+            f"{format_bytes(est.run_memory_bytes)} of memory for samples, {format_bytes(available)} available"
+        )
+    if what == "montecarlo" and est.peak_memory_bytes > available:
+        per_run = est.samples_per_run * SAMPLE_BYTES * ARROW_COPY_FACTOR
+        parts = {
+            "rows": est.n_runs * RUN_ROW_MEMORY_BYTES,
+            "samples": est.jobs * est.batch_runs * per_run,
+            "tables": (est.jobs + 1) * est.tables_held_bytes,
+            "workers": est.jobs * WORKER_BASE_BYTES,
+        }
+        biggest = max(parts, key=parts.__getitem__)
+        samples_text = (
+            f"samples ({_count(est.samples_per_run)} per run, {est.batch_runs:,} runs per task, {est.jobs} job(s))"
+        )
+        field, what_for = {
+            "rows": (runs_field, f"the rows of {_count(est.n_runs)} runs"),
+            "samples": ("simulation" if est.jobs * per_run > available else "montecarlo.batch_size", samples_text),
+            "tables": (
+                "breakpoints",
+                f"{len(cfg.cases)} gain table(s) of {_count(est.grid_points)} points per process",
+            ),
+            "workers": ("--jobs", f"{est.jobs} worker processes"),
+        }[biggest]
+        raise ResourceError(
+            f"{src}: {field}: needs about {format_bytes(est.peak_memory_bytes)} of memory for {what_for}, "
+            f"{format_bytes(available)} available"
+        )
+    return est
+
+
+def _count(n: int) -> str:
+    """A count for a message: ``1,234`` or ``1.23e+15``, short whatever its size."""
+    if n < 10**15:
+        return f"{n:,}"
+    if n.bit_length() < 1000:
+        return f"{n:.3g}"
+    return short_repr(n)
+
+
+def capped_jobs(requested: int | None) -> tuple[int, str | None]:
+    """Worker processes to use: ``requested`` (default: all usable cores), capped at the usable cores.
+
+    Usable cores are those of this process's CPU affinity (``os.sched_getaffinity``), or
+    ``os.cpu_count()`` where affinity is not available.
+
+    Returns
+    -------
+    jobs : int
+        The number of workers.
+    warning : str or None
+        A one-line warning when ``requested`` was capped, else None.
+
+    Raises
+    ------
+    ResourceError
+        When ``requested`` is not an integer >= 1.
+    """
+    cores = usable_cores()
+    if requested is None:
+        return cores, None
+    if isinstance(requested, bool) or not isinstance(requested, int) or requested < 1:
+        raise ResourceError(f"--jobs: must be >= 1, got {short_repr(requested)}")
+    if requested > cores:
+        return cores, f"--jobs {requested:,} exceeds the {cores} usable cores; using {cores}"
+    return requested, None
+
+
+def available_memory() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` (bytes), or None when it cannot be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    value, unit = line.split()[1:3]
+                    return int(value) * (1024 if unit.lower() == "kb" else 1)
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _free_disk(out_dir: Path) -> tuple[int | None, Path]:
+    """Free bytes of the filesystem that holds ``out_dir`` (its nearest existing ancestor), or None."""
+    p = Path(os.path.abspath(out_dir))
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    try:
+        return shutil.disk_usage(p).free, p
+    except OSError:
+        return None, p
+
+
+_UNITS = ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB")
+
+
+def format_bytes(n: int) -> str:
+    """``n`` bytes in binary units with three significant digits, e.g. ``22.1 GiB``."""
+    n = max(int(n), 0)
+    if n.bit_length() >= 1000:
+        return f"about 10^{int(n.bit_length() * math.log10(2))} B"
+    i = 0
+    while i < len(_UNITS) - 1 and n >= 1024 ** (i + 1):
+        i += 1
+    if i == 0:
+        return f"{n} B"
+    return f"{n / 1024**i:.3g} {_UNITS[i]}"

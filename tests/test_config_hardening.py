@@ -1,0 +1,599 @@
+"""Hostile configs get one short line, never a traceback, a hang or a file written.
+
+Covers the limits of :mod:`sdre_cli.study.config` (safe names, file size, UTF-8,
+YAML alias bombs, nesting, duplicate keys, huge numbers, physical bounds) and
+the resource estimates of :mod:`sdre_cli.study.resources`.
+"""
+
+import re
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import PAPER
+from typer.testing import CliRunner
+
+from sdre_cli.cli import app
+from sdre_cli.errors import ConfigError, SdreError
+from sdre_cli.study import resources
+from sdre_cli.study.config import (
+    MAX_CONFIG_BYTES,
+    Simulation,
+    load_config,
+    parse_config,
+    short_repr,
+    with_runs,
+)
+from sdre_cli.study.resources import (
+    ResourceError,
+    StudyEstimate,
+    capped_jobs,
+    check_resources,
+    estimate_study,
+    format_bytes,
+)
+
+runner = CliRunner()
+GiB = 2**30
+
+
+def _id(value) -> str:
+    """Short test ids for long parameters."""
+    return re.sub(r"\W+", "_", repr(value))[:24] if isinstance(value, str) else None
+
+
+def _paper() -> dict:
+    return yaml.safe_load(PAPER.read_text())
+
+
+def _write(tmp_path: Path, content, name: str = "c.yaml") -> Path:
+    p = tmp_path / name
+    if isinstance(content, dict):
+        content = yaml.safe_dump(content, sort_keys=False)
+    if isinstance(content, str):
+        content = content.encode()
+    p.write_bytes(content)
+    return p
+
+
+def _set_line(key: str, value: str) -> str:
+    """paper.yaml's text with the first ``key:`` line's value replaced."""
+    text = PAPER.read_text()
+    new, n = re.subn(rf"^(\s*){key}:.*$", lambda m: f"{m.group(1)}{key}: {value}", text, count=1, flags=re.M)
+    assert n == 1, key
+    return new
+
+
+def _one_line(msg: str, *parts: str) -> None:
+    assert "\n" not in msg, msg
+    assert len(msg) < 300, (len(msg), msg[:400])
+    for part in parts:
+        assert part in msg, (part, msg)
+
+
+def _load_error(path: Path, *parts: str) -> str:
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    _one_line(str(exc.value), *parts)
+    return str(exc.value)
+
+
+def _parse_error(data: dict, *parts: str) -> str:
+    with pytest.raises(ConfigError) as exc:
+        parse_config(data, "x.yaml")
+    _one_line(str(exc.value), *parts)
+    return str(exc.value)
+
+
+def _cli_refuses(tmp_path: Path, config: Path, *parts: str) -> None:
+    """``sdre build-table CONFIG --out DIR``: exit 2, one ``error:`` line, nothing created."""
+    out = tmp_path / "out"
+    before = sorted(tmp_path.rglob("*"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy RuntimeWarning would be printed before the error line
+        r = runner.invoke(app, ["build-table", str(config), "--out", str(out)])
+    assert r.exit_code == 2, (r.exit_code, r.output, r.exception)
+    err = r.stderr
+    assert err.startswith("error: "), err
+    assert "Traceback" not in r.output
+    _one_line(err.strip(), *parts)
+    assert not out.exists()
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+# ---------------------------------------------------------------- safe names
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["..", ".", "a" * 101, "a" * 300, "ñame", "名前", "a/b", "a\\b", "a b", "", " ", "a\nb", "x\x00"],
+    ids=_id,
+)
+@pytest.mark.parametrize(
+    "where,path",
+    [
+        (lambda d, v: d.update(name=v), "name"),
+        (lambda d, v: d["cases"][1].update(name=v), "cases[1].name"),
+        (lambda d, v: d["montecarlo"]["levels"][1].update(name=v), "montecarlo.levels[1].name"),
+    ],
+)
+def test_unsafe_names_are_refused(name, where, path):
+    d = _paper()
+    where(d, name)
+    _parse_error(d, f"x.yaml: {path}: must be")
+
+
+@pytest.mark.parametrize("name", ["a", "A-b_c.d", "x" * 100, "..a", "a..", "10pct"])
+def test_safe_names_load(name):
+    d = _paper()
+    d["name"] = name
+    d["cases"][0]["name"] = name
+    assert parse_config(d, "x.yaml").name == name
+
+
+def test_case_names_must_differ_in_more_than_case():
+    d = _paper()
+    d["cases"][2]["name"] = "CASE1"
+    _parse_error(d, "cases[2].name:", "only in letter case")
+
+
+def test_dotdot_name_writes_nothing_in_the_working_directory(tmp_path, monkeypatch):
+    # Without --out the study directory is results/<name>: '..' would be the working directory.
+    cfg = _write(tmp_path, _set_line("name", '".."'))
+    monkeypatch.chdir(tmp_path)
+    r = runner.invoke(app, ["build-table", str(cfg)])
+    assert r.exit_code == 2 and r.stderr.startswith("error: ")
+    _one_line(r.stderr.strip(), "name: must be 1 to 100 ASCII")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.yaml"]
+
+
+def test_long_name_is_refused_by_the_cli(tmp_path):
+    _cli_refuses(tmp_path, _write(tmp_path, _set_line("name", "a" * 300)), "name: must be 1 to 100")
+
+
+# ---------------------------------------------------------------- the file
+
+
+def test_file_over_1_mb_is_refused_before_parsing(tmp_path):
+    text = PAPER.read_text()
+    big = text + "#" * (MAX_CONFIG_BYTES - len(text.encode())) + "\n"
+    _load_error(_write(tmp_path, big), "larger than 1_000_000 bytes")
+    # A file just within the limit loads.
+    ok = text + "#" * (MAX_CONFIG_BYTES - len(text.encode()) - 1) + "\n"
+    assert len(ok.encode()) == MAX_CONFIG_BYTES
+    assert load_config(_write(tmp_path, ok, "ok.yaml")).name == "paper"
+
+
+@pytest.mark.skipif(not Path("/dev/zero").exists(), reason="needs /dev/zero")
+def test_endless_file_is_refused(tmp_path):
+    _load_error(Path("/dev/zero"), "larger than")
+
+
+def test_not_utf8(tmp_path):
+    raw = PAPER.read_bytes().replace(b"name: paper", b"name: pa\xffper")
+    _load_error(_write(tmp_path, raw), "c.yaml: not valid UTF-8 at line 4")
+    _cli_refuses(tmp_path, tmp_path / "c.yaml", "not valid UTF-8")
+
+
+def test_utf16_file(tmp_path):
+    _load_error(_write(tmp_path, PAPER.read_text().encode("utf-16")), "not valid UTF-8")
+
+
+def _bomb(levels: int = 9, width: int = 9) -> str:
+    lines = ["a: &a [" + ", ".join(['"lol"'] * width) + "]"]
+    prev = "a"
+    for i in range(1, levels):
+        name = f"l{i}"
+        lines.append(f"{name}: &{name} [" + ", ".join([f"*{prev}"] * width) + "]")
+        prev = name
+    return "\n".join(lines), prev
+
+
+@pytest.mark.parametrize("field", ["horizon_s", "name"])
+def test_alias_bomb_is_refused_fast(tmp_path, field):
+    defs, last = _bomb()
+    text = PAPER.read_text()
+    # The anchors live under an unknown top-level key, used by one field: no anchor
+    # is defined on a value the loader would take as is.
+    text = text.replace("name: paper", f"bombs:\n  {defs.replace(chr(10), chr(10) + '  ')}\nname: paper", 1)
+    if field == "name":
+        text = text.replace("name: paper", f"name: *{last}", 1)
+    else:
+        text = text.replace("horizon_s: 3000", f"horizon_s: *{last}", 1)
+    assert len(text) < 4000
+    p = _write(tmp_path, text)
+    t0 = time.perf_counter()
+    _load_error(p, "YAML aliases expand this value to more than 100000 nodes")
+    assert time.perf_counter() - t0 < 0.5
+
+
+def test_alias_bomb_via_merge_keys_is_refused_fast(tmp_path):
+    lines = ["m0: &m0 {a: 1, b: 2, c: 3, d: 4, e: 5, f: 6, g: 7, h: 8, i: 9}"]
+    for i in range(1, 9):
+        lines.append(f"m{i}: &m{i} {{<<: [" + ", ".join([f"*m{i - 1}"] * 9) + "]}")
+    p = _write(tmp_path, "\n".join(lines) + "\n" + PAPER.read_text())
+    t0 = time.perf_counter()
+    _load_error(p, "YAML aliases expand")
+    assert time.perf_counter() - t0 < 0.5
+
+
+def test_moderate_aliases_are_fine(tmp_path):
+    text = (
+        PAPER.read_text()
+        .replace("  - {name: case1,", "  - &c1 {name: case1,")
+        .replace("  - {name: case2, q1: 0.1,   q2: 1.0e-6, r: 1000}", "  - {<<: *c1, name: case2, r: 1000}")
+    )
+    cfg = load_config(_write(tmp_path, text))
+    assert (cfg.cases[1].name, cfg.cases[1].q1, cfg.cases[1].r) == ("case2", 0.1, 1000)
+
+
+def test_recursive_alias(tmp_path):
+    _load_error(_write(tmp_path, "x: &x [1, *x]\n" + PAPER.read_text()), "x[1]: recursive YAML alias")
+
+
+@pytest.mark.parametrize("opener", ["[", "{a: "])
+def test_deep_nesting(tmp_path, opener):
+    p = _write(tmp_path, "name: " + opener * 100_000)
+    t0 = time.perf_counter()
+    _load_error(p, "not valid YAML at line 1", "nested more than 100 levels deep")
+    assert time.perf_counter() - t0 < 5
+    _cli_refuses(tmp_path, p, "nested more than 100 levels")
+
+
+def test_deep_block_nesting(tmp_path):
+    text = "".join(" " * i + f"k{i}:\n" for i in range(150)) + " " * 150 + "v: 1\n"
+    _load_error(_write(tmp_path, text), "nested more than 100 levels deep")
+
+
+@pytest.mark.parametrize(
+    "text,parts",
+    [
+        (PAPER.read_text().replace("name: paper", "name: paper\nname: other"), ["c.yaml: name: duplicate key at line"]),
+        (
+            PAPER.read_text().replace("  output_step_s: 1\n", "  output_step_s: 1\n  horizon_s: 5\n"),
+            ["simulation.horizon_s: duplicate key at line 23, column 3 (first at line 21, column 3)"],
+        ),
+        (
+            PAPER.read_text().replace("{name: case3, q1: 0.001,", "{name: case3, q1: 0.001, q1: 0.5,"),
+            ["cases[2].q1: duplicate key at line 31, column 30 (first at line 31, column 19)"],
+        ),
+        # 1 and 1.0 are the same key to Python: the second would silently replace the first.
+        ("x: {1: a, 1.0: b}\n" + PAPER.read_text(), ["x.1.0: duplicate key at line 1, column 11"]),
+    ],
+    ids=["top-level", "nested", "flow-mapping", "1-and-1.0"],
+)
+def test_duplicate_keys(tmp_path, text, parts):
+    _load_error(_write(tmp_path, text), *parts)
+
+
+def test_duplicate_key_in_cli(tmp_path):
+    p = _write(tmp_path, PAPER.read_text().replace("name: paper", "name: paper\nname: other"))
+    _cli_refuses(tmp_path, p, "name: duplicate key")
+
+
+@pytest.mark.parametrize(
+    "text,parts",
+    [
+        (_set_line("name", "x" * 900_000), ["name: must be", "..."]),
+        (_set_line("name", "'" + "x\\n" * 300_000 + "'"), ["name: must be"]),
+        (PAPER.read_text() + "? " + "k" * 900_000 + "\n: 1\n", ["unknown key"]),
+        (_set_line("seed", "s" * 900_000), ["montecarlo.seed: must be a non-negative integer"]),
+        (_set_line("horizon_s", "[" + ", ".join(["x"] * 200_000) + "]"), ["not valid YAML", "more than 100000 nodes"]),
+        (_set_line("horizon_s", "!" + "t" * 900_000 + " 3"), ["not valid YAML at line"]),
+        (_set_line("horizon_s", "*" + "u" * 900_000), ["not valid YAML at line", "found undefined alias"]),
+        (_set_line("sigma", "[" + "9" * 999 + ", 0, 0]"), ["initial_state.sigma[0]: must be a finite number"]),
+    ],
+    ids=["long-name", "escaped-newlines", "long-key", "long-seed", "long-list", "long-tag", "long-alias", "999-digits"],
+)
+def test_quoted_values_are_cut(tmp_path, text, parts):
+    _load_error(_write(tmp_path, text), *parts)
+
+
+def test_short_repr():
+    assert short_repr("x" * 10**6).startswith("'xxx") and len(short_repr("x" * 10**6)) <= 80
+    assert short_repr(10**5000) == "<integer of about 5001 digits>"
+    assert "\n" not in short_repr("a\nb")
+    assert len(short_repr(list(range(10**5)))) <= 80
+    assert short_repr(3.5) == "3.5"
+
+
+# ---------------------------------------------------------------- numbers
+
+
+BIG = "1" + "0" * 400
+
+
+@pytest.mark.parametrize(
+    "key,value,parts",
+    [
+        ("horizon_s", BIG, ["simulation.horizon_s: must be a finite number, got <integer of about 401 digits>"]),
+        ("altitude_km", BIG, ["orbit.altitude_km: must be a finite number"]),
+        ("sigma", f"[0, {BIG}, 0]", ["initial_state.sigma[1]: must be a finite number"]),
+        ("torque_limit_Nm", f"-{BIG}", ["requirements.torque_limit_Nm: must be a finite number"]),
+        ("runs", BIG, ["montecarlo.runs: must be <= 2_147_483_646"]),
+        ("seed", BIG, ["montecarlo.seed: must be a non-negative integer below 2**128"]),
+        ("seed", str(2**128), ["montecarlo.seed: must be a non-negative integer below 2**128"]),
+        ("runs", str(2**63), ["montecarlo.runs: must be <="]),
+        ("runs", "1.5", ["montecarlo.runs: must be an integer"]),
+        ("output_step_s", "1\n  max_steps: " + "1" + "0" * 30, ["simulation.max_steps: must be <= 100_000_000"]),
+        ("runs", "100\n  batch_size: " + BIG, ["montecarlo.batch_size: must be <="]),
+        ("horizon_s", "1" * 5000, ["not valid YAML at line 21", "integer of 5000 characters"]),
+        ("horizon_s", "0x" + "f" * 5000, ["integer of 5002 characters"]),
+        ("horizon_s", ":".join(["1"] * 3000), ["integer of"]),
+        ("horizon_s", "2001-13-45", ["not valid YAML at line 21, column 14: not a valid timestamp '2001-13-45'"]),
+        ("horizon_s", "!!timestamp x", ["not a valid timestamp 'x'"]),
+        ("horizon_s", "!!int zz", ["not a valid int 'zz'"]),
+        ("horizon_s", ".nan", ["simulation.horizon_s: must be a finite number, got nan"]),
+        ("horizon_s", "-.inf", ["simulation.horizon_s: must be a finite number, got -inf"]),
+        ("horizon_s", "1.0e+999", ["simulation.horizon_s: must be a finite number, got inf"]),
+    ],
+    ids=lambda v: _id(v) if isinstance(v, str) else "",
+)
+def test_huge_and_odd_numbers(tmp_path, key, value, parts):
+    _load_error(_write(tmp_path, _set_line(key, value)), *parts)
+
+
+def test_huge_integer_in_matrix_and_breakpoints(tmp_path):
+    text = PAPER.read_text().replace("- [ 9.8194, -0.0721, -0.2893]", f"- [ 9.8194, {BIG}, -0.2893]")
+    _load_error(_write(tmp_path, text), "spacecraft.inertia_kg_m2[0][1]: must be a finite number")
+    text = PAPER.read_text().replace("omega_deg_s: [-5, 0, 5]", f"omega_deg_s: [-5, 0, {BIG}]")
+    _load_error(_write(tmp_path, text), "breakpoints.omega_deg_s[2]: must be a finite number")
+    _cli_refuses(tmp_path, tmp_path / "c.yaml", "breakpoints.omega_deg_s[2]")
+
+
+def test_yaml_12_floats(tmp_path):
+    cfg = load_config(_write(tmp_path, _set_line("output_step_s", "5e-1")))
+    assert cfg.simulation.output_step_s == 0.5 and cfg.simulation.n_samples == 6001
+
+
+def test_with_runs_validates():
+    cfg = load_config(PAPER)
+    assert with_runs(cfg, 7).montecarlo.runs == 7
+    for bad, part in [(2**70, "--runs: must be <= 2_147_483_646"), (-1, "--runs: must be >= 0"), (True, "integer")]:
+        with pytest.raises(ConfigError) as exc:
+            with_runs(cfg, bad)
+        _one_line(str(exc.value), part)
+
+
+def _tiny_inertia(d):
+    d["spacecraft"]["inertia_kg_m2"] = [[1e-300, 0, 0], [0, 1e-300, 0], [0, 0, 1e-300]]
+
+
+@pytest.mark.parametrize(
+    "mutate,parts",
+    [
+        (_tiny_inertia, ["spacecraft.inertia_kg_m2: principal moments must lie within [1e-06, 1e+09] kg m^2"]),
+        (
+            lambda d: d["spacecraft"].update(inertia_kg_m2=[[1e12, 0, 0], [0, 1e12, 0], [0, 0, 1e12]]),
+            ["spacecraft.inertia_kg_m2[0][0]: must lie within +-1e+09 kg m^2"],
+        ),
+        (
+            lambda d: d["spacecraft"].update(inertia_kg_m2=[[1e308, 0, 0], [0, 1e308, 0], [0, 0, -1e308]]),
+            ["spacecraft.inertia_kg_m2[0][0]: must lie within"],
+        ),
+        (
+            lambda d: d["breakpoints"].update(sigma=[-1e300, 0, 1e300]),
+            ["breakpoints.sigma: must lie within +-1 (a shadow-switched MRP has |sigma_i| <= 1)"],
+        ),
+        (lambda d: d["breakpoints"].update(sigma=[[-1, 1], [-1, 1], [-1, 1.5]]), ["breakpoints.sigma[2]: must lie"]),
+        (
+            lambda d: d["breakpoints"].update(omega_deg_s=[-1e6, 0, 1e6]),
+            ["breakpoints.omega_deg_s: must lie within +-572.958"],
+        ),
+        (lambda d: d["breakpoints"].update(omega_deg_s=[-1.7e308, 1.7e308]), ["breakpoints.omega_deg_s: must lie"]),
+        (lambda d: d["orbit"].update(altitude_km=1e300), ["orbit.altitude_km: must be <= 1e+06"]),
+        (lambda d: d["orbit"].update(altitude_km=0), ["orbit.altitude_km: must be > 0"]),
+        (lambda d: d["simulation"].update(horizon_s=1e300), ["simulation.horizon_s: must be <= 1e+12"]),
+        (lambda d: d["simulation"].update(horizon_s=1e-9, output_step_s=1e-9), ["simulation.horizon_s: must be >="]),
+        (
+            lambda d: d["simulation"].update(output_step_s=1e-300),
+            ["simulation.output_step_s: gives 3e+303 samples per run"],
+        ),
+        (lambda d: d["simulation"].update(rtol=1e-30), ["simulation.rtol: must be >= 1e-14"]),
+        (lambda d: d["simulation"].update(rtol=1.0), ["simulation.rtol: must be < 1"]),
+        (lambda d: d["simulation"].update(atol_sigma=10.0), ["simulation.atol_sigma: must be <= 1"]),
+        (lambda d: d["simulation"].update(atol_omega_rad_s=1e-300), ["simulation.atol_omega_rad_s: must be >="]),
+        (lambda d: d["simulation"].update(max_steps=0), ["simulation.max_steps: must be >= 1"]),
+        (lambda d: d["simulation"].update(omega_limit_rad_s=1e300), ["simulation.omega_limit_rad_s: must be <= 1000"]),
+        (
+            lambda d: d["initial_state"].update(omega_deg_s=[1e6, 0, 0]),
+            ["initial_state.omega_deg_s: |omega| = 1e+06 deg/s exceeds simulation.omega_limit_rad_s"],
+        ),
+        (
+            lambda d: d["initial_state"].update(omega_deg_s=[-1e300, 1e300, 0]),
+            ["initial_state.omega_deg_s: |omega| = 1."],
+        ),
+        (lambda d: d["cases"][0].update(q1=1e300), ["cases[0].q1: must be <= 1e+12"]),
+        (lambda d: d["cases"][3].update(r=1e-300), ["cases[3].r: must be >= 1e-12"]),
+        (lambda d: d["cases"][3].update(q2=float("nan")), ["cases[3].q2: must be a finite number, got nan"]),
+    ],
+)
+def test_physical_bounds(mutate, parts):
+    d = _paper()
+    mutate(d)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _parse_error(d, *parts)
+
+
+def test_tiny_inertia_in_cli(tmp_path):
+    # Before: LinAlgError traceback deep in the gain-table build, after overflow warnings.
+    d = _paper()
+    _tiny_inertia(d)
+    _cli_refuses(tmp_path, _write(tmp_path, d), "spacecraft.inertia_kg_m2: principal moments")
+
+
+def test_every_repo_config_still_loads():
+    configs = sorted((PAPER.parent).glob("*.yaml"))
+    assert len(configs) >= 2
+    for path in configs:
+        cfg = load_config(path)
+        check_resources(cfg, None, what="montecarlo")
+
+
+# ---------------------------------------------------------------- resource estimates
+
+
+@pytest.fixture
+def machine(monkeypatch):
+    """A 24 GiB machine with 20 GiB available and 100 GiB of free disk."""
+    monkeypatch.setattr(resources, "available_memory", lambda: 20 * GiB)
+    monkeypatch.setattr(resources, "_free_disk", lambda p: (100 * GiB, Path("/fake")))
+
+
+def _cfg(**sim) -> object:
+    d = _paper()
+    d["simulation"].update(sim)
+    return parse_config(d, "x.yaml")
+
+
+def test_estimate_of_the_paper_study():
+    cfg = load_config(PAPER)
+    est = estimate_study(cfg, jobs=2)
+    assert isinstance(est, StudyEstimate)
+    assert est.n_runs == 4 * 2 * 101 and est.samples_per_run == 3001 and est.grid_points == 729
+    assert est.output_bytes == est.n_runs * (3001 * 11 * 8 + resources.RUN_ROW_DISK_BYTES)
+    assert est.table_memory_bytes == 729 * resources.TABLE_BUILD_BYTES_PER_POINT
+    assert est.batch_runs == 25
+    # 2 workers with 25 runs of samples each, x3 for the Arrow conversion, and the rest.
+    assert est.peak_memory_bytes >= 2 * 25 * 3001 * 80 * 3 + est.n_runs * resources.RUN_ROW_MEMORY_BYTES
+    assert est.peak_memory_bytes < 1 * GiB
+    assert estimate_study(cfg, runs=0).n_runs == 8
+
+
+def test_paper_study_passes_on_this_machine(tmp_path):
+    cfg = load_config(PAPER)
+    for what in resources.WHAT:
+        check_resources(cfg, tmp_path / "new" / "dir", jobs=2, what=what)
+    assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize(
+    "sim,what,parts",
+    [
+        ({"output_step_s": 1e-7}, "simulate", ["x.yaml: simulation: 30,000,000,001 samples per run", "of memory"]),
+        ({"horizon_s": 1e12}, "simulate", ["x.yaml: simulation: 1,000,000,000,001 samples per run", "of memory"]),
+        ({"output_step_s": 1e-7}, "montecarlo", ["x.yaml: simulation: the results", "PiB of disk, 100 GiB free"]),
+        ({"horizon_s": 1e12}, "montecarlo", ["x.yaml: simulation: the results"]),
+    ],
+)
+def test_absurd_sample_counts_are_refused(machine, monkeypatch, sim, what, parts):
+    cfg = _cfg(**sim)
+
+    def no_allocation(self):
+        raise AssertionError("output_times() must not be called by the estimate")
+
+    monkeypatch.setattr(Simulation, "output_times", no_allocation)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, Path("/fake/out"), jobs=1, what=what)
+    _one_line(str(exc.value), *parts)
+
+
+def test_absurd_samples_without_disk_check_hit_memory(machine):
+    with pytest.raises(ResourceError) as exc:
+        check_resources(_cfg(output_step_s=1e-5), None, jobs=2, what="montecarlo")
+    _one_line(str(exc.value), "x.yaml: simulation: needs about", "of memory for samples", "20 GiB available")
+
+
+def test_big_batches_name_batch_size(machine):
+    d = _paper()
+    d["simulation"]["output_step_s"] = 0.01  # 300,001 samples per run: 72 MB per run in a worker
+    d["montecarlo"].update(runs=1000, batch_size=1000)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(parse_config(d, "x.yaml"), None, jobs=2)
+    _one_line(str(exc.value), "x.yaml: montecarlo.batch_size: needs about")
+
+
+@pytest.mark.parametrize("runs", [10**9, 2**70, 10**400])
+def test_absurd_run_counts_are_refused_fast(machine, runs):
+    cfg = load_config(PAPER)
+    t0 = time.perf_counter()
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, Path("/fake/out"), jobs=2, runs=runs)
+    assert time.perf_counter() - t0 < 0.05
+    _one_line(str(exc.value), "paper.yaml: --runs: the results", "of disk, 100 GiB free in '/fake'")
+
+
+def test_runs_in_config_refused_by_disk(machine, tmp_path):
+    cfg = load_config(_write(tmp_path, _set_line("runs", "1000000000")))
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, tmp_path / "out", jobs=1)
+    _one_line(str(exc.value), "c.yaml: montecarlo.runs: the results (8,000,000,008 runs x 3,001 samples)")
+    # Without a disk check the rows alone do not fit in memory.
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, None, jobs=1)
+    _one_line(str(exc.value), "c.yaml: montecarlo.runs: needs about", "for the rows of 8,000,000,008 runs")
+
+
+def test_real_disk_check(tmp_path):
+    cfg = load_config(PAPER)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, tmp_path / "a" / "b", runs=2**40)
+    _one_line(str(exc.value), "of disk", "free in")
+    assert not (tmp_path / "a").exists()
+
+
+def _grid(k: int):
+    d = _paper()
+    d["breakpoints"] = {
+        "sigma": np.linspace(-1, 1, k).tolist(),
+        "omega_deg_s": np.linspace(-5, 5, k).tolist(),
+    }
+    return parse_config(d, "g.yaml")
+
+
+def test_table_memory(machine):
+    # The paper's 3-point grid and a 7-point grid (117,649 points) fit a 24 GiB machine.
+    for k in (3, 7):
+        est = check_resources(_grid(k), Path("/fake/out"), what="table")
+        assert est.grid_points == k**6
+    assert est.table_memory_bytes < 6 * GiB
+    # A 31-point grid (887,503,681 points) does not, whatever the command.
+    for what in resources.WHAT:
+        with pytest.raises(ResourceError) as exc:
+            check_resources(_grid(31), Path("/fake/out"), what=what)
+        _one_line(str(exc.value), "g.yaml: breakpoints: a gain table of 887,503,681 points needs about 32.3 TiB")
+
+
+def test_unreadable_meminfo_skips_the_memory_checks(monkeypatch):
+    monkeypatch.setattr(resources, "available_memory", lambda: None)
+    check_resources(_grid(31), None, what="table")
+
+
+def test_available_memory_reads_meminfo():
+    mem = resources.available_memory()
+    assert mem is None or mem > 0
+
+
+def test_n_samples_matches_output_times():
+    for h, dt in [(3000, 1), (3000, 20), (3000, 7), (1, 0.1), (0.3, 0.1), (10, 3), (1, 1), (5000, 0.37), (1e4, 1e-3)]:
+        sim = Simulation(horizon_s=h, output_step_s=dt)
+        assert sim.n_samples == len(sim.output_times()), (h, dt)
+    assert Simulation(horizon_s=1e300, output_step_s=1e-300).n_samples == 2**62
+
+
+def test_capped_jobs():
+    cores = resources.usable_cores()
+    assert capped_jobs(None) == (cores, None)
+    assert capped_jobs(1) == (1, None)
+    jobs, warning = capped_jobs(10**6)
+    assert jobs == cores
+    _one_line(warning, "--jobs 1,000,000 exceeds the", "usable cores")
+    for bad in (0, -3, True):
+        with pytest.raises(ResourceError):
+            capped_jobs(bad)
+
+
+def test_resource_error_is_a_domain_error():
+    assert issubclass(ResourceError, SdreError)
+
+
+def test_format_bytes():
+    assert format_bytes(0) == "0 B"
+    assert format_bytes(1023) == "1023 B"
+    assert format_bytes(22 * GiB + GiB // 10) == "22.1 GiB"
+    assert format_bytes(3 * 2**60 * 1024) == "3.07e+03 EiB"
+    assert format_bytes(10**400).startswith("about 10^")
