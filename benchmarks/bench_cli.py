@@ -41,28 +41,30 @@ class NullSink:
 
 def breakdown(out: Path, jobs: int) -> dict[str, float]:
     """In-process phases of the Monte Carlo study (each phase starts its own worker pool)."""
-    from sdre_cli.storage.results import ParquetTrajectorySink
-    from sdre_cli.storage.tables import obtain_tables
+    from sdre_cli.pipeline import case_tables
+    from sdre_cli.storage.trajectories import ParquetTrajectorySink
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.montecarlo import execute, plan_tasks, start_workers, stop_workers
+    from sdre_cli.study.executors import LokyExecutor
+    from sdre_cli.study.montecarlo import execute, warm_up
     from sdre_cli.study.simulate import GainTableController
 
     cfg = load_config(PAPER)
     t0 = time.perf_counter()
-    tables = obtain_tables(cfg, out, say=lambda m: None)
+    tables, _ = case_tables(cfg, out, say=lambda m: None)
     t_tables = time.perf_counter() - t0
     ctl = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
-    tasks = plan_tasks(cfg, ctl, cfg.montecarlo.runs, cfg.montecarlo.batch_size)
     t0 = time.perf_counter()
-    list(start_workers(jobs))
-    stop_workers()
+    with LokyExecutor(jobs, warm_up) as ex:
+        list(ex.map_unordered(abs, []))  # waits for the warm-up
     t_pool = time.perf_counter() - t0
     t0 = time.perf_counter()
-    execute(tasks, NullSink(), jobs, workers=start_workers(jobs))
+    with LokyExecutor(jobs, warm_up) as ex:
+        execute(cfg, ctl, NullSink(), ex)
     t_sim = time.perf_counter() - t0 - t_pool
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        execute(tasks, ParquetTrajectorySink(Path(tmp), {}), jobs, workers=start_workers(jobs))
+        with LokyExecutor(jobs, warm_up) as ex:
+            execute(cfg, ctl, ParquetTrajectorySink(Path(tmp), {}), ex)
         t_write = time.perf_counter() - t0 - t_pool - t_sim
     return {
         "gain tables (reused from disk)": t_tables,
@@ -90,7 +92,7 @@ def main() -> None:
             wall(sdre("montecarlo", str(PAPER), "--out", str(out), "--overwrite", "--jobs", "1"), env) for _ in range(r)
         )
         startup = statistics.median(
-            wall([sys.executable, "-c", "import sdre_cli.cli, sdre_cli.storage.results"], env) for _ in range(r)
+            wall([sys.executable, "-c", "import sdre_cli.cli, sdre_cli.pipeline"], env) for _ in range(r)
         )
         rep = statistics.median(wall(sdre("report", str(out)), env) for _ in range(r))
         os.environ["NUMBA_CACHE_DIR"] = env["NUMBA_CACHE_DIR"]

@@ -17,6 +17,7 @@ from typing import Optional
 import typer
 
 from sdre_cli.errors import SdreError
+from sdre_cli.report.text import fmt_value, text_table
 
 app = typer.Typer(
     add_completion=False,
@@ -51,13 +52,31 @@ def _study_dir(cfg, out: Optional[Path]) -> Path:
     return out if out is not None else Path("results") / cfg.name
 
 
+def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: Optional[int] = None) -> None:
+    """Refuse, before anything is written, work that the memory or the disk cannot hold."""
+    from sdre_cli.study.resources import check_resources
+
+    check_resources(cfg, out_dir, jobs=jobs, runs=runs, what={"build-table": "table"}.get(what, what))
+
+
+def _say_if_compiling() -> None:
+    from sdre_cli.core import kernel_is_cached
+
+    if not kernel_is_cached():
+        _say("compiling the simulation kernel, once per machine, about 30 s")
+
+
 @app.command("build-table")
 @_guarded
 def build_table(
     config: Path = typer.Argument(..., help="Study config (YAML)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
+    rebuild: bool = typer.Option(False, "--rebuild", help="Solve every table afresh, even when a stored one matches."),
 ) -> None:
-    """Solve and validate the SDRE gain table of every case; write DIR/tables/<case>.parquet."""
+    """Solve and validate the SDRE gain table of every case; write DIR/tables/<case>.parquet.
+
+    Stored tables that match the config (same inertia, weights and grid) are reused.
+    """
     from sdre_cli.pipeline import build_tables
     from sdre_cli.storage.tables import content_hash
     from sdre_cli.study.config import load_config
@@ -65,7 +84,8 @@ def build_table(
     t0 = time.perf_counter()
     cfg = load_config(config)
     out_dir = _study_dir(cfg, out)
-    tables = build_tables(cfg, out_dir, say=lambda m: None)
+    _check_resources(cfg, out_dir, 1, "build-table")
+    tables = build_tables(cfg, out_dir, rebuild=rebuild, say=_say)
     tables_dir = out_dir / "tables"
     rows = []
     for case in cfg.cases:
@@ -85,31 +105,33 @@ def build_table(
             ]
         )
     print(
-        _format_table(
+        text_table(
             ["case", "q1", "q2", "r", "points", "min eig P", "max CARE resid", "max Re(A-BK) [1/s]", "content hash"],
             rows,
         )
     )
-    _say(f"wrote {len(rows)} tables to {tables_dir} in {time.perf_counter() - t0:.2f} s")
+    _say(f"committed {len(rows)} tables to {tables_dir} in {time.perf_counter() - t0:.2f} s")
 
 
 @app.command("simulate")
 @_guarded
-def simulate(config: Path = typer.Argument(..., help="Study config (YAML).")) -> None:
+def simulate(
+    config: Path = typer.Argument(..., help="Study config (YAML)."),
+    tables: Optional[Path] = typer.Option(
+        None, "--tables", help="Study directory whose stored tables to reuse [default: results/<study name>]."
+    ),
+) -> None:
     """Run the nominal closed loop of every case and print its metrics (writes nothing)."""
     from sdre_cli.core.metrics import METRIC_UNITS
+    from sdre_cli.pipeline import simulate_nominal
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.simulate import GainTableController, Scenario
-    from sdre_cli.study.tables import build_case_table
 
     cfg = load_config(config)
-    scenario = Scenario.from_config(cfg)
-    rows = []
-    for case in cfg.cases:
-        controller = GainTableController(build_case_table(cfg, case), cfg.inertia, case)
-        res = controller.simulate(scenario, cfg.inertia)
-        rows.append([case.name, res.status] + [f"{res.metrics[m]:.6g}" for m in METRIC_UNITS])
-    print(_format_table(["case", "status"] + [f"{m} [{u}]" for m, u in METRIC_UNITS.items()], rows))
+    _check_resources(cfg, None, 1, "simulate")
+    _say_if_compiling()
+    results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)
+    rows = [[name, res.status] + [f"{res.metrics[m]:.6g}" for m in METRIC_UNITS] for name, res in results.items()]
+    print(text_table(["case", "status"] + [f"{m} [{u}]" for m, u in METRIC_UNITS.items()], rows))
 
 
 @app.command("montecarlo")
@@ -122,22 +144,21 @@ def montecarlo(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing result in the directory."),
 ) -> None:
     """Run every case x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
-    from sdre_cli.study.config import load_config
-    from sdre_cli.study.executors import make_executor, usable_cores
+    from sdre_cli.study.config import load_config, validate_runs
+    from sdre_cli.study.executors import make_executor
     from sdre_cli.study.montecarlo import warm_up
+    from sdre_cli.study.resources import capped_jobs
 
-    if jobs is not None and jobs < 1:
-        raise SdreError(f"--jobs: must be >= 1, got {jobs}")
-    if runs is not None and runs < 0:
-        raise SdreError(f"--runs: must be >= 0, got {runs}")
     t0 = time.perf_counter()
+    n_jobs, warning = capped_jobs(jobs)
+    if runs is not None:
+        validate_runs(runs)
     cfg = load_config(config)
-    cores = usable_cores()
-    n_jobs = jobs or cores
-    if n_jobs > cores:
-        _say(f"warning: --jobs {jobs} is more than the {cores} usable cores; using {cores}")
-        n_jobs = cores
+    if warning:
+        _say(f"warning: {warning}")
     out_dir = _study_dir(cfg, out)
+    _check_resources(cfg, out_dir, n_jobs, "montecarlo", runs)
+    _say_if_compiling()
     executor = make_executor(n_jobs, warm_up)  # the workers boot while the tables load
     from sdre_cli.pipeline import run_study
     from sdre_cli.study.summary import scenario_summary
@@ -175,8 +196,16 @@ def report(
 @app.command("regress")
 @_guarded
 def regress(
-    golden: Path = typer.Option(Path("results/golden"), "--golden", help="Stored golden study directory."),
-    config: Path = typer.Option(Path("configs/regression.yaml"), "--config", help="The golden study's config."),
+    golden: Optional[Path] = typer.Option(
+        None,
+        "--golden",
+        help="Stored golden study directory [default: results/golden here, else in the sdre source repository].",
+    ),
+    config: Optional[Path] = typer.Option(
+        None,
+        "--config",
+        help="The golden study's config [default: configs/regression.yaml of the repository holding --golden].",
+    ),
     update: bool = typer.Option(False, "--update", help="Regenerate the golden files (review the diff after)."),
     max_rows: int = typer.Option(40, "--max-rows", help="Most differences to print."),
 ) -> None:
@@ -188,6 +217,7 @@ def regress(
     from sdre_cli import regression
     from sdre_cli.study.config import load_config
 
+    golden, config = regression.locate(golden, config)
     t0 = time.perf_counter()
     cfg = load_config(config)
     if update:
@@ -223,7 +253,7 @@ def regress(
 def _differences_text(diffs, max_rows: int) -> str:
     header = ["scenario", "run", "column", "time [s]", "stored", "new", "difference", "tolerance"]
     rows = [[d.where, d.run, d.column, d.time, d.stored, d.new, d.difference, d.tolerance] for d in diffs[:max_rows]]
-    text = _format_table(header, rows)
+    text = text_table(header, rows)
     if len(diffs) > max_rows:
         text += f"\n... and {len(diffs) - max_rows} more"
     return text
@@ -284,21 +314,13 @@ class _Progress:
             self.bar.stop()
 
 
-def _fmt(v: float, spec: str = ".4g") -> str:
-    if v != v:
-        return "nan"
-    if v == float("inf"):
-        return "never"
-    return format(v, spec)
-
-
 def _summary_text(summary, req) -> str:
     rows = []
     for r in summary.itertuples():
         rows.append(
             [r.case, r.level, f"{r.ok}/{r.failed}"]
-            + [_fmt(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "p95", "max")]
-            + [_fmt(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "p95", "max")]
+            + [fmt_value(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "p95", "max")]
+            + [fmt_value(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "p95", "max")]
             + [f"{100 * r.frac_within_torque_limit:.0f} %"]
         )
     header = [
@@ -313,15 +335,7 @@ def _summary_text(summary, req) -> str:
         "max [s]",
         f"<= {req.torque_limit_Nm:g} N m",
     ]
-    return _format_table(header, rows)
-
-
-def _format_table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
-    lines.append("  ".join("-" * w for w in widths))
-    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
-    return "\n".join(lines)
+    return text_table(header, rows)
 
 
 def main() -> None:  # pragma: no cover - console-script entry point

@@ -55,40 +55,72 @@ from sdre_cli.storage.trajectories import ParquetTrajectorySink
 from sdre_cli.study.config import StudyConfig, load_config, with_runs
 from sdre_cli.study.executors import Executor, make_executor
 from sdre_cli.study.montecarlo import count_runs, execute, warm_up
-from sdre_cli.study.simulate import GainTableController
+from sdre_cli.study.simulate import GainTableController, RunResult, Scenario
 from sdre_cli.study.tables import build_case_table
 
-__all__ = ["load_config", "run_study", "open_study", "build_tables", "obtain_tables", "StudyResult"]
+__all__ = ["load_config", "run_study", "open_study", "build_tables", "simulate_nominal", "case_tables", "StudyResult"]
+
+
+def case_tables(
+    cfg: StudyConfig, reuse_from: Path | None, say: Callable[[str], None] = print
+) -> tuple[dict[str, GainTable], dict[str, bool]]:
+    """Every case's table, read from ``reuse_from/tables`` when a stored one matches ``cfg`` (same
+    inertia, weights, grid and solver), else solved; and which of them were reused. Writes nothing.
+
+    This is the one place where tables are reused: ``build-table``, ``simulate`` and ``montecarlo``
+    all come here.
+
+    Raises
+    ------
+    RiccatiError
+        When a case's table cannot be solved.
+    """
+    tables, reused = {}, {}
+    for case in cfg.cases:
+        table = load_matching_table(reuse_from, cfg, case) if reuse_from is not None else None
+        reused[case.name] = table is not None
+        if table is None:
+            table = build_case_table(cfg, case)
+            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints)")
+        else:
+            say(f"{case.name}: gain table reused from {table_path(reuse_from, case.name)} (it matches the config)")
+        tables[case.name] = table
+    return tables, reused
 
 
 def obtain_tables(
-    cfg: StudyConfig, reuse_from: Path, into: Path, say: Callable[[str], None] = print
+    cfg: StudyConfig, reuse_from: Path | None, into: Path, say: Callable[[str], None] = print
 ) -> dict[str, GainTable]:
-    """Every case's table, written under ``into/tables``: reused from ``reuse_from/tables`` when it
-    matches ``cfg``, else built. Every table is built before any is written.
-
-    ``say`` receives one line per case telling which happened.
+    """:func:`case_tables`, written under ``into/tables`` once every one is solved.
 
     Raises
     ------
     RiccatiError
         When a case's table cannot be solved (nothing is written).
     """
-    tables, reused = {}, {}
-    for case in cfg.cases:
-        table = load_matching_table(reuse_from, cfg, case)
-        reused[case.name] = table is not None
-        tables[case.name] = table if table is not None else build_case_table(cfg, case)
+    tables, reused = case_tables(cfg, reuse_from, say)
     (Path(into) / "tables").mkdir(exist_ok=True)
     for case in cfg.cases:
-        table, dst = tables[case.name], table_path(into, case.name)
+        dst = table_path(into, case.name)
         if reused[case.name]:
-            shutil.copyfile(table_path(reuse_from, case.name), dst)
-            say(f"{case.name}: gain table reused from {table_path(reuse_from, case.name)} (hash matches config)")
+            shutil.copyfile(table_path(reuse_from, case.name), dst)  # keeps its provenance
         else:
-            write_table(dst, table, cfg, case)
-            say(f"{case.name}: gain table built ({len(table.gains)} breakpoints)")
+            write_table(dst, tables[case.name], cfg, case)
     return tables
+
+
+def simulate_nominal(
+    cfg: StudyConfig, study_dir: Path | None = None, say: Callable[[str], None] = print
+) -> dict[str, RunResult]:
+    """The nominal closed-loop run of every case (``sdre simulate``); writes nothing.
+
+    Gain tables are read from ``study_dir`` when stored ones match, else solved.
+    """
+    tables, _ = case_tables(cfg, study_dir, say)
+    scenario = Scenario.from_config(cfg)
+    return {
+        c.name: GainTableController(tables[c.name], cfg.inertia, c).simulate(scenario, cfg.inertia) for c in cfg.cases
+    }
 
 
 def run_study(
@@ -166,8 +198,13 @@ def run_study(
     return runs_df
 
 
-def build_tables(cfg: StudyConfig, out_dir: Path, say: Callable[[str], None] = print) -> dict[str, GainTable]:
-    """Solve every case's gain table and commit them together to ``out_dir/tables`` (``sdre build-table``).
+def build_tables(
+    cfg: StudyConfig, out_dir: Path, rebuild: bool = False, say: Callable[[str], None] = print
+) -> dict[str, GainTable]:
+    """Every case's gain table, committed together to ``out_dir/tables`` (``sdre build-table``).
+
+    Stored tables that match the config are reused (their validation figures
+    are stored with them) unless ``rebuild``.
 
     Raises
     ------
@@ -183,7 +220,7 @@ def build_tables(cfg: StudyConfig, out_dir: Path, say: Callable[[str], None] = p
         remove_dead_staging(out_dir)
         staging = staging_dir(out_dir)
         try:
-            tables = obtain_tables(cfg, staging, staging, say)  # always solve afresh
+            tables = obtain_tables(cfg, None if rebuild else out_dir, staging, say)
             if result_state(out_dir) is not None:
                 stored = _stored_table_hashes(out_dir)
                 new = {name: content_hash(t) for name, t in tables.items()}

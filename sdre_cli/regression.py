@@ -22,7 +22,7 @@ import pandas as pd
 
 from sdre_cli.core.gain_table import GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
-from sdre_cli.errors import StorageError
+from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.pipeline import run_study
 from sdre_cli.storage.directory import check_target
 from sdre_cli.storage.results import (
@@ -228,6 +228,39 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
         diffs += d
         compared += n
     return Outcome(diffs, [], compared)
+
+
+GOLDEN_DIR = Path("results") / "golden"
+GOLDEN_CONFIG = Path("configs") / "regression.yaml"
+
+
+def locate(golden: Path | None, config: Path | None) -> tuple[Path, Path]:
+    """The golden directory and its config, resolved for ``sdre regress`` run from anywhere.
+
+    ``golden`` defaults to ``results/golden`` of the working directory, else of
+    the source repository of this sdre (an editable install). ``config``
+    defaults to ``configs/regression.yaml`` of the repository that holds the
+    golden directory (``<repo>/results/golden``). The config is never rebuilt
+    from the golden files' own metadata: that would make the stale check
+    meaningless.
+
+    Raises
+    ------
+    ConfigError
+        When no config is found; the message names ``--config``.
+    """
+    if golden is None:
+        source_repo = Path(__file__).resolve().parents[1]
+        golden = GOLDEN_DIR if GOLDEN_DIR.is_dir() else source_repo / GOLDEN_DIR
+    if config is None:
+        repo = Path(golden).resolve().parent.parent
+        config = repo / GOLDEN_CONFIG
+        if not config.is_file():
+            raise ConfigError(
+                f"{config}: config file not found (the default for the golden directory {golden}); "
+                "pass --config with the golden study's config"
+            )
+    return Path(golden), Path(config)
 
 
 def _check_golden_files(golden: Path, cfg: StudyConfig) -> None:

@@ -29,3 +29,9 @@ def _cache_dir() -> str:
 
 if not os.environ.get("NUMBA_CACHE_DIR"):
     _numba_config.CACHE_DIR = _cache_dir()
+
+
+def kernel_is_cached() -> bool:
+    """True when numba's on-disk cache holds the compiled simulation kernel for this core's source."""
+    cache = Path(_numba_config.CACHE_DIR or _cache_dir())
+    return any(cache.rglob("engine.simulate_kernel-*.nbi"))

@@ -9,17 +9,16 @@ from __future__ import annotations
 
 import functools
 import html
-import math
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pyarrow as pa
 
 from sdre_cli.errors import StorageError
 from sdre_cli.report import figures as F
 from sdre_cli.report.table1 import RULE, table1
+from sdre_cli.report.text import fmt_value
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.consistency import TrajectoryIndex, check_consistent, run_ranges
 from sdre_cli.storage.directory import (
@@ -280,22 +279,10 @@ def _flatten(t1: pd.DataFrame) -> pd.DataFrame:
     out = t1.copy()
     for col in out.columns:
         if out[col].map(lambda v: isinstance(v, tuple)).any():
-            out[col] = out[col].map(lambda v: " / ".join(_fmt(x) for x in v) if isinstance(v, tuple) else v)
+            out[col] = out[col].map(lambda v: " / ".join(fmt_value(x) for x in v) if isinstance(v, tuple) else v)
         elif col.endswith("meeting requirements"):
             out[col] = out[col].map(lambda v: f"{100 * v:.0f} %")
     return out
-
-
-def _fmt(v) -> str:
-    if isinstance(v, str):
-        return v
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "n/a"
-    if v == math.inf:
-        return "never"
-    if isinstance(v, (int, np.integer)):
-        return str(v)
-    return f"{v:.4g}"
 
 
 def _summary_display(summary: pd.DataFrame) -> pd.DataFrame:
@@ -341,7 +328,7 @@ def _requirements_text(req: Requirements) -> str:
 
 
 def _md_table(df: pd.DataFrame) -> str:
-    cells = [[_fmt(v) for v in row] for row in df.itertuples(index=False)]
+    cells = [[fmt_value(v) for v in row] for row in df.itertuples(index=False)]
     lines = ["| " + " | ".join(df.columns) + " |", "|" + "---|" * len(df.columns)]
     lines += ["| " + " | ".join(r) + " |" for r in cells]
     return "\n".join(lines)
@@ -380,7 +367,7 @@ def _markdown(meta, t1, summary, req, missing, honesty: _Honesty) -> str:
 def _html_table(df: pd.DataFrame) -> str:
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
     body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>"
+        "<tr>" + "".join(f"<td>{html.escape(fmt_value(v))}</td>" for v in row) + "</tr>"
         for row in df.itertuples(index=False)
     )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"

@@ -25,6 +25,8 @@ import pandas as pd  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from sdre_cli.core.attitude import principal_angle  # noqa: E402
+
 MAX_POINTS = 1000
 """Most points drawn per line; more than the figure's width in pixels (880 px)."""
 
@@ -37,11 +39,6 @@ plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "f
 
 def _stride(n: int) -> int:
     return max(1, int(np.ceil(n / MAX_POINTS)))
-
-
-def principal_angle_deg(sigma: np.ndarray) -> np.ndarray:
-    """Principal angle ``4 atan(|sigma|)`` in deg, over the last axis."""
-    return np.degrees(4.0 * np.arctan(np.linalg.norm(sigma, axis=-1)))
 
 
 def placeholder(title: str, message: str, figsize: tuple[float, float] = (8, 4.5)) -> Figure:
@@ -101,7 +98,7 @@ def nominal_attitude(
     a1.set_ylabel("MRP $\\sigma$ [-]")
     a1.legend(loc="upper right")
     _note(a1, note)
-    a2.plot(t[::k], principal_angle_deg(sigma)[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
+    a2.plot(t[::k], np.degrees(principal_angle(sigma))[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
     a2.axhline(threshold_deg, color="grey", ls="--", label=f"settling threshold {threshold_deg:g} deg")
     _mark_failure(a2, t_fail)
     a2.set_yscale("log")
@@ -232,7 +229,7 @@ def montecarlo_attitude(
     sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, n_t) for i in range(3)], axis=-1)
     for i in range(3):
         _overlay(axes[i], t, sig[:, :, i], None if i0 is None else sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
-    ang = principal_angle_deg(sig)
+    ang = np.degrees(principal_angle(sig))
     _overlay(axes[3], t, ang, None if i0 is None else ang[i0], "principal angle [deg]")
     axes[3].set_yscale("log")
     axes[3].set_xlabel("time [s]")

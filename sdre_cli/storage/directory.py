@@ -154,17 +154,22 @@ def make_dirs(path: Path) -> list[Path]:
         missing.append(p)
         p = p.parent
     missing.reverse()
+    created: list[Path] = []
     try:
         for d in missing:
             d.mkdir()
+            created.append(d)
     except FileExistsError:
         if not path.is_dir():
-            _undo(missing)
+            _undo(created)
             raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
+    except NotADirectoryError:
+        _undo(created)
+        raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
     except OSError as exc:
-        _undo(missing)
+        _undo(created)
         raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
-    return [d for d in missing if d.is_dir()]
+    return created
 
 
 def _undo(created: list[Path]) -> None:
