@@ -41,18 +41,17 @@ class NullSink:
 
 def breakdown(out: Path, jobs: int) -> dict[str, float]:
     """In-process phases of the Monte Carlo study (each phase starts its own worker pool)."""
-    from sdre_cli.pipeline import case_tables
+    from sdre_cli.pipeline import case_controllers, case_tables
     from sdre_cli.storage.trajectories import ParquetTrajectorySink
     from sdre_cli.study.config import load_config
     from sdre_cli.study.executors import LokyExecutor
     from sdre_cli.study.montecarlo import execute, warm_up
-    from sdre_cli.study.simulate import GainTableController
 
     cfg = load_config(PAPER)
     t0 = time.perf_counter()
     tables, _ = case_tables(cfg, out, say=lambda m: None)
     t_tables = time.perf_counter() - t0
-    ctl = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
+    ctl = case_controllers(cfg, tables)
     t0 = time.perf_counter()
     with LokyExecutor(jobs, warm_up) as ex:
         list(ex.map_unordered(abs, []))  # waits for the warm-up

@@ -6,9 +6,9 @@ The baseline is what a hand-written study would do: ``solve_ivp`` (RK45,
 rtol 1e-6) with a Python right-hand side and ``RegularGridInterpolator`` for
 the gains. It lives only here, for comparison.
 
-Run: ``python benchmarks/bench_engine.py [--runs 200] [--baseline-runs 5]``.
+Run: ``python benchmarks/bench_engine.py [--runs 200] [--baseline-runs 5] [--controller lqr]``.
 Prints medians of CPU time per run (process time, so that other load on the
-machine counts less).
+machine counts less); ``--baseline-runs 0`` skips the baseline.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from sdre_cli.study.config import Level, load_config
 from sdre_cli.study.dispersion import sample_inertia
-from sdre_cli.study.simulate import GainTableController, Scenario
+from sdre_cli.study.simulate import CONTROLLERS, Scenario, make_controller
 from sdre_cli.study.tables import build_case_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,12 +71,13 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--baseline-runs", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--controller", choices=CONTROLLERS, default="sdre-table")
     args = ap.parse_args()
 
     cfg = load_config(ROOT / "configs" / "paper.yaml")
     case = cfg.case("case2")
     table = build_case_table(cfg, case)
-    ctl = GainTableController(table, cfg.inertia, case)
+    ctl = make_controller(args.controller, table, cfg.inertia, case)
     scenario = Scenario.from_config(cfg)
     level = Level("bench", "principal", 10.0, 5.0)
     inertias = [sample_inertia(cfg.inertia, level, 1, k)[0] for k in range(1, args.runs + 1)]
@@ -93,20 +94,22 @@ def main() -> None:
         c0 = time.process_time()
         baseline_run(table, case, cfg.inertia, I_t, scenario)
         base.append(time.process_time() - c0)
-    e_ms, b_ms = 1e3 * statistics.median(engine), 1e3 * statistics.median(base)
+    e_ms = 1e3 * statistics.median(engine)
     print(
         f"scenario: case2, {scenario.simulation.horizon_s:g} s horizon, {scenario.simulation.output_step_s:g} s "
-        f"output, perturbed inertias"
+        f"output, perturbed inertias, controller {args.controller}"
     )
     print(
         f"engine   : {e_ms:8.3f} ms CPU per run  (median of {args.repeats} passes over {args.runs} runs; "
         f"passes {', '.join(f'{1e3 * v:.3f}' for v in engine)})"
     )
-    print(
-        f"baseline : {b_ms:8.1f} ms CPU per run  (median of {len(base)} runs; scipy RK45 rtol 1e-6 + "
-        f"RegularGridInterpolator)"
-    )
-    print(f"ratio    : {b_ms / e_ms:8.0f} x")
+    if base:
+        b_ms = 1e3 * statistics.median(base)
+        print(
+            f"baseline : {b_ms:8.1f} ms CPU per run  (median of {len(base)} runs; scipy RK45 rtol 1e-6 + "
+            f"RegularGridInterpolator)"
+        )
+        print(f"ratio    : {b_ms / e_ms:8.0f} x")
 
 
 if __name__ == "__main__":

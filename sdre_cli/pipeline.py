@@ -5,14 +5,14 @@ does: config -> gain tables (reused when stored ones match) -> controllers ->
 tasks -> executor -> writer -> committed result. Nothing here prints or
 exits; progress and messages go to the callables passed in.
 
-For a notebook::
+For a notebook (the README has this example; a test runs it)::
 
-    from sdre_cli.pipeline import load_config, run_study, open_study
+    from sdre_cli.pipeline import load_config, open_study, run_study
 
     cfg = load_config("configs/paper.yaml")
-    runs = run_study(cfg, "results/paper", jobs=2, overwrite=True)   # pandas DataFrame, one row per run
+    runs = run_study(cfg, "results/paper", jobs=2, overwrite=True)  # pandas DataFrame, one row per run
     study = open_study("results/paper")
-    traj = study.trajectories("case2", "10pct", runs=[0])            # pandas DataFrame of samples
+    traj = study.trajectories("case2", "10pct", runs=[0])  # pandas DataFrame of samples
 """
 
 from __future__ import annotations
@@ -55,14 +55,19 @@ from sdre_cli.storage.trajectories import ParquetTrajectorySink
 from sdre_cli.study.config import StudyConfig, load_config, with_runs
 from sdre_cli.study.executors import Executor, make_executor
 from sdre_cli.study.montecarlo import count_runs, execute, warm_up
-from sdre_cli.study.simulate import GainTableController, RunResult, Scenario
+from sdre_cli.study.simulate import Controller, RunResult, Scenario, make_controller
 from sdre_cli.study.tables import build_case_table
+
+
+def _quiet(message: str) -> None:
+    """The default ``say``: the API never prints."""
+
 
 __all__ = ["load_config", "run_study", "open_study", "build_tables", "simulate_nominal", "case_tables", "StudyResult"]
 
 
 def case_tables(
-    cfg: StudyConfig, reuse_from: Path | None, say: Callable[[str], None] = print
+    cfg: StudyConfig, reuse_from: Path | None, say: Callable[[str], None] = _quiet
 ) -> tuple[dict[str, GainTable], dict[str, bool]]:
     """Every case's table, read from ``reuse_from/tables`` when a stored one matches ``cfg`` (same
     inertia, weights, grid and solver), else solved; and which of them were reused. Writes nothing.
@@ -89,7 +94,7 @@ def case_tables(
 
 
 def obtain_tables(
-    cfg: StudyConfig, reuse_from: Path | None, into: Path, say: Callable[[str], None] = print
+    cfg: StudyConfig, reuse_from: Path | None, into: Path, say: Callable[[str], None] = _quiet
 ) -> dict[str, GainTable]:
     """:func:`case_tables`, written under ``into/tables`` once every one is solved.
 
@@ -109,8 +114,13 @@ def obtain_tables(
     return tables
 
 
+def case_controllers(cfg: StudyConfig, tables: dict[str, GainTable]) -> dict[str, Controller]:
+    """Every case's controller (``cases[i].controller``, default ``sdre-table``), keyed by case name."""
+    return {c.name: make_controller(c.controller_name, tables[c.name], cfg.inertia, c) for c in cfg.cases}
+
+
 def simulate_nominal(
-    cfg: StudyConfig, study_dir: Path | None = None, say: Callable[[str], None] = print
+    cfg: StudyConfig, study_dir: Path | None = None, say: Callable[[str], None] = _quiet
 ) -> dict[str, RunResult]:
     """The nominal closed-loop run of every case (``sdre simulate``); writes nothing.
 
@@ -119,7 +129,7 @@ def simulate_nominal(
     tables, _ = case_tables(cfg, study_dir, say)
     scenario = Scenario.from_config(cfg)
     return {
-        c.name: GainTableController(tables[c.name], cfg.inertia, c).simulate(scenario, cfg.inertia) for c in cfg.cases
+        name: controller.simulate(scenario, cfg.inertia) for name, controller in case_controllers(cfg, tables).items()
     }
 
 
@@ -129,7 +139,7 @@ def run_study(
     jobs: int = 1,
     runs: int | None = None,
     overwrite: bool = False,
-    say: Callable[[str], None] = print,
+    say: Callable[[str], None] = _quiet,
     progress: Callable[[int], None] | None = None,
     on_start: Callable[[int], None] | None = None,
     executor: Executor | None = None,
@@ -168,7 +178,7 @@ def run_study(
             try:
                 tables = obtain_tables(cfg, out_dir, staging, say)
                 table_hashes = {name: content_hash(t) for name, t in tables.items()}
-                controllers = {c.name: GainTableController(tables[c.name], cfg.inertia, c) for c in cfg.cases}
+                controllers = case_controllers(cfg, tables)
                 if on_start is not None:
                     on_start(count_runs(cfg))
                 sink = ParquetTrajectorySink(staging / TRAJ_DIR, study_provenance(cfg, table_hashes, "trajectories"))
@@ -199,7 +209,7 @@ def run_study(
 
 
 def build_tables(
-    cfg: StudyConfig, out_dir: Path, rebuild: bool = False, say: Callable[[str], None] = print
+    cfg: StudyConfig, out_dir: Path, rebuild: bool = False, say: Callable[[str], None] = _quiet
 ) -> dict[str, GainTable]:
     """Every case's gain table, committed together to ``out_dir/tables`` (``sdre build-table``).
 

@@ -40,11 +40,11 @@ def torque(K, sigma, omega_e, I, n):
     return -K @ x + feedforward(sigma, omega_e, I, n)
 
 
-def plant(sigma, omega_e, tau, I_t, n):
-    """Model-notes correction 2: (sigma_dot, omegadot_e)."""
+def plant(sigma, omega_e, tau, I_t, n, tau_dist=np.zeros(3)):
+    """Model-notes correction 2, with a disturbance torque: (sigma_dot, omegadot_e)."""
     w = R(sigma) @ omega_io(n)
     omega_ib = omega_e + w
-    omegadot_ib = np.linalg.solve(I_t, -S(omega_ib) @ I_t @ omega_ib + tau)
+    omegadot_ib = np.linalg.solve(I_t, -S(omega_ib) @ I_t @ omega_ib + tau + tau_dist)
     return G(sigma) @ omega_e, omegadot_ib + S(omega_e) @ w
 
 

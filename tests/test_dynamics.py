@@ -7,8 +7,8 @@ from scipy.integrate import solve_ivp
 
 from sdre_cli.core import dynamics as dyn
 from sdre_cli.core.attitude import dcm_to_mrp, mrp_to_dcm
-from sdre_cli.core.engine import closed_loop_rhs
-from sdre_cli.core.gain_table import interp_workspace
+from sdre_cli.core.controllers import constant_gain_law, gain_table_law, initial_law_state, law_workspace
+from sdre_cli.core.engine import closed_loop_rhs, make_plant
 
 N_ORBIT = 0.00106  # rad/s
 
@@ -27,38 +27,44 @@ def test_kernel_equations_equal_reference(rng):
         tau = rng.normal(scale=0.01, size=3)
         K = rng.normal(size=(3, 6))
         It = _perturbed(rng, I)
-        sd, wd = dyn.error_dynamics(s, w, tau, It, np.linalg.inv(It), N_ORBIT)
+        sd, wd = dyn.error_dynamics(s, w, tau, np.zeros(3), It, np.linalg.inv(It), N_ORBIT)
         sd_ref, wd_ref = ref.plant(s, w, tau, It, N_ORBIT)
         np.testing.assert_allclose(sd, sd_ref, rtol=0, atol=1e-12 * (1 + np.abs(sd_ref).max()))
         np.testing.assert_allclose(wd, wd_ref, rtol=0, atol=1e-12 * (1 + np.abs(wd_ref).max()))
-        np.testing.assert_allclose(dyn.applied_torque(K, s, w, I, N_ORBIT), ref.torque(K, s, w, I, N_ORBIT), atol=1e-12)
+        np.testing.assert_allclose(dyn.torque_law(K, s, w, I, N_ORBIT), ref.torque(K, s, w, I, N_ORBIT), atol=1e-12)
         np.testing.assert_allclose(dyn.orbit_rate_body(s, N_ORBIT), ref.R(s) @ ref.omega_io(N_ORBIT), atol=1e-15)
 
 
 def test_closed_loop_rhs_equals_reference(rng, paper_tables):
     table = paper_tables["case2"]
-    bp, off, values = table.kernel_args()
     I = ref.PAPER_INERTIA
+    law = gain_table_law(I, N_ORBIT, 0.1, 1e-6, 1000.0, *table.kernel_args())
+    work = law_workspace(law)
     dy = np.empty(8)
     for _ in range(200):
         y = np.concatenate([ref.random_mrp(rng, 1.5), rng.normal(scale=0.05, size=3), [0.0, 0.0]])
         It = _perturbed(rng, I)
-        closed_loop_rhs(
-            y,
-            I,
-            It,
-            np.linalg.inv(It),
-            N_ORBIT,
-            bp,
-            off,
-            values,
-            np.array([0.1, 1e-6, 1000.0]),
-            dy,
-            np.empty(6),
-            np.empty(18),
-            *interp_workspace(18),
-        )
+        closed_loop_rhs(rng.uniform(0, 3000), y, make_plant(It, N_ORBIT), law, initial_law_state(law), work, dy)
         expect, _ = ref.closed_loop(y, table, I, It, N_ORBIT, 0.1, 1e-6, 1000.0)
+        np.testing.assert_allclose(dy, expect, rtol=1e-12, atol=1e-15)
+
+
+def test_closed_loop_rhs_constant_gain_equals_reference(rng):
+    """The constant-gain law is the same torque law with a fixed K (and the cost with u = -K x)."""
+    I = ref.PAPER_INERTIA
+    K = rng.normal(size=(3, 6))
+    law = constant_gain_law(I, N_ORBIT, 0.1, 1e-6, 1000.0, K)
+    work = law_workspace(law)
+    dy = np.empty(8)
+    for _ in range(100):
+        s, w = ref.random_mrp(rng, 1.5), rng.normal(scale=0.05, size=3)
+        It = _perturbed(rng, I)
+        closed_loop_rhs(0.0, np.concatenate([s, w, [0.0, 0.0]]), make_plant(It, N_ORBIT), law, np.zeros(0), work, dy)
+        ss = ref.shadow(s)
+        tau = ref.torque(K, ss, w, I, N_ORBIT)
+        u = -K @ np.concatenate([ss, w])
+        sd, wd = ref.plant(s, w, tau, It, N_ORBIT)
+        expect = np.concatenate([sd, wd, [0.1 * ss @ ss + 1e-6 * w @ w + 1000.0 * u @ u, np.linalg.norm(tau)]])
         np.testing.assert_allclose(dy, expect, rtol=1e-12, atol=1e-15)
 
 
@@ -70,7 +76,7 @@ def test_sdc_form_is_exact_with_virtual_input(rng):
         s = ref.random_mrp(rng, 1.0)
         w = rng.normal(scale=0.05, size=3)
         tau = rng.normal(scale=0.01, size=3)
-        sd, wd = dyn.error_dynamics(s, w, tau, I, I_inv, N_ORBIT)
+        sd, wd = dyn.error_dynamics(s, w, tau, np.zeros(3), I, I_inv, N_ORBIT)
         u = tau - np.array(dyn.feedforward_torque(w, dyn.orbit_rate_body(s, N_ORBIT), I))
         x = np.concatenate([s, w])
         xdot = dyn.sdc_A(s, w, I, I_inv) @ x + dyn.sdc_B(I_inv) @ u
@@ -79,7 +85,7 @@ def test_sdc_form_is_exact_with_virtual_input(rng):
     s, w = np.array([0.2, -0.1, 0.3]), np.array([0.01, 0.02, -0.01])
     wio = ref.R(s) @ ref.omega_io(N_ORBIT)
     u_paper = -ref.S(wio) @ I @ w - I @ wio - ref.S(w) @ I @ wio - ref.S(wio) @ I @ wio - I @ ref.S(w) @ wio
-    _, wd = dyn.error_dynamics(s, w, np.zeros(3), I, I_inv, N_ORBIT)
+    _, wd = dyn.error_dynamics(s, w, np.zeros(3), np.zeros(3), I, I_inv, N_ORBIT)
     assert np.abs(-I_inv @ ref.S(w) @ I @ w + I_inv @ u_paper - wd).max() > 1e-4
 
 
@@ -98,7 +104,7 @@ def test_inertial_frame_simulation_matches_error_coordinates(rng):
     n = N_ORBIT
 
     def law(sigma, omega_e):
-        return dyn.applied_torque(K, ref.shadow(sigma), omega_e, I, n)
+        return dyn.torque_law(K, ref.shadow(sigma), omega_e, I, n)
 
     def err_rhs(t, y):
         sd, wd = ref.plant(y[:3], y[3:], law(y[:3], y[3:]), It, n)

@@ -18,9 +18,9 @@ GOLDEN = ROOT / "results" / "golden"
 CONFIG = ROOT / "configs" / "regression.yaml"
 
 
-def _regress(*args):
+def _regress(*args, cwd=ROOT):
     return subprocess.run(
-        [sys.executable, "-m", "sdre_cli.cli", "regress", *args], capture_output=True, text=True, cwd=ROOT
+        [sys.executable, "-m", "sdre_cli.cli", "regress", *args], capture_output=True, text=True, cwd=cwd
     )
 
 
@@ -49,7 +49,7 @@ def test_changed_torque_sample_is_named(tmp_path):
     i = int(np.nonzero((runs == 1) & (t == 100.0))[0][0])
     tau[i] += 10 * TOLERANCES["tau_2"].atol
     write_parquet(part, table.set_column(table.column_names.index("tau_2"), "tau_2", pa.array(tau)), meta)
-    r = _regress("--golden", str(golden))
+    r = _regress("--golden", str(golden), "--config", str(CONFIG))
     assert r.returncode == 1, r.stdout + r.stderr
     line = [ln for ln in r.stdout.splitlines() if "tau_2" in ln]
     assert len(line) == 1, r.stdout
@@ -80,7 +80,7 @@ def test_bad_golden_directories_exit_2(tmp_path):
         (missing_file, "golden file missing"),
         (corrupt, "not a readable Parquet file"),
     ]:
-        r = _regress("--golden", str(golden))
+        r = _regress("--golden", str(golden), "--config", str(CONFIG))
         assert r.returncode == 2, (golden, r.stdout, r.stderr)
         assert msg in r.stderr and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
@@ -89,7 +89,28 @@ def test_bad_golden_directories_exit_2(tmp_path):
 def test_update_regenerates_and_reports(tmp_path):
     golden = tmp_path / "g"
     shutil.copytree(GOLDEN, golden)
-    r = _regress("--golden", str(golden), "--update")
+    r = _regress("--golden", str(golden), "--update", "--config", str(CONFIG))
     assert r.returncode == 0, r.stderr
     assert "0 of" in r.stdout and "values changed" in r.stdout
-    assert _regress("--golden", str(golden)).returncode == 0
+    assert _regress("--golden", str(golden), "--config", str(CONFIG)).returncode == 0
+    assert json.loads((golden / ".sdre.json").read_text())["kind"] == "golden"
+
+
+def test_regress_runs_from_any_directory(tmp_path):
+    # From elsewhere, the defaults are the golden set and config of the sdre source repository.
+    r = _regress(cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "regression ok" in r.stdout
+    # A golden directory in another repository uses that repository's config.
+    repo = tmp_path / "repo"
+    shutil.copytree(GOLDEN, repo / "results" / "golden")
+    (repo / "configs").mkdir()
+    shutil.copy(CONFIG, repo / "configs" / "regression.yaml")
+    r = _regress("--golden", str(repo / "results" / "golden"), cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # No config beside it: one line that names --config.
+    lone = tmp_path / "lone" / "golden"
+    shutil.copytree(GOLDEN, lone)
+    r = _regress("--golden", str(lone), cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "config file not found" in r.stderr and "--config" in r.stderr

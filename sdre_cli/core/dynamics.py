@@ -6,8 +6,9 @@ the paper's eqs. 12, 15 and 25 are wrong as printed. With ``x = [sigma, omega_e]
 - orbit rate in body axes: ``w = R(sigma) omega_io^o`` with ``omega_io^o = [0, -n, 0]``;
 - DCM rate: ``Rdot = -S(omega_e) R`` (correction 1), so ``d/dt w = -S(omega_e) w``;
 - truth plant with the true inertia ``I_t`` (correction 2):
-  ``I_t omegadot_ib = -S(omega_ib) I_t omega_ib + tau``, ``omega_ib = omega_e + w``,
-  ``omegadot_e = omegadot_ib + S(omega_e) w``;
+  ``I_t omegadot_ib = -S(omega_ib) I_t omega_ib + tau + tau_dist``, ``omega_ib = omega_e + w``,
+  ``omegadot_e = omegadot_ib + S(omega_e) w``, with ``tau_dist`` an external disturbance
+  (:mod:`sdre_cli.core.disturbances`; zero in the paper);
 - SDC form (paper eqs. 21-22): ``xdot = A(x) x + B u`` with
   ``A = [[0, G(sigma)], [0, -I^-1 S(omega_e) I]]``, ``B = [0; I^-1]``, exact when the
   virtual input is (correction 3)
@@ -43,12 +44,21 @@ def orbit_rate_body(sigma, n: float):
     return mrp_rotate(sigma, (0.0, -n, 0.0))
 
 
+# sdc_A and sdc_B copy blocks element by element: numba compiles an array-to-slice
+# assignment with a shape-mismatch error path whose message formatting alone took
+# 4 s of the first (uncached) compile.
+
+
 @njit(cache=True)
 def sdc_A(sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, I_inv: np.ndarray) -> np.ndarray:
     """State-dependent coefficient matrix ``A(x)`` of paper eq. 22 (6x6)."""
+    G = mrp_G(sigma)
+    M = -(I_inv @ skew(omega_e) @ I)
     A = np.zeros((6, 6))
-    A[0:3, 3:6] = mrp_G(sigma)
-    A[3:6, 3:6] = -(I_inv @ skew(omega_e) @ I)
+    for i in range(3):
+        for j in range(3):
+            A[i, 3 + j] = G[i, j]
+            A[3 + i, 3 + j] = M[i, j]
     return A
 
 
@@ -56,7 +66,9 @@ def sdc_A(sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, I_inv: np.ndarr
 def sdc_B(I_inv: np.ndarray) -> np.ndarray:
     """Input matrix ``B = [0; I^-1]`` of paper eq. 22 (6x3)."""
     B = np.zeros((6, 3))
-    B[3:6, :] = I_inv
+    for i in range(3):
+        for j in range(3):
+            B[3 + i, j] = I_inv[i, j]
     return B
 
 
@@ -76,11 +88,13 @@ def feedforward_torque(omega_e, w, I: np.ndarray):
 
 
 @njit(cache=True)
-def applied_torque(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, n: float) -> np.ndarray:
-    """Applied torque ``tau`` (N m) for the gain ``K`` (3x6) at ``x = [sigma, omega_e]``.
+def torque_law(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, n: float) -> np.ndarray:
+    """Torque ``tau`` (N m) of the control law for the gain ``K`` (3x6) at ``x = [sigma, omega_e]``.
 
     ``tau = -K x + S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w``
-    (model-notes correction 4), with the controller's inertia ``I``.
+    (model-notes correction 4), with the controller's inertia ``I``. A plain-array
+    form for tests and analysis; the kernel's law is
+    :func:`sdre_cli.core.controllers.applied_torque`.
     """
     ff = feedforward_torque(omega_e, orbit_rate_body(sigma, n), I)
     tau = np.empty(3)
@@ -93,7 +107,7 @@ def applied_torque(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.
 
 
 @njit(cache=True, inline="always")
-def error_dynamics(sigma, omega_e, tau, I_t: np.ndarray, I_t_inv: np.ndarray, n: float):
+def error_dynamics(sigma, omega_e, tau, tau_dist, I_t: np.ndarray, I_t_inv: np.ndarray, n: float):
     """Truth-plant derivatives ``(sigma_dot, omegadot_e)`` in error coordinates, as tuples.
 
     Parameters
@@ -103,7 +117,9 @@ def error_dynamics(sigma, omega_e, tau, I_t: np.ndarray, I_t_inv: np.ndarray, n:
     omega_e : 3-vector
         ``omega_ob^b`` (rad/s).
     tau : 3-vector
-        Applied torque (N m).
+        Applied control torque (N m).
+    tau_dist : 3-vector
+        External disturbance torque (N m), added to ``tau`` in the truth plant only.
     I_t, I_t_inv : ndarray, shape (3, 3)
         True inertia (kg m^2) and its inverse.
     n : float
@@ -114,12 +130,15 @@ def error_dynamics(sigma, omega_e, tau, I_t: np.ndarray, I_t_inv: np.ndarray, n:
     sigma_dot : tuple
         Paper eq. 9, ``G(sigma) omega_e`` (1/s).
     omegadot_e : tuple
-        Model-notes correction 2: ``I_t^-1 (tau - omega_ib x I_t omega_ib) + omega_e x w``
-        (rad/s^2).
+        Model-notes correction 2:
+        ``I_t^-1 (tau + tau_dist - omega_ib x I_t omega_ib) + omega_e x w`` (rad/s^2).
     """
     w = orbit_rate_body(sigma, n)
     omega_ib = (omega_e[0] + w[0], omega_e[1] + w[1], omega_e[2] + w[2])
     gyro = cross(omega_ib, mat_vec(I_t, omega_ib))
-    wdot_ib = mat_vec(I_t_inv, (tau[0] - gyro[0], tau[1] - gyro[1], tau[2] - gyro[2]))
+    # tau + tau_dist first: with a zero disturbance this is exactly tau, so the
+    # numbers of a disturbance-free run stay bit for bit those without the input.
+    total = (tau[0] + tau_dist[0], tau[1] + tau_dist[1], tau[2] + tau_dist[2])
+    wdot_ib = mat_vec(I_t_inv, (total[0] - gyro[0], total[1] - gyro[1], total[2] - gyro[2]))
     t = cross(omega_e, w)
     return mrp_kinematics(sigma, omega_e), (wdot_ib[0] + t[0], wdot_ib[1] + t[1], wdot_ib[2] + t[2])

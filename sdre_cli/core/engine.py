@@ -1,4 +1,5 @@
-"""Compiled closed-loop integrator: gain-table SDRE controller on the truth plant.
+"""Compiled closed-loop integrator: one Dormand-Prince 5(4) kernel that a control law
+and the plant's disturbances plug into.
 
 The state integrated is ``y = [sigma (3), omega_e (3, rad/s), J, E]`` where ``J``
 accumulates the quadratic cost of paper eq. 18 and ``E`` the effort
@@ -10,20 +11,59 @@ Shadow-set switching happens inside the integration: after every accepted step
 with ``|sigma| > 1`` the state jumps to the shadow set, and the controller always
 sees ``|sigma| <= 1``.
 
-The equations come from :mod:`sdre_cli.core.dynamics` and the gain lookup from
-:func:`sdre_cli.core.gain_table.interp_gains`; this module only integrates.
+The kernel takes a few parameter packs (module-level ``namedtuple``s):
+:class:`Plant` (truth inertia, orbit rate, disturbance model),
+:class:`~sdre_cli.core.controllers.ControlLaw` with its state array,
+:class:`StepControl` (tolerances and limits) and :class:`Samples` (output times
+and arrays). The control law and the disturbance are *model codes with parameter
+packs*: an integer ``kind`` selects the model inside the compiled code, and every
+pack has the same numba type for every model. Jitted functions passed as
+first-class arguments would look more general, but numba specialises a function
+on the dispatcher type of every function argument: each controller would compile
+the whole kernel again and cache it separately, and a call through a first-class
+function cannot be inlined. With codes and packs there is a single cached
+compile, no specialisation per controller, and the law is inlined into the
+right-hand side and the output samples.
+
+The integrator is split into named pieces: :func:`initial_step` (Hairer's
+selection), :func:`dp5_step` (stages, solution, error norm), :func:`emit_samples`
+(dense output) and the loop :func:`integrate`, all compiled with
+:data:`~sdre_cli.core.jit.kernel_jit` (no reference counting: they allocate
+nothing; :func:`simulate_kernel` allocates the buffers). :func:`closed_loop_rhs`
+is one compiled function called from its four sites rather than inlined into
+each: that halves the first, uncached compile for about 2 % of run time.
+
+The control law's state advances (:func:`~sdre_cli.core.controllers.advance`)
+only where the solution is committed: at the initial state, then after every
+accepted step at each output sample it produced (in time order) and at its end,
+never on a rejected step or an intermediate stage. When an advance reports that
+the law changed, the derivative at the step's end (FSAL) is evaluated again.
+
+The equations come from :mod:`sdre_cli.core.dynamics`, the laws from
+:mod:`sdre_cli.core.controllers` and the disturbances from
+:mod:`sdre_cli.core.disturbances`; this module only integrates.
 """
 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
 from sdre_cli.core.attitude import shadow_set
-from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
-from sdre_cli.core.gain_table import interp_gains, interp_workspace
+from sdre_cli.core.controllers import (
+    advance,
+    applied_torque,
+    applied_torque_samples,
+    constant_gain_law,
+    initial_law_state,
+    law_workspace,
+)
+from sdre_cli.core.disturbances import DISTURBANCE_KINDS, NO_DISTURBANCE, disturbance_torque
+from sdre_cli.core.dynamics import error_dynamics
+from sdre_cli.core.jit import kernel_jit
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
@@ -40,21 +80,26 @@ STATUS_REASONS = {
 }
 """Human-readable reason of each kernel status code."""
 
-# Dormand-Prince 5(4) tableau, as in scipy.integrate.RK45.
-_C = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0])
-_A = np.array(
+# Dormand-Prince 5(4) tableau, as in scipy.integrate.RK45: the nodes c_s and the
+# Runge-Kutta matrix a_sm of the 7 stages, whose last row is the 5th-order
+# solution weights b_m (the 7th stage is the derivative at the new point: FSAL);
+# the weights of the error estimate (5th minus embedded 4th order); and the
+# coefficients of the 4th-order dense-output polynomial in theta (7 stages x 4 powers).
+SOLUTION_WEIGHTS = np.array([35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
+STAGE_NODES = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0])
+STAGE_COEFFS = np.array(
     [
-        [0.0, 0.0, 0.0, 0.0, 0.0],
-        [1 / 5, 0.0, 0.0, 0.0, 0.0],
-        [3 / 40, 9 / 40, 0.0, 0.0, 0.0],
-        [44 / 45, -56 / 15, 32 / 9, 0.0, 0.0],
-        [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0.0],
-        [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656],
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [1 / 5, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [3 / 40, 9 / 40, 0.0, 0.0, 0.0, 0.0],
+        [44 / 45, -56 / 15, 32 / 9, 0.0, 0.0, 0.0],
+        [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0.0, 0.0],
+        [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656, 0.0],
+        SOLUTION_WEIGHTS,
     ]
 )
-_B = np.array([35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
-_E = np.array([-71 / 57600, 0.0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
-_P = np.array(
+ERROR_WEIGHTS = np.array([-71 / 57600, 0.0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
+DENSE_OUTPUT_COEFFS = np.array(
     [
         [1.0, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
         [0.0, 0.0, 0.0, 0.0],
@@ -66,118 +111,329 @@ _P = np.array(
     ]
 )
 
-NY = 8  # sigma, omega_e, J, E
+N_STATE = 8
+"""Length of ``y``: sigma, omega_e, J, E."""
+
+N_CONTROLLED = 6
+"""Leading components of ``y`` under error control and dense output: sigma, omega_e."""
+
+MIN_STEP_S = 1e-10
+"""Smallest step (s) before a run fails with a step-size underflow."""
+
+Plant = namedtuple("Plant", ["I_t", "I_t_inv", "n", "disturbance_kind", "disturbance_params"])
+Plant.__doc__ = """Parameter pack of the truth plant.
+
+Attributes
+----------
+I_t, I_t_inv : ndarray, shape (3, 3)
+    True inertia (kg m^2) and its inverse.
+n : float
+    Orbit mean motion (rad/s).
+disturbance_kind : int
+    Disturbance code (:data:`sdre_cli.core.disturbances.DISTURBANCE_KINDS`).
+disturbance_params : ndarray, shape (k,)
+    The disturbance model's parameters (empty for ``NO_DISTURBANCE``).
+"""
+
+StepControl = namedtuple("StepControl", ["rtol", "atol_sigma", "atol_omega", "max_steps", "omega_limit"])
+StepControl.__doc__ = """Integrator settings: relative tolerance, absolute tolerances of sigma (-) and
+omega_e (rad/s), the most steps (accepted + rejected), and the ``|omega_e|`` (rad/s)
+above which a run has diverged."""
+
+Samples = namedtuple("Samples", ["t", "sigma", "omega_e", "tau"])
+Samples.__doc__ = """Output times ``t`` (n,) in s, starting at the initial time, and the arrays
+(n, 3) the kernel fills: ``sigma`` (|sigma| <= 1), ``omega_e`` (rad/s), ``tau`` (N m,
+the torque the plant felt); rows after a failure are NaN."""
+
+IntegratorWork = namedtuple(
+    "IntegratorWork", ["y", "f", "y_stage", "y_new", "stage_derivs", "err", "dense_coeffs", "f_probe", "atol"]
+)
 
 
-@njit(cache=True, inline="always")
-def controller_torque(
-    sigma,
-    omega_e,
-    I_c: np.ndarray,
-    n: float,
-    bp: np.ndarray,
-    off: np.ndarray,
-    values: np.ndarray,
-    x: np.ndarray,
-    k: np.ndarray,
-    wts: np.ndarray,
-    block: np.ndarray,
-    key: np.ndarray,
-):
-    """Gain-table SDRE controller at the state ``(sigma, omega_e)``: ``(tau, u)`` in N m.
-
-    ``x`` (6) receives ``[sigma_s, omega_e]`` with ``sigma_s`` the set with
-    ``|sigma_s| <= 1`` that the controller sees, and ``k`` (18) the interpolated
-    gains (row-major ``K``). ``u = -K(x) x`` is the virtual input (paper eq. 21)
-    and ``tau`` the applied torque (model-notes correction 4), with the
-    controller's inertia ``I_c``. Both are returned as tuples.
-    """
-    sigma_s = shadow_set(sigma)
-    for i in range(3):
-        x[i] = sigma_s[i]
-        x[3 + i] = omega_e[i]
-    interp_gains(x, bp, off, values, k, wts, block, key)
-    u0 = 0.0
-    u1 = 0.0
-    u2 = 0.0
-    for j in range(6):
-        u0 -= k[j] * x[j]
-        u1 -= k[6 + j] * x[j]
-        u2 -= k[12 + j] * x[j]
-    ff = feedforward_torque(omega_e, orbit_rate_body(sigma_s, n), I_c)
-    return (u0 + ff[0], u1 + ff[1], u2 + ff[2]), (u0, u1, u2)
+@njit(cache=True)
+def _inverse(M: np.ndarray) -> np.ndarray:
+    # The inverse the kernel always used (numba's LAPACK call, not numpy's), so
+    # a run's numbers do not depend on where the pack was built.
+    return np.linalg.inv(M)
 
 
-@njit(cache=True, inline="always")
-def closed_loop_rhs(
-    y: np.ndarray,
-    I_c: np.ndarray,
-    I_t: np.ndarray,
-    I_t_inv: np.ndarray,
-    n: float,
-    bp: np.ndarray,
-    off: np.ndarray,
-    values: np.ndarray,
-    qrw: np.ndarray,
-    dy: np.ndarray,
-    x: np.ndarray,
-    k: np.ndarray,
-    wts: np.ndarray,
-    block: np.ndarray,
-    key: np.ndarray,
-) -> None:
-    """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop, into ``dy``.
+def make_plant(
+    I_t: np.ndarray, n: float, disturbance_kind: int = NO_DISTURBANCE, disturbance_params: np.ndarray | None = None
+) -> Plant:
+    """The truth plant's pack: true inertia ``I_t`` (kg m^2), mean motion ``n`` (rad/s), disturbance model."""
+    if disturbance_kind not in DISTURBANCE_KINDS:
+        raise ValueError(f"make_plant: unknown disturbance code {disturbance_kind}")
+    I_t = np.ascontiguousarray(I_t, dtype=float)
+    params = np.zeros(0) if disturbance_params is None else np.ascontiguousarray(disturbance_params, dtype=float)
+    return Plant(I_t, _inverse(I_t), float(n), int(disturbance_kind), params)
 
-    ``qrw = [q1, q2, r]`` are the weights of paper eq. 26 used for the cost
-    ``J = integral x'Qx + u'Ru dt`` (paper eq. 18); ``x`` and ``k`` are work
-    buffers (see :func:`controller_torque`).
+
+def make_step_control(
+    rtol: float, atol_sigma: float, atol_omega: float, max_steps: int, omega_limit: float
+) -> StepControl:
+    """:class:`StepControl` with the numba types the compiled kernel expects."""
+    return StepControl(float(rtol), float(atol_sigma), float(atol_omega), int(max_steps), float(omega_limit))
+
+
+def make_samples(t: np.ndarray) -> Samples:
+    """:class:`Samples` at the output times ``t`` (s), with fresh arrays to fill."""
+    t = np.ascontiguousarray(t, dtype=float)
+    return Samples(t, np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)))
+
+
+@kernel_jit
+def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
+    """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop at time ``t`` (s), into ``dy``.
+
+    The truth plant (model-notes correction 2) under the law's applied torque
+    and the plant's disturbance; ``J`` integrates the law's cost rate (paper
+    eq. 18) and ``E`` the norm of the applied torque.
     """
     sigma = (y[0], y[1], y[2])
     omega_e = (y[3], y[4], y[5])
-    tau, u = controller_torque(sigma, omega_e, I_c, n, bp, off, values, x, k, wts, block, key)
-    sigma_dot, omegadot_e = error_dynamics(sigma, omega_e, tau, I_t, I_t_inv, n)
+    tau, cost_rate = applied_torque(law, law_state, t, sigma, omega_e, law_work)
+    tau_dist = disturbance_torque(plant, t, sigma, omega_e)
+    sigma_dot, omegadot_e = error_dynamics(sigma, omega_e, tau, tau_dist, plant.I_t, plant.I_t_inv, plant.n)
     for i in range(3):
         dy[i] = sigma_dot[i]
         dy[3 + i] = omegadot_e[i]
-    dy[6] = qrw[0] * (x[0] ** 2 + x[1] ** 2 + x[2] ** 2) + qrw[1] * (x[3] ** 2 + x[4] ** 2 + x[5] ** 2)
-    dy[6] += qrw[2] * (u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
+    dy[6] = cost_rate
     dy[7] = math.sqrt(tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2)
 
 
 @njit(cache=True, inline="always")
-def _error_norm(err: np.ndarray, y: np.ndarray, y_new: np.ndarray, rtol: float, atol: np.ndarray) -> float:
+def error_norm(err: np.ndarray, y: np.ndarray, y_new: np.ndarray, rtol: float, atol: np.ndarray) -> float:
+    """RMS of the error estimate over sigma and omega_e, each scaled by ``atol + rtol max(|y|, |y_new|)``."""
     acc = 0.0
-    for i in range(6):
-        sc = atol[i] + rtol * max(abs(y[i]), abs(y_new[i]))
-        acc += (err[i] / sc) ** 2
+    for i in range(N_CONTROLLED):
+        scale = atol[i] + rtol * max(abs(y[i]), abs(y_new[i]))
+        acc += (err[i] / scale) ** 2
     return math.sqrt(acc / 6.0)
 
 
 @njit(cache=True)
-def simulate_kernel(
-    sigma0: np.ndarray,
-    omega_e0: np.ndarray,
-    I_c: np.ndarray,
-    I_t: np.ndarray,
-    n: float,
-    bp: np.ndarray,
-    off: np.ndarray,
-    values: np.ndarray,
-    qrw: np.ndarray,
-    t_out: np.ndarray,
-    rtol: float,
-    atol_sigma: float,
-    atol_omega: float,
-    max_steps: int,
-    omega_limit: float,
-    sigma_out: np.ndarray,
-    omega_out: np.ndarray,
-    tau_out: np.ndarray,
-) -> tuple[int, float, float, float, int, int]:
-    """Integrate one closed-loop run and sample it at ``t_out`` (s).
+def integrator_work(steps) -> IntegratorWork:
+    """Buffers of one run; ``atol`` holds the absolute tolerance of each controlled component."""
+    atol = np.empty(N_CONTROLLED)
+    atol[0:3] = steps.atol_sigma
+    atol[3:6] = steps.atol_omega
+    return IntegratorWork(
+        np.zeros(N_STATE),
+        np.empty(N_STATE),
+        np.empty(N_STATE),
+        np.empty(N_STATE),
+        np.zeros((7, N_STATE)),
+        np.empty(N_STATE),
+        np.empty((N_CONTROLLED, 4)),
+        np.empty(N_STATE),
+        atol,
+    )
 
-    Fills ``sigma_out``, ``omega_out`` (rad/s) and ``tau_out`` (N m), each of
-    shape (len(t_out), 3); rows after a failure are NaN.
+
+@kernel_jit
+def initial_step(t: float, t_final: float, plant, law, law_state, law_work, rtol: float, work) -> float:
+    """First step size (s), as in Hairer, Norsett & Wanner (scipy's ``select_initial_step``).
+
+    Evaluates ``work.f``, the derivative at ``(t, work.y)``, and one probe of the
+    right-hand side at ``t + h0`` (not a committed point: no law advance).
+    """
+    y, f, y_stage, f_probe, atol = work.y, work.f, work.y_stage, work.f_probe, work.atol
+    closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
+    d0 = 0.0
+    d1 = 0.0
+    for i in range(N_CONTROLLED):
+        scale = atol[i] + rtol * abs(y[i])
+        d0 += (y[i] / scale) ** 2
+        d1 += (f[i] / scale) ** 2
+    d0 = math.sqrt(d0 / 6.0)
+    d1 = math.sqrt(d1 / 6.0)
+    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+    for i in range(N_STATE):
+        y_stage[i] = y[i] + h0 * f[i]
+    closed_loop_rhs(t + h0, y_stage, plant, law, law_state, law_work, f_probe)
+    d2 = 0.0
+    for i in range(N_CONTROLLED):
+        scale = atol[i] + rtol * abs(y[i])
+        d2 += ((f_probe[i] - f[i]) / scale) ** 2
+    d2 = math.sqrt(d2 / 6.0) / h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** 0.2
+    return min(100.0 * h0, h1, t_final - t)
+
+
+@kernel_jit
+def dp5_step(t: float, h: float, plant, law, law_state, law_work, rtol: float, work) -> float:
+    """One Dormand-Prince 5(4) step of size ``h`` (s) from ``(t, work.y)``; returns the error norm.
+
+    Fills ``work.stage_derivs`` (the 7 stage derivatives; the first is
+    ``work.f``, the last the derivative at the new point: FSAL), ``work.y_new``
+    (the 5th-order solution) and ``work.err``. The law's state is not advanced:
+    the step may yet be rejected.
+    """
+    y, y_new, err, stage_derivs = work.y, work.y_new, work.err, work.stage_derivs
+    for i in range(N_STATE):
+        stage_derivs[0, i] = work.f[i]
+    for s in range(1, 7):
+        y_s = y_new if s == 6 else work.y_stage
+        for i in range(N_STATE):
+            acc = 0.0
+            for m in range(s):
+                acc += STAGE_COEFFS[s, m] * stage_derivs[m, i]
+            y_s[i] = y[i] + h * acc
+        closed_loop_rhs(t + STAGE_NODES[s] * h, y_s, plant, law, law_state, law_work, stage_derivs[s])
+    for i in range(N_STATE):
+        acc = 0.0
+        for m in range(7):
+            acc += ERROR_WEIGHTS[m] * stage_derivs[m, i]
+        err[i] = h * acc
+    return error_norm(err, y, y_new, rtol, work.atol)
+
+
+@kernel_jit
+def emit_samples(t: float, h: float, j: int, law, law_state, law_work, samples, work) -> int:
+    """Fill the output samples ``j, j+1, ...`` that fall in ``(t, t + h]`` from the dense output.
+
+    Called after the step from ``(t, work.y)`` of size ``h`` (s) was accepted, with
+    ``work.stage_derivs`` of that step. Returns the index of the next sample
+    still to come. The torques come from one
+    :func:`~sdre_cli.core.controllers.applied_torque_samples` call, with the law
+    state of the step.
+    """
+    t_out = samples.t
+    n_out = t_out.shape[0]
+    t_new = t + h
+    j_end = j
+    while j_end < n_out and t_out[j_end] <= t_new + 1e-9 * h:
+        j_end += 1
+    if j_end == j:
+        return j
+    y, stage_derivs, dense_coeffs = work.y, work.stage_derivs, work.dense_coeffs
+    for i in range(N_CONTROLLED):
+        for c in range(4):
+            acc = 0.0
+            for m in range(7):
+                acc += stage_derivs[m, i] * DENSE_OUTPUT_COEFFS[m, c]
+            dense_coeffs[i, c] = h * acc
+    sigma_out, omega_out = samples.sigma, samples.omega_e
+    for k in range(j, j_end):
+        theta = (t_out[k] - t) / h
+        for i in range(N_CONTROLLED):
+            c0, c1, c2, c3 = dense_coeffs[i, 0], dense_coeffs[i, 1], dense_coeffs[i, 2], dense_coeffs[i, 3]
+            v = y[i] + theta * (c0 + theta * (c1 + theta * (c2 + theta * c3)))
+            if i < 3:
+                sigma_out[k, i] = v
+            else:
+                omega_out[k, i - 3] = v
+    # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
+    # itself, as the right-hand side does; the stored sample is that set.
+    applied_torque_samples(
+        law, law_state, t_out[j:j_end], sigma_out[j:j_end], omega_out[j:j_end], samples.tau[j:j_end], law_work
+    )
+    for k in range(j, j_end):
+        sigma_s = shadow_set(sigma_out[k])
+        for i in range(3):
+            sigma_out[k, i] = sigma_s[i]
+    return j_end
+
+
+@kernel_jit
+def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tuple:
+    """The integration loop of :func:`simulate_kernel`, on buffers it allocated."""
+    t_out = samples.t
+    n_out = t_out.shape[0]
+    rtol = steps.rtol
+    y, f, y_new, stage_derivs = work.y, work.f, work.y_new, work.stage_derivs
+    sigma0 = shadow_set(x0[0:3])
+    for i in range(3):
+        y[i] = sigma0[i]
+        y[3 + i] = x0[3 + i]
+    t = t_out[0]
+    t_final = t_out[n_out - 1]
+
+    # The initial state is committed (sample 0) before the law is first evaluated.
+    advance(law, law_state, t, y[0:3], y[3:6])
+    h = initial_step(t, t_final, plant, law, law_state, law_work, rtol, work)
+    for i in range(3):
+        samples.sigma[0, i] = y[i]
+        samples.omega_e[0, i] = y[3 + i]
+    applied_torque_samples(
+        law, law_state, t_out[0:1], samples.sigma[0:1], samples.omega_e[0:1], samples.tau[0:1], law_work
+    )
+    j = np.int64(1)  # not the literal 1: emit_samples would compile once more for Literal[int](1)
+
+    status = STATUS_OK
+    n_steps = 0
+    n_rejected = 0
+    while j < n_out:
+        if n_steps + n_rejected >= steps.max_steps:
+            status = STATUS_MAX_STEPS
+            break
+        if h < MIN_STEP_S:
+            status = STATUS_STEP_UNDERFLOW
+            break
+        h = min(h, t_final - t)
+        err_norm = dp5_step(t, h, plant, law, law_state, law_work, rtol, work)
+        if not math.isfinite(err_norm):
+            n_rejected += 1
+            h *= 0.2
+            if h < MIN_STEP_S:
+                status = STATUS_NONFINITE
+                break
+            continue
+        if err_norm > 1.0:
+            n_rejected += 1
+            h *= max(0.2, 0.9 * err_norm**-0.2)
+            continue
+
+        # Accepted.
+        j_first = j
+        j = emit_samples(t, h, j, law, law_state, law_work, samples, work)
+        t = t + h
+        for i in range(N_STATE):
+            y[i] = y_new[i]
+            f[i] = stage_derivs[6, i]
+        n_steps += 1
+        stale = False  # f no longer the derivative at (t, y)
+        if y[0] ** 2 + y[1] ** 2 + y[2] ** 2 > 1.0:
+            sigma_s = shadow_set(y[0:3])
+            for i in range(3):
+                y[i] = sigma_s[i]
+            stale = True
+        for k in range(j_first, j):
+            stale |= advance(law, law_state, t_out[k], samples.sigma[k], samples.omega_e[k])
+        stale |= advance(law, law_state, t, y[0:3], y[3:6])
+        if stale:
+            closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
+        if math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2) > steps.omega_limit:
+            status = STATUS_DIVERGED
+            break
+        if err_norm == 0.0:
+            h *= 10.0
+        else:
+            h *= min(10.0, 0.9 * err_norm**-0.2)
+    return status, t, y[6], y[7], n_steps, n_rejected
+
+
+@njit(cache=True)
+def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, samples) -> tuple:
+    """Integrate one closed-loop run and sample it at ``samples.t`` (s).
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (6,)
+        Initial ``[sigma, omega_e]`` (-, rad/s); ``|sigma| > 1`` is switched to the shadow set.
+    plant : Plant
+        Truth plant (:func:`make_plant`).
+    law : ControlLaw
+        Control law (:mod:`sdre_cli.core.controllers`).
+    law_state : ndarray
+        The law's state (:func:`sdre_cli.core.controllers.initial_law_state`), advanced in place.
+    steps : StepControl
+        Tolerances and limits (:func:`make_step_control`).
+    samples : Samples
+        Output times and the arrays to fill (:func:`make_samples`).
 
     Returns
     -------
@@ -192,143 +448,21 @@ def simulate_kernel(
     n_steps, n_rejected : int
         Accepted and rejected steps.
     """
-    n_out = t_out.shape[0]
-    sigma_out[:, :] = np.nan
-    omega_out[:, :] = np.nan
-    tau_out[:, :] = np.nan
-    I_t_inv = np.linalg.inv(I_t)
-    atol = np.empty(6)
-    atol[0:3] = atol_sigma
-    atol[3:6] = atol_omega
+    samples.sigma[:, :] = np.nan
+    samples.omega_e[:, :] = np.nan
+    samples.tau[:, :] = np.nan
+    return integrate(x0, plant, law, law_state, steps, samples, law_workspace(law), integrator_work(steps))
 
-    xw = np.empty(6)
-    kw = np.empty(18)
-    ww, bw, cw = interp_workspace(values.shape[1])
-    y = np.zeros(NY)
-    y[0:3] = shadow_set(sigma0)
-    y[3:6] = omega_e0
-    Kst = np.zeros((7, NY))
-    y_stage = np.empty(NY)
-    y_new = np.empty(NY)
-    f = np.empty(NY)
-    closed_loop_rhs(y, I_c, I_t, I_t_inv, n, bp, off, values, qrw, f, xw, kw, ww, bw, cw)
 
-    t = t_out[0]
-    t_final = t_out[n_out - 1]
-
-    # Initial step as in Hairer, Norsett & Wanner (scipy's select_initial_step).
-    d0 = 0.0
-    d1 = 0.0
-    for i in range(6):
-        sc = atol[i] + rtol * abs(y[i])
-        d0 += (y[i] / sc) ** 2
-        d1 += (f[i] / sc) ** 2
-    d0 = math.sqrt(d0 / 6.0)
-    d1 = math.sqrt(d1 / 6.0)
-    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
-    for i in range(NY):
-        y_stage[i] = y[i] + h0 * f[i]
-    f1 = np.empty(NY)
-    closed_loop_rhs(y_stage, I_c, I_t, I_t_inv, n, bp, off, values, qrw, f1, xw, kw, ww, bw, cw)
-    d2 = 0.0
-    for i in range(6):
-        sc = atol[i] + rtol * abs(y[i])
-        d2 += ((f1[i] - f[i]) / sc) ** 2
-    d2 = math.sqrt(d2 / 6.0) / h0
-    if d1 <= 1e-15 and d2 <= 1e-15:
-        h1 = max(1e-6, h0 * 1e-3)
-    else:
-        h1 = (0.01 / max(d1, d2)) ** 0.2
-    h = min(100.0 * h0, h1, t_final - t)
-
-    j = 0
-    # Sample 0 is the initial state.
-    tau, u = controller_torque(y[0:3], y[3:6], I_c, n, bp, off, values, xw, kw, ww, bw, cw)
-    sigma_out[0, :] = y[0:3]
-    omega_out[0, :] = y[3:6]
-    for i in range(3):
-        tau_out[0, i] = tau[i]
-    j = 1
-
-    status = STATUS_OK
-    n_steps = 0
-    n_rejected = 0
-    h_min = 1e-10
-    err = np.empty(NY)
-    Qd = np.empty((6, 4))
-    while j < n_out:
-        if n_steps + n_rejected >= max_steps:
-            status = STATUS_MAX_STEPS
-            break
-        if h < h_min:
-            status = STATUS_STEP_UNDERFLOW
-            break
-        h = min(h, t_final - t)
-        Kst[0, :] = f
-        for s in range(1, 6):
-            for i in range(NY):
-                acc = 0.0
-                for m in range(s):
-                    acc += _A[s, m] * Kst[m, i]
-                y_stage[i] = y[i] + h * acc
-            closed_loop_rhs(y_stage, I_c, I_t, I_t_inv, n, bp, off, values, qrw, Kst[s], xw, kw, ww, bw, cw)
-        for i in range(NY):
-            acc = 0.0
-            for m in range(6):
-                acc += _B[m] * Kst[m, i]
-            y_new[i] = y[i] + h * acc
-        closed_loop_rhs(y_new, I_c, I_t, I_t_inv, n, bp, off, values, qrw, Kst[6], xw, kw, ww, bw, cw)
-        for i in range(NY):
-            acc = 0.0
-            for m in range(7):
-                acc += _E[m] * Kst[m, i]
-            err[i] = h * acc
-        err_norm = _error_norm(err, y, y_new, rtol, atol)
-
-        if not math.isfinite(err_norm):
-            n_rejected += 1
-            h *= 0.2
-            if h < h_min:
-                status = STATUS_NONFINITE
-                break
-            continue
-        if err_norm > 1.0:
-            n_rejected += 1
-            h *= max(0.2, 0.9 * err_norm**-0.2)
-            continue
-
-        # Accepted: emit every output sample in (t, t + h] from the dense output.
-        t_new = t + h
-        if j < n_out and t_out[j] <= t_new + 1e-9 * h:
-            for i in range(6):
-                for c in range(4):
-                    acc = 0.0
-                    for m in range(7):
-                        acc += Kst[m, i] * _P[m, c]
-                    Qd[i, c] = h * acc
-        while j < n_out and t_out[j] <= t_new + 1e-9 * h:
-            theta = (t_out[j] - t) / h
-            for i in range(6):
-                y_stage[i] = y[i] + theta * (Qd[i, 0] + theta * (Qd[i, 1] + theta * (Qd[i, 2] + theta * Qd[i, 3])))
-            tau, u = controller_torque(y_stage[0:3], y_stage[3:6], I_c, n, bp, off, values, xw, kw, ww, bw, cw)
-            for i in range(3):
-                sigma_out[j, i] = xw[i]
-                omega_out[j, i] = xw[3 + i]
-                tau_out[j, i] = tau[i]
-            j += 1
-        t = t_new
-        y[:] = y_new
-        f[:] = Kst[6]
-        n_steps += 1
-        s2 = y[0] ** 2 + y[1] ** 2 + y[2] ** 2
-        if s2 > 1.0:
-            y[0:3] = shadow_set(y[0:3])
-            closed_loop_rhs(y, I_c, I_t, I_t_inv, n, bp, off, values, qrw, f, xw, kw, ww, bw, cw)
-        if math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2) > omega_limit:
-            status = STATUS_DIVERGED
-            break
-        if err_norm == 0.0:
-            h *= 10.0
-        else:
-            h *= min(10.0, 0.9 * err_norm**-0.2)
-    return status, t, y[6], y[7], n_steps, n_rejected
+def warm_kernel() -> None:
+    """Load (or compile) the kernel with a tiny run on dummy packs: for worker start-up."""
+    law = constant_gain_law(np.eye(3), 0.001, 1.0, 1.0, 1.0, np.zeros((3, 6)))
+    samples = make_samples(np.array([0.0, 1.0]))
+    simulate_kernel(
+        np.zeros(6),
+        make_plant(np.eye(3), 0.001),
+        law,
+        initial_law_state(law),
+        make_step_control(1e-6, 1e-9, 1e-11, 100, 10.0),
+        samples,
+    )

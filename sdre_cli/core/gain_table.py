@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 
 from sdre_cli.core.dynamics import sdc_A, sdc_B
+from sdre_cli.core.jit import kernel_jit
 from sdre_cli.errors import RiccatiError
 
 AXES = ("sigma_1", "sigma_2", "sigma_3", "omega_1", "omega_2", "omega_3")
@@ -66,14 +67,13 @@ class GainTable:
         return flatten_breakpoints(self.breakpoints) + (np.ascontiguousarray(self.gains.reshape(-1, 18)),)
 
     def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Flat arrays ``(bp_flat, bp_offsets, values)`` for :func:`interp_gains` (computed once)."""
+        """Flat arrays ``(breakpoints, axis_offsets, values)`` for :func:`interp_gains` (computed once)."""
         return self._kernel_args
 
     def gain(self, x: np.ndarray) -> np.ndarray:
         """Interpolated gain ``K(x)`` (3x6) at the state ``x = [sigma, omega_e]``."""
-        bp, off, values = self.kernel_args()
         out = np.empty(18)
-        interp_gains(np.asarray(x, dtype=float), bp, off, values, out, *interp_workspace())
+        interp_gains(np.asarray(x, dtype=float), *self.kernel_args(), out, *interp_workspace())
         return out.reshape(3, 6)
 
 
@@ -158,26 +158,26 @@ def build_gain_table(
 
 @njit(cache=True)
 def interp_workspace(m: int = 18) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Work buffers ``(wts, block, key)`` for :func:`interp_gains` with ``m`` values.
+    """Work buffers ``(corner_weights, corner_values, cell_key)`` for :func:`interp_gains` with ``m`` values.
 
-    ``block`` caches the values at the 64 corners of the last cell used, and
-    ``key`` that cell's index (-1: none yet).
+    ``corner_values`` caches the values at the 64 corners of the last cell used,
+    and ``cell_key`` that cell's index (-1: none yet).
     """
-    key = np.empty(1, np.int64)
-    key[0] = -1
-    return np.empty(64), np.empty((64, m)), key
+    cell_key = np.empty(1, np.int64)
+    cell_key[0] = -1
+    return np.empty(64), np.empty((64, m)), cell_key
 
 
-@njit(cache=True)
+@kernel_jit
 def interp_gains(
     x,
-    bp: np.ndarray,
-    off: np.ndarray,
+    breakpoints: np.ndarray,
+    axis_offsets: np.ndarray,
     values: np.ndarray,
     out: np.ndarray,
-    wts: np.ndarray,
-    block: np.ndarray,
-    key: np.ndarray,
+    corner_weights: np.ndarray,
+    corner_values: np.ndarray,
+    cell_key: np.ndarray,
 ) -> None:
     """Multilinear interpolation of the gains at ``x``, clamped to the grid's box.
 
@@ -185,64 +185,66 @@ def interp_gains(
     ----------
     x : 6-vector
         State ``[sigma, omega_e]`` (omega in rad/s).
-    bp, off : ndarray
+    breakpoints, axis_offsets : ndarray
         Concatenated breakpoints and axis offsets (:func:`flatten_breakpoints`).
     values : ndarray, shape (N, m)
         Values at the grid points in C order of the axes.
     out : ndarray, shape (m,)
         Receives the interpolated values.
-    wts, block, key : ndarray
+    corner_weights, corner_values, cell_key : ndarray
         Work buffers from :func:`interp_workspace`.
     """
     # Tensor-product weights of the 64 corners of the cell; corner c has bit k
     # set when it lies on the upper side of axis 5 - k.
-    wts[0] = 1.0
+    corner_weights[0] = 1.0
     n_c = 1
     cell = 0
     cell_stride = 1
     for k in range(5, -1, -1):
-        lo = off[k]
-        nk = off[k + 1] - lo
+        lo = axis_offsets[k]
+        nk = axis_offsets[k + 1] - lo
         xk = x[k]
-        if xk <= bp[lo]:
+        if xk <= breakpoints[lo]:
             i = 0
             f = 0.0
-        elif xk >= bp[lo + nk - 1]:
+        elif xk >= breakpoints[lo + nk - 1]:
             i = nk - 2
             f = 1.0
         else:
             i = 0
-            while bp[lo + i + 1] <= xk:
+            while breakpoints[lo + i + 1] <= xk:
                 i += 1
-            f = (xk - bp[lo + i]) / (bp[lo + i + 1] - bp[lo + i])
+            f = (xk - breakpoints[lo + i]) / (breakpoints[lo + i + 1] - breakpoints[lo + i])
         for c in range(n_c):
-            w = wts[c]
-            wts[c] = w * (1.0 - f)
-            wts[c + n_c] = w * f
+            w = corner_weights[c]
+            corner_weights[c] = w * (1.0 - f)
+            corner_weights[c + n_c] = w * f
         n_c *= 2
         cell += i * cell_stride
         cell_stride *= nk - 1
     m = values.shape[1]
-    if cell != key[0]:
-        # Gather the cell's corner values into a contiguous block.
+    if cell != cell_key[0]:
+        # Gather the cell's corner values into one contiguous block.
         rem = cell
         base = 0
         stride = 1
-        strides = np.empty(6, np.int64)
         for k in range(5, -1, -1):
-            nk = off[k + 1] - off[k]
-            strides[k] = stride
+            nk = axis_offsets[k + 1] - axis_offsets[k]
             base += (rem % (nk - 1)) * stride
             rem //= nk - 1
             stride *= nk
         for c in range(64):
+            # Bit b of c steps along axis 5 - b, whose stride is the product of the
+            # sizes of the axes after it.
             row = base
+            stride = 1
             for b in range(6):
                 if (c >> b) & 1:
-                    row += strides[5 - b]
+                    row += stride
+                stride *= axis_offsets[6 - b] - axis_offsets[5 - b]
             for g in range(m):
-                block[c, g] = values[row, g]
-        key[0] = cell
+                corner_values[c, g] = values[row, g]
+        cell_key[0] = cell
     # Lanes run over the gains, each summed over the corners in one fixed order.
     # No fastmath anywhere in the kernel: with it, a freshly compiled kernel and
     # the one loaded from numba's cache differed in the last bit, which broke
@@ -250,6 +252,6 @@ def interp_gains(
     for g in range(m):
         out[g] = 0.0
     for c in range(64):
-        w = wts[c]
+        w = corner_weights[c]
         for g in range(m):
-            out[g] += w * block[c, g]
+            out[g] += w * corner_values[c, g]

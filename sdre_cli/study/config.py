@@ -32,6 +32,7 @@ from sdre_cli.core.orbit import MU_EARTH_M3_S2, R_EARTH_M, mean_motion
 from sdre_cli.errors import ConfigError
 
 DISPERSION_MODES = ("principal", "elementwise")
+DEFAULT_CONTROLLER = "sdre-table"
 
 MAX_CONFIG_BYTES = 1_000_000
 """Largest config file (bytes) that is read at all."""
@@ -101,12 +102,23 @@ MAX_SEED = 2**128 - 1
 
 @dataclass(frozen=True)
 class Case:
-    """A weight case of Table 1: ``Q = diag(q1 I3, q2 I3)``, ``R = r I3`` (paper eq. 26)."""
+    """A weight case of Table 1: ``Q = diag(q1 I3, q2 I3)``, ``R = r I3`` (paper eq. 26).
+
+    ``controller`` is the case's controller (one of
+    :data:`sdre_cli.study.simulate.CONTROLLERS`), or None for the default,
+    ``sdre-table``; only a set value enters the normalized config and its hash.
+    """
 
     name: str
     q1: float
     q2: float
     r: float
+    controller: str | None = None
+
+    @property
+    def controller_name(self) -> str:
+        """The controller this case runs with."""
+        return self.controller or DEFAULT_CONTROLLER
 
 
 @dataclass(frozen=True)
@@ -562,11 +574,14 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     raw_cases = top.get("cases")
     if not isinstance(raw_cases, list) or not raw_cases:
         top.fail("cases", "must be a non-empty list")
+    from sdre_cli.study.simulate import CONTROLLERS  # the registry; it imports this module
+
     cases = []
     for i, rc in enumerate(raw_cases):
         c = _Fields(rc, f"cases[{i}]", source)
         w = {"gt": 0.0, "ge": MIN_WEIGHT, "le": MAX_WEIGHT}
-        cases.append(Case(c.string("name"), c.number("q1", **w), c.number("q2", **w), c.number("r", **w)))
+        controller = c.string("controller", None, choices=CONTROLLERS) if "controller" in c.data else None
+        cases.append(Case(c.string("name"), c.number("q1", **w), c.number("q2", **w), c.number("r", **w), controller))
         c.done()
     _unique([c.name for c in cases], "cases", top)
 
@@ -655,7 +670,7 @@ def _normalized(cfg: StudyConfig) -> dict:
         "sigma0": cfg.sigma0.tolist(),
         "omega0_rad_s": cfg.omega0_rad_s.tolist(),
         "breakpoints": {a: b.tolist() for a, b in zip(AXES, cfg.breakpoints)},
-        "cases": [vars(c) for c in cfg.cases],
+        "cases": [{k: v for k, v in vars(c).items() if not (k == "controller" and v is None)} for c in cfg.cases],
         "simulation": vars(cfg.simulation),
         "requirements": vars(cfg.requirements),
         "montecarlo": None

@@ -25,7 +25,7 @@ import numpy as np
 from sdre_cli.study.config import Case, Level, StudyConfig
 from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_inertia
 from sdre_cli.study.executors import Executor
-from sdre_cli.study.simulate import GainTableController, RunResult, Scenario
+from sdre_cli.study.simulate import Controller, RunResult, Scenario
 
 
 class TrajectorySink(Protocol):
@@ -45,7 +45,7 @@ class Task:
     stop: int
     seed: int
     nominal_inertia: np.ndarray
-    controller: GainTableController
+    controller: Controller
     scenario: Scenario
 
     @property
@@ -59,7 +59,7 @@ def count_runs(cfg: StudyConfig) -> int:
     return len(cfg.cases) * len(cfg.montecarlo.levels) * (cfg.montecarlo.runs + 1)
 
 
-def plan_tasks(cfg: StudyConfig, controllers: dict[str, GainTableController]) -> Iterator[Task]:
+def plan_tasks(cfg: StudyConfig, controllers: dict[str, Controller]) -> Iterator[Task]:
     """Cut the study into tasks of at most ``montecarlo.batch_size`` runs (runs 0..runs per scenario), lazily."""
     assert cfg.montecarlo is not None
     runs, batch_size = cfg.montecarlo.runs, cfg.montecarlo.batch_size
@@ -89,7 +89,7 @@ def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
         res = task.controller.simulate(task.scenario, I_t)
         row = {
             "case": task.case.name,
-            "controller": getattr(task.controller, "name", "sdre-table"),
+            "controller": task.controller.name,
             "level": task.level.name,
             "run": run,
             "status": res.status,
@@ -107,7 +107,7 @@ def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
 
 def execute(
     cfg: StudyConfig,
-    controllers: dict[str, GainTableController],
+    controllers: dict[str, Controller],
     sink: TrajectorySink,
     executor: Executor,
     progress: Callable[[int], None] | None = None,
@@ -130,11 +130,7 @@ def execute(
 
 def warm_up() -> int:
     """Load the compiled kernel in a worker (from numba's on-disk cache); returns the worker's PID."""
-    from sdre_cli.core.engine import simulate_kernel
-    from sdre_cli.core.gain_table import flatten_breakpoints
+    from sdre_cli.core.engine import warm_kernel
 
-    bp, off = flatten_breakpoints((np.array([-1.0, 1.0]),) * 6)
-    out = np.empty((2, 3))
-    args = (np.zeros(3), np.zeros(3), np.eye(3), np.eye(3), 0.001, bp, off, np.zeros((64, 18)), np.ones(3))
-    simulate_kernel(*args, np.array([0.0, 1.0]), 1e-6, 1e-9, 1e-11, 100, 10.0, out, out.copy(), out.copy())
+    warm_kernel()
     return os.getpid()

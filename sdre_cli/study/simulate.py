@@ -1,22 +1,43 @@
 """One closed-loop run: a controller, a true inertia, a scenario.
 
-The controller is a replaceable part of a run. :class:`GainTableController`
-is the paper's interpolated SDRE; a constant-gain LQR is the same controller
-on a table that holds one gain, and further variants implement the same
-``simulate`` method.
+The controller is a replaceable part of a run: anything that satisfies
+:class:`Controller`. It builds the compiled kernel's control-law pack
+(:mod:`sdre_cli.core.controllers`); :func:`simulate_closed_loop` runs the
+kernel with it and is the one run logic every controller's ``simulate`` uses.
+
+- :class:`GainTableController` (``"sdre-table"``): the paper's SDRE, gains
+  interpolated from a table solved on a grid of breakpoints.
+- :class:`LqrController` (``"lqr"``): the linear-quadratic baseline the paper
+  contrasts its design with: the same torque law, feedforward terms included,
+  with one constant gain, the CARE gain at ``x = 0``.
+
+:func:`make_controller` builds one by name (:data:`CONTROLLERS`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from sdre_cli.core.engine import STATUS_NONFINITE, STATUS_OK, STATUS_REASONS, simulate_kernel
+from sdre_cli.core.controllers import ControlLaw, constant_gain_law, gain_table_law, initial_law_state, lqr_gain
+from sdre_cli.core.engine import (
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_REASONS,
+    make_plant,
+    make_samples,
+    make_step_control,
+    simulate_kernel,
+)
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.metrics import METRIC_UNITS, run_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
+
+CONTROLLERS = ("sdre-table", "lqr")
+"""Names of the known controllers (:func:`make_controller`)."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +109,72 @@ class RunResult:
     n_rejected: int = 0
 
 
+@runtime_checkable
+class Controller(Protocol):
+    """What a controller offers the runner.
+
+    Attributes
+    ----------
+    name : str
+        One of :data:`CONTROLLERS`; the ``controller`` column of a study's rows.
+    inertia : ndarray, shape (3, 3)
+        The controller's (nominal) inertia (kg m^2).
+    case : Case
+        The weights (paper eq. 26, Table 1), for the design and the cost ``J`` of paper eq. 18.
+    """
+
+    name: ClassVar[str]
+    inertia: np.ndarray
+    case: Case
+
+    def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
+        """The kernel's control-law pack for an orbit of mean motion ``n`` (rad/s)."""
+        ...
+
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+        """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
+        ...
+
+
+def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+    """Run ``controller``'s closed loop on a plant with ``true_inertia`` (kg m^2).
+
+    Never raises for a run that goes wrong numerically: such a run has
+    ``status == "failed"`` and a reason.
+
+    Raises
+    ------
+    InertiaError
+        When ``true_inertia`` is not physical (checked before integrating).
+    """
+    I_t = check_inertia(true_inertia, "true inertia")
+    sim = scenario.simulation
+    t = sim.output_times()
+    law = controller.control_law(float(scenario.mean_motion_rad_s))
+    samples = make_samples(t)
+    status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
+        np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
+        make_plant(I_t, scenario.mean_motion_rad_s),
+        law,
+        initial_law_state(law),
+        make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
+        samples,
+    )
+    t, sigma, omega, tau = samples
+    ok = status == STATUS_OK and bool(np.isfinite(tau[-1]).all() and np.isfinite(sigma[-1]).all())
+    if status == STATUS_OK and not ok:
+        status = STATUS_NONFINITE
+    reason = "" if ok else f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
+    good = slice(None) if ok else np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
+    if ok or good.any():
+        metrics = run_metrics(t[good], sigma[good], tau[good], effort, cost, scenario.settle_threshold_deg)
+    else:
+        metrics = {k: float("nan") for k in METRIC_UNITS}
+    if not ok:
+        metrics["settling_time_s"] = float("nan")
+    return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, metrics, n_steps, n_rej)
+
+
 @dataclass(frozen=True)
 class GainTableController:
     """The paper's controller: SDRE gains interpolated from a table, nominal inertia.
@@ -105,54 +192,74 @@ class GainTableController:
     table: GainTable
     inertia: np.ndarray
     case: Case
+    name: ClassVar[str] = "sdre-table"
+
+    def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
+        """The ``GAIN_TABLE`` pack of :mod:`sdre_cli.core.controllers`."""
+        c = self.case
+        return gain_table_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, *self.table.kernel_args())
 
     def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
-        """Run the closed loop on a plant with ``true_inertia`` (kg m^2).
+        """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
+        return simulate_closed_loop(self, scenario, true_inertia)
 
-        Never raises for a run that goes wrong numerically: such a run has
-        ``status == "failed"`` and a reason.
 
-        Raises
-        ------
-        InertiaError
-            When ``true_inertia`` is not physical (checked before integrating).
-        """
-        I_t = check_inertia(true_inertia, "true inertia")
-        sim = scenario.simulation
-        t = sim.output_times()
-        sigma = np.empty((len(t), 3))
-        omega = np.empty((len(t), 3))
-        tau = np.empty((len(t), 3))
-        bp, off, values = self.table.kernel_args()
-        status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
-            np.asarray(scenario.sigma0, dtype=float),
-            np.asarray(scenario.omega0_rad_s, dtype=float),
-            np.ascontiguousarray(self.inertia, dtype=float),
-            np.ascontiguousarray(I_t),
-            float(scenario.mean_motion_rad_s),
-            bp,
-            off,
-            values,
-            np.array([self.case.q1, self.case.q2, self.case.r]),
-            t,
-            sim.rtol,
-            sim.atol_sigma,
-            sim.atol_omega_rad_s,
-            sim.max_steps,
-            sim.omega_limit_rad_s,
-            sigma,
-            omega,
-            tau,
-        )
-        ok = status == STATUS_OK and bool(np.isfinite(tau[-1]).all() and np.isfinite(sigma[-1]).all())
-        if status == STATUS_OK and not ok:
-            status = STATUS_NONFINITE
-        reason = "" if ok else f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-        good = slice(None) if ok else np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
-        if ok or good.any():
-            metrics = run_metrics(t[good], sigma[good], tau[good], effort, cost, scenario.settle_threshold_deg)
-        else:
-            metrics = {k: float("nan") for k in METRIC_UNITS}
-        if not ok:
-            metrics["settling_time_s"] = float("nan")
-        return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, metrics, n_steps, n_rej)
+@dataclass(frozen=True)
+class LqrController:
+    """Constant-gain LQR: the CARE gain at ``x = 0`` in the SDRE's torque law, nominal inertia.
+
+    Attributes
+    ----------
+    inertia : ndarray, shape (3, 3)
+        The controller's (nominal) inertia (kg m^2), used in the design and the feedforward terms.
+    case : Case
+        Weights of the design (paper eq. 26) and of the cost ``J`` (paper eq. 18).
+    gain : ndarray, shape (3, 6)
+        ``K = R^-1 B' P`` of the CARE at ``A(0)``, ``B`` (:func:`sdre_cli.core.controllers.lqr_gain`),
+        solved at construction (N m per unit of the state).
+
+    Raises
+    ------
+    RiccatiError
+        When the CARE at ``x = 0`` has no valid stabilising solution.
+    """
+
+    inertia: np.ndarray
+    case: Case
+    gain: np.ndarray = field(init=False, repr=False)
+    name: ClassVar[str] = "lqr"
+
+    def __post_init__(self) -> None:
+        # Solved once here, in the parent: a worker gets the gain with the
+        # pickled controller and never imports scipy.
+        object.__setattr__(self, "gain", lqr_gain(self.inertia, self.case.q1, self.case.q2, self.case.r))
+
+    def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
+        """The ``CONSTANT_GAIN`` pack of :mod:`sdre_cli.core.controllers`."""
+        c = self.case
+        return constant_gain_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, self.gain)
+
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+        """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
+        return simulate_closed_loop(self, scenario, true_inertia)
+
+
+def make_controller(name: str, table: GainTable | None, inertia: np.ndarray, case: Case) -> Controller:
+    """The controller ``name`` (:data:`CONTROLLERS`) for ``case`` with the nominal ``inertia`` (kg m^2).
+
+    ``table`` is the case's gain table; ``"sdre-table"`` needs it, ``"lqr"`` ignores it.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or ``"sdre-table"`` without a table.
+    RiccatiError
+        When the LQR's CARE has no valid stabilising solution.
+    """
+    if name == "sdre-table":
+        if table is None:
+            raise ValueError("controller 'sdre-table' needs a gain table")
+        return GainTableController(table, inertia, case)
+    if name == "lqr":
+        return LqrController(inertia, case)
+    raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")

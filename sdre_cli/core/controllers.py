@@ -1,0 +1,298 @@
+"""Control laws of the closed loop, as model codes with a parameter pack.
+
+A law is a :class:`ControlLaw` pack whose ``kind`` code selects the gain; the
+kernel (:mod:`sdre_cli.core.engine`) calls only the four functions here:
+
+- :func:`applied_torque`: the torque the plant feels, and the law's running cost.
+  It is the only place the applied torque is computed: the right-hand side and
+  the output samples both call it, so the stored ``tau_i`` is the torque the
+  plant felt (an actuator limit goes here, once);
+- :func:`applied_torque_samples`: one accepted step's output samples at once
+  (a loop over :func:`applied_torque` today; a law may evaluate them together);
+- :func:`advance`: the law's state (a float array beside the pack) moves on,
+  called by the integrator only where the solution is committed;
+- :func:`law_workspace`: scratch buffers, allocated once per run.
+
+Every law applies the SDRE torque law (model-notes correction 4, replaces paper
+eq. 25) with the controller's nominal inertia ``I_c``:
+``u = -K x``, ``tau = u + S(omega_e) I_c w + S(w) I_c omega_e + S(w) I_c w - I_c S(omega_e) w``,
+``x = [sigma_s, omega_e]`` with ``sigma_s`` the MRP set with ``|sigma_s| <= 1``;
+only the gain ``K`` differs between kinds.
+
+Codes
+-----
+``GAIN_TABLE`` (0)
+    The paper's controller: ``K(x)`` interpolated from the SDRE gains solved on a
+    6-D grid (paper eq. 24, :func:`sdre_cli.core.gain_table.interp_gains`).
+``CONSTANT_GAIN`` (1)
+    A constant ``K``: with the CARE gain at ``x = 0`` (:func:`lqr_gain`), the
+    linear-quadratic regulator the paper contrasts the SDRE with.
+``ADVANCE_PROBE`` (2)
+    A test instrument: ``CONSTANT_GAIN`` whose :func:`advance` counts its calls
+    and the times that went backwards in its state (:data:`PROBE_STATE_SIZE`).
+
+Every pack has the same numba type whatever its kind (a constant-gain law
+carries a dummy 2-point grid, a table law a dummy ``K``), so one compiled
+kernel serves them all.
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+
+import numpy as np
+from numba import njit
+
+from sdre_cli.core.attitude import shadow_set
+from sdre_cli.core.dynamics import feedforward_torque, orbit_rate_body
+from sdre_cli.core.gain_table import flatten_breakpoints, interp_gains, interp_workspace
+from sdre_cli.core.jit import kernel_jit
+
+GAIN_TABLE = 0
+CONSTANT_GAIN = 1
+ADVANCE_PROBE = 2
+
+LAW_KINDS = {GAIN_TABLE: "gain table", CONSTANT_GAIN: "constant gain", ADVANCE_PROBE: "advance probe"}
+"""Every control-law code and its name."""
+
+PROBE_STATE_SIZE = 3
+"""Law state of ``ADVANCE_PROBE``: ``[calls, time of the last call (s), calls whose time went backwards]``."""
+
+ControlLaw = namedtuple(
+    "ControlLaw", ["kind", "I_c", "n", "weights_q1_q2_r", "breakpoints", "axis_offsets", "grid_gains", "K"]
+)
+ControlLaw.__doc__ = """Parameter pack of a control law (one numba type for every kind).
+
+Attributes
+----------
+kind : int
+    One of the law codes (:data:`LAW_KINDS`).
+I_c : ndarray, shape (3, 3)
+    The controller's (nominal) inertia (kg m^2), used in the feedforward terms.
+n : float
+    Orbit mean motion (rad/s), for ``w = R(sigma) [0, -n, 0]``.
+weights_q1_q2_r : ndarray, shape (3,)
+    ``q1, q2, r`` of paper eq. 26 (``Q = diag(q1 I, q2 I)``, ``R = r I``), for the
+    running cost of paper eq. 18.
+breakpoints, axis_offsets : ndarray
+    The gain grid's concatenated breakpoints and axis offsets
+    (:func:`sdre_cli.core.gain_table.flatten_breakpoints`; omega in rad/s).
+grid_gains : ndarray, shape (N, 18)
+    Row-major ``K`` at every grid point (``GAIN_TABLE``).
+K : ndarray, shape (18,)
+    Row-major constant gain (``CONSTANT_GAIN``, ``ADVANCE_PROBE``), N m per unit of the state.
+"""
+
+LawWork = namedtuple("LawWork", ["x", "gains", "corner_weights", "corner_values", "cell_key"])
+LawWork.__doc__ = """Scratch buffers of a law: the state ``x`` (6) the law sees, the gains (18) it
+used last, and the interpolation's buffers (:func:`sdre_cli.core.gain_table.interp_workspace`).
+Contents never carry over in a way that changes a result."""
+
+# The dummy grid of a constant-gain law: two breakpoints per axis, zero gains.
+_DUMMY_BREAKPOINTS, _DUMMY_OFFSETS = flatten_breakpoints((np.array([-1.0, 1.0]),) * 6)
+_DUMMY_GRID_GAINS = np.zeros((64, 18))
+
+
+def _weights(q1: float, q2: float, r: float) -> np.ndarray:
+    return np.array([q1, q2, r], dtype=float)
+
+
+def gain_table_law(
+    I_c: np.ndarray,
+    n: float,
+    q1: float,
+    q2: float,
+    r: float,
+    breakpoints: np.ndarray,
+    axis_offsets: np.ndarray,
+    grid_gains: np.ndarray,
+) -> ControlLaw:
+    """The ``GAIN_TABLE`` law: SDRE gains interpolated from a grid (paper eq. 24).
+
+    ``breakpoints, axis_offsets, grid_gains`` are
+    :meth:`sdre_cli.core.gain_table.GainTable.kernel_args`; ``I_c`` in kg m^2, ``n`` in rad/s.
+    """
+    return ControlLaw(
+        GAIN_TABLE,
+        np.ascontiguousarray(I_c, dtype=float),
+        float(n),
+        _weights(q1, q2, r),
+        np.ascontiguousarray(breakpoints, dtype=float),
+        np.ascontiguousarray(axis_offsets, dtype=np.int64),
+        np.ascontiguousarray(grid_gains, dtype=float),
+        np.zeros(18),
+    )
+
+
+def constant_gain_law(
+    I_c: np.ndarray, n: float, q1: float, q2: float, r: float, K: np.ndarray, kind: int = CONSTANT_GAIN
+) -> ControlLaw:
+    """A constant-gain law: ``K`` (3x6, N m per unit of the state) at every state.
+
+    ``kind`` is ``CONSTANT_GAIN`` or, in tests, ``ADVANCE_PROBE``.
+    """
+    if kind not in (CONSTANT_GAIN, ADVANCE_PROBE):
+        raise ValueError(f"constant_gain_law: kind {kind} is not a constant-gain code")
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 6):
+        raise ValueError(f"constant_gain_law: K must be 3x6, got shape {K.shape}")
+    return ControlLaw(
+        int(kind),
+        np.ascontiguousarray(I_c, dtype=float),
+        float(n),
+        _weights(q1, q2, r),
+        _DUMMY_BREAKPOINTS,
+        _DUMMY_OFFSETS,
+        _DUMMY_GRID_GAINS,
+        np.ascontiguousarray(K.reshape(18)),
+    )
+
+
+def initial_law_state(law: ControlLaw) -> np.ndarray:
+    """A fresh state array for ``law`` (empty for the stateless kinds)."""
+    return np.zeros(PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0)
+
+
+def lqr_gain(inertia: np.ndarray, q1: float, q2: float, r: float) -> np.ndarray:
+    """LQR gain ``K = R^-1 B' P`` (3x6) of the CARE at ``x = 0`` (paper eqs. 19-22, model-notes correction 5).
+
+    ``A(0) = [[0, I/4], [0, 0]]``, ``B = [0; I^-1]`` with the nominal ``inertia``
+    (kg m^2) and the weights of paper eq. 26.
+
+    Raises
+    ------
+    RiccatiError
+        When the solution does not validate (see :func:`sdre_cli.core.riccati.check_problem`).
+    """
+    # Imported here: the integrator's workers need the gain, not scipy.
+    from sdre_cli.core.dynamics import sdc_A, sdc_B
+    from sdre_cli.core.gain_table import weights
+    from sdre_cli.core.riccati import care_gain, check_care, check_problem, solve_care
+    from sdre_cli.errors import RiccatiError
+
+    I = np.ascontiguousarray(inertia, dtype=float)
+    I_inv = np.linalg.inv(I)
+    A = sdc_A(np.zeros(3), np.zeros(3), I, I_inv)
+    B = sdc_B(I_inv)
+    Q, R = weights(q1, q2, r)
+    P = solve_care(A, B, Q, R)
+    problem = check_problem(check_care(A, B, Q, R, P), P)
+    if problem is not None:
+        raise RiccatiError(f"LQR at x = 0: {problem}")
+    return care_gain(B, R, P)
+
+
+@njit(cache=True)
+def law_workspace(law) -> LawWork:
+    """Scratch buffers for ``law`` (:class:`LawWork`)."""
+    corner_weights, corner_values, cell_key = interp_workspace(law.grid_gains.shape[1])
+    return LawWork(np.empty(6), np.empty(18), corner_weights, corner_values, cell_key)
+
+
+@njit(cache=True, inline="always")
+def law_gains(law, law_state, t: float, x, work) -> None:
+    """Row-major gain ``K`` (18) of ``law`` at time ``t`` (s) and state ``x = [sigma_s, omega_e]``, in ``work.gains``.
+
+    ``K(x)`` interpolated from the grid (paper eq. 24) for ``GAIN_TABLE``, ``law.K`` otherwise.
+    """
+    gains = work.gains
+    if law.kind == GAIN_TABLE:
+        interp_gains(
+            x,
+            law.breakpoints,
+            law.axis_offsets,
+            law.grid_gains,
+            gains,
+            work.corner_weights,
+            work.corner_values,
+            work.cell_key,
+        )
+    else:
+        K = law.K
+        for g in range(18):
+            gains[g] = K[g]
+
+
+@njit(cache=True, inline="always")
+def applied_torque(law, law_state, t: float, sigma, omega_e, work):
+    """The torque the plant feels at time ``t`` (s) and state ``(sigma, omega_e)``, and the running cost.
+
+    Parameters
+    ----------
+    law : ControlLaw
+    law_state : ndarray
+        The law's state (:func:`initial_law_state`); read, never written here.
+    t : float
+        Time (s).
+    sigma : 3-vector
+        MRP relative to the orbit frame, either set (the law sees the one with ``|sigma| <= 1``).
+    omega_e : 3-vector
+        ``omega_ob^b`` (rad/s).
+    work : LawWork
+        ``work.x`` receives ``[sigma_s, omega_e]``.
+
+    Returns
+    -------
+    tau : tuple of 3 floats
+        Applied torque (N m): ``u`` plus the feedforward of model-notes correction 4.
+    cost_rate : float
+        ``x'Qx + u'Ru``, the integrand of paper eq. 18, with the virtual input
+        ``u = -K(x) x`` (paper eq. 21).
+    """
+    sigma_s = shadow_set(sigma)
+    x = work.x
+    for i in range(3):
+        x[i] = sigma_s[i]
+        x[3 + i] = omega_e[i]
+    law_gains(law, law_state, t, x, work)
+    k = work.gains
+    u0 = 0.0
+    u1 = 0.0
+    u2 = 0.0
+    for j in range(6):
+        u0 -= k[j] * x[j]
+        u1 -= k[6 + j] * x[j]
+        u2 -= k[12 + j] * x[j]
+    ff = feedforward_torque(omega_e, orbit_rate_body(sigma_s, law.n), law.I_c)
+    q = law.weights_q1_q2_r
+    cost_rate = q[0] * (x[0] ** 2 + x[1] ** 2 + x[2] ** 2) + q[1] * (x[3] ** 2 + x[4] ** 2 + x[5] ** 2)
+    cost_rate += q[2] * (u0**2 + u1**2 + u2**2)
+    return (u0 + ff[0], u1 + ff[1], u2 + ff[2]), cost_rate
+
+
+@kernel_jit
+def applied_torque_samples(law, law_state, t, sigma, omega_e, tau, work) -> None:
+    """:func:`applied_torque` at the output samples of one accepted step, into ``tau``.
+
+    ``t`` (m,) in s, ``sigma`` and ``omega_e`` (m, 3) the interpolated states (any
+    MRP set), ``tau`` (m, 3) receives N m. Every sample sees the law state of the
+    step that produced it, the one the plant felt.
+    """
+    for k in range(t.shape[0]):
+        torque, _ = applied_torque(law, law_state, t[k], sigma[k], omega_e[k], work)
+        for i in range(3):
+            tau[k, i] = torque[i]
+
+
+@kernel_jit
+def advance(law, law_state, t: float, sigma, omega_e) -> bool:
+    """Commit the law to the solution ``(sigma, omega_e)`` at time ``t`` (s); update ``law_state``.
+
+    The integrator calls this only where the solution is committed: at the
+    initial state, at every output sample, and at the end of every accepted
+    step (after a shadow-set switch), never on a rejected step or an
+    intermediate stage. ``sigma`` has ``|sigma| <= 1``.
+
+    Returns
+    -------
+    bool
+        True when the law's torque at a given state may have changed, so the
+        integrator evaluates the derivative at the step's end again. A no-op
+        returning False for ``GAIN_TABLE`` and ``CONSTANT_GAIN``.
+    """
+    if law.kind == ADVANCE_PROBE:
+        law_state[0] += 1.0
+        if law_state[0] > 1.0 and t < law_state[1]:
+            law_state[2] += 1.0
+        law_state[1] = t
+    return False

@@ -1,0 +1,20 @@
+"""How the closed-loop kernel's hot functions are compiled.
+
+:data:`kernel_jit` is ``numba.njit`` with the on-disk cache and without numba's
+reference counting (NRT). Numba increments and decrements the reference count of
+every array it binds to a variable, and an inlined function binds every array of
+every parameter pack it is given, at every call: perf put 24 % of the former
+kernel's run time, and 39 % of the packed one's, in those atomic operations on
+counts that never reach zero there. Without them a run is about 20 % faster than
+the former kernel. The hot functions allocate nothing (their caller allocates the buffers
+with NRT on), so they need no counting at all; numba then refuses, at compile
+time, any allocation in them. ``_nrt`` is numba's (underscored but long-standing)
+switch for this; it changes no floating-point operation.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+kernel_jit = njit(cache=True, _nrt=False)
+"""Decorator of a hot kernel function: compiled, cached, no reference counting, no allocation."""
