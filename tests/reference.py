@@ -1,4 +1,4 @@
-"""Readable reference of the model equations, written from model-notes.md in
+"""Readable reference of the model equations, written from docs/model.md in
 matrix form. Tests hold the compiled kernel equal to it on random states.
 """
 
@@ -69,3 +69,8 @@ def closed_loop(y, table, I_c, I_t, n, q1, q2, r):
 def random_mrp(rng, max_norm=1.0):
     v = rng.normal(size=3)
     return v / np.linalg.norm(v) * rng.uniform(0.0, max_norm)
+
+
+def random_point(rng):
+    """A random state and torque to evaluate the equations at: (sigma, omega_e [rad/s], tau [N m])."""
+    return random_mrp(rng, 1.0), rng.normal(scale=0.05, size=3), rng.normal(scale=0.01, size=3)

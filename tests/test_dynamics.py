@@ -22,9 +22,7 @@ def _perturbed(rng, I):
 def test_kernel_equations_equal_reference(rng):
     I = ref.PAPER_INERTIA
     for _ in range(200):
-        s = ref.random_mrp(rng, 1.0)
-        w = rng.normal(scale=0.05, size=3)
-        tau = rng.normal(scale=0.01, size=3)
+        s, w, tau = ref.random_point(rng)
         K = rng.normal(size=(3, 6))
         It = _perturbed(rng, I)
         sd, wd = dyn.error_dynamics(s, w, tau, np.zeros(3), It, np.linalg.inv(It), N_ORBIT)
@@ -69,13 +67,11 @@ def test_closed_loop_rhs_constant_gain_equals_reference(rng):
 
 
 def test_sdc_form_is_exact_with_virtual_input(rng):
-    """With I_t = I: xdot = A(x) x + B u, u = tau - feedforward (model-notes correction 3)."""
+    """With I_t = I: xdot = A(x) x + B u, u = tau - feedforward (docs/model.md §M3)."""
     I = ref.PAPER_INERTIA
     I_inv = np.linalg.inv(I)
     for _ in range(100):
-        s = ref.random_mrp(rng, 1.0)
-        w = rng.normal(scale=0.05, size=3)
-        tau = rng.normal(scale=0.01, size=3)
+        s, w, tau = ref.random_point(rng)
         sd, wd = dyn.error_dynamics(s, w, tau, np.zeros(3), I, I_inv, N_ORBIT)
         u = tau - np.array(dyn.feedforward_torque(w, dyn.orbit_rate_body(s, N_ORBIT), I))
         x = np.concatenate([s, w])

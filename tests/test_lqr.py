@@ -53,8 +53,7 @@ def test_lqr_gain_equals_scipy_care(paper_cfg, case_name):
 
 def test_lqr_run_matches_scipy_integration(paper_cfg):
     """Nominal case 2 with the study-layer LQR against DOP853 (rtol 1e-10) on a plain
-    numpy right-hand side of the same law: tau = -K x + feedforward (model-notes
-    correction 4) on the truth plant (correction 2)."""
+    numpy right-hand side of the same law: tau = -K x + feedforward (docs/model.md §M4) on the truth plant (§M2)."""
     case = paper_cfg.case("case2")
     I = paper_cfg.inertia
     ctl = make_controller("lqr", None, I, case)
@@ -132,9 +131,7 @@ def test_disturbance_adds_to_the_torque_in_the_plant(rng):
     """error_dynamics(tau, tau_dist) is the reference plant under tau + tau_dist."""
     I = ref.PAPER_INERTIA
     for _ in range(100):
-        s = ref.random_mrp(rng, 1.0)
-        w = rng.normal(scale=0.05, size=3)
-        tau = rng.normal(scale=0.01, size=3)
+        s, w, tau = ref.random_point(rng)
         tau_dist = rng.normal(scale=1e-4, size=3)
         It = I + np.diag(rng.uniform(-0.5, 0.5, 3))
         sd, wd = dyn.error_dynamics(s, w, tau, tau_dist, It, np.linalg.inv(It), N_ORBIT)

@@ -106,7 +106,7 @@ def test_executor_draws_items_lazily():
             yield k
 
     with LokyExecutor(2) as ex:
-        for k, _ in zip(range(5), ex.map_unordered(_square, items())):
+        for _ in zip(range(5), ex.map_unordered(_square, items())):
             pass
     assert len(drawn) <= 5 + 2 * 2  # at most two tasks in flight per worker beyond those consumed
 

@@ -1,6 +1,6 @@
 """Attitude kinematics with Modified Rodrigues Parameters (MRP).
 
-Conventions (see ``model-notes.md``):
+Conventions (see ``docs/model.md``):
 
 - ``sigma`` is the MRP of the body frame ``b`` relative to the orbit frame ``o``.
 - ``R(sigma) = C_bo`` is the *passive* direction cosine matrix: it maps

@@ -13,7 +13,7 @@ kernel (:mod:`sdre_cli.core.engine`) calls only the four functions here:
   called by the integrator only where the solution is committed;
 - :func:`law_workspace`: scratch buffers, allocated once per run.
 
-Every law applies the SDRE torque law (model-notes correction 4, replaces paper
+Every law applies the SDRE torque law (docs/model.md §M4, replaces paper
 eq. 25) with the controller's nominal inertia ``I_c``:
 ``u = -K x``, ``tau = u + S(omega_e) I_c w + S(w) I_c omega_e + S(w) I_c w - I_c S(omega_e) w``,
 ``x = [sigma_s, omega_e]`` with ``sigma_s`` the MRP set with ``|sigma_s| <= 1``;
@@ -154,7 +154,7 @@ def initial_law_state(law: ControlLaw) -> np.ndarray:
 
 
 def lqr_gain(inertia: np.ndarray, q1: float, q2: float, r: float) -> np.ndarray:
-    """LQR gain ``K = R^-1 B' P`` (3x6) of the CARE at ``x = 0`` (paper eqs. 19-22, model-notes correction 5).
+    """LQR gain ``K = R^-1 B' P`` (3x6) of the CARE at ``x = 0`` (paper eqs. 19-22, docs/model.md §M5).
 
     ``A(0) = [[0, I/4], [0, 0]]``, ``B = [0; I^-1]`` with the nominal ``inertia``
     (kg m^2) and the weights of paper eq. 26.
@@ -234,7 +234,7 @@ def applied_torque(law, law_state, t: float, sigma, omega_e, work):
     Returns
     -------
     tau : tuple of 3 floats
-        Applied torque (N m): ``u`` plus the feedforward of model-notes correction 4.
+        Applied torque (N m): ``u`` plus the feedforward of docs/model.md §M4.
     cost_rate : float
         ``x'Qx + u'Ru``, the integrand of paper eq. 18, with the virtual input
         ``u = -K(x) x`` (paper eq. 21).

@@ -1,6 +1,6 @@
 """Error-coordinate attitude dynamics relative to a circular orbit frame.
 
-These are the corrected equations of ``model-notes.md`` (corrections 1-4);
+These are the corrected equations of ``docs/model.md`` (§M1-§M4);
 the paper's eqs. 12, 15 and 25 are wrong as printed. With ``x = [sigma, omega_e]``:
 
 - orbit rate in body axes: ``w = R(sigma) omega_io^o`` with ``omega_io^o = [0, -n, 0]``;
@@ -76,8 +76,8 @@ def sdc_B(I_inv: np.ndarray) -> np.ndarray:
 def feedforward_torque(omega_e, w, I: np.ndarray):
     """Torque that turns the virtual input into the applied one, ``tau = u + this`` (N m).
 
-    ``S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w`` (model-notes
-    correction 4), with the controller's inertia ``I``. Returns a tuple.
+    ``S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w`` (docs/model.md §M4), with the
+    controller's inertia ``I``. Returns a tuple.
     """
     Iw = mat_vec(I, w)
     a = cross(omega_e, Iw)
@@ -92,7 +92,7 @@ def torque_law(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.ndar
     """Torque ``tau`` (N m) of the control law for the gain ``K`` (3x6) at ``x = [sigma, omega_e]``.
 
     ``tau = -K x + S(omega_e) I w + S(w) I omega_e + S(w) I w - I S(omega_e) w``
-    (model-notes correction 4), with the controller's inertia ``I``. A plain-array
+    (docs/model.md §M4), with the controller's inertia ``I``. A plain-array
     form for tests and analysis; the kernel's law is
     :func:`sdre_cli.core.controllers.applied_torque`.
     """

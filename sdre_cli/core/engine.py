@@ -185,7 +185,7 @@ def make_samples(t: np.ndarray) -> Samples:
 def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
     """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop at time ``t`` (s), into ``dy``.
 
-    The truth plant (model-notes correction 2) under the law's applied torque
+    The truth plant (docs/model.md §M2) under the law's applied torque
     and the plant's disturbance; ``J`` integrates the law's cost rate (paper
     eq. 18) and ``E`` the norm of the applied torque.
     """

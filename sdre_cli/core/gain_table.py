@@ -1,6 +1,6 @@
 """SDRE gain tables over a 6-D rectangular grid, and their interpolation.
 
-The SDRE (paper eqs. 19-22, model-notes correction 5) is solved at every
+The SDRE (paper eqs. 19-22, docs/model.md §M5) is solved at every
 breakpoint ``x = [sigma_1, sigma_2, sigma_3, omega_1, omega_2, omega_3]`` of a
 rectangular grid (omega in rad/s). In flight the 18 gains ``k_ij`` (paper
 eq. 24) are interpolated multilinearly.

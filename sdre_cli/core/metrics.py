@@ -20,6 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
+from sdre_cli.core.attitude import principal_angle
+
 METRIC_UNITS = {
     "max_torque_Nm": "N m",
     "max_torque_norm_Nm": "N m",
@@ -45,23 +47,22 @@ def settling_time(t: np.ndarray, angle_deg: np.ndarray, threshold_deg: float) ->
 
 
 @njit(cache=True)
-def _sample_metrics(t, sigma, tau, threshold_deg):
+def _sample_metrics(t, angle_deg, tau, threshold_deg):
     n = len(t)
-    angle = np.empty(n)
     max_abs = 0.0
     max_norm = 0.0
     for k in range(n):
-        angle[k] = math.degrees(4.0 * math.atan(math.sqrt(sigma[k, 0] ** 2 + sigma[k, 1] ** 2 + sigma[k, 2] ** 2)))
         max_abs = max(max_abs, abs(tau[k, 0]), abs(tau[k, 1]), abs(tau[k, 2]))
         max_norm = max(max_norm, math.sqrt(tau[k, 0] ** 2 + tau[k, 1] ** 2 + tau[k, 2] ** 2))
-    return max_abs, max_norm, settling_time(t, angle, threshold_deg), angle[n - 1]
+    return max_abs, max_norm, settling_time(t, angle_deg, threshold_deg), angle_deg[n - 1]
 
 
 def run_metrics(
     t: np.ndarray, sigma: np.ndarray, tau: np.ndarray, effort_Ns: float, cost_J: float, threshold_deg: float
 ) -> dict[str, float]:
     """All metrics of :data:`METRIC_UNITS` for one run's (finite) samples (see module docstring)."""
-    max_abs, max_norm, settle, final = _sample_metrics(t, sigma, tau, threshold_deg)
+    angle_deg = np.degrees(principal_angle(sigma))
+    max_abs, max_norm, settle, final = _sample_metrics(t, angle_deg, tau, threshold_deg)
     return {
         "max_torque_Nm": float(max_abs),
         "max_torque_norm_Nm": float(max_norm),

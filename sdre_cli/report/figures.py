@@ -212,6 +212,23 @@ def _runs_and_times(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, int | N
     return runs, t, i0
 
 
+def _montecarlo_figure(traj, columns, what, case, level, fig_no, note, nrows, figsize):
+    """The frame of a Monte Carlo figure: ``(fig, axes, runs, t, i0)``, or ``(placeholder, None, ...)``
+    when the scenario has no finite sample of ``columns``."""
+    if not _has_data(traj, columns):
+        title = _title(f"{what}, {case}, {level} inertia uncertainty", fig_no)
+        return (
+            placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=figsize),
+            None,
+            None,
+            None,
+        )
+    runs, t, i0 = _runs_and_times(traj)
+    fig, axes = plt.subplots(nrows, 1, figsize=figsize, sharex=True, constrained_layout=True)
+    fig.suptitle(_title(f"{what}, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
+    return fig, axes, runs, t, i0
+
+
 def montecarlo_attitude(
     traj: pd.DataFrame, case: str, level: str, fig_no: int | None = None, note: str | None = None
 ) -> Figure:
@@ -220,13 +237,12 @@ def montecarlo_attitude(
     ``note`` (e.g. failed or missing runs) is shown above the plot; without any
     finite sample the figure is a :func:`placeholder`.
     """
-    if not _has_data(traj, SIGMA_COLUMNS):
-        title = _title(f"Attitude error, {case}, {level} inertia uncertainty", fig_no)
-        return placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=(8, 9))
-    runs, t, i0 = _runs_and_times(traj)
-    n_t = len(t)
-    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
-    sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, n_t) for i in range(3)], axis=-1)
+    fig, axes, runs, t, i0 = _montecarlo_figure(
+        traj, SIGMA_COLUMNS, "Attitude error", case, level, fig_no, note, 4, (8, 9)
+    )
+    if axes is None:
+        return fig
+    sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, len(t)) for i in range(3)], axis=-1)
     for i in range(3):
         _overlay(axes[i], t, sig[:, :, i], None if i0 is None else sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
     ang = np.degrees(principal_angle(sig))
@@ -235,7 +251,6 @@ def montecarlo_attitude(
     axes[3].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize=8)
     _note(axes[0], note)
-    fig.suptitle(_title(f"Attitude error, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
     return fig
 
 
@@ -247,20 +262,16 @@ def montecarlo_torque(
     ``note`` (e.g. failed or missing runs) is shown above the plot; without any
     finite sample the figure is a :func:`placeholder`.
     """
-    if not _has_data(traj, TAU_COLUMNS):
-        title = _title(f"Torque, {case}, {level} inertia uncertainty", fig_no)
-        return placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=(8, 8))
-    runs, t, i0 = _runs_and_times(traj)
-    n_t = len(t)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True, constrained_layout=True)
+    fig, axes, runs, t, i0 = _montecarlo_figure(traj, TAU_COLUMNS, "Torque", case, level, fig_no, note, 3, (8, 8))
+    if axes is None:
+        return fig
     for i in range(3):
-        tau = _pivot(traj, f"tau_{i + 1}", runs, n_t)
+        tau = _pivot(traj, f"tau_{i + 1}", runs, len(t))
         _overlay(axes[i], t, tau, None if i0 is None else tau[i0], f"$\\tau_{i + 1}$ [N m]")
         _limit_lines(axes[i], limit_Nm, _peak(tau))
     axes[-1].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize=8)
     _note(axes[0], note)
-    fig.suptitle(_title(f"Torque, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
     return fig
 
 
