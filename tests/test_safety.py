@@ -243,7 +243,7 @@ def test_second_writer_is_refused_naming_the_holder(study):
 
 
 def test_concurrent_montecarlo_runs_one_wins_one_is_refused(tmp_path):
-    cfg = yaml_config(tmp_path, runs=60, step=1.0, horizon=3000.0)
+    cfg = yaml_config(tmp_path, runs=1500, step=1.0, horizon=3000.0)  # ~8 s: still running when the second comes
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(cfg), "--out", str(out), "--jobs", "1"]
     first = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -257,7 +257,7 @@ def test_concurrent_montecarlo_runs_one_wins_one_is_refused(tmp_path):
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     runs, meta = read_runs(out)
-    assert len(runs) == 2 * 61
+    assert len(runs) == 2 * 1501
 
 
 # ---------------------------------------------------------------- 5. no orphaned workers

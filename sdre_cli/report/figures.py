@@ -217,12 +217,8 @@ def _montecarlo_figure(traj, columns, what, case, level, fig_no, note, nrows, fi
     when the scenario has no finite sample of ``columns``."""
     if not _has_data(traj, columns):
         title = _title(f"{what}, {case}, {level} inertia uncertainty", fig_no)
-        return (
-            placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=figsize),
-            None,
-            None,
-            None,
-        )
+        frame = placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=figsize)
+        return frame, None, None, None, None
     runs, t, i0 = _runs_and_times(traj)
     fig, axes = plt.subplots(nrows, 1, figsize=figsize, sharex=True, constrained_layout=True)
     fig.suptitle(_title(f"{what}, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
