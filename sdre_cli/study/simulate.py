@@ -56,6 +56,13 @@ class Scenario:
         Horizon, output step and tolerances.
     settle_threshold_deg : float
         Threshold of ``settling_time_s`` (deg).
+    torque_limit_Nm : ndarray, shape (3,), optional
+        Actuator limit per axis (N m); the applied torque is clipped to it. None: no limit.
+    gravity_gradient : bool
+        Whether the truth plant feels the gravity-gradient torque (the controller does not know of it).
+    control_period_s : float, optional
+        Sampled controller: the torque is computed at multiples of this period (s) and held
+        between them (zero-order hold). None: continuous.
     """
 
     sigma0: np.ndarray
@@ -63,6 +70,9 @@ class Scenario:
     mean_motion_rad_s: float
     simulation: Simulation
     settle_threshold_deg: float = 1.0
+    torque_limit_Nm: np.ndarray | None = None
+    gravity_gradient: bool = False
+    control_period_s: float | None = None
 
     @classmethod
     def from_config(cls, cfg: StudyConfig) -> Scenario:
