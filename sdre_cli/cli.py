@@ -63,7 +63,7 @@ def _say_if_compiling() -> None:
     from sdre_cli.core import kernel_is_cached
 
     if not kernel_is_cached():
-        _say("compiling the simulation kernel, once per machine, about 30 s")
+        _say("compiling the simulation kernel, once per machine, about 20 s")
 
 
 @app.command("build-table")

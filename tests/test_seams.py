@@ -129,3 +129,24 @@ def test_readme_notebook_example_runs(tmp_path):
     study = open_study(tmp_path / "results" / "paper")
     assert np.isclose(study.trajectories("case2", "10pct", runs=[0])["t"].max(), 300.0)
     assert isinstance(study.dataset.to_table(), pa.Table)
+
+
+def test_cold_cache_is_detected_and_announced(tmp_path, monkeypatch):
+    import os
+
+    from typer.testing import CliRunner
+
+    import sdre_cli.core
+    from sdre_cli.cli import app
+
+    probe = [sys.executable, "-c", "from sdre_cli.core import kernel_is_cached; print(kernel_is_cached())"]
+    empty = subprocess.run(probe, capture_output=True, text=True, env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)})
+    assert empty.stdout.strip() == "False"
+    monkeypatch.setattr(sdre_cli.core, "kernel_is_cached", lambda: False)
+    d = small_config()
+    d["cases"] = d["cases"][:1]
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    r = CliRunner().invoke(app, ["simulate", str(cfg)])
+    assert r.exit_code == 0, r.output
+    assert "compiling the simulation kernel, once per machine, about 20 s" in r.output
