@@ -65,6 +65,9 @@ TOLERANCES: dict[str, Tolerance] = {
     "final_angle_deg": Tolerance(atol=1e-4),  # deg
     "effort_Ns": Tolerance(atol=1e-9, rtol=1e-6),  # N m s
     "cost_J": Tolerance(atol=1e-9, rtol=1e-6),
+    "max_command_torque_Nm": Tolerance(atol=1e-9),  # N m
+    "saturated_fraction": Tolerance(atol=1e-12),
+    "off_grid_fraction": Tolerance(atol=1e-12),
     "t": Tolerance(atol=1e-9),  # s
     **{f"sigma_{i}": Tolerance(atol=1e-7) for i in (1, 2, 3)},
     **{f"omega_{i}": Tolerance(atol=1e-9) for i in (1, 2, 3)},  # rad/s
@@ -202,7 +205,8 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
                     "exact",
                 )
             )
-    metric_cols = [c for c, _ in INERTIA_ENTRIES] + list(METRIC_UNITS)
+    # Columns a reader filled into an older golden file were not stored: not compared.
+    metric_cols = [c for c, _ in INERTIA_ENTRIES] + [m for m in METRIC_UNITS if m not in meta.get("filled_columns", ())]
     for (c, lv), g in old_runs.groupby(["case", "level"], sort=False):
         d, n = _compare_columns(f"{c}/{lv}", g, new_runs.loc[g.index], metric_cols, run_col="run")
         diffs += d

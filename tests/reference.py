@@ -74,3 +74,9 @@ def random_mrp(rng, max_norm=1.0):
 def random_point(rng):
     """A random state and torque to evaluate the equations at: (sigma, omega_e [rad/s], tau [N m])."""
     return random_mrp(rng, 1.0), rng.normal(scale=0.05, size=3), rng.normal(scale=0.01, size=3)
+
+
+def gravity_gradient(sigma, I_t, n):
+    """Gravity-gradient torque 3 n^2 z_b x I_t z_b (docs/model.md §M2a), z_b = R(sigma) [0, 0, 1] (N m)."""
+    z_b = R(sigma) @ np.array([0.0, 0.0, 1.0])
+    return 3.0 * n**2 * np.cross(z_b, I_t @ z_b)

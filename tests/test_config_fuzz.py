@@ -294,3 +294,49 @@ def test_config_fuzz_fields(ops):
     for op in ops:
         _apply(data, op)
     _check(yaml.safe_dump(data, sort_keys=False, allow_unicode=True, width=120).encode())
+
+
+ISSUE12_BASE = copy.deepcopy(BASE)
+ISSUE12_BASE["actuator"] = {"torque_limit_Nm": 0.02}
+ISSUE12_BASE["environment"] = {"gravity_gradient": True}
+ISSUE12_BASE["simulation"]["control_period_s"] = 1.0
+ISSUE12_BASE["requirements"]["final_angle_max_deg"] = 0.25
+ISSUE12_BASE["montecarlo"]["levels"][0].update(initial_angle_deg=10, initial_rate_deg_s=0.01)
+ISSUE12_SWEEP = copy.deepcopy(ISSUE12_BASE)
+del ISSUE12_SWEEP["montecarlo"]["levels"]
+ISSUE12_SWEEP["montecarlo"]["sweep"] = {
+    "mode": "principal",
+    "percent": [0, 5, 10],
+    "axis_angle_deg_per_percent": 0.5,
+    "initial_angle_deg": 5,
+}
+ISSUE12_LEAVES = [
+    ("actuator", "torque_limit_Nm"),
+    ("environment", "gravity_gradient"),
+    ("simulation", "control_period_s"),
+    ("requirements", "final_angle_max_deg"),
+    ("montecarlo", "levels", 0, "initial_angle_deg"),
+    ("montecarlo", "levels", 0, "initial_rate_deg_s"),
+    ("montecarlo", "sweep"),
+    ("montecarlo", "sweep", "percent"),
+    ("montecarlo", "sweep", "percent", 1),
+    ("montecarlo", "sweep", "mode"),
+    ("montecarlo", "sweep", "axis_angle_deg_per_percent"),
+    ("montecarlo", "sweep", "initial_angle_deg"),
+]
+
+
+@settings(
+    max_examples=150, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow]
+)
+@given(
+    st.booleans(),
+    st.lists(st.tuples(st.just("set"), st.sampled_from(ISSUE12_LEAVES), values), min_size=1, max_size=3),
+)
+def test_config_fuzz_issue12_fields(use_sweep, ops):
+    """The actuator, environment, control-period, final-pointing, initial-dispersion and sweep keys
+    set to hostile values (on a config that has them all, with levels or with a sweep)."""
+    data = copy.deepcopy(ISSUE12_SWEEP if use_sweep else ISSUE12_BASE)
+    for op in ops:
+        _apply(data, op)
+    _check(yaml.safe_dump(data, sort_keys=False, allow_unicode=True, width=120).encode())

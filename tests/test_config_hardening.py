@@ -597,3 +597,52 @@ def test_format_bytes():
     assert format_bytes(22 * GiB + GiB // 10) == "22.1 GiB"
     assert format_bytes(3 * 2**60 * 1024) == "3.07e+03 EiB"
     assert format_bytes(10**400).startswith("about 10^")
+
+
+# ---------------------------------------------------------------- issue 12 keys: one line, exit 2, nothing written
+
+
+def _issue12(mutate) -> dict:
+    d = _paper()
+    mutate(d)
+    return d
+
+
+ISSUE12_BAD = [
+    (lambda d: d.update(actuator={"torque_limit_Nm": 0}), "actuator.torque_limit_Nm: must be > 0"),
+    (lambda d: d.update(actuator={"torque_limit_Nm": -0.02}), "actuator.torque_limit_Nm: must be > 0"),
+    (lambda d: d.update(actuator={"torque_limit_Nm": [0.02, -1, 0.02]}), "actuator.torque_limit_Nm[1]: must be > 0"),
+    (lambda d: d["simulation"].update(control_period_s=0), "simulation.control_period_s: must be > 0"),
+    (lambda d: d["simulation"].update(control_period_s=-2), "simulation.control_period_s: must be > 0"),
+    (lambda d: d["simulation"].update(control_period_s=3000.5), "simulation.control_period_s: must not be longer"),
+    (lambda d: d["montecarlo"]["levels"][1].update(initial_angle_deg=190), "levels[1].initial_angle_deg: must be <="),
+    (
+        lambda d: d["montecarlo"].update(sweep={"percent": []}) or d["montecarlo"].pop("levels"),
+        "montecarlo.sweep.percent: must be a non-empty list",
+    ),
+    (lambda d: d["montecarlo"].update(sweep={"percent": [0, 5]}), "montecarlo.sweep: cannot be given beside"),
+]
+
+
+@pytest.mark.parametrize("mutate,part", ISSUE12_BAD, ids=[p for _, p in ISSUE12_BAD])
+def test_issue12_bad_input_is_one_line_exit_2_nothing_written(tmp_path, mutate, part):
+    config = _write(tmp_path, _issue12(mutate))
+    _load_error(config, part)
+    _cli_refuses(tmp_path, config, part)
+
+
+def test_issue12_keys_unset_keep_the_paper_hash():
+    plain = parse_config(_paper(), "x.yaml")
+    assert plain.config_hash == load_config(PAPER).config_hash
+    assert set(plain.normalized) == {
+        "name",
+        "inertia_kg_m2",
+        "altitude_km",
+        "sigma0",
+        "omega0_rad_s",
+        "breakpoints",
+        "cases",
+        "simulation",
+        "requirements",
+        "montecarlo",
+    }

@@ -6,11 +6,14 @@ kernel (:mod:`sdre_cli.core.engine`) calls only the four functions here:
 - :func:`applied_torque`: the torque the plant feels, and the law's running cost.
   It is the only place the applied torque is computed: the right-hand side and
   the output samples both call it, so the stored ``tau_i`` is the torque the
-  plant felt (an actuator limit goes here, once);
+  plant felt. The actuator limit (a per-axis clip, ``ControlLaw.torque_limit``)
+  and the zero-order hold of a sampled law (``ControlLaw.hold_period``, the
+  held command in the law state) are applied here, once, for every kind;
 - :func:`applied_torque_samples`: one accepted step's output samples at once
   (a loop over :func:`applied_torque` today; a law may evaluate them together);
 - :func:`advance`: the law's state (a float array beside the pack) moves on,
-  called by the integrator only where the solution is committed;
+  called by the integrator only where the solution is committed; a sampled
+  law recomputes its held command there at a hold boundary;
 - :func:`law_workspace`: scratch buffers, allocated once per run.
 
 Every law applies the SDRE torque law (docs/model.md §M4, replaces paper
@@ -59,7 +62,19 @@ PROBE_STATE_SIZE = 3
 """Law state of ``ADVANCE_PROBE``: ``[calls, time of the last call (s), calls whose time went backwards]``."""
 
 ControlLaw = namedtuple(
-    "ControlLaw", ["kind", "I_c", "n", "weights_q1_q2_r", "breakpoints", "axis_offsets", "grid_gains", "K"]
+    "ControlLaw",
+    [
+        "kind",
+        "I_c",
+        "n",
+        "weights_q1_q2_r",
+        "breakpoints",
+        "axis_offsets",
+        "grid_gains",
+        "K",
+        "torque_limit",
+        "hold_period",
+    ],
 )
 ControlLaw.__doc__ = """Parameter pack of a control law (one numba type for every kind).
 
@@ -81,6 +96,13 @@ grid_gains : ndarray, shape (N, 18)
     Row-major ``K`` at every grid point (``GAIN_TABLE``).
 K : ndarray, shape (18,)
     Row-major constant gain (``CONSTANT_GAIN``, ``ADVANCE_PROBE``), N m per unit of the state.
+torque_limit : ndarray, shape (3,)
+    Actuator limit per body axis (N m): the command torque is clipped to
+    ``[-limit_i, limit_i]`` (docs/model.md §M10). ``inf``: no limit (the default).
+hold_period : float
+    Sampled controller (docs/model.md §M11): the command is computed at
+    ``t0 + k hold_period`` (s) and held in between (zero-order hold). ``0``: continuous
+    (the default). Any kind can be sampled (:func:`with_actuator`).
 """
 
 LawWork = namedtuple("LawWork", ["x", "gains", "corner_weights", "corner_values", "cell_key"])
@@ -91,6 +113,11 @@ Contents never carry over in a way that changes a result."""
 # The dummy grid of a constant-gain law: two breakpoints per axis, zero gains.
 _DUMMY_BREAKPOINTS, _DUMMY_OFFSETS = flatten_breakpoints((np.array([-1.0, 1.0]),) * 6)
 _DUMMY_GRID_GAINS = np.zeros((64, 18))
+_NO_LIMIT = np.full(3, np.inf)
+
+HOLD_STATE_SIZE = 7
+"""Law state appended by a sampled law (``hold_period > 0``): ``[index k of the last
+hold boundary, held command torque (3, N m), held virtual input u (3, N m)]``."""
 
 
 def _weights(q1: float, q2: float, r: float) -> np.ndarray:
@@ -121,6 +148,8 @@ def gain_table_law(
         np.ascontiguousarray(axis_offsets, dtype=np.int64),
         np.ascontiguousarray(grid_gains, dtype=float),
         np.zeros(18),
+        _NO_LIMIT.copy(),
+        0.0,
     )
 
 
@@ -145,12 +174,36 @@ def constant_gain_law(
         _DUMMY_OFFSETS,
         _DUMMY_GRID_GAINS,
         np.ascontiguousarray(K.reshape(18)),
+        _NO_LIMIT.copy(),
+        0.0,
     )
 
 
+def with_actuator(law: ControlLaw, torque_limit_Nm: np.ndarray | None, hold_period_s: float | None) -> ControlLaw:
+    """``law`` with an actuator limit and/or a zero-order hold, for any kind of law.
+
+    Parameters
+    ----------
+    law : ControlLaw
+    torque_limit_Nm : ndarray, shape (3,), optional
+        Limit per body axis (N m), > 0; None: no limit.
+    hold_period_s : float, optional
+        Control period (s), > 0; None: continuous.
+    """
+    if torque_limit_Nm is None and hold_period_s is None:
+        return law  # the packs are built without a limit or a hold
+    limit = _NO_LIMIT.copy() if torque_limit_Nm is None else np.array(torque_limit_Nm, dtype=float).reshape(3)
+    period = 0.0 if hold_period_s is None else float(hold_period_s)
+    return law._replace(torque_limit=limit, hold_period=period)
+
+
 def initial_law_state(law: ControlLaw) -> np.ndarray:
-    """A fresh state array for ``law`` (empty for the stateless kinds)."""
-    return np.zeros(PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0)
+    """A fresh state array for ``law``: the kind's own state (empty for the stateless kinds), then,
+    for a sampled law, the :data:`HOLD_STATE_SIZE` entries of the hold."""
+    size = PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
+    if law.hold_period > 0.0:
+        size += HOLD_STATE_SIZE
+    return np.zeros(size)
 
 
 def lqr_gain(inertia: np.ndarray, q1: float, q2: float, r: float) -> np.ndarray:
@@ -214,6 +267,36 @@ def law_gains(law, law_state, t: float, x, work) -> None:
 
 
 @njit(cache=True, inline="always")
+def law_command(law, law_state, t: float, sigma_s, omega_e, x, work):
+    """The continuous law's command at ``x = [sigma_s, omega_e]`` (``x`` is ``work.x``, filled) and time ``t`` (s).
+
+    Returns the command torque (N m, ``u`` plus the feedforward of docs/model.md
+    §M4) and the virtual input ``u = -K(x) x`` (paper eq. 21), as tuples.
+    """
+    law_gains(law, law_state, t, x, work)
+    k = work.gains
+    u0 = 0.0
+    u1 = 0.0
+    u2 = 0.0
+    for j in range(6):
+        u0 -= k[j] * x[j]
+        u1 -= k[6 + j] * x[j]
+        u2 -= k[12 + j] * x[j]
+    ff = feedforward_torque(omega_e, orbit_rate_body(sigma_s, law.n), law.I_c)
+    return (u0 + ff[0], u1 + ff[1], u2 + ff[2]), (u0, u1, u2)
+
+
+@njit(cache=True, inline="always")
+def _clip(v: float, limit: float) -> float:
+    # Comparisons, not min/max: a NaN command stays NaN (the run fails, docs/model.md §M8).
+    if v > limit:
+        return limit
+    if v < -limit:
+        return -limit
+    return v
+
+
+@njit(cache=True, inline="always")
 def applied_torque(law, law_state, t: float, sigma, omega_e, work):
     """The torque the plant feels at time ``t`` (s) and state ``(sigma, omega_e)``, and the running cost.
 
@@ -234,65 +317,85 @@ def applied_torque(law, law_state, t: float, sigma, omega_e, work):
     Returns
     -------
     tau : tuple of 3 floats
-        Applied torque (N m): ``u`` plus the feedforward of docs/model.md §M4.
+        Applied torque (N m): the command clipped per axis to ``law.torque_limit``
+        (docs/model.md §M10).
+    command : tuple of 3 floats
+        The command torque before the clip (N m): ``u`` plus the feedforward of
+        docs/model.md §M4, or, for a sampled law, the command held since the last
+        hold boundary (§M11).
     cost_rate : float
         ``x'Qx + u'Ru``, the integrand of paper eq. 18, with the virtual input
-        ``u = -K(x) x`` (paper eq. 21).
+        ``u = -K(x) x`` (paper eq. 21; the held one for a sampled law) and the current ``x``.
     """
     sigma_s = shadow_set(sigma)
     x = work.x
     for i in range(3):
         x[i] = sigma_s[i]
         x[3 + i] = omega_e[i]
-    law_gains(law, law_state, t, x, work)
-    k = work.gains
-    u0 = 0.0
-    u1 = 0.0
-    u2 = 0.0
-    for j in range(6):
-        u0 -= k[j] * x[j]
-        u1 -= k[6 + j] * x[j]
-        u2 -= k[12 + j] * x[j]
-    ff = feedforward_torque(omega_e, orbit_rate_body(sigma_s, law.n), law.I_c)
+    if law.hold_period > 0.0:
+        o = law_state.shape[0] - HOLD_STATE_SIZE
+        cmd = (law_state[o + 1], law_state[o + 2], law_state[o + 3])
+        u = (law_state[o + 4], law_state[o + 5], law_state[o + 6])
+    else:
+        cmd, u = law_command(law, law_state, t, sigma_s, omega_e, x, work)
     q = law.weights_q1_q2_r
     cost_rate = q[0] * (x[0] ** 2 + x[1] ** 2 + x[2] ** 2) + q[1] * (x[3] ** 2 + x[4] ** 2 + x[5] ** 2)
-    cost_rate += q[2] * (u0**2 + u1**2 + u2**2)
-    return (u0 + ff[0], u1 + ff[1], u2 + ff[2]), cost_rate
+    cost_rate += q[2] * (u[0] ** 2 + u[1] ** 2 + u[2] ** 2)
+    lim = law.torque_limit
+    tau = (_clip(cmd[0], lim[0]), _clip(cmd[1], lim[1]), _clip(cmd[2], lim[2]))
+    return tau, cmd, cost_rate
 
 
 @kernel_jit
-def applied_torque_samples(law, law_state, t, sigma, omega_e, tau, work) -> None:
-    """:func:`applied_torque` at the output samples of one accepted step, into ``tau``.
+def applied_torque_samples(law, law_state, t, sigma, omega_e, tau, tau_command, work) -> None:
+    """:func:`applied_torque` at the output samples of one accepted step, into ``tau`` and ``tau_command``.
 
     ``t`` (m,) in s, ``sigma`` and ``omega_e`` (m, 3) the interpolated states (any
-    MRP set), ``tau`` (m, 3) receives N m. Every sample sees the law state of the
+    MRP set), ``tau`` (m, 3) receives the applied torque and ``tau_command`` (m, 3)
+    the command before the clip (N m). Every sample sees the law state of the
     step that produced it, the one the plant felt.
     """
     for k in range(t.shape[0]):
-        torque, _ = applied_torque(law, law_state, t[k], sigma[k], omega_e[k], work)
+        torque, cmd, _ = applied_torque(law, law_state, t[k], sigma[k], omega_e[k], work)
         for i in range(3):
             tau[k, i] = torque[i]
+            tau_command[k, i] = cmd[i]
 
 
 @kernel_jit
-def advance(law, law_state, t: float, sigma, omega_e) -> bool:
+def advance(law, law_state, t: float, sigma, omega_e, work, at_boundary: bool) -> bool:
     """Commit the law to the solution ``(sigma, omega_e)`` at time ``t`` (s); update ``law_state``.
 
     The integrator calls this only where the solution is committed: at the
     initial state, at every output sample, and at the end of every accepted
     step (after a shadow-set switch), never on a rejected step or an
-    intermediate stage. ``sigma`` has ``|sigma| <= 1``.
+    intermediate stage. ``sigma`` has ``|sigma| <= 1``. ``at_boundary`` is True
+    at the initial state and at the end of a step that landed on a hold
+    boundary ``t0 + k law.hold_period`` (only for a sampled law): there the held
+    command and virtual input are recomputed from this state (docs/model.md §M11).
 
     Returns
     -------
     bool
         True when the law's torque at a given state may have changed, so the
-        integrator evaluates the derivative at the step's end again. A no-op
-        returning False for ``GAIN_TABLE`` and ``CONSTANT_GAIN``.
+        integrator evaluates the derivative at the step's end again: a sampled
+        law at a boundary. False for ``GAIN_TABLE`` and ``CONSTANT_GAIN`` otherwise.
     """
     if law.kind == ADVANCE_PROBE:
         law_state[0] += 1.0
         if law_state[0] > 1.0 and t < law_state[1]:
             law_state[2] += 1.0
         law_state[1] = t
+    if at_boundary and law.hold_period > 0.0:
+        x = work.x
+        for i in range(3):
+            x[i] = sigma[i]
+            x[3 + i] = omega_e[i]
+        cmd, u = law_command(law, law_state, t, (sigma[0], sigma[1], sigma[2]), omega_e, x, work)
+        o = law_state.shape[0] - HOLD_STATE_SIZE
+        law_state[o] += 1.0
+        for i in range(3):
+            law_state[o + 1 + i] = cmd[i]
+            law_state[o + 4 + i] = u[i]
+        return True
     return False

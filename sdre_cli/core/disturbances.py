@@ -14,10 +14,10 @@ Codes
 -----
 ``NO_DISTURBANCE`` (0)
     ``tau_dist = 0``; no parameters. The paper's model.
-
-The gravity-gradient torque ``3 n^2 o_3 x I_t o_3`` (``o_3`` the nadir axis in
-body components) is the next model; it needs no parameters beyond the plant's
-``I_t`` and ``n``.
+``GRAVITY_GRADIENT`` (1)
+    ``tau_gg = 3 n^2 z_b x (I_t z_b)`` (docs/model.md §M2a), ``z_b = R(sigma) [0, 0, 1]``
+    the orbit frame's nadir axis in body components, ``I_t`` the plant's true
+    inertia, ``n`` its mean motion; no parameters beyond those of the plant.
 """
 
 from __future__ import annotations
@@ -26,9 +26,13 @@ import math
 
 from numba import njit
 
-NO_DISTURBANCE = 0
+from sdre_cli.core.attitude import cross, mrp_rotate
+from sdre_cli.core.dynamics import mat_vec
 
-DISTURBANCE_KINDS = {NO_DISTURBANCE: "none"}
+NO_DISTURBANCE = 0
+GRAVITY_GRADIENT = 1
+
+DISTURBANCE_KINDS = {NO_DISTURBANCE: "none", GRAVITY_GRADIENT: "gravity gradient"}
 """Every disturbance code and its name."""
 
 
@@ -53,4 +57,25 @@ def disturbance_torque(plant, t: float, sigma, omega_e):
     """
     if plant.disturbance_kind == NO_DISTURBANCE:
         return (0.0, 0.0, 0.0)
+    if plant.disturbance_kind == GRAVITY_GRADIENT:
+        return gravity_gradient_torque(sigma, plant.I_t, plant.n)
     return (math.nan, math.nan, math.nan)
+
+
+@njit(cache=True, inline="always")
+def gravity_gradient_torque(sigma, I_t, n: float):
+    """Gravity-gradient torque ``3 n^2 z_b x (I_t z_b)`` (N m, body axes; docs/model.md §M2a).
+
+    Parameters
+    ----------
+    sigma : 3-vector
+        MRP of the body relative to the orbit frame (either set: ``R`` is the same).
+    I_t : ndarray, shape (3, 3)
+        True inertia (kg m^2).
+    n : float
+        Orbit mean motion (rad/s); ``n^2 = mu / a^3`` on a circular orbit.
+    """
+    z_b = mrp_rotate(sigma, (0.0, 0.0, 1.0))
+    c = cross(z_b, mat_vec(I_t, z_b))
+    k = 3.0 * n * n
+    return (k * c[0], k * c[1], k * c[2])

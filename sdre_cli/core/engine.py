@@ -39,6 +39,13 @@ accepted step at each output sample it produced (in time order) and at its end,
 never on a rejected step or an intermediate stage. When an advance reports that
 the law changed, the derivative at the step's end (FSAL) is evaluated again.
 
+A sampled law (``law.hold_period > 0``, docs/model.md §M11) holds its command
+between the boundaries ``t0 + k hold_period``: no step crosses one (a step that
+would is cut to end on it), and after the step that lands on it the law
+recomputes the held command (``advance`` with ``at_boundary``), the FSAL
+derivative is evaluated again, and an output sample at the boundary stores the
+new held torque. A continuous law never takes these branches.
+
 The equations come from :mod:`sdre_cli.core.dynamics`, the laws from
 :mod:`sdre_cli.core.controllers` and the disturbances from
 :mod:`sdre_cli.core.disturbances`; this module only integrates.
@@ -140,10 +147,12 @@ StepControl.__doc__ = """Integrator settings: relative tolerance, absolute toler
 omega_e (rad/s), the most steps (accepted + rejected), and the ``|omega_e|`` (rad/s)
 above which a run has diverged."""
 
-Samples = namedtuple("Samples", ["t", "sigma", "omega_e", "tau"])
+Samples = namedtuple("Samples", ["t", "sigma", "omega_e", "tau", "tau_command"])
 Samples.__doc__ = """Output times ``t`` (n,) in s, starting at the initial time, and the arrays
 (n, 3) the kernel fills: ``sigma`` (|sigma| <= 1), ``omega_e`` (rad/s), ``tau`` (N m,
-the torque the plant felt); rows after a failure are NaN."""
+the torque the plant felt, after the actuator clip) and ``tau_command`` (N m, the
+law's command before the clip, docs/model.md §M10); rows after a failure are NaN.
+At a hold boundary (§M11) a sample stores the torque held from that instant on."""
 
 IntegratorWork = namedtuple(
     "IntegratorWork", ["y", "f", "y_stage", "y_new", "stage_derivs", "err", "dense_coeffs", "f_probe", "atol"]
@@ -178,7 +187,7 @@ def make_step_control(
 def make_samples(t: np.ndarray) -> Samples:
     """:class:`Samples` at the output times ``t`` (s), with fresh arrays to fill."""
     t = np.ascontiguousarray(t, dtype=float)
-    return Samples(t, np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)))
+    return Samples(t, np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)))
 
 
 @kernel_jit
@@ -191,7 +200,7 @@ def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy
     """
     sigma = (y[0], y[1], y[2])
     omega_e = (y[3], y[4], y[5])
-    tau, cost_rate = applied_torque(law, law_state, t, sigma, omega_e, law_work)
+    tau, _, cost_rate = applied_torque(law, law_state, t, sigma, omega_e, law_work)
     tau_dist = disturbance_torque(plant, t, sigma, omega_e)
     sigma_dot, omegadot_e = error_dynamics(sigma, omega_e, tau, tau_dist, plant.I_t, plant.I_t_inv, plant.n)
     for i in range(3):
@@ -329,7 +338,14 @@ def emit_samples(t: float, h: float, j: int, law, law_state, law_work, samples, 
     # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
     # itself, as the right-hand side does; the stored sample is that set.
     applied_torque_samples(
-        law, law_state, t_out[j:j_end], sigma_out[j:j_end], omega_out[j:j_end], samples.tau[j:j_end], law_work
+        law,
+        law_state,
+        t_out[j:j_end],
+        sigma_out[j:j_end],
+        omega_out[j:j_end],
+        samples.tau[j:j_end],
+        samples.tau_command[j:j_end],
+        law_work,
     )
     for k in range(j, j_end):
         sigma_s = shadow_set(sigma_out[k])
@@ -352,16 +368,27 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
     t = t_out[0]
     t_final = t_out[n_out - 1]
 
-    # The initial state is committed (sample 0) before the law is first evaluated.
-    advance(law, law_state, t, y[0:3], y[3:6])
+    # The initial state is committed (sample 0) before the law is first evaluated;
+    # for a sampled law it is the first hold boundary (docs/model.md §M11).
+    hold = law.hold_period > 0.0
+    advance(law, law_state, t, y[0:3], y[3:6], law_work, hold)
     h = initial_step(t, t_final, plant, law, law_state, law_work, rtol, work)
     for i in range(3):
         samples.sigma[0, i] = y[i]
         samples.omega_e[0, i] = y[3 + i]
     applied_torque_samples(
-        law, law_state, t_out[0:1], samples.sigma[0:1], samples.omega_e[0:1], samples.tau[0:1], law_work
+        law,
+        law_state,
+        t_out[0:1],
+        samples.sigma[0:1],
+        samples.omega_e[0:1],
+        samples.tau[0:1],
+        samples.tau_command[0:1],
+        law_work,
     )
     j = np.int64(1)  # not the literal 1: emit_samples would compile once more for Literal[int](1)
+    t0 = t
+    k_hold = 1  # index of the next hold boundary t0 + k_hold * hold_period
 
     status = STATUS_OK
     n_steps = 0
@@ -374,6 +401,15 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
             status = STATUS_STEP_UNDERFLOW
             break
         h = min(h, t_final - t)
+        # A sampled law: no step crosses a hold boundary (the torque jumps there).
+        at_boundary = False
+        h_free = h
+        t_hold = t_final
+        if hold:
+            t_hold = t0 + k_hold * law.hold_period
+            if t + h >= t_hold:
+                h = t_hold - t
+                at_boundary = True
         err_norm = dp5_step(t, h, plant, law, law_state, law_work, rtol, work)
         if not math.isfinite(err_norm):
             n_rejected += 1
@@ -390,7 +426,7 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
         # Accepted.
         j_first = j
         j = emit_samples(t, h, j, law, law_state, law_work, samples, work)
-        t = t + h
+        t = t_hold if at_boundary else t + h
         for i in range(N_STATE):
             y[i] = y_new[i]
             f[i] = stage_derivs[6, i]
@@ -402,10 +438,25 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
                 y[i] = sigma_s[i]
             stale = True
         for k in range(j_first, j):
-            stale |= advance(law, law_state, t_out[k], samples.sigma[k], samples.omega_e[k])
-        stale |= advance(law, law_state, t, y[0:3], y[3:6])
+            stale |= advance(law, law_state, t_out[k], samples.sigma[k], samples.omega_e[k], law_work, False)
+        stale |= advance(law, law_state, t, y[0:3], y[3:6], law_work, at_boundary)
         if stale:
             closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
+        if at_boundary:
+            k_hold += 1
+            # A sample at the boundary stores the torque held from that instant on.
+            if j > j_first and abs(t_out[j - 1] - t) <= 1e-9 * h:
+                k = j - 1
+                applied_torque_samples(
+                    law,
+                    law_state,
+                    t_out[k : k + 1],
+                    samples.sigma[k : k + 1],
+                    samples.omega_e[k : k + 1],
+                    samples.tau[k : k + 1],
+                    samples.tau_command[k : k + 1],
+                    law_work,
+                )
         if math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2) > steps.omega_limit:
             status = STATUS_DIVERGED
             break
@@ -413,6 +464,9 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
             h *= 10.0
         else:
             h *= min(10.0, 0.9 * err_norm**-0.2)
+        if at_boundary:
+            # The step was cut short at the boundary: do not let that shrink the next one.
+            h = max(h, h_free)
     return status, t, y[6], y[7], n_steps, n_rejected
 
 
@@ -451,6 +505,7 @@ def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, sa
     samples.sigma[:, :] = np.nan
     samples.omega_e[:, :] = np.nan
     samples.tau[:, :] = np.nan
+    samples.tau_command[:, :] = np.nan
     return integrate(x0, plant, law, law_state, steps, samples, law_workspace(law), integrator_work(steps))
 
 

@@ -32,9 +32,19 @@ from sdre_cli.storage.directory import (
 )
 from sdre_cli.storage.parquet import write_parquet
 from sdre_cli.storage.results import RUNS_FILE, TRAJ_DIR, dataset_meta, read_runs, read_trajectories
-from sdre_cli.study.config import Requirements
+from sdre_cli.study.config import Requirements, config_levels
 from sdre_cli.study.executors import make_executor, map_ordered, usable_cores
-from sdre_cli.study.summary import failed_runs, scenario_summary
+from sdre_cli.study.summary import (
+    PASS_FRACTION,
+    failed_runs,
+    largest_passing_level,
+    scenario_summary,
+    sweep_table,
+    wilson_interval,
+)
+
+MIN_PASSING_RUNS = next(n for n in range(1, 10_000) if wilson_interval(n, n)[0] >= PASS_FRACTION)
+"""Fewest runs per level with which a sweep level can pass at all (73: every run meeting the requirements)."""
 
 REPORT_FILES = ("index.html", "summary.md", "summary.csv", "summary.parquet", "table1.csv", "fig_*.png", "fig_*.svg")
 """What a report written before markers existed holds of the tool's own (file patterns)."""
@@ -68,11 +78,7 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
         config = meta.get("config") or {}
         req = Requirements(**config.get("requirements", {}))
 
-        expected = [
-            (c["name"], lv["name"])
-            for c in config.get("cases", [])
-            for lv in (config.get("montecarlo") or {}).get("levels", [])
-        ]
+        expected = [(c["name"], lv["name"]) for c in config.get("cases", []) for lv in config_levels(config)]
         present = list(dict.fromkeys(zip(runs["case"], runs["level"])))
         missing = [s for s in expected if s not in present]
         if missing:
@@ -140,6 +146,11 @@ def _render(
         index = check_consistent(study_dir)
     summary = scenario_summary(runs, req)
     t1 = table1(runs, summary, config, req.torque_limit_Nm)
+    extra = _Extra(runs, config, req)
+    if extra.sweep is not None:
+        t1[SWEEP_T1_COLUMN] = [extra.largest.get(c) or "none" for c in t1["case"]]
+        extra.sweep.to_csv(out / "sweep.csv", index=False)
+        F.save(F.sweep(extra.sweep, PASS_FRACTION), out / "fig_sweep.png", svg=True)
     failed = failed_runs(runs)
     gaps = _missing_runs(runs, present, index)
     for line in _gap_lines(gaps):
@@ -168,9 +179,89 @@ def _render(
     failed.to_csv(out / "failed_runs.csv", index=False)
 
     honesty = _Honesty(failed, _gap_lines(gaps))
-    md = _markdown(meta, t1_flat, summary, req, missing, honesty)
+    md = _markdown(meta, t1_flat, summary, req, missing, honesty, extra)
     (out / "summary.md").write_text(md)
-    (out / "index.html").write_text(_html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty))
+    (out / "index.html").write_text(_html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty, extra))
+
+
+SWEEP_T1_COLUMN = "largest sweep level meeting requirements (Wilson lower bound >= 0.95)"
+
+SWEEP_RULE = (
+    "A sweep level passes when the 95 % Wilson score interval (z = 1.96) of the fraction of its perturbed runs "
+    f"(run >= 1) meeting the requirements has a LOWER bound of at least {PASS_FRACTION:g}; with 200 runs that "
+    "allows at most three failures. The largest level of a case is the passing level of largest percent "
+    "(Table 1's last column uses the same rule)."
+)
+
+
+class _Extra:
+    """Report parts that exist only for some studies: the robustness sweep, the actuator limit,
+    the runs that left the gain table's grid."""
+
+    def __init__(self, runs: pd.DataFrame, config: dict, req: Requirements):
+        mc = config.get("montecarlo") or {}
+        self.sweep: pd.DataFrame | None = None
+        self.largest: dict[str, str | None] = {}
+        if mc.get("sweep"):
+            self.sweep = sweep_table(runs, req, config_levels(config))
+            self.largest = largest_passing_level(self.sweep)
+        limit = (config.get("actuator") or {}).get("torque_limit_Nm")
+        self.actuator_limit = limit
+        self.off_grid: pd.DataFrame | None = None
+        if "off_grid_fraction" in runs.columns:
+            g = runs.assign(off=runs["off_grid_fraction"].to_numpy(dtype=float) > 0)
+            self.off_grid = (
+                g.groupby(["case", "level"], sort=False, observed=True)
+                .agg(runs=("run", "size"), left_grid=("off", "sum"))
+                .reset_index()
+                .rename(columns={"left_grid": "runs that left the grid"})
+            )
+            self.off_grid["runs that left the grid"] = self.off_grid["runs that left the grid"].astype(int)
+
+    def actuator_text(self) -> str:
+        if self.actuator_limit is None:
+            return ""
+        lim = self.actuator_limit
+        text = ", ".join(f"{v:g}" for v in lim) if isinstance(lim, list) else f"{lim:g}"
+        return (
+            f"Actuator limit: the applied torque is clipped to |tau_i| <= ({text}) N m per axis, so the torque "
+            "requirement is met by construction wherever the limit is within it; pass/fail then rests on "
+            "settling and final pointing."
+        )
+
+    def sweep_display(self) -> pd.DataFrame:
+        d = self.sweep.copy()
+        d["fraction"] = d["fraction"].map(lambda v: f"{100 * v:.1f} %")
+        d["95 % Wilson interval"] = [f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(d["wilson_low"], d["wilson_high"])]
+        d["passes"] = d["passes"].map(lambda v: "yes" if v else "no")
+        d = d.rename(columns={"n": "runs", "k": "meeting requirements", "percent": "percent [%]"})
+        return d[
+            [
+                "case",
+                "level",
+                "percent [%]",
+                "runs",
+                "meeting requirements",
+                "fraction",
+                "95 % Wilson interval",
+                "passes",
+            ]
+        ]
+
+    def largest_lines(self) -> list[str]:
+        lines = [
+            f"{case}: largest level meeting the requirements in >= 95 % of runs (Wilson lower bound >= "
+            f"{PASS_FRACTION:g}): {lv if lv is not None else 'none'}"
+            for case, lv in self.largest.items()
+        ]
+        n = int(self.sweep["n"].min()) if len(self.sweep) else 0
+        best = wilson_interval(n, n)[0] if n else 0.0
+        if best < PASS_FRACTION:
+            lines.append(
+                f"With {n} runs per level even no failure gives a lower bound of {best:.3f}, below "
+                f"{PASS_FRACTION:g}: no level can pass (at least {MIN_PASSING_RUNS} runs are needed)."
+            )
+        return lines
 
 
 MAX_LISTED = 200
@@ -301,11 +392,16 @@ def _summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "effort_Ns_p95": "p95 [N m s]",
         "frac_within_torque_limit": "within torque limit",
         "frac_settled_in_time": "settled in time",
-        "frac_meets_requirements": "meets both",
+        "frac_final_pointing_ok": "final pointing ok",
+        "frac_meets_requirements": "meets all",
     }
+    if "frac_final_pointing_ok" not in summary.columns:
+        del cols["frac_final_pointing_ok"]
+        cols["frac_meets_requirements"] = "meets both"
     d = summary[list(cols)].rename(columns=cols).copy()
-    for c in ("within torque limit", "settled in time", "meets both"):
-        d[c] = d[c].map(lambda v: f"{100 * v:.0f} %")
+    for c in list(cols.values())[-4:]:
+        if c.startswith(("within", "settled", "final", "meets")):
+            d[c] = d[c].map(lambda v: f"{100 * v:.0f} %")
     return d
 
 
@@ -321,9 +417,14 @@ def _provenance_rows(meta: dict) -> list[tuple[str, str]]:
 
 
 def _requirements_text(req: Requirements) -> str:
+    final = (
+        ""
+        if req.final_angle_max_deg is None
+        else f"; final pointing: principal angle at the last sample <= {req.final_angle_max_deg:g} deg"
+    )
     return (
         f"Requirements: peak torque max|tau_i| <= {req.torque_limit_Nm:g} N m; settling (principal angle "
-        f"below {req.settle_threshold_deg:g} deg to the end) within {req.settling_time_max_s:g} s."
+        f"below {req.settle_threshold_deg:g} deg to the end) within {req.settling_time_max_s:g} s{final}."
     )
 
 
@@ -334,7 +435,7 @@ def _md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _markdown(meta, t1, summary, req, missing, honesty: _Honesty) -> str:
+def _markdown(meta, t1, summary, req, missing, honesty: _Honesty, extra: _Extra | None = None) -> str:
     parts = [f"# SDRE study report: {meta.get('study')}", ""]
     parts += [f"- {k}: {v}" for k, v in _provenance_rows(meta)]
     if missing:
@@ -356,6 +457,15 @@ def _markdown(meta, t1, summary, req, missing, honesty: _Honesty) -> str:
         "",
         _requirements_text(req),
         "",
+    ]
+    if extra is not None and extra.actuator_limit is not None:
+        parts += [extra.actuator_text(), ""]
+    if extra is not None and extra.sweep is not None:
+        parts += ["## Robustness sweep", "", _md_table(extra.sweep_display()), "", SWEEP_RULE, ""]
+        parts += [f"- {line}" for line in extra.largest_lines()] + ["", "![sweep](fig_sweep.png)", ""]
+    if extra is not None and extra.off_grid is not None:
+        parts += ["## Runs that left the gain table's grid", "", _md_table(extra.off_grid), ""]
+    parts += [
         "## Monte Carlo statistics per scenario",
         "",
         _md_table(_summary_display(summary)),
@@ -373,7 +483,9 @@ def _html_table(df: pd.DataFrame) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _html(meta, t1, summary, req, missing, nominal_figs, mc_figs, honesty: _Honesty) -> str:
+def _html(
+    meta, t1, summary, req, missing, nominal_figs, mc_figs, honesty: _Honesty, extra: _Extra | None = None
+) -> str:
     esc = html.escape
     prov = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in _provenance_rows(meta))
     fig = '<figure><img src="{0}" alt="{1}"><figcaption>{1}</figcaption></figure>'
@@ -398,6 +510,22 @@ def _html(meta, t1, summary, req, missing, nominal_figs, mc_figs, honesty: _Hone
         failed = _html_table(honesty.shown) + (f"<p>{esc(honesty.more)}</p>" if honesty.more else "")
     else:
         failed = "<p>no failed runs</p>"
+    actuator = sweep = off_grid = ""
+    if extra is not None and extra.actuator_limit is not None:
+        actuator = f"<p>{esc(extra.actuator_text())}</p>"
+    if extra is not None and extra.sweep is not None:
+        largest = "".join(f"<li>{esc(line)}</li>" for line in extra.largest_lines())
+        sweep = (
+            "<h2>Robustness sweep</h2>\n"
+            + fig.format(
+                "fig_sweep.png", "Fraction of runs meeting the requirements per sweep level, 95 % Wilson intervals"
+            )
+            + _html_table(extra.sweep_display())
+            + f"<p>{esc(SWEEP_RULE)}</p><ul>{largest}</ul>"
+            + '<p>File: <a href="sweep.csv">sweep.csv</a>.</p>'
+        )
+    if extra is not None and extra.off_grid is not None:
+        off_grid = "<h2>Runs that left the gain table's grid</h2>\n" + _html_table(extra.off_grid)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>SDRE study report: {esc(str(meta.get("study")))}</title>
@@ -420,6 +548,9 @@ figure {{ margin: 1em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 {_html_table(t1)}
 <p>{esc(RULE.format(limit=req.torque_limit_Nm))}</p>
 <p>{esc(_requirements_text(req))}</p>
+{actuator}
+{sweep}
+{off_grid}
 <h2>Nominal runs (paper Figs. 1-8)</h2>
 {"".join(blocks)}
 <h2>Monte Carlo runs (paper Figs. 9-10, every case)</h2>

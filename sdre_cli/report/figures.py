@@ -307,6 +307,38 @@ def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> F
     return fig
 
 
+def sweep(table: pd.DataFrame, pass_fraction: float) -> Figure:
+    """Fraction of runs meeting the requirements against the sweep level's percent, per case.
+
+    ``table`` is :func:`sdre_cli.study.summary.sweep_table`; error bars are its 95 % Wilson
+    intervals, and the dashed line is ``pass_fraction`` (a level passes when the lower bound
+    reaches it). Cases are offset slightly along x so their bars do not hide each other.
+    """
+    if table.empty:
+        return placeholder("Robustness sweep", "no sweep level has runs")
+    fig, ax = plt.subplots(figsize=(9, 4.8), constrained_layout=True)
+    cases = list(dict.fromkeys(table["case"]))
+    pct = np.sort(table["percent"].unique())
+    step = float(np.min(np.diff(pct))) if len(pct) > 1 else 1.0
+    markers = ("o", "s", "^", "D", "v", "P", "X", "*")
+    for i, case in enumerate(cases):
+        g = table[table["case"] == case]
+        x = g["percent"].to_numpy(dtype=float) + (i - (len(cases) - 1) / 2) * 0.08 * step
+        y = g["fraction"].to_numpy(dtype=float)
+        err = np.vstack([y - g["wilson_low"].to_numpy(dtype=float), g["wilson_high"].to_numpy(dtype=float) - y])
+        err = np.clip(err, 0.0, None)  # rounding may put a bound 1 ulp on the wrong side
+        ax.errorbar(x, y, yerr=err, marker=markers[i % len(markers)], ms=4, capsize=3, lw=1, label=case)
+    ax.axhline(
+        pass_fraction, color=NOMINAL_COLOR, ls="--", lw=1, label=f"pass: Wilson lower bound >= {pass_fraction:g}"
+    )
+    ax.set_xlabel("inertia uncertainty of the level [%]")
+    ax.set_ylabel("fraction of runs meeting the requirements [-]")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    ax.set_title("Robustness sweep: fraction meeting the requirements, 95 % Wilson intervals")
+    return fig
+
+
 def _finite(values: pd.Series) -> np.ndarray:
     """The finite values (a run that never settles has no settling time to box)."""
     v = values.to_numpy(dtype=float)

@@ -24,7 +24,13 @@ import pyarrow.dataset as ds
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import provenance, read_meta, read_parquet, require_columns
-from sdre_cli.storage.schema import DEFAULT_CONTROLLER, RUN_COLUMNS, TRAJECTORY_COLUMNS, check_version
+from sdre_cli.storage.schema import (
+    DEFAULT_CONTROLLER,
+    FILLED_BEFORE_V3,
+    RUN_COLUMNS,
+    TRAJECTORY_COLUMNS,
+    check_version,
+)
 from sdre_cli.study.config import StudyConfig
 
 RUNS_FILE = "runs.parquet"
@@ -60,6 +66,10 @@ def result_state(out_dir: Path) -> str | None:
 def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     """The runs table of a study and its provenance.
 
+    Rows of a file older than schema version 3 get the version-3 metrics filled
+    (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V3`; see :mod:`sdre_cli.storage.schema`);
+    the provenance then lists them under ``"filled_columns"``.
+
     Raises
     ------
     StorageError
@@ -76,9 +86,26 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     table, meta = read_parquet(path)
     if meta.get("kind") != "runs":
         raise StorageError(f"{path}: not a runs table")
-    if check_version(meta, path) == 1 and "controller" not in table.column_names:
+    version = check_version(meta, path)
+    if version == 1 and "controller" not in table.column_names:
         table = table.add_column(1, "controller", pa.array([DEFAULT_CONTROLLER] * table.num_rows, pa.string()))
+    filled = []
+    if version < 3 and "max_torque_Nm" in table.column_names:
+        fill = {
+            "max_command_torque_Nm": table.column("max_torque_Nm"),  # no clip before version 3
+            "saturated_fraction": pa.array([0.0] * table.num_rows, pa.float64()),  # no limit
+            "off_grid_fraction": pa.array([float("nan")] * table.num_rows, pa.float64()),  # unknown
+        }
+        for name in FILLED_BEFORE_V3:
+            if name not in table.column_names:
+                table = table.append_column(name, fill[name])
+                filled.append(name)
     require_columns(table, list(RUN_COLUMNS), path)
+    if filled:
+        # In the order of RUN_COLUMNS, as a version-3 file has them.
+        extra = [c for c in table.column_names if c not in RUN_COLUMNS]
+        table = table.select(list(RUN_COLUMNS) + extra)
+        meta = {**meta, "filled_columns": filled}
     return table.to_pandas(), meta
 
 

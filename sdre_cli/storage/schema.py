@@ -3,8 +3,12 @@
 Files carry ``schema_version`` in their ``sdre`` provenance. Version 1 (files
 written before the key existed) has no ``controller`` column in
 ``runs.parquet``; readers treat every such run as ``sdre-table``. Version 2
-adds that column. Readers accept :data:`READABLE_VERSIONS` and refuse any
-other by name.
+adds that column. Version 3 adds the metrics ``max_command_torque_Nm``,
+``saturated_fraction`` and ``off_grid_fraction`` (:mod:`sdre_cli.core.metrics`).
+Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the runs
+of a version 1 or 2 file they fill the missing metrics (:data:`FILLED_BEFORE_V3`):
+``max_command_torque_Nm = max_torque_Nm`` (there was no actuator clip),
+``saturated_fraction = 0.0`` (no limit) and ``off_grid_fraction = NaN`` (unknown).
 """
 
 from __future__ import annotations
@@ -16,14 +20,17 @@ from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
 from sdre_cli.study.dispersion import INERTIA_ENTRIES
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Schema version of the files this sdre writes."""
 
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 """Schema versions this sdre reads."""
 
 DEFAULT_CONTROLLER = "sdre-table"
 """The controller of a run whose file has no ``controller`` column (schema version 1)."""
+
+FILLED_BEFORE_V3 = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
+"""Run columns added in schema version 3, filled when reading an older file (see the module docstring)."""
 
 RUN_COLUMNS: dict[str, str] = {
     "case": "-",
@@ -83,6 +90,6 @@ def check_version(meta: dict[str, Any], path: object) -> int:
     """
     version = meta.get("schema_version", 1)
     if version not in READABLE_VERSIONS:
-        readable = " and ".join(str(v) for v in READABLE_VERSIONS)
+        readable = ", ".join(str(v) for v in READABLE_VERSIONS)
         raise StorageError(f"{path}: schema version {version!r} is not one this sdre reads ({readable})")
     return int(version)

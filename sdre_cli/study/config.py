@@ -99,6 +99,16 @@ MAX_BATCH_SIZE = 2**31 - 1
 MAX_SEED = 2**128 - 1
 """Largest master seed: 128 bits, the entropy of a :class:`numpy.random.SeedSequence`."""
 
+MAX_TORQUE_LIMIT_NM = 1e6
+"""Largest ``actuator.torque_limit_Nm`` entry (N m)."""
+
+MAX_INITIAL_ANGLE_DEG = 180.0
+"""Largest ``levels[i].initial_angle_deg`` (deg): a principal angle beyond 180 deg is the same
+attitude as a smaller one about the opposite axis."""
+
+MAX_SWEEP_LEVELS = 1000
+"""Most levels a ``montecarlo.sweep`` may generate."""
+
 
 @dataclass(frozen=True)
 class Case:
@@ -131,12 +141,26 @@ class Level:
         ``p`` in percent: moments (or entries) scale by ``1 + U(-p, p)/100``.
     axis_angle_deg : float
         ``a`` (deg): principal axes rotate by ``U(0, a)`` (``principal`` mode only).
+    initial_angle_deg : float, optional
+        ``b`` (deg): the initial attitude is rotated by a principal angle ``U(0, b)`` about an
+        axis uniform on the unit sphere. None: no attitude dispersion.
+    initial_rate_deg_s : float, optional
+        ``r`` (deg/s): each axis of the initial ``omega_e`` is offset by ``U(-r, r)``. None: none.
+
+    Only the set optional values enter the normalized config and its hash.
     """
 
     name: str
     mode: str
     percent: float
     axis_angle_deg: float
+    initial_angle_deg: float | None = None
+    initial_rate_deg_s: float | None = None
+
+    @property
+    def has_initial_dispersion(self) -> bool:
+        """Whether the level disperses the initial attitude or rate (see :mod:`sdre_cli.study.dispersion`)."""
+        return bool(self.initial_angle_deg) or bool(self.initial_rate_deg_s)
 
 
 @dataclass(frozen=True)
@@ -150,6 +174,8 @@ class Simulation:
     atol_omega_rad_s: float = 1e-11
     max_steps: int = 200_000
     omega_limit_rad_s: float = 10.0
+    control_period_s: float | None = None
+    """Sampled controller period (s), zero-order hold; None: continuous. Hashed only when set."""
 
     @property
     def n_samples(self) -> int:
@@ -190,21 +216,31 @@ class Simulation:
 
 @dataclass(frozen=True)
 class Requirements:
-    """Pass/fail requirements of a run."""
+    """Pass/fail requirements of a run.
+
+    ``final_angle_max_deg`` (deg), when set, also requires ``final_angle_deg <= final_angle_max_deg``;
+    None: no final-pointing requirement (and it is not hashed).
+    """
 
     torque_limit_Nm: float = 0.02
     settle_threshold_deg: float = 1.0
     settling_time_max_s: float = 1000.0
+    final_angle_max_deg: float | None = None
 
 
 @dataclass(frozen=True)
 class MonteCarlo:
-    """Perturbed-inertia study: ``runs`` per scenario, from one master ``seed``."""
+    """Perturbed-inertia study: ``runs`` per scenario, from one master ``seed``.
+
+    ``sweep`` is the normalized ``montecarlo.sweep`` mapping when the levels were generated
+    by a robustness sweep (:func:`sweep_levels`), else None.
+    """
 
     runs: int
     seed: int
     levels: tuple[Level, ...]
     batch_size: int = 25
+    sweep: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -223,6 +259,11 @@ class StudyConfig:
         Initial ``omega_e`` (rad/s).
     breakpoints : tuple of 6 ndarrays
         Gain-table grid in the order of :data:`~sdre_cli.core.gain_table.AXES` (omega in rad/s).
+    torque_limit_Nm : ndarray, shape (3,), optional
+        Actuator limit per body axis (N m), ``actuator.torque_limit_Nm``; the applied torque is
+        clipped to it. None: no limit.
+    gravity_gradient : bool
+        ``environment.gravity_gradient``: the truth plant feels the gravity-gradient torque.
     """
 
     name: str
@@ -235,6 +276,8 @@ class StudyConfig:
     simulation: Simulation
     requirements: Requirements
     montecarlo: MonteCarlo | None
+    torque_limit_Nm: np.ndarray | None = None
+    gravity_gradient: bool = False
     source: str = ""
     normalized: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -492,7 +535,16 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     - ``montecarlo.runs`` within [0, 2**31 - 2] (run numbers are int32), ``batch_size``
       within [1, 2**31 - 1], ``seed`` within [0, 2**128 - 1];
     - names: see :func:`name_problem`; case names (and level names) must differ in more
-      than letter case.
+      than letter case;
+    - optional (each enters the normalized config only when set): ``actuator.torque_limit_Nm``
+      one number or three, each within (0, 1e6] N m; ``environment.gravity_gradient`` a bool;
+      ``simulation.control_period_s`` within (0, ``horizon_s``] s;
+      ``requirements.final_angle_max_deg`` within (0, 180] deg;
+      ``levels[i].initial_angle_deg`` within [0, 180] deg, ``levels[i].initial_rate_deg_s`` >= 0 with
+      ``|omega0| + sqrt(3) r`` within ``omega_limit_rad_s``;
+    - ``montecarlo.sweep`` (instead of ``levels``): ``percent`` a non-empty list of distinct values
+      within [0, 100) (at most 1000), ``axis_angle_deg_per_percent`` >= 0 with
+      ``max(percent) * axis_angle_deg_per_percent < 180`` deg (see :func:`sweep_levels`).
 
     Raises
     ------
@@ -544,9 +596,16 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         omega_limit_rad_s=sim.number(
             "omega_limit_rad_s", Simulation.omega_limit_rad_s, gt=0.0, le=MAX_OMEGA_LIMIT_RAD_S
         ),
+        control_period_s=sim.number("control_period_s", gt=0.0) if "control_period_s" in sim.data else None,
     )
     if simulation.output_step_s > simulation.horizon_s:
         sim.fail(sim.sub("output_step_s"), "must not be longer than simulation.horizon_s")
+    if simulation.control_period_s is not None and simulation.control_period_s > simulation.horizon_s:
+        sim.fail(
+            sim.sub("control_period_s"),
+            f"must not be longer than simulation.horizon_s ({simulation.horizon_s:g} s), "
+            f"got {simulation.control_period_s:g}",
+        )
     ratio = simulation.horizon_s / simulation.output_step_s
     if not ratio <= MAX_SAMPLES_PER_RUN:
         sim.fail(
@@ -590,8 +649,26 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         torque_limit_Nm=req.number("torque_limit_Nm", Requirements.torque_limit_Nm, gt=0.0),
         settle_threshold_deg=req.number("settle_threshold_deg", Requirements.settle_threshold_deg, gt=0.0),
         settling_time_max_s=req.number("settling_time_max_s", Requirements.settling_time_max_s, gt=0.0),
+        final_angle_max_deg=req.number("final_angle_max_deg", gt=0.0, le=180.0)
+        if "final_angle_max_deg" in req.data
+        else None,
     )
     req.done()
+
+    torque_limit = None
+    if "actuator" in top.data:
+        act = top.section("actuator")
+        if "torque_limit_Nm" in act.data:
+            torque_limit = _torque_limit(act)
+        act.done()
+    gravity_gradient = False
+    if "environment" in top.data:
+        env = top.section("environment")
+        if "gravity_gradient" in env.data:
+            gravity_gradient = env.get("gravity_gradient")
+            if not isinstance(gravity_gradient, bool):
+                env.fail(env.sub("gravity_gradient"), f"must be true or false, got {short_repr(gravity_gradient)}")
+        env.done()
 
     montecarlo = None
     if "montecarlo" in top.data:
@@ -599,30 +676,39 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         seed = mc.get("seed")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed > MAX_SEED:
             mc.fail(mc.sub("seed"), f"must be a non-negative integer below 2**128, got {short_repr(seed)}")
-        raw_levels = mc.get("levels")
-        if not isinstance(raw_levels, list) or not raw_levels:
-            mc.fail(mc.sub("levels"), "must be a non-empty list")
-        levels = []
-        for i, rl in enumerate(raw_levels):
-            lv = _Fields(rl, f"montecarlo.levels[{i}]", source)
-            mode = lv.string("mode", "principal", choices=DISPERSION_MODES)
-            levels.append(
-                Level(
-                    name=lv.string("name"),
-                    mode=mode,
-                    percent=lv.number("percent", ge=0.0, lt=100.0),
-                    axis_angle_deg=lv.number("axis_angle_deg", 0.0, ge=0.0, lt=180.0),
+        sweep = None
+        if "sweep" in mc.data:
+            if "levels" in mc.data:
+                mc.fail(mc.sub("sweep"), "cannot be given beside montecarlo.levels (the sweep generates the levels)")
+            sweep = _sweep(mc.section("sweep"), omega0_deg_s, omega_limit_deg_s)
+            levels = sweep_levels(sweep)
+        else:
+            raw_levels = mc.get("levels")
+            if not isinstance(raw_levels, list) or not raw_levels:
+                mc.fail(mc.sub("levels"), "must be a non-empty list")
+            levels = []
+            for i, rl in enumerate(raw_levels):
+                lv = _Fields(rl, f"montecarlo.levels[{i}]", source)
+                mode = lv.string("mode", "principal", choices=DISPERSION_MODES)
+                levels.append(
+                    Level(
+                        name=lv.string("name"),
+                        mode=mode,
+                        percent=lv.number("percent", ge=0.0, lt=100.0),
+                        axis_angle_deg=lv.number("axis_angle_deg", 0.0, ge=0.0, lt=180.0),
+                        **_initial_dispersion(lv, omega0_deg_s, omega_limit_deg_s),
+                    )
                 )
-            )
-            if mode == "elementwise" and levels[-1].axis_angle_deg != 0.0:
-                lv.fail(lv.sub("axis_angle_deg"), "applies only to mode 'principal'")
-            lv.done()
-        _unique([lv.name for lv in levels], "montecarlo.levels", top)
+                if mode == "elementwise" and levels[-1].axis_angle_deg != 0.0:
+                    lv.fail(lv.sub("axis_angle_deg"), "applies only to mode 'principal'")
+                lv.done()
+            _unique([lv.name for lv in levels], "montecarlo.levels", top)
         montecarlo = MonteCarlo(
             runs=mc.integer("runs", ge=0, le=MAX_RUNS),
             seed=int(seed),
             levels=tuple(levels),
             batch_size=mc.integer("batch_size", MonteCarlo.batch_size, ge=1, le=MAX_BATCH_SIZE),
+            sweep=sweep,
         )
         mc.done()
     top.done()
@@ -638,10 +724,113 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         simulation=simulation,
         requirements=requirements,
         montecarlo=montecarlo,
+        torque_limit_Nm=torque_limit,
+        gravity_gradient=gravity_gradient,
         source=source,
     )
     object.__setattr__(cfg, "normalized", _normalized(cfg))
     return cfg
+
+
+def _torque_limit(act: _Fields) -> np.ndarray:
+    """``actuator.torque_limit_Nm``: one positive number for every axis, or three (N m), as ndarray(3)."""
+    value = act.get("torque_limit_Nm")
+    path = act.sub("torque_limit_Nm")
+    if isinstance(value, list):
+        limit = _vector(value, path, 3, act.fail)
+        paths = [f"{path}[{i}]" for i in range(3)]
+    else:
+        limit = np.full(3, _number(value, path, act.fail))
+        paths = [path] * 3
+    for x, p in zip(limit, paths):
+        if not x > 0.0:
+            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {x:g}")
+        if x > MAX_TORQUE_LIMIT_NM:
+            act.fail(p, f"must be <= {MAX_TORQUE_LIMIT_NM:g} N m, got {x:g}")
+    return limit
+
+
+def _initial_dispersion(f: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> dict[str, float]:
+    """The optional ``initial_angle_deg`` (within [0, 180] deg) and ``initial_rate_deg_s`` (>= 0 deg/s)
+    of a level or sweep: only those given. The largest dispersed initial rate,
+    ``|omega0| + sqrt(3) r``, must stay within ``simulation.omega_limit_rad_s``."""
+    out = {}
+    if "initial_angle_deg" in f.data:
+        out["initial_angle_deg"] = f.number("initial_angle_deg", ge=0.0, le=MAX_INITIAL_ANGLE_DEG)
+    if "initial_rate_deg_s" in f.data:
+        r = f.number("initial_rate_deg_s", ge=0.0)
+        worst = math.hypot(*omega0_deg_s) + math.sqrt(3.0) * r
+        if worst > omega_limit_deg_s:
+            f.fail(
+                f.sub("initial_rate_deg_s"),
+                f"|omega0| + sqrt(3) r = {worst:.4g} deg/s exceeds simulation.omega_limit_rad_s "
+                f"({omega_limit_deg_s:.4g} deg/s)",
+            )
+        out["initial_rate_deg_s"] = r
+    return out
+
+
+def _sweep(sw: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> dict:
+    """``montecarlo.sweep`` validated and normalized (defaults filled in; see :func:`sweep_levels`)."""
+    mode = sw.string("mode", "principal", choices=DISPERSION_MODES)
+    raw = sw.get("percent")
+    path = sw.sub("percent")
+    if not isinstance(raw, list) or not raw:
+        sw.fail(path, "must be a non-empty list of percentages")
+    if len(raw) > MAX_SWEEP_LEVELS:
+        sw.fail(path, f"must have at most {MAX_SWEEP_LEVELS} entries, got {len(raw)}")
+    percent = [_number(v, f"{path}[{i}]", sw.fail, ge=0.0, lt=100.0) for i, v in enumerate(raw)]
+    seen: dict[str, int] = {}
+    for i, p in enumerate(percent):
+        name = f"{p:g}pct"
+        if name in seen:
+            sw.fail(f"{path}[{i}]", f"duplicate percentage {p:g} (level {name!r}, first at [{seen[name]}])")
+        seen[name] = i
+    per = sw.number("axis_angle_deg_per_percent", 0.0, ge=0.0)
+    if mode == "elementwise" and per != 0.0:
+        sw.fail(sw.sub("axis_angle_deg_per_percent"), "applies only to mode 'principal'")
+    worst = max(percent) * per
+    if not worst < 180.0:
+        sw.fail(
+            sw.sub("axis_angle_deg_per_percent"),
+            f"gives an axis angle of {worst:g} deg at {max(percent):g} %; must be < 180 deg",
+        )
+    out = {"mode": mode, "percent": percent, "axis_angle_deg_per_percent": per}
+    out.update(_initial_dispersion(sw, omega0_deg_s, omega_limit_deg_s))
+    sw.done()
+    return out
+
+
+def sweep_levels(sweep: dict) -> tuple[Level, ...]:
+    """The levels of a robustness sweep (a normalized ``montecarlo.sweep`` mapping).
+
+    One level per entry of ``percent``, in order: named ``f"{percent:g}pct"`` (``0pct``,
+    ``5pct``, ...), with ``axis_angle_deg = percent * axis_angle_deg_per_percent`` (deg), the
+    sweep's ``mode`` and its optional ``initial_angle_deg`` / ``initial_rate_deg_s``.
+    """
+    extra = {k: float(sweep[k]) for k in ("initial_angle_deg", "initial_rate_deg_s") if k in sweep}
+    per = float(sweep.get("axis_angle_deg_per_percent", 0.0))
+    mode = sweep.get("mode", "principal")
+    return tuple(
+        Level(name=f"{float(p):g}pct", mode=mode, percent=float(p), axis_angle_deg=float(p) * per, **extra)
+        for p in sweep["percent"]
+    )
+
+
+def config_levels(config: dict) -> list[dict]:
+    """The levels of a normalized config (as stored in a study's provenance), as plain mappings.
+
+    A sweep's levels are derived from ``montecarlo.sweep`` (:func:`sweep_levels`); otherwise
+    they are ``montecarlo.levels`` as stored. ``[]`` without a montecarlo section.
+    """
+    mc = config.get("montecarlo") or {}
+    if mc.get("sweep"):
+        return [_level_dict(lv) for lv in sweep_levels(mc["sweep"])]
+    return list(mc.get("levels", []))
+
+
+def _level_dict(level: Level) -> dict:
+    return {k: v for k, v in vars(level).items() if v is not None}
 
 
 def _unique(names: list[str], path: str, f: _Fields) -> None:
@@ -663,7 +852,7 @@ def _unique(names: list[str], path: str, f: _Fields) -> None:
 def _normalized(cfg: StudyConfig) -> dict:
     """Plain-JSON view of every value of the config (defaults filled in), for hashing."""
     mc = cfg.montecarlo
-    return {
+    out = {
         "name": cfg.name,
         "inertia_kg_m2": cfg.inertia.tolist(),
         "altitude_km": cfg.altitude_km,
@@ -671,12 +860,30 @@ def _normalized(cfg: StudyConfig) -> dict:
         "omega0_rad_s": cfg.omega0_rad_s.tolist(),
         "breakpoints": {a: b.tolist() for a, b in zip(AXES, cfg.breakpoints)},
         "cases": [{k: v for k, v in vars(c).items() if not (k == "controller" and v is None)} for c in cfg.cases],
-        "simulation": vars(cfg.simulation),
-        "requirements": vars(cfg.requirements),
-        "montecarlo": None
-        if mc is None
-        else {"runs": mc.runs, "seed": mc.seed, "batch_size": mc.batch_size, "levels": [vars(lv) for lv in mc.levels]},
+        "simulation": _set_only(vars(cfg.simulation)),
+        "requirements": _set_only(vars(cfg.requirements)),
+        "montecarlo": None if mc is None else _normalized_montecarlo(mc),
     }
+    # Optional sections enter only when set, so configs without them keep their hashes.
+    if cfg.torque_limit_Nm is not None:
+        out["actuator"] = {"torque_limit_Nm": np.asarray(cfg.torque_limit_Nm, dtype=float).tolist()}
+    if cfg.gravity_gradient:
+        out["environment"] = {"gravity_gradient": True}
+    return out
+
+
+def _set_only(d: dict) -> dict:
+    """``d`` without its optional entries that are unset (None)."""
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def _normalized_montecarlo(mc: MonteCarlo) -> dict:
+    out = {"runs": mc.runs, "seed": mc.seed, "batch_size": mc.batch_size}
+    if mc.sweep is not None:
+        out["sweep"] = dict(mc.sweep)  # the levels are derived from it (sweep_levels)
+    else:
+        out["levels"] = [_level_dict(lv) for lv in mc.levels]
+    return out
 
 
 _BAD_VALUE_ERRORS = (ValueError, TypeError, ArithmeticError, AttributeError, LookupError)
@@ -935,7 +1142,11 @@ def with_runs(cfg: StudyConfig, runs: int) -> StudyConfig:
         raise ConfigError(f"{cfg.source}: montecarlo: section is required for a Monte Carlo study")
     runs = validate_runs(runs, "--runs")
     mc = MonteCarlo(
-        runs=runs, seed=cfg.montecarlo.seed, levels=cfg.montecarlo.levels, batch_size=cfg.montecarlo.batch_size
+        runs=runs,
+        seed=cfg.montecarlo.seed,
+        levels=cfg.montecarlo.levels,
+        batch_size=cfg.montecarlo.batch_size,
+        sweep=cfg.montecarlo.sweep,
     )
     new = StudyConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "montecarlo": mc})
     object.__setattr__(new, "normalized", _normalized(new))

@@ -16,6 +16,18 @@ Random streams come from ``numpy.random.SeedSequence(seed, spawn_key=(level_key,
 a run's inertia depends only on the master seed, the level's name and the run
 index, never on the case, worker count or order of execution. Every case of a
 level therefore meets the same perturbed spacecraft (paired comparison).
+
+Initial-condition dispersion (optional per level, :func:`sample_initial_state`),
+drawn from the same stream *after* the inertia, so the inertia samples are those
+of a level without it and the draws stay paired across cases and controllers:
+
+- ``initial_angle_deg = b``: the initial attitude is rotated by a principal angle
+  ``phi ~ U(0, b)`` about an axis ``e`` uniform on the unit sphere, *in the body
+  frame*: ``R(sigma_run) = R(delta) R(sigma0)`` with ``delta = e tan(phi / 4)``
+  (``R`` the passive DCM ``C_bo`` of paper eq. 6), returned with ``|sigma_run| <= 1``;
+- ``initial_rate_deg_s = r``: each axis of ``omega_e`` is offset by ``U(-r, r)`` deg/s.
+
+Run 0 keeps the nominal initial state, as it keeps the nominal inertia.
 """
 
 from __future__ import annotations
@@ -24,6 +36,7 @@ import zlib
 
 import numpy as np
 
+from sdre_cli.core.attitude import dcm_to_mrp, mrp_to_dcm
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import ConfigError
 from sdre_cli.study.config import Level
@@ -73,12 +86,102 @@ def sample_inertia(nominal: np.ndarray, level: Level, seed: int, run: int) -> tu
 
     Run 0 is the nominal inertia exactly.
     """
+    I, redraws, _ = sample_inertia_rng(nominal, level, seed, run)
+    return I, redraws
+
+
+def sample_inertia_rng(
+    nominal: np.ndarray, level: Level, seed: int, run: int
+) -> tuple[np.ndarray, int, np.random.Generator | None]:
+    """:func:`sample_inertia` and the run's generator in its state after the inertia draws.
+
+    Returns
+    -------
+    inertia : ndarray, shape (3, 3)
+        The true inertia (kg m^2).
+    redraws : int
+        Non-physical samples drawn again.
+    rng : numpy.random.Generator or None
+        The run's stream after the inertia (for :func:`sample_initial_state`); None for run 0.
+    """
     nominal = np.asarray(nominal, dtype=float)
     if run == 0:
-        return nominal.copy(), 0
+        return nominal.copy(), 0, None
     rng = run_rng(seed, level.name, run)
+    I, redraws = _physical_draw(nominal, level, rng)
+    return I, redraws, rng
+
+
+def _physical_draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     for redraws in range(MAX_REDRAWS + 1):
         I = _draw(nominal, level, rng)
         if is_physical(I):
             return I, redraws
     raise ConfigError(f"montecarlo.levels: level {level.name!r} drew no physical inertia in {MAX_REDRAWS} tries")
+
+
+def rotate_attitude(sigma0: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """The attitude ``sigma0`` rotated in the body frame about the unit ``axis`` by ``angle_rad`` (rad).
+
+    Returns the MRP (``|sigma| <= 1``) of ``R(delta) R(sigma0)``, ``delta = axis tan(angle / 4)``,
+    with ``R`` the passive DCM of :func:`sdre_cli.core.attitude.mrp_to_dcm`.
+    """
+    delta = np.asarray(axis, dtype=float) * np.tan(angle_rad / 4.0)
+    C = mrp_to_dcm(delta) @ mrp_to_dcm(np.asarray(sigma0, dtype=float))
+    return dcm_to_mrp(C)
+
+
+def sample_initial_state(
+    sigma0: np.ndarray, omega0_rad_s: np.ndarray, level: Level, run: int, rng: np.random.Generator | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The initial state of one run under the level's initial-condition dispersion.
+
+    Parameters
+    ----------
+    sigma0 : ndarray, shape (3,)
+        Nominal initial MRP (-).
+    omega0_rad_s : ndarray, shape (3,)
+        Nominal initial ``omega_e`` (rad/s).
+    level : Level
+        Its ``initial_angle_deg`` ``b`` (deg) and ``initial_rate_deg_s`` ``r`` (deg/s); None or 0: none.
+    run : int
+        Run number; run 0 is nominal.
+    rng : numpy.random.Generator or None
+        The run's stream after its inertia draws (:func:`sample_inertia_rng`).
+
+    Returns
+    -------
+    sigma : ndarray, shape (3,)
+        ``sigma0`` rotated in the body frame by ``U(0, b)`` about a uniform axis (``|sigma| <= 1``),
+        or ``sigma0`` itself when ``b`` is unset.
+    omega : ndarray, shape (3,)
+        ``omega0_rad_s`` plus ``U(-r, r)`` per axis (rad/s).
+
+    Draw order: the axis (3 normals) and angle, then the 3 rates; each only when its bound is set.
+    """
+    sigma = np.array(sigma0, dtype=float)
+    omega = np.array(omega0_rad_s, dtype=float)
+    if run == 0 or rng is None:
+        return sigma, omega
+    if level.initial_angle_deg:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.radians(rng.uniform(0.0, level.initial_angle_deg))
+        sigma = rotate_attitude(sigma, axis, angle)
+    if level.initial_rate_deg_s:
+        r = np.radians(level.initial_rate_deg_s)
+        omega = omega + rng.uniform(-r, r, size=3)
+    return sigma, omega
+
+
+def sample_run(
+    nominal: np.ndarray, level: Level, seed: int, run: int, sigma0: np.ndarray, omega0_rad_s: np.ndarray
+) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """Everything random of one run: inertia (kg m^2), redraws, initial MRP and ``omega_e`` (rad/s).
+
+    The inertia is :func:`sample_inertia`'s, bit for bit; the initial state is
+    :func:`sample_initial_state`'s from the same stream after it.
+    """
+    I, redraws, rng = sample_inertia_rng(nominal, level, seed, run)
+    sigma, omega = sample_initial_state(sigma0, omega0_rad_s, level, run, rng)
+    return I, redraws, sigma, omega

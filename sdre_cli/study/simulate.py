@@ -21,7 +21,16 @@ from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from sdre_cli.core.controllers import ControlLaw, constant_gain_law, gain_table_law, initial_law_state, lqr_gain
+from sdre_cli.core.controllers import (
+    GAIN_TABLE,
+    ControlLaw,
+    constant_gain_law,
+    gain_table_law,
+    initial_law_state,
+    lqr_gain,
+    with_actuator,
+)
+from sdre_cli.core.disturbances import GRAVITY_GRADIENT, NO_DISTURBANCE
 from sdre_cli.core.engine import (
     STATUS_NONFINITE,
     STATUS_OK,
@@ -83,7 +92,17 @@ class Scenario:
             mean_motion_rad_s=cfg.mean_motion_rad_s,
             simulation=cfg.simulation,
             settle_threshold_deg=cfg.requirements.settle_threshold_deg,
+            torque_limit_Nm=cfg.torque_limit_Nm,
+            gravity_gradient=cfg.gravity_gradient,
+            control_period_s=cfg.simulation.control_period_s,
         )
+
+    @property
+    def hold_period_s(self) -> float | None:
+        """The control period of the run (s): :attr:`control_period_s`, else the simulation's; None: continuous."""
+        if self.control_period_s is not None:
+            return self.control_period_s
+        return getattr(self.simulation, "control_period_s", None)
 
 
 @dataclass
@@ -99,13 +118,17 @@ class RunResult:
     omega_e : ndarray, shape (N, 3)
         ``omega_ob^b`` (rad/s).
     tau : ndarray, shape (N, 3)
-        Applied torque (N m).
+        Applied torque (N m): after the actuator clip, the torque the plant felt.
     status : str
         ``"ok"`` or ``"failed"``.
     reason : str
         Why a run failed ("" when ok).
     metrics : dict
         See :mod:`sdre_cli.core.metrics`.
+    n_steps, n_rejected : int
+        Accepted and rejected integrator steps.
+    tau_command : ndarray, shape (N, 3), optional
+        The control law's command torque before the clip (N m; docs/model.md §M10).
     """
 
     t: np.ndarray
@@ -117,6 +140,7 @@ class RunResult:
     metrics: dict = field(default_factory=dict)
     n_steps: int = 0
     n_rejected: int = 0
+    tau_command: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -160,29 +184,45 @@ def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inerti
     I_t = check_inertia(true_inertia, "true inertia")
     sim = scenario.simulation
     t = sim.output_times()
-    law = controller.control_law(float(scenario.mean_motion_rad_s))
+    # The actuator (limit, zero-order hold) wraps whatever law the controller
+    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
+    law = with_actuator(
+        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
+    )
+    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
     samples = make_samples(t)
     status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
-        make_plant(I_t, scenario.mean_motion_rad_s),
+        make_plant(I_t, scenario.mean_motion_rad_s, disturbance),
         law,
         initial_law_state(law),
         make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
         samples,
     )
-    t, sigma, omega, tau = samples
+    t, sigma, omega, tau, tau_cmd = samples
     ok = status == STATUS_OK and bool(np.isfinite(tau[-1]).all() and np.isfinite(sigma[-1]).all())
     if status == STATUS_OK and not ok:
         status = STATUS_NONFINITE
     reason = "" if ok else f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
     good = slice(None) if ok else np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
     if ok or good.any():
-        metrics = run_metrics(t[good], sigma[good], tau[good], effort, cost, scenario.settle_threshold_deg)
+        metrics = run_metrics(
+            t[good],
+            sigma[good],
+            tau[good],
+            effort,
+            cost,
+            scenario.settle_threshold_deg,
+            tau_command=tau_cmd[good],
+            torque_limit=scenario.torque_limit_Nm,
+            omega_e=omega[good],
+            grid=(law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None,
+        )
     else:
         metrics = {k: float("nan") for k in METRIC_UNITS}
     if not ok:
         metrics["settling_time_s"] = float("nan")
-    return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, metrics, n_steps, n_rej)
+    return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, metrics, n_steps, n_rej, tau_cmd)
 
 
 @dataclass(frozen=True)

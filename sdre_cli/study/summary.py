@@ -4,13 +4,22 @@ Percentiles are over the runs of a scenario whose status is ``ok``
 (numpy's default linear interpolation); a run that never settles counts as an
 infinite settling time. A run *meets the requirements* when it
 is ok, its ``max_torque_Nm`` is at most ``torque_limit_Nm`` and its
-``settling_time_s`` is at most ``settling_time_max_s`` (never for NaN).
+``settling_time_s`` is at most ``settling_time_max_s`` (never for NaN), and,
+when ``final_angle_max_deg`` is set, its ``final_angle_deg`` is at most that.
 The nominal value of a metric is run 0's; a failed run 0 has NaN metrics in
 the summary (it has no settling time, not an infinite one).
 Failed runs are listed with their reasons by :func:`failed_runs`.
+
+A robustness sweep is judged by :func:`sweep_table`: per scenario, the fraction
+of perturbed runs meeting the requirements with its 95 % Wilson interval
+(:func:`wilson_interval`); a level *passes* when the interval's lower bound is at
+least :data:`PASS_FRACTION` (0.95), and :func:`largest_passing_level` gives the
+largest such level per case.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pandas as pd
@@ -19,17 +28,118 @@ from sdre_cli.study.config import Requirements
 
 STAT_METRICS = ("max_torque_Nm", "settling_time_s", "effort_Ns")
 FAILED_COLUMNS = ("case", "level", "run", "reason")
+PASS_FRACTION = 0.95
+"""A sweep level passes when the 95 % Wilson lower bound of its fraction meeting the requirements is at least this."""
 
 
 def requirement_flags(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
-    """Boolean columns ``within_torque_limit``, ``settled_in_time`` and ``meets_requirements``."""
+    """Boolean columns ``within_torque_limit``, ``settled_in_time``, ``final_pointing_ok`` (only when
+    ``req.final_angle_max_deg`` is set) and ``meets_requirements`` (all of them)."""
     ok = runs["status"] == "ok"
     torque = ok & (runs["max_torque_Nm"] <= req.torque_limit_Nm)
     settled = ok & (runs["settling_time_s"] <= req.settling_time_max_s)
+    cols = {"within_torque_limit": torque, "settled_in_time": settled}
+    meets = torque & settled
+    if req.final_angle_max_deg is not None:
+        pointing = ok & (runs["final_angle_deg"] <= req.final_angle_max_deg)
+        cols["final_pointing_ok"] = pointing
+        meets = meets & pointing
+    cols["meets_requirements"] = meets
+    return pd.DataFrame(cols, index=runs.index)
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k / n``.
+
+    ``(p + z^2/2n -+ z sqrt(p (1 - p)/n + z^2/4n^2)) / (1 + z^2/n)`` with ``p = k/n``;
+    ``z = 1.96`` gives the 95 % interval. ``(nan, nan)`` when ``n == 0``.
+
+    Parameters
+    ----------
+    k : int
+        Successes, ``0 <= k <= n``.
+    n : int
+        Trials.
+    z : float
+        Standard-normal quantile of the two-sided confidence level.
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper bounds, within [0, 1].
+    """
+    if n <= 0:
+        return (math.nan, math.nan)
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson_interval: need 0 <= k <= n, got k={k}, n={n}")
+    p = k / n
+    z2 = z * z
+    centre = p + z2 / (2 * n)
+    half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n))
+    denom = 1.0 + z2 / n
+    lo = 0.0 if k == 0 else max(0.0, (centre - half) / denom)  # exact at the ends, not 1 - 1e-16
+    hi = 1.0 if k == n else min(1.0, (centre + half) / denom)
+    return (lo, hi)
+
+
+def sweep_table(runs: pd.DataFrame, req: Requirements, levels: list[dict]) -> pd.DataFrame:
+    """Per case and sweep level: the fraction of runs meeting the requirements and its 95 % Wilson interval.
+
+    Counted over the perturbed runs (``run >= 1``; over all runs when a scenario has only run 0).
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        The study's runs.
+    req : Requirements
+        What a run must meet (:func:`requirement_flags`).
+    levels : list of dict
+        The sweep's levels in order, each with ``name`` and ``percent``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``case``, ``level``, ``percent``, ``n``, ``k`` (runs meeting the requirements),
+        ``fraction``, ``wilson_low``, ``wilson_high``, ``passes`` (``wilson_low >= PASS_FRACTION``);
+        cases in order of appearance, levels in sweep order; scenarios without runs are left out.
+    """
+    df = pd.concat([runs[["case", "level", "run"]], requirement_flags(runs, req)], axis=1)
+    out = []
+    for case in dict.fromkeys(df["case"]):
+        for lv in levels:
+            g = df[(df["case"] == case) & (df["level"] == lv["name"])]
+            if not len(g):
+                continue
+            perturbed = g[g["run"] >= 1]
+            g = perturbed if len(perturbed) else g
+            n, k = len(g), int(g["meets_requirements"].sum())
+            lo, hi = wilson_interval(k, n)
+            out.append(
+                {
+                    "case": case,
+                    "level": lv["name"],
+                    "percent": float(lv["percent"]),
+                    "n": n,
+                    "k": k,
+                    "fraction": k / n,
+                    "wilson_low": lo,
+                    "wilson_high": hi,
+                    "passes": bool(lo >= PASS_FRACTION),
+                }
+            )
     return pd.DataFrame(
-        {"within_torque_limit": torque, "settled_in_time": settled, "meets_requirements": torque & settled},
-        index=runs.index,
+        out, columns=["case", "level", "percent", "n", "k", "fraction", "wilson_low", "wilson_high", "passes"]
     )
+
+
+def largest_passing_level(table: pd.DataFrame) -> dict[str, str | None]:
+    """Per case of a :func:`sweep_table`, the level of largest percent that passes (Wilson lower bound >= 0.95),
+    or None when no level does."""
+    out: dict[str, str | None] = {}
+    for case, g in table.groupby("case", sort=False):
+        passing = g[g["passes"]]
+        out[case] = None if passing.empty else str(passing.loc[passing["percent"].idxmax(), "level"])
+    return out
 
 
 def scenario_summary(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
@@ -57,6 +167,8 @@ def scenario_summary(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
             row[f"{m}_max"] = float(np.max(vals)) if len(vals) else np.nan
         row["frac_within_torque_limit"] = float(g["within_torque_limit"].mean())
         row["frac_settled_in_time"] = float(g["settled_in_time"].mean())
+        if "final_pointing_ok" in g:
+            row["frac_final_pointing_ok"] = float(g["final_pointing_ok"].mean())
         row["frac_meets_requirements"] = float(g["meets_requirements"].mean())
         out.append(row)
     return pd.DataFrame(out)
