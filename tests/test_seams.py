@@ -22,6 +22,7 @@ from sdre_cli.study.config import parse_config
 from sdre_cli.study.executors import LokyExecutor, SerialExecutor, map_ordered
 
 GOLDEN = ROOT / "results" / "golden"
+V3_COLUMNS = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
 
 
 def test_controller_key_enters_the_config_hash_only_when_set():
@@ -70,11 +71,19 @@ def test_runs_record_their_controller(tmp_path):
     assert meta["schema_version"] == SCHEMA_VERSION == 3
 
 
-def test_version_1_files_read_as_sdre_table():
-    runs, meta = read_runs(GOLDEN)
-    assert "schema_version" not in meta  # written before versions existed
+def test_version_1_files_read_as_sdre_table(tmp_path):
+    """A runs file as written before schema versions: no version key, no controller or newer columns."""
+    table, meta = read_parquet(GOLDEN / "runs.parquet")
+    old_columns = [c for c in table.column_names if c not in ("controller", *V3_COLUMNS)]
+    meta = {k: v for k, v in meta.items() if k != "schema_version"}
+    write_parquet(tmp_path / "runs.parquet", table.select(old_columns), meta)
+    runs, meta = read_runs(tmp_path)
+    assert "schema_version" not in meta
     assert list(runs.columns) == list(RUN_COLUMNS)
     assert set(runs["controller"]) == {"sdre-table"}
+    # No clip before version 3: the command torque was the applied torque; nothing saturated.
+    np.testing.assert_array_equal(runs["max_command_torque_Nm"], runs["max_torque_Nm"])
+    assert (runs["saturated_fraction"] == 0).all() and runs["off_grid_fraction"].isna().all()
 
 
 def test_unknown_schema_version_is_refused_by_name(tmp_path):
