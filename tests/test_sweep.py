@@ -455,3 +455,34 @@ def test_report_without_sweep_has_no_sweep_section(tmp_path):
     extra = _Extra(runs, {"montecarlo": {"levels": [{"name": "x", "percent": 1}]}}, Requirements())
     assert extra.sweep is None and extra.actuator_limit is None and extra.off_grid is None
     assert extra.actuator_text() == ""
+
+
+def test_steady_state_pointing_under_gravity_gradient_is_reported(tmp_path):
+    """The report's steady-state pointing error equals the mean principal angle of run 0 over the last
+    500 s, computed here from the stored trajectory; the clipped torque never exceeds the limit."""
+    from sdre_cli.pipeline import run_study
+    from sdre_cli.report.build import build_report
+    from sdre_cli.storage.results import read_trajectories
+
+    d = yaml.safe_load(PAPER.read_text())
+    d["cases"] = d["cases"][:2]
+    d["montecarlo"].update(runs=1, levels=d["montecarlo"]["levels"][:1])
+    d["simulation"].update(horizon_s=900.0, output_step_s=10.0)
+    d["environment"] = {"gravity_gradient": True}
+    d["actuator"] = {"torque_limit_Nm": 0.02}
+    out = tmp_path / "gg"
+    runs = run_study(parse_config(d, "gg.yaml"), out, jobs=1)
+    assert runs["max_torque_Nm"].max() <= 0.02 + 1e-15
+    assert runs.loc[runs["case"] == "case1", "max_command_torque_Nm"].min() > 0.02  # case 1 saturates
+    assert runs.loc[runs["case"] == "case1", "saturated_fraction"].min() > 0
+    md = (build_report(out, say=lambda m: None) / "summary.md").read_text()
+    assert "## Steady-state pointing under gravity gradient" in md
+    assert "met by construction" in md
+    for case in ("case1", "case2"):
+        tr = read_trajectories(out, case, "10pct", runs=[0])
+        last = tr[tr["t"] >= 900.0 - 500.0]
+        s = np.sqrt((last[["sigma_1", "sigma_2", "sigma_3"]].to_numpy() ** 2).sum(axis=1))
+        expected = np.degrees(4 * np.arctan(s)).mean()
+        section = md.split("## Steady-state pointing under gravity gradient")[1]
+        row = next(ln for ln in section.splitlines() if ln.startswith(f"| {case} |"))
+        assert f"{expected:.4g}" in row, (row, expected)

@@ -12,9 +12,11 @@ import html
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from sdre_cli.core.attitude import principal_angle
 from sdre_cli.errors import StorageError
 from sdre_cli.report import figures as F
 from sdre_cli.report.table1 import RULE, table1
@@ -160,7 +162,8 @@ def _render(
     jobs = [("nominal", k, case, *_nominal_source(runs, present, index, case)) for k, case in enumerate(cases)]
     jobs += [("montecarlo", 0, case, level, _scenario_note(runs, gaps, case, level)) for case, level in present]
     done = _parallel_map(_render_job, [(study_dir, out, req, *j) for j in jobs])
-    nominal_figs = [d[1:] for d in done if d[0] == "nominal"]
+    nominal_figs = [d[1:4] for d in done if d[0] == "nominal"]
+    extra.set_steady(runs, {d[1]: d[4] for d in done if d[0] == "nominal"}, config)
     mc_figs = [d[1:] for d in done if d[0] == "montecarlo"]
     say(f"rendered {2 * len(nominal_figs)} nominal-run and {2 * len(mc_figs)} Monte Carlo figures")
     if len(failed):
@@ -182,6 +185,21 @@ def _render(
     md = _markdown(meta, t1_flat, summary, req, missing, honesty, extra)
     (out / "summary.md").write_text(md)
     (out / "index.html").write_text(_html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty, extra))
+
+
+STEADY_WINDOW_S = 500.0
+"""Window at the end of a run over which the steady-state pointing error is averaged (s)."""
+
+
+def _steady_angle_deg(run0: pd.DataFrame) -> float:
+    """Mean principal angle of a run over its last :data:`STEADY_WINDOW_S` (deg); NaN without finite samples."""
+    t = run0["t"].to_numpy(dtype=float)
+    sigma = run0[["sigma_1", "sigma_2", "sigma_3"]].to_numpy(dtype=float)
+    ok = np.isfinite(sigma).all(axis=1)
+    if not ok.any():
+        return float("nan")
+    window = ok & (t >= t[ok].max() - STEADY_WINDOW_S)
+    return float(np.degrees(principal_angle(sigma[window])).mean())
 
 
 SWEEP_T1_COLUMN = "largest sweep level meeting requirements (Wilson lower bound >= 0.95)"
@@ -208,6 +226,7 @@ class _Extra:
         limit = (config.get("actuator") or {}).get("torque_limit_Nm")
         self.actuator_limit = limit
         self.off_grid: pd.DataFrame | None = None
+        self.steady: pd.DataFrame | None = None  # see set_steady
         if "off_grid_fraction" in runs.columns:
             g = runs.assign(off=runs["off_grid_fraction"].to_numpy(dtype=float) > 0)
             self.off_grid = (
@@ -217,6 +236,32 @@ class _Extra:
                 .rename(columns={"left_grid": "runs that left the grid"})
             )
             self.off_grid["runs that left the grid"] = self.off_grid["runs that left the grid"].astype(int)
+
+    def set_steady(self, runs: pd.DataFrame, steady: dict[str, float], config: dict) -> None:
+        """The steady-state pointing error of each case's nominal run, when the plant feels gravity gradient."""
+        if not (config.get("environment") or {}).get("gravity_gradient"):
+            return
+        horizon = float((config.get("simulation") or {}).get("horizon_s", np.nan))
+        rows = []
+        for case, angle in steady.items():
+            nominal = runs[(runs["case"] == case) & (runs["run"] == 0)]
+            settle = float(nominal["settling_time_s"].iloc[0]) if len(nominal) else float("nan")
+            converged = np.isfinite(settle) and settle <= horizon - STEADY_WINDOW_S
+            rows.append(
+                {
+                    "case": case,
+                    f"mean principal angle, last {STEADY_WINDOW_S:g} s [deg]": angle,
+                    "nominal settling time [s]": settle,
+                    "converged by then": "yes" if converged else "no: still settling, the mean overstates the offset",
+                }
+            )
+        self.steady = pd.DataFrame(rows)
+
+    def steady_text(self) -> str:
+        return (
+            "Gravity gradient (tau_gg = 3 n^2 z_b x I_t z_b) acts on the plant; the controller does not know it. "
+            f"Steady-state pointing error: the nominal run's mean principal angle over its last {STEADY_WINDOW_S:g} s."
+        )
 
     def actuator_text(self) -> str:
         if self.actuator_limit is None:
@@ -346,7 +391,7 @@ def _render_job(
         a, b = f"fig_attitude_{case}.png", f"fig_torque_{case}.png"
         F.save(F.nominal_attitude(run0, case, req.settle_threshold_deg, 2 * k + 1, note), out / a, svg=True)
         F.save(F.nominal_torque(run0, case, req.torque_limit_Nm, 2 * k + 2, note), out / b, svg=True)
-        return ("nominal", case, a, b)
+        return ("nominal", case, a, b, _steady_angle_deg(run0))
     traj = read_trajectories(study_dir, case, level)
     a, b = f"fig_mc_attitude_{case}_{level}.png", f"fig_mc_torque_{case}_{level}.png"
     F.save(F.montecarlo_attitude(traj, case, level, 9, note), out / a)
@@ -465,6 +510,9 @@ def _markdown(meta, t1, summary, req, missing, honesty: _Honesty, extra: _Extra 
         parts += [f"- {line}" for line in extra.largest_lines()] + ["", "![sweep](fig_sweep.png)", ""]
     if extra is not None and extra.off_grid is not None:
         parts += ["## Runs that left the gain table's grid", "", _md_table(extra.off_grid), ""]
+    if extra is not None and extra.steady is not None:
+        parts += ["## Steady-state pointing under gravity gradient", "", extra.steady_text(), ""]
+        parts += [_md_table(extra.steady), ""]
     parts += [
         "## Monte Carlo statistics per scenario",
         "",
@@ -526,6 +574,9 @@ def _html(
         )
     if extra is not None and extra.off_grid is not None:
         off_grid = "<h2>Runs that left the gain table's grid</h2>\n" + _html_table(extra.off_grid)
+    if extra is not None and extra.steady is not None:
+        off_grid += "<h2>Steady-state pointing under gravity gradient</h2>\n"
+        off_grid += f"<p>{esc(extra.steady_text())}</p>" + _html_table(extra.steady)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>SDRE study report: {esc(str(meta.get("study")))}</title>
