@@ -27,3 +27,20 @@ def paper_tables(paper_cfg):
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+def interrupt_on_write(monkeypatch, nth: int) -> dict:
+    """Make the ``nth`` trajectory write raise KeyboardInterrupt (as a Ctrl-C mid-study); returns the call counter."""
+    from sdre_cli.storage.trajectories import ParquetTrajectorySink
+
+    calls = {"n": 0}
+    original = ParquetTrajectorySink.write
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == nth:
+            raise KeyboardInterrupt
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(ParquetTrajectorySink, "write", flaky)
+    return calls

@@ -10,7 +10,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from conftest import PAPER
+from conftest import PAPER, interrupt_on_write
 
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import StorageError
@@ -19,7 +19,6 @@ from sdre_cli.storage import results
 from sdre_cli.storage.directory import write_marker
 from sdre_cli.storage.results import read_runs, read_trajectories
 from sdre_cli.storage.schema import RUN_COLUMNS, TRAJECTORY_COLUMNS
-from sdre_cli.storage.trajectories import ParquetTrajectorySink
 from sdre_cli.study.config import Level, parse_config
 from sdre_cli.study.dispersion import sample_inertia
 
@@ -180,16 +179,7 @@ def test_overwrite_keeps_a_report_directory_sdre_did_not_write(tmp_path):
 def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     cfg = parse_config(small_config(runs=12), "small.yaml")
     out = tmp_path / "s"
-    calls = {"n": 0}
-    original = ParquetTrajectorySink.write
-
-    def flaky(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return original(self, *a, **k)
-
-    monkeypatch.setattr(ParquetTrajectorySink, "write", flaky)
+    calls = interrupt_on_write(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         run_study(cfg, out, jobs=1, say=lambda m: None)
     assert not out.exists()  # the study created it, and nothing of it is left

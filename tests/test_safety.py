@@ -13,6 +13,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from conftest import interrupt_on_write
 from test_montecarlo import small_config
 
 from sdre_cli import pipeline
@@ -162,16 +163,7 @@ def yaml_config(tmp_path, **kw):
 
 def test_interrupted_overwrite_keeps_the_old_result_whole(study, monkeypatch):
     before = _tree(study)
-    original = ParquetTrajectorySink.write
-    calls = {"n": 0}
-
-    def flaky(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return original(self, *a, **k)
-
-    monkeypatch.setattr(ParquetTrajectorySink, "write", flaky)
+    interrupt_on_write(monkeypatch, 2)
     changed = _small(runs=2)
     changed["cases"][0]["q1"] = 0.5  # another table for case1
     with pytest.raises(KeyboardInterrupt):
