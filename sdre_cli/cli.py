@@ -41,6 +41,10 @@ def _guarded(fn):
         except SdreError as exc:
             _say(f"error: {exc}")
             raise typer.Exit(2) from None
+        except OSError as exc:  # a path the system refuses (too long, no permission, ...): the user's input
+            where = f"{exc.filename}: " if exc.filename is not None else ""
+            _say(f"error: {where}{exc.strerror or exc}")
+            raise typer.Exit(2) from None
         except KeyboardInterrupt:
             _say("interrupted: nothing was written under a final name")
             raise typer.Exit(130) from None

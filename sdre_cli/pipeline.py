@@ -30,11 +30,14 @@ from sdre_cli.core.gain_table import GainTable
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.directory import (
+    MARKER,
     claimed,
     commit_entries,
     owner_kind,
     read_marker,
     remove_dead_staging,
+    remove_if_empty,
+    report_files,
     staging_dir,
     storage_errors,
 )
@@ -191,15 +194,20 @@ def run_study(
                     study_provenance(cfg, table_hashes, "runs"),
                 )
                 (staging / TRAJ_DIR).mkdir(exist_ok=True)
-                report = out_dir / "report"  # rendered from the old result: never mix two studies
+                # A report of the old result must go (never mix two studies), but only its own files.
+                report = out_dir / "report"
+                old_report = []
+                if owner_kind(report) == "report":
+                    old_report = [f"report/{f}" for f in report_files(report)] + [f"report/{MARKER}"]
                 commit_entries(
                     out_dir,
                     staging,
                     ["tables", TRAJ_DIR, RUNS_FILE],
                     last=RUNS_FILE,
-                    drop=["report"] if owner_kind(report) == "report" else [],
+                    drop=old_report,
                     marker={"kind": kind, "study": cfg.name, "config_hash": cfg.config_hash},
                 )
+                remove_if_empty(report)
             finally:
                 remove(staging)
     finally:

@@ -371,3 +371,71 @@ def test_killed_reports_staging_is_cleaned_by_the_next_report(study):
     build_report(study, **QUIET)
     assert not any(p.name.startswith(".report.staging") for p in study.iterdir())
     assert not any(p.name.startswith(".staging") for p in (study / "report").iterdir())
+
+
+# ---------------------------------------------------------------- the commit itself
+
+
+def test_ctrl_c_during_the_commit_waits_for_it(study, monkeypatch):
+    """A SIGINT that arrives mid-commit is delivered after it: the new result is whole."""
+    from sdre_cli.storage import directory
+
+    real = directory.write_marker
+
+    def interrupted(*a, **k):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)  # the signal is pending here; the commit goes on
+        return real(*a, **k)
+
+    monkeypatch.setattr(directory, "write_marker", interrupted)
+    cfg = _cfg(runs=1)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(cfg, study, jobs=1, overwrite=True, **QUIET)
+    runs, meta = read_runs(study)
+    assert meta["config_hash"] == cfg.config_hash and runs["run"].max() == 1
+
+
+def test_failed_commit_puts_the_old_result_back(study, monkeypatch):
+    from sdre_cli.storage import directory
+
+    build_report(study, **QUIET)
+    before = _tree(study)
+    monkeypatch.setattr(directory, "write_marker", _raise(errno.ENOSPC))
+    changed = _small(runs=1)
+    changed["cases"][0]["q1"] = 0.5
+    with pytest.raises(StorageError, match="No space left on device"):
+        run_study(parse_config(changed, "changed.yaml"), study, jobs=1, overwrite=True, **QUIET)
+    after = _tree(study)
+    for t in (before, after):
+        t.pop(LOCK, None)
+        t.pop(f"report/{LOCK}", None)
+    assert after == before  # runs, trajectories, tables and the report, byte for byte
+
+
+def test_overwrite_keeps_the_users_files_inside_sdres_report(study):
+    rep = build_report(study, **QUIET)
+    (rep / "notes.md").write_text("mine")
+    run_study(_cfg(runs=1), study, jobs=1, overwrite=True, **QUIET)
+    assert {p.name for p in rep.iterdir()} - {LOCK} == {"notes.md"}  # the old report's own files are gone
+
+
+def test_a_refused_writer_leaves_the_holders_directory_alone(tmp_path):
+    out = tmp_path / "new"
+    out.mkdir()
+    with DirectoryLock(out, exclusive=True, what="x"):
+        (out / ".staging-1").mkdir()  # the holder's work in progress
+        with pytest.raises(StorageError, match="in use"):
+            run_study(_cfg(runs=0), out, jobs=1, **QUIET)
+        assert (out / LOCK).exists() and (out / ".staging-1").is_dir()
+
+
+def test_report_on_a_non_study_directory_writes_nothing(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(StorageError, match="not a study result"):
+        build_report(tmp_path / "empty", **QUIET)
+    assert list((tmp_path / "empty").iterdir()) == []
+
+
+def test_a_path_the_system_refuses_is_one_line(tmp_path):
+    r = _cli("build-table", yaml_config(tmp_path), "--out", tmp_path / ("a" * 300))
+    _one_error_line(r, "File name too long")

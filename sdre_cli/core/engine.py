@@ -407,7 +407,9 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
         t_hold = t_final
         if hold:
             t_hold = t0 + k_hold * law.hold_period
-            if t + h >= t_hold:
+            # The same tolerance as the output samples': a step ending that close to the boundary ends on it,
+            # so a sample there is never emitted with the torque held before it.
+            if t + h >= t_hold - 1e-9 * h:
                 h = t_hold - t
                 at_boundary = True
         err_norm = dp5_step(t, h, plant, law, law_state, law_work, rtol, work)

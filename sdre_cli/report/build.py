@@ -27,8 +27,8 @@ from sdre_cli.storage.directory import (
     DirectoryLock,
     claimed,
     commit_entries,
-    read_marker,
     remove_dead_staging,
+    report_files,
     staging_dir,
     storage_errors,
 )
@@ -47,9 +47,6 @@ from sdre_cli.study.summary import (
 
 MIN_PASSING_RUNS = next(n for n in range(1, 10_000) if wilson_interval(n, n)[0] >= PASS_FRACTION)
 """Fewest runs per level with which a sweep level can pass at all (73: every run meeting the requirements)."""
-
-REPORT_FILES = ("index.html", "summary.md", "summary.csv", "summary.parquet", "table1.csv", "fig_*.png", "fig_*.svg")
-"""What a report written before markers existed holds of the tool's own (file patterns)."""
 
 
 def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[str], None] = print) -> Path:
@@ -73,6 +70,7 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
     if not study_dir.is_dir():
         raise StorageError(f"{study_dir}: not a directory")
     _check_out_dir(study_dir, out_dir)
+    read_runs(study_dir)  # a study result, before its lock file is touched
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
         runs, meta = read_runs(study_dir)
         dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
@@ -86,11 +84,11 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
         if missing:
             say("missing scenarios (reported without them): " + ", ".join(f"{c}/{lv}" for c, lv in missing))
 
-        # A report killed outright left its staging beside the report (older versions) or in it.
-        remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
         with claimed(out_dir, ("report",), "report"), storage_errors(out_dir):
+            # A report killed outright left its staging in the report (or, in older versions, beside it).
             remove_dead_staging(out_dir)
-            old = _tool_files(out_dir)
+            remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
+            old = report_files(out_dir)
             staging = staging_dir(out_dir)
             try:
                 _render(staging, study_dir, runs, meta, config, req, present, missing, say, index)
@@ -122,16 +120,6 @@ def _check_out_dir(study_dir: Path, out_dir: Path) -> None:
         data = study / entry
         if out == data or data in out.parents:
             raise StorageError(f"{out_dir}: is inside the study's {entry}; choose another --out")
-
-
-def _tool_files(out_dir: Path) -> list[str]:
-    """The files of ``out_dir`` that an earlier report wrote (from its marker, or by name for old reports)."""
-    marker = read_marker(out_dir)
-    if marker is not None and isinstance(marker.get("files"), list):
-        return [f for f in marker["files"] if isinstance(f, str) and "/" not in f and f not in ("", ".", "..")]
-    if not out_dir.is_dir():
-        return []
-    return sorted({p.name for pattern in REPORT_FILES for p in out_dir.glob(pattern) if p.is_file()})
 
 
 def _render(

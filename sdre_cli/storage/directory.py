@@ -18,9 +18,11 @@ one. A second writer is refused with a one-line error naming the holder.
 
 A new result is built in a staging directory inside the target and moved in by
 :func:`commit_entries`, its ``last`` entry (``runs.parquet``, ``index.html``)
-last, with SIGINT and SIGTERM held back for the few renames: the target holds
-either the old result, the new one, or (after a power cut mid-commit) no whole
-result, never a mix that looks whole.
+last, with SIGINT and SIGTERM deferred for the few renames, and rolled back if a
+rename fails: the target holds either the old result or the new one (or, if the
+process is killed outright mid-commit, no whole result), never a mix that looks
+whole. Files are not fsynced: after a power cut the filesystem's own ordering
+decides what survives.
 """
 
 from __future__ import annotations
@@ -99,6 +101,28 @@ def owner_kind(path: Path) -> str | None:
     return None
 
 
+REPORT_FILES = ("index.html", "summary.md", "summary.csv", "summary.parquet", "table1.csv", "fig_*.png", "fig_*.svg")
+"""What a report written before markers existed holds of the tool's own (file patterns)."""
+
+
+def report_files(path: Path) -> list[str]:
+    """The files of a report directory that sdre wrote: those its marker lists, or for a report
+    written before markers existed, those of :data:`REPORT_FILES`."""
+    path = Path(path)
+    marker = read_marker(path)
+    if marker is not None and isinstance(marker.get("files"), list):
+        return [f for f in marker["files"] if isinstance(f, str) and "/" not in f and f not in ("", ".", "..")]
+    if not path.is_dir():
+        return []
+    return sorted({p.name for pattern in REPORT_FILES for p in path.glob(pattern) if p.is_file()})
+
+
+def remove_if_empty(path: Path) -> None:
+    """``rmdir`` a directory of ours once nothing but our lock file is left in it."""
+    if Path(path).is_dir() and is_empty(path):
+        _undo([Path(path)])
+
+
 def is_empty(path: Path) -> bool:
     """True when ``path`` holds nothing but (possibly) our lock file and staging directories."""
     return all(p.name in _IGNORED_WHEN_EMPTY or _is_staging(p.name) for p in Path(path).iterdir())
@@ -161,23 +185,28 @@ def make_dirs(path: Path) -> list[Path]:
             created.append(d)
     except FileExistsError:
         if not path.is_dir():
-            _undo(created)
+            _undo(created, our_lock=False)
             raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
     except NotADirectoryError:
-        _undo(created)
+        _undo(created, our_lock=False)
         raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
     except OSError as exc:
-        _undo(created)
+        _undo(created, our_lock=False)
         raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
     return created
 
 
-def _undo(created: list[Path]) -> None:
-    """Remove directories this process created (the outermost with everything in it), then empty parents."""
-    if not created:
-        return
-    remove(created[-1])
-    for d in reversed(created[:-1]):
+def _undo(created: list[Path], our_lock: bool = True) -> None:
+    """Remove the directories this process created, innermost first (with our lock file in them,
+    when ``our_lock``: only while we hold it).
+
+    Only ever ``rmdir``: a directory that holds anything else (another
+    process's work, its lock) stays.
+    """
+    for d in reversed(created):
+        if our_lock:
+            with contextlib.suppress(OSError):
+                (d / LOCK).unlink()
         with contextlib.suppress(OSError):
             d.rmdir()
 
@@ -220,6 +249,14 @@ class DirectoryLock:
                 raise StorageError(f"{self.path}: cannot lock {LOCK}: {exc.strerror}") from None
             who = f"sdre process {holder}" if holder else "another sdre process (a report reading it)"
             raise StorageError(f"{self.path}: in use by {who}; wait for it to finish, {self.what}") from None
+        try:
+            same = os.fstat(self.fd).st_ino == os.stat(lock).st_ino
+        except OSError:
+            same = False
+        if not same:  # the lock file was removed (with its directory) while we opened it
+            os.close(self.fd)
+            self.fd = None
+            raise StorageError(f"{self.path}: in use by another sdre process; wait for it to finish, {self.what}")
         if self.exclusive:
             os.ftruncate(self.fd, 0)
             os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
@@ -230,7 +267,15 @@ class DirectoryLock:
             text = os.pread(self.fd, 32, 0).decode().strip()
         except (OSError, UnicodeDecodeError):
             return ""
-        return text if text.isdigit() else ""
+        if not text.isdigit():
+            return ""
+        try:  # a writer killed outright leaves its PID behind
+            os.kill(int(text), 0)
+        except ProcessLookupError:
+            return ""
+        except (PermissionError, OverflowError):
+            pass
+        return text
 
     def __exit__(self, *exc) -> None:
         if self.fd is None:
@@ -257,13 +302,20 @@ def claimed(path: Path, kinds: tuple[str, ...], what: str) -> Iterator[Path]:
     path = Path(path)
     check_target(path, kinds, what)
     created = make_dirs(path)
+    lock = DirectoryLock(path, exclusive=True, what=f"or choose another --out for the {what}")
     try:
-        with DirectoryLock(path, exclusive=True, what=f"or choose another --out for the {what}"):
-            check_target(path, kinds, what)  # again, now that no other writer can change it
-            yield path
+        lock.__enter__()
     except BaseException:
-        _undo(created)
+        _undo(created, our_lock=False)  # rmdir only: the holder's lock file keeps the directory
         raise
+    try:
+        check_target(path, kinds, what)  # again, now that no other writer can change it
+        yield path
+    except BaseException:
+        _undo(created)  # still holding the lock, so no other writer is inside
+        raise
+    finally:
+        lock.__exit__(None, None, None)
 
 
 # ---------------------------------------------------------------- staging and commit
@@ -299,16 +351,25 @@ def remove_dead_staging(parent: Path, prefix: str = ".staging") -> list[Path]:
 
 @contextlib.contextmanager
 def signals_held() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM back for the block (main thread only), deliver them after."""
+    """Defer SIGINT and SIGTERM until the block ends (main thread only).
+
+    A handler records the signal and it is raised again after the block. (A
+    thread signal mask would not do: the signal goes to any thread that does
+    not block it, and Python then interrupts the main thread anyway.)
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    pending: list[int] = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    old = {sig: signal.signal(sig, lambda signum, frame: pending.append(signum)) for sig in held}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in pending:
+            signal.raise_signal(sig)
 
 
 def commit_entries(
@@ -321,29 +382,50 @@ def commit_entries(
 ) -> None:
     """Move the staged ``entries`` (files or directories) into ``target``, replacing old ones.
 
-    The old ``last`` is removed first, so that the target never looks whole
-    while it is half replaced; the marker (``{"kind": ..., **fields}``) is
-    written just before the new ``last`` moves in. ``drop`` names old entries
-    to delete that have no replacement (they must be the tool's own).
-    Replaced directories are first moved into the staging directory, so that
-    the caller's removal of ``staging`` deletes them.
+    The old ``last`` goes first, so that the target never looks whole while it
+    is half replaced; the marker (``{"kind": ..., **fields}``) is written just
+    before the new ``last`` moves in. ``drop`` names old entries (paths
+    relative to ``target``, the tool's own) to delete that have no
+    replacement. Every old entry is first moved into ``staging`` (the caller's
+    removal of ``staging`` deletes them); if anything fails, the old entries
+    are moved back, so a failed commit leaves the old result as it was.
+    SIGINT and SIGTERM wait until the commit is done or undone.
     """
     target, staging = Path(target), Path(staging)
     entries = [e for e in entries if e != last]
+    old_names = ([last] if last is not None else []) + list(drop) + entries + ([MARKER] if marker else [])
+    for name in entries + ([last] if last is not None else []):
+        if not (staging / name).exists():
+            raise StorageError(f"{staging / name}: staged entry missing; nothing was replaced")
+    backups: list[tuple[Path, Path]] = []
+    placed: list[str] = []
     with signals_held():
-        if last is not None:
-            remove(target / last)
-        for name in drop:
-            remove(target / name)
-        for name in entries:
-            src, dst = staging / name, target / name
-            if dst.is_dir() and not dst.is_symlink():
-                os.replace(dst, staging / f".old-{name}")
-            os.replace(src, dst)
-        if marker is not None:
-            write_marker(target, **marker)
-        if last is not None:
-            os.replace(staging / last, target / last)
+        try:
+            for i, name in enumerate(old_names):
+                old = target / name
+                if old.exists() or old.is_symlink():
+                    backup = staging / f".old-{i}"
+                    os.replace(old, backup)
+                    backups.append((old, backup))
+            for name in entries:
+                os.replace(staging / name, target / name)
+                placed.append(name)
+            if marker is not None:
+                write_marker(target, **marker)
+            if last is not None:
+                os.replace(staging / last, target / last)
+        except BaseException:
+            if last is not None:
+                remove(target / last)
+            if marker is not None:
+                remove(target / MARKER)
+            for name in placed:
+                with contextlib.suppress(OSError):
+                    os.replace(target / name, staging / name)
+            for old, backup in reversed(backups):
+                with contextlib.suppress(OSError):
+                    os.replace(backup, old)
+            raise
 
 
 @contextlib.contextmanager
