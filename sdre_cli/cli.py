@@ -60,7 +60,7 @@ def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: O
     """Refuse, before anything is written, work that the memory or the disk cannot hold."""
     from sdre_cli.study.resources import check_resources
 
-    check_resources(cfg, out_dir, jobs=jobs, runs=runs, what={"build-table": "table"}.get(what, what))
+    check_resources(cfg, out_dir, jobs=jobs, runs=runs, what=what)
 
 
 def _say_if_compiling() -> None:
@@ -88,7 +88,7 @@ def build_table(
     t0 = time.perf_counter()
     cfg = load_config(config)
     out_dir = _study_dir(cfg, out)
-    _check_resources(cfg, out_dir, 1, "build-table")
+    _check_resources(cfg, out_dir, 1, "table")
     tables = build_tables(cfg, out_dir, rebuild=rebuild, say=_say)
     tables_dir = out_dir / "tables"
     rows = []

@@ -11,8 +11,6 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-from sdre_cli.errors import StorageError
-
 
 def temp_name(final: Path) -> Path:
     """Hidden temporary sibling of ``final``, unique to this process."""
@@ -39,23 +37,3 @@ def remove(path: Path) -> None:
     else:
         with contextlib.suppress(FileNotFoundError, NotADirectoryError):
             path.unlink()
-
-
-def ensure_dir(path: Path) -> Path:
-    """Create ``path`` (and parents) and check it is writable.
-
-    Raises
-    ------
-    StorageError
-        Naming the directory when it cannot be created or written.
-    """
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
-    except OSError as exc:
-        raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise StorageError(f"{path}: output directory is not writable")
-    return path

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from sdre_cli.study.config import Case, Level, StudyConfig
-from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_inertia_rng, sample_initial_state
+from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run
 from sdre_cli.study.executors import Executor
 from sdre_cli.study.simulate import Controller, RunResult, Scenario
 
@@ -86,10 +86,11 @@ def run_task(task: Task, sink: TrajectorySink) -> list[dict[str, Any]]:
     rows = []
     results = []
     for run in range(task.start, task.stop):
-        I_t, redraws, rng = sample_inertia_rng(task.nominal_inertia, task.level, task.seed, run)
         scenario = task.scenario
-        if task.level.has_initial_dispersion and run > 0:  # drawn after the inertia: its samples do not move
-            sigma0, omega0 = sample_initial_state(scenario.sigma0, scenario.omega0_rad_s, task.level, run, rng)
+        I_t, redraws, sigma0, omega0 = sample_run(
+            task.nominal_inertia, task.level, task.seed, run, scenario.sigma0, scenario.omega0_rad_s
+        )
+        if task.level.has_initial_dispersion and run > 0:
             scenario = dataclasses.replace(scenario, sigma0=sigma0, omega0_rad_s=omega0)
         res = task.controller.simulate(scenario, I_t)
         row = {
