@@ -250,7 +250,7 @@ def run_study(
                     on_start(count_runs(cfg), staging.done_runs(done))
 
                 try:
-                    with BatchWriter(staging.write) as writer, executor:  # leaving it ends the workers
+                    with BatchWriter(staging.stage) as writer, executor:  # leaving it ends the workers
 
                         def store(result: TaskResult) -> None:
                             writer.put(result)

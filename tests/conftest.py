@@ -30,11 +30,12 @@ def rng():
 
 
 def interrupt_on_write(monkeypatch, nth: int) -> dict:
-    """Make the ``nth`` batch write raise KeyboardInterrupt (as a Ctrl-C mid-study); returns the call counter."""
+    """Make the ``nth`` batch write (its staging, on the study's thread) raise KeyboardInterrupt (as a
+    Ctrl-C mid-study); returns the call counter."""
     from sdre_cli.storage.staging import StudyStaging
 
     calls = {"n": 0}
-    original = StudyStaging.write
+    original = StudyStaging.stage
 
     def flaky(self, *a, **k):
         calls["n"] += 1
@@ -42,7 +43,7 @@ def interrupt_on_write(monkeypatch, nth: int) -> dict:
             raise KeyboardInterrupt
         return original(self, *a, **k)
 
-    monkeypatch.setattr(StudyStaging, "write", flaky)
+    monkeypatch.setattr(StudyStaging, "stage", flaky)
     return calls
 
 

@@ -14,6 +14,7 @@ import pytest
 import yaml
 from test_montecarlo import small_config
 
+from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.pipeline import open_study, rerun_run, run_study
 from sdre_cli.storage.results import read_runs, read_trajectories, trajectory_dataset
@@ -133,8 +134,9 @@ def test_kept_trajectories_and_coarser_step(tmp_path, crossed):
     out = tmp_path / "k"
     runs = run_study(parse_config(d, "k.yaml"), out, jobs=1, trajectories="2", **QUIET)
     full, _ = read_runs(crossed)
-    metrics = ["max_torque_Nm", "settling_time_s", "cost_J", "effort_Ns", "final_angle_deg"]
-    # The runs table has every run, and its metrics are those on the full output step.
+    metrics = [*METRIC_UNITS, "n_steps", "n_rejected"]
+    # The runs table has every run, and its metrics are those on the full output step (and those of
+    # runs that kept their trajectories, though runs 2 and on ran metrics-only, docs/model.md §M13).
     assert len(runs) == len(full)
     pd.testing.assert_frame_equal(runs[metrics], full[metrics])
     traj = trajectory_dataset(out).to_table().to_pandas()

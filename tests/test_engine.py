@@ -8,7 +8,7 @@ from test_dynamics import _quat_dcm
 
 from sdre_cli.core.attitude import dcm_to_mrp, dcm_to_quat, mrp_to_dcm
 from sdre_cli.core.gain_table import GainTable
-from sdre_cli.core.metrics import settling_time
+from sdre_cli.core.metrics import add_bounded_sample, run_metrics, sample_metrics, start_sample_metrics
 from sdre_cli.errors import InertiaError
 from sdre_cli.study.config import Simulation
 from sdre_cli.study.simulate import GainTableController, Scenario
@@ -73,9 +73,22 @@ def test_metrics_against_independent_formulas(paper_cfg, paper_tables):
     k = [i for i in range(len(angle)) if np.all(angle[i:] < 1.0)][0]
     assert m["settling_time_s"] == res.t[k]
     assert m["final_angle_deg"] == pytest.approx(angle[-1])
-    assert settling_time(np.arange(4.0), np.array([5, 0.5, 2, 0.1]), 1.0) == 3.0
-    assert settling_time(np.arange(3.0), np.array([0.5, 0.1, 0.2]), 1.0) == 0.0
-    assert np.isnan(settling_time(np.arange(3.0), np.array([0.5, 0.1, 2.0]), 1.0))
+    assert _settling(np.array([5, 0.5, 2, 0.1]), 1.0) == 3.0
+    assert _settling(np.array([0.5, 0.1, 0.2]), 1.0) == 0.0
+    assert np.isnan(_settling(np.array([0.5, 0.1, 2.0]), 1.0))
+    # At the threshold itself (inside the band where the angle is computed): not below.
+    assert _settling(np.array([0.5, 1.0, 0.2]), 1.0) == 2.0
+
+
+def _settling(angles_deg: np.ndarray, threshold_deg: float) -> float:
+    """The kernel's settling time of samples at t = 0, 1, 2, ... s with these principal angles."""
+    m = sample_metrics(threshold_deg)
+    start_sample_metrics(m)
+    sigma = np.zeros((len(angles_deg), 3))
+    sigma[:, 0] = np.tan(np.radians(angles_deg) / 4.0)
+    for k, s in enumerate(sigma):
+        add_bounded_sample(m, k, (s[0], s[1], s[2]), (0.0, 0.0, 0.0))
+    return run_metrics(m, np.arange(float(len(angles_deg))), sigma, 0.0, 0.0)["settling_time_s"]
 
 
 def test_table1_comments_from_nominal_runs(paper_cfg, paper_tables):

@@ -15,9 +15,11 @@ from sdre_cli.core.controllers import (
     CONSTANT_GAIN,
     constant_gain_law,
     initial_law_state,
+    interp_cache,
 )
 from sdre_cli.core.engine import Plant, make_plant, make_samples, make_step_control, simulate_kernel
 from sdre_cli.core.gain_table import GainTable
+from sdre_cli.core.metrics import sample_metrics
 from sdre_cli.study.config import Simulation
 from sdre_cli.study.simulate import (
     CONTROLLERS,
@@ -157,6 +159,8 @@ def test_unknown_disturbance_code_fails_the_run():
         initial_law_state(law),
         make_step_control(1e-7, 1e-9, 1e-11, 1000, 10.0),
         samples,
+        sample_metrics(1.0),
+        interp_cache(law),
     )
     assert status != 0
     assert np.isnan(samples.sigma[-1]).all()
@@ -185,6 +189,8 @@ def _probe_run(paper_cfg, **sim):
                 simulation.omega_limit_rad_s,
             ),
             samples,
+            sample_metrics(1.0),
+            interp_cache(law),
         )
         out[kind] = result, state, samples
     return out

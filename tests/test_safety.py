@@ -328,8 +328,16 @@ def _raise(code):
     return fail
 
 
-def test_full_disk_in_montecarlo_leaves_nothing(tmp_path, monkeypatch):
-    monkeypatch.setattr(StudyStaging, "write", _raise(errno.ENOSPC))
+@pytest.mark.parametrize("where", ["stage", "commit"])
+def test_full_disk_in_montecarlo_leaves_nothing(tmp_path, monkeypatch, where):
+    """A full disk while a batch's files are written (the study's thread) or fsynced and renamed (the
+    writer's thread)."""
+    from sdre_cli.storage import staging
+
+    if where == "stage":
+        monkeypatch.setattr(StudyStaging, "stage", _raise(errno.ENOSPC))
+    else:
+        monkeypatch.setattr(staging, "commit_files", _raise(errno.ENOSPC))
     out = tmp_path / "s"
     with pytest.raises(StorageError, match="No space left on device") as exc:
         run_study(_cfg(runs=2), out, jobs=1, **QUIET)

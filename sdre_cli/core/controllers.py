@@ -9,12 +9,14 @@ kernel (:mod:`sdre_cli.core.engine`) calls only the five functions here:
   plant felt. The actuator limit (a per-axis clip, ``ControlLaw.torque_limit``)
   and the zero-order hold of a sampled law (``ControlLaw.hold_period``, the
   held command in the law state) are applied here, once, for every kind;
-- :func:`applied_torque_samples`: one accepted step's output samples at once
-  (a loop over :func:`applied_torque` today; a law may evaluate them together);
+- :func:`command_bound`: a cheap bound of the command at a state, with which a
+  metrics-only run skips the torque of the output samples that cannot change a
+  metric (docs/model.md §M13);
 - :func:`advance`: the law's state (a float array beside the pack) moves on,
   called by the integrator only where the solution is committed; a sampled
   law recomputes its held command there at a hold boundary;
-- :func:`law_workspace`: scratch buffers, allocated once per run;
+- :func:`law_workspace`: scratch buffers, allocated once per run but for the
+  interpolation's cell cache, which the runs of a thread share (:func:`interp_cache`);
 - :func:`law_failed`: whether the law could not compute its gain (``ONLINE_SDRE``), which
   ends the run (docs/model.md §M12).
 
@@ -49,6 +51,8 @@ kernel serves them all.
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 from collections import namedtuple
 
 import numpy as np
@@ -57,7 +61,7 @@ from numba import njit
 from sdre_cli.core.attitude import shadow_set
 from sdre_cli.core.care import CARE_OK, MAX_ITER, RESIDUAL_TOL, care_workspace, sdre_care
 from sdre_cli.core.dynamics import feedforward_torque, orbit_rate_body
-from sdre_cli.core.gain_table import CELL_SLOTS, flatten_breakpoints, interp_gains, interp_workspace
+from sdre_cli.core.gain_table import CELL_SLOTS, InterpWork, flatten_breakpoints, interp_gains, interp_workspace
 from sdre_cli.core.jit import kernel_jit
 
 GAIN_TABLE = 0
@@ -108,6 +112,8 @@ ControlLaw = namedtuple(
         "K",
         "torque_limit",
         "hold_period",
+        "gain_bound",
+        "feedforward_scale",
     ],
 )
 ControlLaw.__doc__ = """Parameter pack of a control law (one numba type for every kind).
@@ -139,6 +145,12 @@ hold_period : float
     Sampled controller (docs/model.md §M11): the command is computed at
     ``t0 + k hold_period`` (s) and held in between (zero-order hold). ``0``: continuous
     (the default). Any kind can be sampled (:func:`with_actuator`).
+gain_bound : ndarray, shape (18,)
+    ``|K_ij(x)| <= gain_bound`` at every state (row-major; :func:`command_bound`): the
+    largest ``|k_ij|`` of the grid for ``GAIN_TABLE`` (multilinear interpolation is a convex
+    combination of the corners), ``|K|`` for a constant gain, ``inf`` for ``ONLINE_SDRE``.
+feedforward_scale : float
+    ``||I_c||_F |n|`` (N m s): the feedforward's bound in :func:`command_bound`.
 """
 
 LawWork = namedtuple("LawWork", ["x", "gains", "interp", "care"])
@@ -148,9 +160,8 @@ for the kinds that do not interpolate) and the CARE solver's
 (:func:`sdre_cli.core.care.care_workspace`, used by ``ONLINE_SDRE``).
 Contents never carry over in a way that changes a result."""
 
-# The dummy grid of a constant-gain law: two breakpoints per axis, zero gains.
-_DUMMY_BREAKPOINTS, _DUMMY_OFFSETS = flatten_breakpoints((np.array([-1.0, 1.0]),) * 6)
-_DUMMY_GRID_GAINS = np.zeros((64, 18))
+# The dummy grid of a law without a table: two breakpoints per axis, zero gains.
+_DUMMY_GRID = (*flatten_breakpoints((np.array([-1.0, 1.0]),) * 6), np.zeros((64, 18)))
 _NO_LIMIT = np.full(3, np.inf)
 
 HOLD_STATE_SIZE = 7
@@ -158,8 +169,34 @@ HOLD_STATE_SIZE = 7
 hold boundary, held command torque (3, N m), held virtual input u (3, N m)]``."""
 
 
-def _weights(q1: float, q2: float, r: float) -> np.ndarray:
-    return np.array([q1, q2, r], dtype=float)
+def _law(
+    kind: int,
+    I_c: np.ndarray,
+    n: float,
+    q1: float,
+    q2: float,
+    r: float,
+    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
+    K: np.ndarray,
+    gain_bound: np.ndarray,
+) -> ControlLaw:
+    """The pack of every builder: continuous, no limit; ``grid`` is (breakpoints, offsets, gains)."""
+    I_c = np.ascontiguousarray(I_c, dtype=float)
+    breakpoints, axis_offsets, grid_gains = grid
+    return ControlLaw(
+        kind,
+        I_c,
+        float(n),
+        np.array([q1, q2, r], dtype=float),
+        np.ascontiguousarray(breakpoints, dtype=float),
+        np.ascontiguousarray(axis_offsets, dtype=np.int64),
+        np.ascontiguousarray(grid_gains, dtype=float),
+        np.ascontiguousarray(K, dtype=float),
+        _NO_LIMIT.copy(),
+        0.0,
+        np.ascontiguousarray(gain_bound, dtype=float),
+        float(np.sqrt(np.sum(I_c * I_c))) * abs(float(n)),
+    )
 
 
 def gain_table_law(
@@ -171,24 +208,19 @@ def gain_table_law(
     breakpoints: np.ndarray,
     axis_offsets: np.ndarray,
     grid_gains: np.ndarray,
+    gain_bound: np.ndarray | None = None,
 ) -> ControlLaw:
     """The ``GAIN_TABLE`` law: SDRE gains interpolated from a grid (paper eq. 24).
 
     ``breakpoints, axis_offsets, grid_gains`` are
     :meth:`sdre_cli.core.gain_table.GainTable.kernel_args`; ``I_c`` in kg m^2, ``n`` in rad/s.
+    ``gain_bound`` is the largest ``|k_ij|`` over the grid (18; :attr:`ControlLaw.gain_bound`),
+    computed from ``grid_gains`` when not given (pass :meth:`GainTable.gain_bound
+    <sdre_cli.core.gain_table.GainTable.gain_bound>` to compute it once per table).
     """
-    return ControlLaw(
-        GAIN_TABLE,
-        np.ascontiguousarray(I_c, dtype=float),
-        float(n),
-        _weights(q1, q2, r),
-        np.ascontiguousarray(breakpoints, dtype=float),
-        np.ascontiguousarray(axis_offsets, dtype=np.int64),
-        np.ascontiguousarray(grid_gains, dtype=float),
-        np.zeros(18),
-        _NO_LIMIT.copy(),
-        0.0,
-    )
+    if gain_bound is None:
+        gain_bound = np.abs(grid_gains).max(axis=0)
+    return _law(GAIN_TABLE, I_c, n, q1, q2, r, (breakpoints, axis_offsets, grid_gains), np.zeros(18), gain_bound)
 
 
 def constant_gain_law(
@@ -203,23 +235,8 @@ def constant_gain_law(
     K = np.asarray(K, dtype=float)
     if K.shape != (3, 6):
         raise ValueError(f"constant_gain_law: K must be 3x6, got shape {K.shape}")
-    return _gridless_law(int(kind), I_c, n, q1, q2, r, np.ascontiguousarray(K.reshape(18)))
-
-
-def _gridless_law(kind: int, I_c: np.ndarray, n: float, q1: float, q2: float, r: float, K: np.ndarray) -> ControlLaw:
-    """A pack of a law that interpolates no table: the dummy grid, ``K`` (18) as the kind reads it."""
-    return ControlLaw(
-        kind,
-        np.ascontiguousarray(I_c, dtype=float),
-        float(n),
-        _weights(q1, q2, r),
-        _DUMMY_BREAKPOINTS,
-        _DUMMY_OFFSETS,
-        _DUMMY_GRID_GAINS,
-        K,
-        _NO_LIMIT.copy(),
-        0.0,
-    )
+    K = K.reshape(18)
+    return _law(int(kind), I_c, n, q1, q2, r, _DUMMY_GRID, K, np.abs(K))
 
 
 def online_sdre_law(
@@ -243,7 +260,7 @@ def online_sdre_law(
     settings = np.zeros(18)
     settings[ONLINE_K_MAX_ITER] = float(max_iter)
     settings[ONLINE_K_TOL] = float(tol)
-    return _gridless_law(ONLINE_SDRE, I_c, n, q1, q2, r, settings)
+    return _law(ONLINE_SDRE, I_c, n, q1, q2, r, _DUMMY_GRID, settings, np.full(18, np.inf))
 
 
 def with_actuator(law: ControlLaw, torque_limit_Nm: np.ndarray | None, hold_period_s: float | None) -> ControlLaw:
@@ -303,12 +320,41 @@ def lqr_gain(inertia: np.ndarray, q1: float, q2: float, r: float) -> np.ndarray:
 
 
 @njit(cache=True)
-def law_workspace(law) -> LawWork:
-    """Scratch buffers for ``law`` (:class:`LawWork`)."""
-    n_slots = CELL_SLOTS if law.kind == GAIN_TABLE else 1
+def law_workspace(law, interp=None) -> LawWork:
+    """Scratch buffers for ``law`` (:class:`LawWork`); ``interp`` the interpolation's to use
+    (:func:`interp_cache`), a fresh one when None."""
     q = law.weights_q1_q2_r
     care = care_workspace(law.I_c, q[0], q[1])
-    return LawWork(np.empty(6), np.empty(18), interp_workspace(law.grid_gains.shape[0], n_slots), care)
+    if interp is None:
+        n_slots = CELL_SLOTS if law.kind == GAIN_TABLE else 1
+        return LawWork(np.empty(6), np.empty(18), interp_workspace(law.grid_gains.shape[0], n_slots), care)
+    return LawWork(np.empty(6), np.empty(18), interp, care)
+
+
+_INTERP_CACHES = threading.local()
+
+
+def interp_cache(law: ControlLaw) -> InterpWork:
+    """The interpolation workspace of ``law``'s gain grid, kept for the later runs of this thread.
+
+    The cell coefficients it caches are a function of the grid's values alone
+    (:func:`~sdre_cli.core.gain_table.interp_gains`), so a run that finds a cell set up by an
+    earlier run gets the same bits as one that sets it up; keeping them spares a table run its
+    twenty-odd cell set-ups. Keyed by the grid's array itself (through a weak reference, so a new
+    table gets a new workspace); one per thread, so that concurrent runs never share one.
+    """
+    store = getattr(_INTERP_CACHES, "store", None)
+    if store is None:
+        store = _INTERP_CACHES.store = {}
+    grid = law.grid_gains
+    hit = store.get(id(grid))
+    if hit is not None and hit[0]() is grid:
+        return hit[1]
+    for key in [k for k, (ref, _) in store.items() if ref() is None]:
+        del store[key]
+    work = interp_workspace(grid.shape[0], CELL_SLOTS if law.kind == GAIN_TABLE else 1)
+    store[id(grid)] = (weakref.ref(grid), work)
+    return work
 
 
 @kernel_jit
@@ -481,23 +527,39 @@ def applied_torque(law, law_state, t: float, sigma, omega_e, work):
     return tau, cmd, cost_rate
 
 
-@kernel_jit
-def applied_torque_samples(law, law_state, t, sigma, omega_e, tau, tau_command, work) -> None:
-    """:func:`applied_torque` at the output samples of one accepted step, into ``tau`` and ``tau_command``.
+@njit(cache=True, inline="always")
+def command_bound(law, sigma_s, omega_e):
+    """Bounds ``b_i >= |command_i|`` (N m) of the law's command at ``(sigma_s, omega_e)``, without its gain.
 
-    ``t`` (m,) in s, ``sigma`` and ``omega_e`` (m, 3) the interpolated states (any
-    MRP set), ``tau`` (m, 3) receives the applied torque and ``tau_command`` (m, 3)
-    the command before the clip (N m). Every sample sees the law state of the
-    step that produced it, the one the plant felt.
+    The command is ``ff - K(x) x`` with ``x = [sigma_s, omega_e]`` (``|sigma_s| <= 1``) and the
+    feedforward ``ff`` of docs/model.md §M4. ``|K_ij(x)| <= gain_bound_ij``
+    (:attr:`ControlLaw.gain_bound`), and every term of ``ff`` is a cross product or product with
+    ``I_c`` of ``omega_e`` and ``w``, ``|w| = n``: ``|ff_i| <= ||I_c||_F n (3 |omega_e| + n)``
+    (:attr:`ControlLaw.feedforward_scale`), with ``|omega_e| <= |omega_1| + |omega_2| + |omega_3|``. So
+    ``b_i = ||I_c||_F n (3 |omega_e|_1 + n) + sum_j gain_bound_ij |x_j|``: a few dozen flops
+    against the interpolation's thousand, with which a metrics-only run skips the torque of a
+    sample it proves changes no metric (docs/model.md §M13). ``inf`` for a sampled law (its held
+    command is read, not computed) and for ``ONLINE_SDRE`` (its every evaluation warm-starts the
+    next one, so none may be skipped).
     """
-    for k in range(t.shape[0]):
-        torque, cmd, _ = applied_torque(law, law_state, t[k], sigma[k], omega_e[k], work)
-        for i in range(3):
-            tau[k, i] = torque[i]
-            tau_command[k, i] = cmd[i]
+    if law.hold_period > 0.0 or law.kind == ONLINE_SDRE:
+        return (math.inf, math.inf, math.inf)
+    w1 = abs(omega_e[0]) + abs(omega_e[1]) + abs(omega_e[2])
+    ff = law.feedforward_scale * (3.0 * w1 + abs(law.n))
+    x = (sigma_s[0], sigma_s[1], sigma_s[2], omega_e[0], omega_e[1], omega_e[2])
+    g = law.gain_bound
+    b0 = ff
+    b1 = ff
+    b2 = ff
+    for j in range(6):
+        xj = abs(x[j])
+        b0 += g[j] * xj
+        b1 += g[6 + j] * xj
+        b2 += g[12 + j] * xj
+    return (b0, b1, b2)
 
 
-@kernel_jit
+@njit(cache=True, inline="always")
 def advance(law, law_state, t: float, sigma, omega_e, work, at_boundary: bool) -> bool:
     """Commit the law to the solution ``(sigma, omega_e)`` at time ``t`` (s); update ``law_state``.
 
@@ -523,15 +585,23 @@ def advance(law, law_state, t: float, sigma, omega_e, work, at_boundary: bool) -
             law_state[2] += 1.0
         law_state[1] = t
     if at_boundary and law.hold_period > 0.0:
-        x = work.x
-        for i in range(3):
-            x[i] = sigma[i]
-            x[3 + i] = omega_e[i]
-        cmd, u = law_command(law, law_state, t, (sigma[0], sigma[1], sigma[2]), omega_e, x, work)
-        o = law_state.shape[0] - HOLD_STATE_SIZE
-        law_state[o] += 1.0
-        for i in range(3):
-            law_state[o + 1 + i] = cmd[i]
-            law_state[o + 4 + i] = u[i]
+        hold_command(law, law_state, t, sigma, omega_e, work)
         return True
     return False
+
+
+@kernel_jit
+def hold_command(law, law_state, t: float, sigma, omega_e, work) -> None:
+    """A sampled law at a hold boundary: recompute and hold the command and virtual input at
+    ``(sigma, omega_e)`` and time ``t`` (s) (docs/model.md §M11). Compiled apart from
+    :func:`advance`, which is inlined at every output sample, where it is never needed."""
+    x = work.x
+    for i in range(3):
+        x[i] = sigma[i]
+        x[3 + i] = omega_e[i]
+    cmd, u = law_command(law, law_state, t, (sigma[0], sigma[1], sigma[2]), omega_e, x, work)
+    o = law_state.shape[0] - HOLD_STATE_SIZE
+    law_state[o] += 1.0
+    for i in range(3):
+        law_state[o + 1 + i] = cmd[i]
+        law_state[o + 4 + i] = u[i]

@@ -23,11 +23,10 @@ Units: rad/s, kg m^2, N m.
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 from sdre_cli.core.attitude import cross, mrp_kinematics, mrp_rotate
+from sdre_cli.core.jit import fma
 
 
 @njit(cache=True, inline="always")
@@ -44,19 +43,6 @@ def mat_vec(M: np.ndarray, v):
 def orbit_rate_body(sigma, n: float):
     """Orbit-frame rate in body axes, ``w = R(sigma) [0, -n, 0]`` (rad/s), as a tuple."""
     return mrp_rotate(sigma, (0.0, -n, 0.0))
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (LLVM's ``fma``), for float64."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        d = ir.DoubleType()
-        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
-        return builder.call(fn, args)
-
-    return sig, codegen
 
 
 @njit(cache=True, inline="always")
@@ -87,13 +73,13 @@ def fill_sdc(sigma, omega_e, I: np.ndarray, I_inv: np.ndarray, A: np.ndarray, B:
         t1 = 0.0
         t2 = 0.0
         for k in range(3):
-            t0 = _fma(I_inv[i, k], S[k][0], t0)
-            t1 = _fma(I_inv[i, k], S[k][1], t1)
-            t2 = _fma(I_inv[i, k], S[k][2], t2)
+            t0 = fma(I_inv[i, k], S[k][0], t0)
+            t1 = fma(I_inv[i, k], S[k][1], t1)
+            t2 = fma(I_inv[i, k], S[k][2], t2)
         for j in range(3):
-            acc = _fma(t0, I[0, j], 0.0)
-            acc = _fma(t1, I[1, j], acc)
-            acc = _fma(t2, I[2, j], acc)
+            acc = fma(t0, I[0, j], 0.0)
+            acc = fma(t1, I[1, j], acc)
+            acc = fma(t2, I[2, j], acc)
             A[3 + i, 3 + j] = -acc
         for j in range(3):
             B[3 + i, j] = I_inv[i, j]

@@ -30,8 +30,9 @@ selection), :func:`dp5_step` (stages, solution, error norm), :func:`emit_samples
 (dense output) and the loop :func:`integrate`, all compiled with
 :data:`~sdre_cli.core.jit.kernel_jit` (no reference counting: they allocate
 nothing; :func:`simulate_kernel` allocates the buffers). :func:`closed_loop_rhs`
-is one compiled function called from its four sites rather than inlined into
-each: that halves the first, uncached compile for about 2 % of run time.
+is inlined into its four sites: called as a function it received every array of
+the law's packs as separate arguments (about 250 words, the CARE workspace included)
+at each of a run's 700 evaluations, which cost a fifth of a table run.
 
 The control law's state advances (:func:`~sdre_cli.core.controllers.advance`)
 only where the solution is committed: at the initial state, then after every
@@ -67,15 +68,23 @@ from sdre_cli.core.attitude import shadow_set
 from sdre_cli.core.controllers import (
     advance,
     applied_torque,
-    applied_torque_samples,
+    command_bound,
     constant_gain_law,
     initial_law_state,
+    interp_cache,
     law_failed,
     law_workspace,
 )
 from sdre_cli.core.disturbances import DISTURBANCE_KINDS, NO_DISTURBANCE, disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics
 from sdre_cli.core.jit import kernel_jit
+from sdre_cli.core.metrics import (
+    add_bounded_sample,
+    add_sample,
+    sample_metrics,
+    start_sample_metrics,
+    torque_metrics_unchanged,
+)
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
@@ -154,12 +163,16 @@ StepControl.__doc__ = """Integrator settings: relative tolerance, absolute toler
 omega_e (rad/s), the most steps (accepted + rejected), and the ``|omega_e|`` (rad/s)
 above which a run has diverged."""
 
-Samples = namedtuple("Samples", ["t", "sigma", "omega_e", "tau", "tau_command"])
+Samples = namedtuple("Samples", ["t", "sigma", "omega_e", "tau", "tau_command", "keep_torque"])
 Samples.__doc__ = """Output times ``t`` (n,) in s, starting at the initial time, and the arrays
 (n, 3) the kernel fills: ``sigma`` (|sigma| <= 1), ``omega_e`` (rad/s), ``tau`` (N m,
 the torque the plant felt, after the actuator clip) and ``tau_command`` (N m, the
 law's command before the clip, docs/model.md §M10); rows after a failure are NaN.
-At a hold boundary (§M11) a sample stores the torque held from that instant on."""
+At a hold boundary (§M11) a sample stores the torque held from that instant on.
+``keep_torque`` False (a metrics-only run, docs/model.md §M13): the torques are evaluated
+only at the samples where they may change a metric, and the arrays are scratch that the
+kernel does not clear: they hold this run's samples up to its last emitted one, the torques
+only where evaluated, and anything beyond (the metrics do not read them)."""
 
 IntegratorWork = namedtuple(
     "IntegratorWork", ["y", "f", "y_stage", "y_new", "stage_derivs", "err", "dense_coeffs", "f_probe", "atol"]
@@ -191,13 +204,15 @@ def make_step_control(
     return StepControl(float(rtol), float(atol_sigma), float(atol_omega), int(max_steps), float(omega_limit))
 
 
-def make_samples(t: np.ndarray) -> Samples:
-    """:class:`Samples` at the output times ``t`` (s), with fresh arrays to fill."""
+def make_samples(t: np.ndarray, keep_torque: bool = True) -> Samples:
+    """:class:`Samples` at the output times ``t`` (s), with fresh arrays to fill; ``keep_torque``
+    False for a metrics-only run (:class:`Samples`)."""
     t = np.ascontiguousarray(t, dtype=float)
-    return Samples(t, np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)), np.empty((len(t), 3)))
+    n = len(t)
+    return Samples(t, np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), bool(keep_torque))
 
 
-@kernel_jit
+@njit(cache=True, _nrt=False, inline="always")
 def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
     """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop at time ``t`` (s), into ``dy``.
 
@@ -307,15 +322,48 @@ def dp5_step(t: float, h: float, plant, law, law_state, law_work, rtol: float, w
     return error_norm(err, y, y_new, rtol, work.atol)
 
 
+@njit(cache=True, inline="always")
+def _dense(y: np.ndarray, dense_coeffs: np.ndarray, i: int, theta: float) -> float:
+    # Component i of the 4th-order dense output at the fraction theta of the step.
+    c = dense_coeffs
+    return y[i] + theta * (c[i, 0] + theta * (c[i, 1] + theta * (c[i, 2] + theta * c[i, 3])))
+
+
+@njit(cache=True, inline="always")
+def sample_torque(k: int, sigma, omega_e, law, law_state, law_work, samples, metrics) -> None:
+    """The applied and command torques of output sample ``k`` into ``samples``, and the sample into
+    the running ``metrics`` (:mod:`sdre_cli.core.metrics`).
+
+    ``sigma`` (any MRP set) and ``omega_e`` (rad/s) are the sample's state. In a metrics-only run
+    (``samples.keep_torque`` False) a sample whose torque provably changes no metric
+    (:func:`~sdre_cli.core.controllers.command_bound`,
+    :func:`~sdre_cli.core.metrics.torque_metrics_unchanged`) is counted without evaluating it:
+    its ``tau`` stays NaN.
+    """
+    sigma_s = shadow_set(sigma)
+    if not samples.keep_torque:
+        bound = command_bound(law, sigma_s, omega_e)
+        if torque_metrics_unchanged(metrics, bound, law.torque_limit):
+            add_bounded_sample(metrics, k, sigma_s, omega_e)
+            return
+    tau, cmd, _ = applied_torque(law, law_state, samples.t[k], sigma, omega_e, law_work)
+    for i in range(3):
+        samples.tau[k, i] = tau[i]
+        samples.tau_command[k, i] = cmd[i]
+    add_sample(metrics, k, sigma_s, omega_e, tau, cmd, law.torque_limit)
+
+
 @kernel_jit
-def emit_samples(t: float, h: float, j: int, law, law_state, law_work, samples, work) -> int:
+def emit_samples(
+    t: float, h: float, j: int, law, law_state, law_work, samples, metrics, work, t_deferred: float
+) -> int:
     """Fill the output samples ``j, j+1, ...`` that fall in ``(t, t + h]`` from the dense output.
 
     Called after the step from ``(t, work.y)`` of size ``h`` (s) was accepted, with
-    ``work.stage_derivs`` of that step. Returns the index of the next sample
-    still to come. The torques come from one
-    :func:`~sdre_cli.core.controllers.applied_torque_samples` call, with the law
-    state of the step.
+    ``work.stage_derivs`` of that step; every sample sees the law state of the step, the one the
+    plant felt (:func:`sample_torque`). A sample at ``t_deferred`` (s, within ``1e-9 h``; a hold
+    boundary, else ``-inf``) gets its state only: the caller adds its torque once the law has
+    recomputed the held command there. Returns the index of the next sample still to come.
     """
     t_out = samples.t
     n_out = t_out.shape[0]
@@ -335,34 +383,29 @@ def emit_samples(t: float, h: float, j: int, law, law_state, law_work, samples, 
     sigma_out, omega_out = samples.sigma, samples.omega_e
     for k in range(j, j_end):
         theta = (t_out[k] - t) / h
-        for i in range(N_CONTROLLED):
-            c0, c1, c2, c3 = dense_coeffs[i, 0], dense_coeffs[i, 1], dense_coeffs[i, 2], dense_coeffs[i, 3]
-            v = y[i] + theta * (c0 + theta * (c1 + theta * (c2 + theta * c3)))
-            if i < 3:
-                sigma_out[k, i] = v
-            else:
-                omega_out[k, i - 3] = v
-    # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
-    # itself, as the right-hand side does; the stored sample is that set.
-    applied_torque_samples(
-        law,
-        law_state,
-        t_out[j:j_end],
-        sigma_out[j:j_end],
-        omega_out[j:j_end],
-        samples.tau[j:j_end],
-        samples.tau_command[j:j_end],
-        law_work,
-    )
-    for k in range(j, j_end):
-        sigma_s = shadow_set(sigma_out[k])
+        # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
+        # itself, as the right-hand side does; the stored sample is that set.
+        sigma = (
+            _dense(y, dense_coeffs, 0, theta),
+            _dense(y, dense_coeffs, 1, theta),
+            _dense(y, dense_coeffs, 2, theta),
+        )
+        omega_e = (
+            _dense(y, dense_coeffs, 3, theta),
+            _dense(y, dense_coeffs, 4, theta),
+            _dense(y, dense_coeffs, 5, theta),
+        )
+        sigma_s = shadow_set(sigma)
         for i in range(3):
             sigma_out[k, i] = sigma_s[i]
+            omega_out[k, i] = omega_e[i]
+        if abs(t_out[k] - t_deferred) > 1e-9 * h:
+            sample_torque(k, sigma, omega_e, law, law_state, law_work, samples, metrics)
     return j_end
 
 
 @kernel_jit
-def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tuple:
+def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work) -> tuple:
     """The integration loop of :func:`simulate_kernel`, on buffers it allocated."""
     t_out = samples.t
     n_out = t_out.shape[0]
@@ -383,16 +426,8 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
     for i in range(3):
         samples.sigma[0, i] = y[i]
         samples.omega_e[0, i] = y[3 + i]
-    applied_torque_samples(
-        law,
-        law_state,
-        t_out[0:1],
-        samples.sigma[0:1],
-        samples.omega_e[0:1],
-        samples.tau[0:1],
-        samples.tau_command[0:1],
-        law_work,
-    )
+    start_sample_metrics(metrics)
+    sample_torque(0, (y[0], y[1], y[2]), (y[3], y[4], y[5]), law, law_state, law_work, samples, metrics)
     j = np.int64(1)  # not the literal 1: emit_samples would compile once more for Literal[int](1)
     t0 = t
     k_hold = 1  # index of the next hold boundary t0 + k_hold * hold_period
@@ -438,7 +473,9 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
 
         # Accepted.
         j_first = j
-        j = emit_samples(t, h, j, law, law_state, law_work, samples, work)
+        j = emit_samples(
+            t, h, j, law, law_state, law_work, samples, metrics, work, t_hold if at_boundary else -math.inf
+        )
         t = t_hold if at_boundary else t + h
         for i in range(N_STATE):
             y[i] = y_new[i]
@@ -460,15 +497,16 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
             # A sample at the boundary stores the torque held from that instant on.
             if j > j_first and abs(t_out[j - 1] - t) <= 1e-9 * h:
                 k = j - 1
-                applied_torque_samples(
+                sigma_k, omega_k = samples.sigma[k], samples.omega_e[k]
+                sample_torque(
+                    k,
+                    (sigma_k[0], sigma_k[1], sigma_k[2]),
+                    (omega_k[0], omega_k[1], omega_k[2]),
                     law,
                     law_state,
-                    t_out[k : k + 1],
-                    samples.sigma[k : k + 1],
-                    samples.omega_e[k : k + 1],
-                    samples.tau[k : k + 1],
-                    samples.tau_command[k : k + 1],
                     law_work,
+                    samples,
+                    metrics,
                 )
         if math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2) > steps.omega_limit:
             status = STATUS_DIVERGED
@@ -486,7 +524,7 @@ def integrate(x0, plant, law, law_state, steps, samples, law_work, work) -> tupl
 
 
 @njit(cache=True)
-def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, samples) -> tuple:
+def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, samples, metrics, interp) -> tuple:
     """Integrate one closed-loop run and sample it at ``samples.t`` (s).
 
     Parameters
@@ -503,6 +541,10 @@ def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, sa
         Tolerances and limits (:func:`make_step_control`).
     samples : Samples
         Output times and the arrays to fill (:func:`make_samples`).
+    metrics : SampleMetrics
+        The running sample metrics to fill (:func:`sdre_cli.core.metrics.sample_metrics`).
+    interp : InterpWork
+        The gain interpolation's workspace (:func:`sdre_cli.core.controllers.interp_cache`).
 
     Returns
     -------
@@ -517,11 +559,16 @@ def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, sa
     n_steps, n_rejected : int
         Accepted and rejected steps.
     """
-    samples.sigma[:, :] = np.nan
-    samples.omega_e[:, :] = np.nan
-    samples.tau[:, :] = np.nan
-    samples.tau_command[:, :] = np.nan
-    return integrate(x0, plant, law, law_state, steps, samples, law_workspace(law), integrator_work(steps))
+    if samples.keep_torque:
+        # A metrics-only run's arrays are scratch, read only up to its last sample (and reused
+        # between runs): filling them would cost it 3 %.
+        samples.sigma[:, :] = np.nan
+        samples.omega_e[:, :] = np.nan
+        samples.tau[:, :] = np.nan
+        samples.tau_command[:, :] = np.nan
+    return integrate(
+        x0, plant, law, law_state, steps, samples, metrics, law_workspace(law, interp), integrator_work(steps)
+    )
 
 
 def warm_kernel() -> None:
@@ -535,4 +582,6 @@ def warm_kernel() -> None:
         initial_law_state(law),
         make_step_control(1e-6, 1e-9, 1e-11, 100, 10.0),
         samples,
+        sample_metrics(1.0),
+        interp_cache(law),
     )

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from sdre_cli.core.dynamics import sdc_A, sdc_B
-from sdre_cli.core.jit import kernel_jit
+from sdre_cli.core.jit import fma, kernel_jit
 from sdre_cli.errors import RiccatiError
 
 AXES = ("sigma_1", "sigma_2", "sigma_3", "omega_1", "omega_2", "omega_3")
@@ -74,6 +74,12 @@ class GainTable:
     def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Flat arrays ``(breakpoints, axis_offsets, values)`` for :func:`interp_gains` (computed once)."""
         return self._kernel_args
+
+    @cached_property
+    def gain_bound(self) -> np.ndarray:
+        """Largest ``|k_ij|`` over the grid (18, row-major): a bound of every interpolated gain,
+        which is a convex combination of corner gains (:func:`interp_gains`)."""
+        return np.abs(self.kernel_args()[2]).max(axis=0)
 
     def gain(self, x: np.ndarray) -> np.ndarray:
         """Interpolated gain ``K(x)`` (3x6) at the state ``x = [sigma, omega_e]``."""
@@ -249,30 +255,32 @@ def cell_coefficients(row0: int, steps: tuple, values: np.ndarray, coeffs: np.nd
 # Horner's scheme over the 6 axes, one level per axis: ``_horner_k`` evaluates the
 # polynomial in the fractions ``f`` (a 6-tuple) of axes k..5 whose coefficient rows
 # start at element ``o``, for value ``g``. Straight-line code per value, so that the
-# loop over the values in :func:`interp_gains` is vectorised across them.
+# loop over the values in :func:`interp_gains` is vectorised across them; each level is
+# one fused multiply-add, which halves the operations (the interpolation is most of a
+# table run's time).
 @njit(cache=True, inline="always")
 def _horner_5(a, o, g, f):
-    return a[o + g] + f[5] * a[o + N_VALUES + g]
+    return fma(f[5], a[o + N_VALUES + g], a[o + g])
 
 
 @njit(cache=True, inline="always")
 def _horner_4(a, o, g, f):
-    return _horner_5(a, o, g, f) + f[4] * _horner_5(a, o + 2 * N_VALUES, g, f)
+    return fma(f[4], _horner_5(a, o + 2 * N_VALUES, g, f), _horner_5(a, o, g, f))
 
 
 @njit(cache=True, inline="always")
 def _horner_3(a, o, g, f):
-    return _horner_4(a, o, g, f) + f[3] * _horner_4(a, o + 4 * N_VALUES, g, f)
+    return fma(f[3], _horner_4(a, o + 4 * N_VALUES, g, f), _horner_4(a, o, g, f))
 
 
 @njit(cache=True, inline="always")
 def _horner_2(a, o, g, f):
-    return _horner_3(a, o, g, f) + f[2] * _horner_3(a, o + 8 * N_VALUES, g, f)
+    return fma(f[2], _horner_3(a, o + 8 * N_VALUES, g, f), _horner_3(a, o, g, f))
 
 
 @njit(cache=True, inline="always")
 def _horner_1(a, o, g, f):
-    return _horner_2(a, o, g, f) + f[1] * _horner_2(a, o + 16 * N_VALUES, g, f)
+    return fma(f[1], _horner_2(a, o + 16 * N_VALUES, g, f), _horner_2(a, o, g, f))
 
 
 @njit(cache=True, inline="always")
@@ -323,7 +331,7 @@ def interp_gains(
     -----
     The cell's multilinear polynomial (:func:`cell_coefficients`) is computed
     when the state enters a cell not in the cache, and evaluated by Horner's scheme over the
-    axes: 63 multiply-adds per value instead of 64 corner weights times 64 values,
+    axes: 63 fused multiply-adds per value instead of 64 corner weights times 64 values,
     vectorised across the values (the count is a compile-time constant for that).
     The result equals the corner-weighted sum to rounding and is exact at every
     breakpoint. No fastmath anywhere in the kernel: with it, a freshly compiled
@@ -367,4 +375,4 @@ def interp_gains(
     a = work.coeffs[slot]
     f = (f0, f1, f2, f3, f4, f5)
     for g in range(N_VALUES):
-        out[g] = _horner_1(a, 0, g, f) + f0 * _horner_1(a, 32 * N_VALUES, g, f)
+        out[g] = fma(f0, _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))

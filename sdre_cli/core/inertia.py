@@ -2,11 +2,30 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from sdre_cli.errors import InertiaError
 
 _REL_TOL = 1e-12
+
+
+@njit(cache=True)
+def _figures(I: np.ndarray) -> tuple:
+    # What inertia_problem judges, in one compiled call (numpy's dozen small calls cost a
+    # Monte Carlo run 50 us): finite?, largest |I - I'|, largest |I_ij|, ascending moments.
+    scale = 0.0
+    asym = 0.0
+    for i in range(3):
+        for j in range(3):
+            if not math.isfinite(I[i, j]):
+                return False, 0.0, 0.0, 0.0, 0.0, 0.0
+            scale = max(scale, abs(I[i, j]))
+            asym = max(asym, abs(I[i, j] - I[j, i]))
+    m = np.linalg.eigvalsh(I)
+    return True, asym, scale, m[0], m[1], m[2]
 
 
 def inertia_problem(I: np.ndarray) -> str | None:
@@ -15,15 +34,15 @@ def inertia_problem(I: np.ndarray) -> str | None:
     A physical tensor is symmetric, positive definite, and its principal
     moments satisfy the triangle inequality ``I_i + I_j >= I_k``.
     """
-    I = np.asarray(I, dtype=float)
+    I = np.ascontiguousarray(I, dtype=float)
     if I.shape != (3, 3):
         return f"must be a 3x3 matrix, got shape {I.shape}"
-    if not np.all(np.isfinite(I)):
+    finite, asym, scale, m0, m1, m2 = _figures(I)
+    if not finite:
         return "has non-finite entries"
-    scale = float(np.max(np.abs(I))) or 1.0
-    if np.max(np.abs(I - I.T)) > _REL_TOL * scale:
+    if asym > _REL_TOL * (scale or 1.0):
         return "is not symmetric"
-    moments = np.linalg.eigvalsh(I)
+    moments = np.array([m0, m1, m2])
     if moments[0] <= 0.0:
         return f"is not positive definite (principal moments {np.array2string(moments, precision=4)} kg m^2)"
     if moments[0] + moments[1] < moments[2] * (1.0 - _REL_TOL):
@@ -45,3 +64,20 @@ def check_inertia(I: np.ndarray, what: str = "inertia") -> np.ndarray:
     if problem is not None:
         raise InertiaError(f"{what}: {problem}")
     return np.asarray(I, dtype=float)
+
+
+@njit(cache=True)
+def rotated_inertia(V: np.ndarray, moments: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """``(D V) diag(moments) (D V)'``, symmetrised (kg m^2): principal axes ``V`` (columns) turned by
+    the rotation ``D`` about ``axis`` (normalised here) by ``angle_rad`` (Rodrigues' formula).
+
+    The principal dispersion of :mod:`sdre_cli.study.dispersion`, compiled: in numpy its dozen
+    3x3 products cost a Monte Carlo run about 100 us.
+    """
+    norm = math.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2)
+    a = axis / norm
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    D = np.eye(3) + math.sin(angle_rad) * K + (1.0 - math.cos(angle_rad)) * (K @ K)
+    W = D @ V
+    I = (W * moments) @ W.T
+    return 0.5 * (I + I.T)

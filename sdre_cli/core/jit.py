@@ -14,7 +14,24 @@ switch for this; it changes no floating-point operation.
 
 from __future__ import annotations
 
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 kernel_jit = njit(cache=True, _nrt=False)
 """Decorator of a hot kernel function: compiled, cached, no reference counting, no allocation."""
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (LLVM's ``fma``), for float64: half the operations of the
+    two, and the same bits wherever it runs (LLVM never fuses ``a * b + c`` itself without
+    fastmath, which the kernel does not use)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+
+    return sig, codegen

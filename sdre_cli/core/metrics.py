@@ -29,6 +29,7 @@ torque, after the clip and, for a sampled law, the held one (§M11).
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
@@ -49,114 +50,193 @@ METRIC_UNITS = {
 """Every metric of a run and its unit."""
 
 
-@njit(cache=True)
-def settling_time(t: np.ndarray, angle_deg: np.ndarray, threshold_deg: float) -> float:
-    """Earliest sample time after which ``angle_deg`` stays below ``threshold_deg`` (s).
-
-    0 when every sample is below the threshold; NaN when the last one is not.
-    """
-    n = len(t)
-    for k in range(n - 1, -1, -1):
-        if not angle_deg[k] < threshold_deg:
-            return math.nan if k == n - 1 else t[k + 1]
-    return 0.0
-
-
 SATURATION_RTOL = 1e-12
 """An axis is at its limit when ``|tau_i| >= limit_i (1 - SATURATION_RTOL)``."""
 
-_NO_LIMIT = np.full(3, np.inf)
-_NO_GRID = (np.array([-np.inf, np.inf] * 6), np.arange(0, 14, 2, dtype=np.int64))
+BOUND_MARGIN = 1e-9
+"""Relative margin on a torque bound (:func:`torque_metrics_unchanged`): far above the
+rounding of the torque it bounds (about 1e-11 relative, docs/model.md §M13)."""
+
+SETTLE_BAND = 1e-9
+"""Relative band about the settling threshold's ``|sigma|^2`` inside which a sample's
+angle is computed with ``atan`` (:func:`add_sample`); outside it the square decides."""
+
+# Accumulators of SampleMetrics.acc (indices).
+ACC_PEAK_ABS = 0  # max_k max_i |tau_i| over the good samples (N m)
+ACC_PEAK_NORM = 1  # max_k ||tau|| (N m)
+ACC_PEAK_COMMAND = 2  # max_k max_i |tau_cmd_i| (N m)
+ACC_SATURATED = 3  # good samples with an axis at its limit
+ACC_OFF_GRID = 4  # good samples outside the grid's box
+ACC_GOOD = 5  # good samples: finite sigma and torque
+ACC_LAST_GOOD = 6  # index of the last good sample, -1: none
+ACC_UNSETTLED = 7  # index of the last good sample whose angle is not below the threshold, -1: none
+ACC_SETTLED_FROM = 8  # index of the first good sample after it, -1: none yet
+ACC_EVALUATED = 9  # samples whose torque was evaluated (a diagnostic)
+ACC_SIZE = 10
+
+SampleMetrics = namedtuple("SampleMetrics", ["settle_sigma2", "grid_lo", "grid_hi", "acc"])
+SampleMetrics.__doc__ = """The kernel's running sample metrics of one run (:func:`sample_metrics`).
+
+Attributes
+----------
+settle_sigma2 : ndarray, shape (2,)
+    The settling threshold as ``[tan(threshold / 4)^2, threshold (deg)]``: a sample with
+    ``|sigma|^2`` clearly below the first is settled, clearly above it is not
+    (:data:`SETTLE_BAND`); in between its angle decides.
+grid_lo, grid_hi : ndarray, shape (6,)
+    The gain grid's box (first and last breakpoint of each axis; omega in rad/s),
+    ``-inf, inf`` for a law without a table.
+acc : ndarray, shape (ACC_SIZE,)
+    The accumulators (``ACC_*``), started by :func:`start_sample_metrics`.
+"""
 
 
-@njit(cache=True)
-def _sample_metrics(t, angle_deg, threshold_deg, sigma, omega_e, tau, tau_command, limit, breakpoints, offsets):
-    # One pass over the samples: the torque peaks, the saturated and the off-grid fractions.
-    n = len(t)
-    lo = np.empty(6)
-    hi = np.empty(6)
-    for a in range(6):
-        lo[a] = breakpoints[offsets[a]]
-        hi[a] = breakpoints[offsets[a + 1] - 1]
-    max_abs = 0.0
-    max_norm = 0.0
-    max_cmd = 0.0
-    n_sat = 0
-    n_off = 0
-    for k in range(n):
-        max_abs = max(max_abs, abs(tau[k, 0]), abs(tau[k, 1]), abs(tau[k, 2]))
-        max_norm = max(max_norm, math.sqrt(tau[k, 0] ** 2 + tau[k, 1] ** 2 + tau[k, 2] ** 2))
-        sat = False
-        off = False
-        for i in range(3):
-            max_cmd = max(max_cmd, abs(tau_command[k, i]))
-            if abs(tau[k, i]) >= limit[i] * (1.0 - SATURATION_RTOL):
-                sat = True
-            if sigma[k, i] < lo[i] or sigma[k, i] > hi[i]:
-                off = True
-            if omega_e[k, i] < lo[3 + i] or omega_e[k, i] > hi[3 + i]:
-                off = True
-        n_sat += sat
-        n_off += off
-    settle = settling_time(t, angle_deg, threshold_deg)
-    return max_abs, max_norm, settle, angle_deg[n - 1], max_cmd, n_sat / n, n_off / n
+def sample_metrics(threshold_deg: float, grid: tuple[np.ndarray, np.ndarray] | None = None) -> SampleMetrics:
+    """A fresh :class:`SampleMetrics` for a settling threshold (deg) and the law's grid.
 
-
-def run_metrics(
-    t: np.ndarray,
-    sigma: np.ndarray,
-    tau: np.ndarray,
-    effort_Ns: float,
-    cost_J: float,
-    threshold_deg: float,
-    tau_command: np.ndarray | None = None,
-    torque_limit: np.ndarray | None = None,
-    omega_e: np.ndarray | None = None,
-    grid: tuple[np.ndarray, np.ndarray] | None = None,
-) -> dict[str, float]:
-    """All metrics of :data:`METRIC_UNITS` for one run's (finite) samples (see module docstring).
-
-    Parameters
-    ----------
-    t : ndarray, shape (N,)
-        Sample times (s).
-    sigma, tau : ndarray, shape (N, 3)
-        MRP (``|sigma| <= 1``) and applied torque (N m).
-    effort_Ns, cost_J : float
-        The quadratures integrated with the state (N m s, -).
-    threshold_deg : float
-        Settling threshold (deg).
-    tau_command : ndarray, shape (N, 3), optional
-        Command torque before the clip (N m); None: the applied torque (no clip).
-    torque_limit : ndarray, shape (3,), optional
-        Actuator limit (N m); None: no limit.
-    omega_e : ndarray, shape (N, 3), optional
-        ``omega_e`` (rad/s), for ``off_grid_fraction`` (needed with ``grid``).
-        ``sigma``, ``tau``, ``tau_command`` and ``omega_e`` are C-contiguous float arrays.
-    grid : (ndarray, ndarray), optional
-        The gain grid's concatenated breakpoints and axis offsets
-        (:func:`sdre_cli.core.gain_table.flatten_breakpoints`; omega in rad/s); None: no table.
+    ``grid`` is the concatenated breakpoints and axis offsets
+    (:func:`sdre_cli.core.gain_table.flatten_breakpoints`) of a gain table law; None: no table.
     """
-    angle_deg = np.degrees(principal_angle(sigma))
-    max_abs, max_norm, settle, final, max_cmd, saturated, off_grid = _sample_metrics(
-        t,
-        angle_deg,
-        threshold_deg,
-        sigma,
-        sigma if omega_e is None else omega_e,
-        tau,
-        tau if tau_command is None else tau_command,
-        _NO_LIMIT if torque_limit is None else np.asarray(torque_limit, dtype=float),
-        *(_NO_GRID if grid is None else grid),
-    )
+    lo = np.full(6, -np.inf)
+    hi = np.full(6, np.inf)
+    if grid is not None:
+        breakpoints, offsets = grid
+        for a in range(6):
+            lo[a] = breakpoints[offsets[a]]
+            hi[a] = breakpoints[offsets[a + 1] - 1]
+    if threshold_deg <= 0.0:
+        s2 = -1.0  # nothing is below
+    elif threshold_deg >= 360.0:
+        s2 = math.inf  # everything is (|sigma| <= 1: at most 180 deg)
+    else:
+        s2 = math.tan(math.radians(threshold_deg) / 4.0) ** 2
+    return SampleMetrics(np.array([s2, float(threshold_deg)]), lo, hi, np.zeros(ACC_SIZE))
+
+
+@njit(cache=True, inline="always")
+def start_sample_metrics(m) -> None:
+    """Reset the accumulators of ``m`` before a run's first sample."""
+    acc = m.acc
+    for i in range(ACC_SIZE):
+        acc[i] = 0.0
+    acc[ACC_LAST_GOOD] = -1.0
+    acc[ACC_UNSETTLED] = -1.0
+    acc[ACC_SETTLED_FROM] = -1.0
+
+
+@njit(cache=True, inline="always")
+def angle_deg(sigma) -> float:
+    """Principal angle ``4 atan(|sigma|)`` (deg) of a 3-vector."""
+    return math.degrees(4.0 * math.atan(math.sqrt(sigma[0] ** 2 + sigma[1] ** 2 + sigma[2] ** 2)))
+
+
+@njit(cache=True, inline="always")
+def _add_state(m, k: int, sigma, omega_e) -> None:
+    # The metrics of a good sample's state: count, off-grid, settling.
+    acc, lo, hi = m.acc, m.grid_lo, m.grid_hi
+    acc[ACC_GOOD] += 1.0
+    acc[ACC_LAST_GOOD] = k
+    off = False
+    for i in range(3):
+        if sigma[i] < lo[i] or sigma[i] > hi[i] or omega_e[i] < lo[3 + i] or omega_e[i] > hi[3 + i]:
+            off = True
+    if off:
+        acc[ACC_OFF_GRID] += 1.0
+    s2 = sigma[0] ** 2 + sigma[1] ** 2 + sigma[2] ** 2
+    thr2 = m.settle_sigma2[0]
+    if s2 < thr2 * (1.0 - SETTLE_BAND):
+        below = True
+    elif s2 > thr2 * (1.0 + SETTLE_BAND):
+        below = False
+    else:
+        below = angle_deg(sigma) < m.settle_sigma2[1]
+    if not below:
+        acc[ACC_UNSETTLED] = k
+        acc[ACC_SETTLED_FROM] = -1.0
+    elif acc[ACC_UNSETTLED] >= 0.0 and acc[ACC_SETTLED_FROM] < 0.0:
+        acc[ACC_SETTLED_FROM] = k
+
+
+@njit(cache=True, inline="always")
+def add_sample(m, k: int, sigma, omega_e, tau, command, limit) -> None:
+    """Add output sample ``k`` to the running metrics: ``sigma`` (``|sigma| <= 1``), ``omega_e``
+    (rad/s), the applied torque ``tau`` and the ``command`` before the clip (N m), the
+    actuator ``limit`` (3, N m). A sample with a non-finite MRP or torque is not good and
+    counts for nothing."""
+    for i in range(3):
+        if not (math.isfinite(sigma[i]) and math.isfinite(tau[i])):
+            return
+    acc = m.acc
+    acc[ACC_EVALUATED] += 1.0
+    acc[ACC_PEAK_ABS] = max(acc[ACC_PEAK_ABS], abs(tau[0]), abs(tau[1]), abs(tau[2]))
+    acc[ACC_PEAK_NORM] = max(acc[ACC_PEAK_NORM], math.sqrt(tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2))
+    saturated = False
+    for i in range(3):
+        acc[ACC_PEAK_COMMAND] = max(acc[ACC_PEAK_COMMAND], abs(command[i]))
+        if abs(tau[i]) >= limit[i] * (1.0 - SATURATION_RTOL):
+            saturated = True
+    if saturated:
+        acc[ACC_SATURATED] += 1.0
+    _add_state(m, k, sigma, omega_e)
+
+
+@njit(cache=True, inline="always")
+def torque_metrics_unchanged(m, bound, limit) -> bool:
+    """Whether no torque with ``|command_i| <= bound_i`` (N m) can change a torque metric.
+
+    True when, with :data:`BOUND_MARGIN`, every bound is below the axis's saturation level and
+    below the peak so far, and their norm below the peak norm: the applied torque
+    (``|tau_i| <= |command_i|``) then moves no peak and saturates no axis. False before the
+    first sample, for a non-finite bound, and for no bound (``inf``).
+    """
+    acc = m.acc
+    b0 = bound[0] * (1.0 + BOUND_MARGIN)
+    b1 = bound[1] * (1.0 + BOUND_MARGIN)
+    b2 = bound[2] * (1.0 + BOUND_MARGIN)
+    peak = acc[ACC_PEAK_ABS]
+    if not (b0 < peak and b1 < peak and b2 < peak):
+        return False
+    norm = acc[ACC_PEAK_NORM]
+    if not b0 * b0 + b1 * b1 + b2 * b2 < norm * norm:  # squares: the margin dwarfs their rounding
+        return False
+    s = 1.0 - SATURATION_RTOL
+    return b0 < limit[0] * s and b1 < limit[1] * s and b2 < limit[2] * s
+
+
+@njit(cache=True, inline="always")
+def add_bounded_sample(m, k: int, sigma, omega_e) -> None:
+    """Add output sample ``k`` whose torque was not evaluated because
+    :func:`torque_metrics_unchanged` proved it changes no torque metric: a good sample,
+    counted with its state (its bound was finite, so its MRP and torque are)."""
+    _add_state(m, k, sigma, omega_e)
+
+
+def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Ns: float, cost_J: float) -> dict:
+    """All metrics of :data:`METRIC_UNITS` of a run, from its kernel's :class:`SampleMetrics`.
+
+    ``t`` (s) and ``sigma`` (``|sigma| <= 1``) are the run's output samples; ``effort_Ns`` and
+    ``cost_J`` the quadratures integrated with the state. Every metric is NaN when no sample is
+    good. ``settling_time_s`` is that of the good samples; the caller sets it NaN for a failed run.
+    """
+    acc = m.acc
+    n_good = acc[ACC_GOOD]
+    if n_good == 0:
+        return {k: math.nan for k in METRIC_UNITS}
+    if acc[ACC_UNSETTLED] < 0:
+        settle = 0.0
+    elif acc[ACC_SETTLED_FROM] < 0:
+        settle = math.nan
+    else:
+        settle = float(t[int(acc[ACC_SETTLED_FROM])])
+    last = int(acc[ACC_LAST_GOOD])
     return {
-        "max_torque_Nm": float(max_abs),
-        "max_torque_norm_Nm": float(max_norm),
-        "settling_time_s": float(settle),
-        "final_angle_deg": float(final),
+        "max_torque_Nm": float(acc[ACC_PEAK_ABS]),
+        "max_torque_norm_Nm": float(acc[ACC_PEAK_NORM]),
+        "settling_time_s": settle,
+        "final_angle_deg": float(np.degrees(principal_angle(sigma[last]))),
         "effort_Ns": float(effort_Ns),
         "cost_J": float(cost_J),
-        "max_command_torque_Nm": float(max_cmd),
-        "saturated_fraction": float(saturated),
-        "off_grid_fraction": float(off_grid),
+        "max_command_torque_Nm": float(acc[ACC_PEAK_COMMAND]),
+        "saturated_fraction": float(acc[ACC_SATURATED] / n_good),
+        "off_grid_fraction": float(acc[ACC_OFF_GRID] / n_good),
     }

@@ -28,13 +28,25 @@ def atomic_path(final: Path, durable: bool = False) -> Iterator[Path]:
     tmp = temp_name(final)
     try:
         yield tmp
-        if durable:
-            fsync_path(tmp)
-        os.replace(tmp, final)
-        if durable:
-            fsync_path(final.parent)
+        commit_file(tmp, final, durable)
     finally:
         remove(tmp)
+
+
+def commit_file(tmp: Path, final: Path, durable: bool = False) -> None:
+    """Rename the whole file ``tmp`` to ``final``; ``durable``: fsync the file before and its
+    directory after (the second half of :func:`atomic_path`, for a file written elsewhere)."""
+    if durable:
+        fsync_path(tmp)
+    os.replace(tmp, final)
+    if durable:
+        fsync_path(Path(final).parent)
+
+
+def remove_temporaries(root: Path) -> None:
+    """Delete every temporary file (:func:`temp_name`) under ``root``: those a killed writer left."""
+    for path in Path(root).rglob(".*.tmp-*"):
+        remove(path)
 
 
 def fsync_path(path: Path) -> None:

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from sdre_cli import __version__
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import atomic_path
+from sdre_cli.storage.atomic import atomic_path, remove, temp_name
 from sdre_cli.storage.schema import SCHEMA_VERSION, check_version
 
 META_KEY = b"sdre"
@@ -37,16 +37,33 @@ def with_meta(table: pa.Table, meta: dict[str, Any]) -> pa.Table:
 def write_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = None, durable: bool = False) -> None:
     """Write ``table`` to ``path`` atomically with zstd compression (``durable``: fsynced, see
     :func:`~sdre_cli.storage.atomic.atomic_path`)."""
+    with atomic_path(Path(path), durable=durable) as tmp:
+        _write(tmp, table, meta)
+
+
+def stage_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = None) -> Path:
+    """Write ``table`` as :func:`write_parquet` does, but under the temporary name of ``path``, and
+    return that name: :func:`~sdre_cli.storage.atomic.commit_file` renames it, maybe on another
+    thread. Nothing is left behind when the write fails."""
+    tmp = temp_name(Path(path))
+    try:
+        _write(tmp, table, meta)
+    except BaseException:
+        remove(tmp)
+        raise
+    return tmp
+
+
+def _write(path: Path, table: pa.Table, meta: dict[str, Any] | None) -> None:
     if meta is not None:
         table = with_meta(table, meta)
     # Byte-stream split makes float columns compress (zstd alone barely does) and
     # writes about 3x faster; dictionaries only pay off for strings.
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-    with atomic_path(Path(path), durable=durable) as tmp:
-        pq.write_table(
-            table, tmp, compression=COMPRESSION, use_dictionary=strings or False, use_byte_stream_split=floats or False
-        )
+    pq.write_table(
+        table, path, compression=COMPRESSION, use_dictionary=strings or False, use_byte_stream_split=floats or False
+    )
 
 
 def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import pyarrow as pa
+
 from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
@@ -54,6 +56,17 @@ RUN_COLUMNS: dict[str, str] = {
 ``Ixx ... Iyz`` are the run's true inertia (paper eq. 11 layout); the metrics
 are those of :mod:`sdre_cli.core.metrics`.
 """
+
+_RUN_TEXT = ("case", "controller", "level", "status", "reason")
+_RUN_INTEGERS = ("run", "redraws", "n_steps", "n_rejected")
+RUN_SCHEMA = pa.schema(
+    [
+        (c, pa.large_string() if c in _RUN_TEXT else pa.int64() if c in _RUN_INTEGERS else pa.float64())
+        for c in RUN_COLUMNS
+    ]
+)
+"""Arrow types of :data:`RUN_COLUMNS` (the types pandas gives ``runs.parquet``): rows build a
+table in a seventh of the time a DataFrame takes."""
 
 TRAJECTORY_COLUMNS: dict[str, str] = {
     "run": "-",

@@ -33,10 +33,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import atomic_path, make_durable_dirs, remove
+from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
 from sdre_cli.storage.directory import STUDY_STAGING
-from sdre_cli.storage.parquet import write_parquet
-from sdre_cli.storage.schema import RUN_COLUMNS
+from sdre_cli.storage.parquet import stage_parquet
+from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA
 from sdre_cli.study.montecarlo import TaskResult
 
 STAGING_INFO = "study.json"
@@ -105,6 +105,7 @@ class StudyStaging:
                     f"{out_dir}: --resume: the killed study here ran another config (hash {old.get('config_hash')}, "
                     f"this one {info['config_hash']}); rerun with --overwrite to discard it"
                 )
+            remove_temporaries(path)  # files a killed writer had not renamed yet
             return cls(path)
         if killed and not overwrite:
             raise StorageError(f"{out_dir}: {KILLED}")
@@ -145,16 +146,30 @@ class StudyStaging:
 
     def write(self, result: TaskResult) -> None:
         """Store one finished task durably: its trajectory part, then its rows."""
+        commit_files(self.stage(result))
+
+    def stage(self, result: TaskResult) -> list[tuple[Path, Path]]:
+        """Write one finished task's files under temporary names; returns the (temporary, final)
+        pairs for :func:`commit_files`, in order: its trajectory part, then its rows (which mark the
+        batch done)."""
         task = result.task
         name = f"{task.batch:05d}.parquet"
-        if result.trajectories is not None:
-            part_dir = scenario_dir(self.path / TRAJ_DIR, task.case, task.controller, task.level)
-            make_durable_dirs(part_dir)
-            write_parquet(part_dir / f"part-{name}", pa.table(result.trajectories), self.trajectory_meta, durable=True)
-        rows_dir = scenario_dir(self.path / BATCH_DIR, task.case, task.controller, task.level)
-        make_durable_dirs(rows_dir)
-        frame = pd.DataFrame(result.rows, columns=list(RUN_COLUMNS))
-        write_parquet(rows_dir / f"rows-{name}", pa.Table.from_pandas(frame, preserve_index=False), durable=True)
+        staged = []
+        try:
+            if result.trajectories is not None:
+                part_dir = scenario_dir(self.path / TRAJ_DIR, task.case, task.controller, task.level)
+                make_durable_dirs(part_dir)
+                final = part_dir / f"part-{name}"
+                staged.append((stage_parquet(final, pa.table(result.trajectories), self.trajectory_meta), final))
+            rows_dir = scenario_dir(self.path / BATCH_DIR, task.case, task.controller, task.level)
+            make_durable_dirs(rows_dir)
+            final = rows_dir / f"rows-{name}"
+            staged.append((stage_parquet(final, pa.Table.from_pylist(result.rows, schema=RUN_SCHEMA)), final))
+        except BaseException:
+            for tmp, _ in staged:
+                remove(tmp)
+            raise
+        return staged
 
     def rows(self, order: dict[str, dict[str, int]]) -> pd.DataFrame:
         """Every finished batch's rows, sorted by case, controller, level (each in ``order[column]``,
@@ -169,16 +184,25 @@ class StudyStaging:
         return frame.reset_index(drop=True)
 
 
-class BatchWriter:
-    """Stores finished batches on a thread of its own, so that their fsyncs overlap the next runs.
+def commit_files(staged: list[tuple[Path, Path]]) -> None:
+    """Rename staged files (:meth:`StudyStaging.stage`) to their final names durably, in order."""
+    for tmp, final in staged:
+        commit_file(tmp, final, durable=True)
 
-    ``put`` hands a result over (waiting while ``depth`` results are queued, so memory stays
-    bounded); leaving the ``with`` block writes whatever is queued, then re-raises the first
-    error of a write, if any.
+
+class BatchWriter:
+    """Stores finished batches: ``stage`` writes a batch's files on the caller's thread, a thread of
+    its own fsyncs and renames them (:func:`commit_files`), so that the fsyncs overlap the next runs.
+
+    The Parquet writing stays on the caller's thread: on the writer's it held the GIL in pieces
+    that the runs, which hold it too, waited for in whole switch intervals (a fifth of a
+    metrics-only run's time). ``put`` stages a result and hands its files over (waiting while
+    ``depth`` are queued, so memory stays bounded); leaving the ``with`` block commits whatever is
+    queued, then re-raises the first error, if any.
     """
 
-    def __init__(self, write: Callable[[TaskResult], None], depth: int = 4):
-        self._write = write
+    def __init__(self, stage: Callable[[TaskResult], list[tuple[Path, Path]]], depth: int = 4):
+        self._stage = stage
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="sdre-batch-writer", daemon=True)
@@ -188,18 +212,18 @@ class BatchWriter:
         return self
 
     def _run(self) -> None:
-        while (result := self._queue.get()) is not None:
+        while (staged := self._queue.get()) is not None:
             if self._error is None:
                 try:
-                    self._write(result)
+                    commit_files(staged)
                 except BaseException as exc:  # handed to the caller's thread
                     self._error = exc
 
     def put(self, result: TaskResult) -> None:
-        """Queue one finished task; raises the error of an earlier write, if any."""
+        """Stage one finished task and queue its files; raises the error of an earlier write, if any."""
         if self._error is not None:
             raise self._error
-        self._queue.put(result)
+        self._queue.put(self._stage(result))
 
     def __exit__(self, *exc: object) -> None:
         self._queue.put(None)

@@ -15,6 +15,7 @@ cut to about 80 characters (:func:`short_repr`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -228,17 +229,22 @@ class Simulation:
 
         Allocates :attr:`n_samples` floats: check that figure first
         (:func:`sdre_cli.study.resources.check_resources`) for a config that did not come from
-        :func:`load_config`.
+        :func:`load_config`. A fresh copy of times computed once per config.
         """
-        n = self._n_steps()
-        if n is None:
-            raise ConfigError(
-                f"simulation: horizon_s / output_step_s = {self.horizon_s / self.output_step_s:g} samples"
-            )
-        t = self.output_step_s * np.arange(n + 1, dtype=float)
-        if self.horizon_s - t[-1] > 1e-9 * self.horizon_s:
-            t = np.append(t, self.horizon_s)
-        return t
+        return _output_times(self).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _output_times(sim: Simulation) -> np.ndarray:
+    # Cached here, not on the instance: vars(simulation) is the config's hashed document.
+    n = sim._n_steps()
+    if n is None:
+        raise ConfigError(f"simulation: horizon_s / output_step_s = {sim.horizon_s / sim.output_step_s:g} samples")
+    t = sim.output_step_s * np.arange(n + 1, dtype=float)
+    if sim.horizon_s - t[-1] > 1e-9 * sim.horizon_s:
+        t = np.append(t, sim.horizon_s)
+    t.flags.writeable = False
+    return t
 
 
 @dataclass(frozen=True)

@@ -32,12 +32,13 @@ Run 0 keeps the nominal initial state, as it keeps the nominal inertia.
 
 from __future__ import annotations
 
+import functools
 import zlib
 
 import numpy as np
 
 from sdre_cli.core.attitude import dcm_to_mrp, mrp_to_dcm
-from sdre_cli.core.inertia import is_physical
+from sdre_cli.core.inertia import is_physical, rotated_inertia
 from sdre_cli.errors import ConfigError
 from sdre_cli.study.config import Level
 
@@ -57,10 +58,10 @@ def run_rng(seed: int, level_name: str, run: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(level_key(level_name), run)))
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Active rotation matrix about the unit ``axis`` by ``angle`` (rad), Rodrigues' formula."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+@functools.lru_cache(maxsize=16)
+def _principal_axes(nominal_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    # The nominal's principal moments and axes, once per nominal rather than at every run.
+    return np.linalg.eigh(np.frombuffer(nominal_bytes).reshape(3, 3))
 
 
 def _draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> np.ndarray:
@@ -71,14 +72,11 @@ def _draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> np.nda
         for k, (_, (i, j)) in enumerate(INERTIA_ENTRIES):
             I[i, j] = I[j, i] = nominal[i, j] * f[k]
         return I
-    moments, V = np.linalg.eigh(nominal)
+    moments, V = _principal_axes(np.ascontiguousarray(nominal, dtype=float).tobytes())
     scaled = moments * (1.0 + rng.uniform(-p, p, size=3))
     axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
     angle = np.radians(rng.uniform(0.0, level.axis_angle_deg))
-    W = _axis_angle(axis, angle) @ V
-    I = W @ np.diag(scaled) @ W.T
-    return 0.5 * (I + I.T)
+    return rotated_inertia(V, scaled, axis, float(angle))
 
 
 def sample_inertia(nominal: np.ndarray, level: Level, seed: int, run: int) -> tuple[np.ndarray, int]:

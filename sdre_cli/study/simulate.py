@@ -19,6 +19,7 @@ kernel with it and is the one run logic every controller's ``simulate`` uses.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol, runtime_checkable
 
@@ -33,6 +34,7 @@ from sdre_cli.core.controllers import (
     constant_gain_law,
     gain_table_law,
     initial_law_state,
+    interp_cache,
     lqr_gain,
     online_sdre_law,
     with_actuator,
@@ -43,6 +45,7 @@ from sdre_cli.core.engine import (
     STATUS_NONFINITE,
     STATUS_OK,
     STATUS_REASONS,
+    Samples,
     make_plant,
     make_samples,
     make_step_control,
@@ -50,7 +53,7 @@ from sdre_cli.core.engine import (
 )
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
-from sdre_cli.core.metrics import METRIC_UNITS, run_metrics
+from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 
 CONTROLLERS = ("sdre-table", "lqr", "sdre-online")
@@ -117,15 +120,18 @@ class Scenario:
 class RunResult:
     """Samples and metrics of one run.
 
+    A metrics-only run (``keep_trajectory=False``) has its metrics, status and counts, and None for
+    every array of samples: it did not keep them.
+
     Attributes
     ----------
-    t : ndarray, shape (N,)
+    t : ndarray, shape (N,), or None
         Sample times (s).
-    sigma : ndarray, shape (N, 3)
+    sigma : ndarray, shape (N, 3), or None
         MRP relative to the orbit frame, ``|sigma| <= 1``.
-    omega_e : ndarray, shape (N, 3)
+    omega_e : ndarray, shape (N, 3), or None
         ``omega_ob^b`` (rad/s).
-    tau : ndarray, shape (N, 3)
+    tau : ndarray, shape (N, 3), or None
         Applied torque (N m): after the actuator clip, the torque the plant felt.
     status : str
         ``"ok"`` or ``"failed"``.
@@ -136,16 +142,16 @@ class RunResult:
     n_steps, n_rejected : int
         Accepted and rejected integrator steps.
     tau_command : ndarray, shape (N, 3), optional
-        The control law's command torque before the clip (N m; docs/model.md §M10).
+        The control law's command torque before the clip (N m; docs/model.md §M10); None as ``tau``.
     law_state : ndarray, optional
         The control law's state at the end of the run (:func:`sdre_cli.core.controllers.initial_law_state`;
         for ``sdre-online`` its solver diagnostics, :data:`sdre_cli.core.controllers.ONLINE_STATE_SIZE`).
     """
 
-    t: np.ndarray
-    sigma: np.ndarray
-    omega_e: np.ndarray
-    tau: np.ndarray
+    t: np.ndarray | None
+    sigma: np.ndarray | None
+    omega_e: np.ndarray | None
+    tau: np.ndarray | None
     status: str
     reason: str
     metrics: dict = field(default_factory=dict)
@@ -177,13 +183,35 @@ class Controller(Protocol):
         """The kernel's control-law pack for an orbit of mean motion ``n`` (rad/s)."""
         ...
 
-    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
         ...
 
 
-def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+_SCRATCH = threading.local()
+
+
+def _scratch_samples(t: np.ndarray) -> Samples:
+    """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the times ``t`` (s) on this thread's
+    scratch arrays, allocated once per sample count: fresh ones cost a run 50 us of page faults."""
+    store = getattr(_SCRATCH, "samples", None)
+    if store is None:
+        store = _SCRATCH.samples = {}
+    samples = store.get(len(t))
+    if samples is None:
+        samples = store[len(t)] = make_samples(t, keep_torque=False)
+    samples.t[:] = t
+    return samples
+
+
+def simulate_closed_loop(
+    controller: Controller, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True
+) -> RunResult:
     """Run ``controller``'s closed loop on a plant with ``true_inertia`` (kg m^2).
+
+    ``keep_trajectory`` False: only the metrics are wanted. The kernel then evaluates the torque
+    at an output sample only where it may change a metric (docs/model.md §M13), on scratch arrays:
+    the metrics are the same, bit for bit, and the result's arrays are None.
 
     Never raises for a run that goes wrong numerically: such a run has
     ``status == "failed"`` and a reason.
@@ -195,14 +223,17 @@ def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inerti
     """
     I_t = check_inertia(true_inertia, "true inertia")
     sim = scenario.simulation
-    t = sim.output_times()
     # The actuator (limit, zero-order hold) wraps whatever law the controller
     # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
     law = with_actuator(
         controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
     )
     disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
-    samples = make_samples(t)
+    t = sim.output_times()
+    samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
+    metrics = sample_metrics(
+        scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
+    )
     law_state = initial_law_state(law)
     status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
@@ -211,9 +242,12 @@ def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inerti
         law_state,
         make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
         samples,
+        metrics,
+        interp_cache(law),
     )
-    t, sigma, omega, tau, tau_cmd = samples
-    ok = status == STATUS_OK and bool(np.isfinite(tau[-1]).all() and np.isfinite(sigma[-1]).all())
+    _, sigma, omega, tau, tau_cmd, _ = samples
+    # OK when the kernel finished and the last sample is good (finite MRP and torque).
+    ok = status == STATUS_OK and int(metrics.acc[ACC_LAST_GOOD]) == len(t) - 1
     if status == STATUS_OK and not ok:
         status = STATUS_NONFINITE
     if ok:
@@ -222,27 +256,12 @@ def simulate_closed_loop(controller: Controller, scenario: Scenario, true_inerti
         reason = f"online SDRE: CARE did not converge at t={law_state[ONLINE_FAIL_TIME]:.6g} s"
     else:
         reason = f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-    good = slice(None) if ok else np.all(np.isfinite(sigma), axis=1) & np.all(np.isfinite(tau), axis=1)
-    if ok or good.any():
-        metrics = run_metrics(
-            t[good],
-            sigma[good],
-            tau[good],
-            effort,
-            cost,
-            scenario.settle_threshold_deg,
-            tau_command=tau_cmd[good],
-            torque_limit=scenario.torque_limit_Nm,
-            omega_e=omega[good],
-            grid=(law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None,
-        )
-    else:
-        metrics = {k: float("nan") for k in METRIC_UNITS}
+    values = run_metrics(metrics, t, sigma, effort, cost)
     if not ok:
-        metrics["settling_time_s"] = float("nan")
-    return RunResult(
-        t, sigma, omega, tau, "ok" if ok else "failed", reason, metrics, n_steps, n_rej, tau_cmd, law_state
-    )
+        values["settling_time_s"] = float("nan")
+    if not keep_trajectory:
+        t = sigma = omega = tau = tau_cmd = None  # scratch, reused by the next run
+    return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, values, n_steps, n_rej, tau_cmd, law_state)
 
 
 @dataclass(frozen=True)
@@ -267,11 +286,12 @@ class GainTableController:
     def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
         """The ``GAIN_TABLE`` pack of :mod:`sdre_cli.core.controllers`."""
         c = self.case
-        return gain_table_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, *self.table.kernel_args())
+        t = self.table
+        return gain_table_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, *t.kernel_args(), t.gain_bound)
 
-    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
-        return simulate_closed_loop(self, scenario, true_inertia)
+        return simulate_closed_loop(self, scenario, true_inertia, keep_trajectory)
 
 
 @dataclass(frozen=True)
@@ -309,9 +329,9 @@ class LqrController:
         c = self.case
         return constant_gain_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, self.gain)
 
-    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
-        return simulate_closed_loop(self, scenario, true_inertia)
+        return simulate_closed_loop(self, scenario, true_inertia, keep_trajectory)
 
 
 @dataclass(frozen=True)
@@ -344,9 +364,9 @@ class OnlineSdreController:
         c = self.case
         return online_sdre_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, self.max_iter, self.tol)
 
-    def simulate(self, scenario: Scenario, true_inertia: np.ndarray) -> RunResult:
+    def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
-        return simulate_closed_loop(self, scenario, true_inertia)
+        return simulate_closed_loop(self, scenario, true_inertia, keep_trajectory)
 
 
 def make_controller(name: str, table: GainTable | None, inertia: np.ndarray, case: Case) -> Controller:
