@@ -195,7 +195,7 @@ def _law(
         _NO_LIMIT.copy(),
         0.0,
         np.ascontiguousarray(gain_bound, dtype=float),
-        float(np.sqrt(np.sum(I_c * I_c))) * abs(float(n)),
+        math.sqrt(sum(v * v for v in I_c.ravel().tolist())) * abs(float(n)),
     )
 
 

@@ -80,8 +80,10 @@ from sdre_cli.core.dynamics import error_dynamics
 from sdre_cli.core.jit import kernel_jit
 from sdre_cli.core.metrics import (
     add_bounded_sample,
+    add_quiet_sample,
     add_sample,
     sample_metrics,
+    settled_inside,
     start_sample_metrics,
     torque_metrics_unchanged,
 )
@@ -381,6 +383,7 @@ def emit_samples(
                 acc += stage_derivs[m, i] * DENSE_OUTPUT_COEFFS[m, c]
             dense_coeffs[i, c] = h * acc
     sigma_out, omega_out = samples.sigma, samples.omega_e
+    quiet = not samples.keep_torque and _quiet_step(law, metrics, y, dense_coeffs)
     for k in range(j, j_end):
         theta = (t_out[k] - t) / h
         # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
@@ -399,9 +402,39 @@ def emit_samples(
         for i in range(3):
             sigma_out[k, i] = sigma_s[i]
             omega_out[k, i] = omega_e[i]
-        if abs(t_out[k] - t_deferred) > 1e-9 * h:
+        if quiet:
+            add_quiet_sample(metrics, k)
+        elif abs(t_out[k] - t_deferred) > 1e-9 * h:
             sample_torque(k, sigma, omega_e, law, law_state, law_work, samples, metrics)
     return j_end
+
+
+@njit(cache=True, inline="always")
+def _quiet_step(law, metrics, y: np.ndarray, dense_coeffs: np.ndarray) -> bool:
+    """Whether no output sample of the step can change a metric but by being counted: with
+    ``|x_i(theta)| <= |y_i| + sum_c |dense_coeffs[i, c]|`` over the step (``0 < theta <= 1``, with
+    a margin for the ``1e-9 h`` tolerance of the last sample), the command's bound changes no torque
+    metric and every state is inside the grid and settled (docs/model.md §M13)."""
+    x = (
+        _dense_bound(y, dense_coeffs, 0),
+        _dense_bound(y, dense_coeffs, 1),
+        _dense_bound(y, dense_coeffs, 2),
+        _dense_bound(y, dense_coeffs, 3),
+        _dense_bound(y, dense_coeffs, 4),
+        _dense_bound(y, dense_coeffs, 5),
+    )
+    if not settled_inside(metrics, x):
+        return False
+    return torque_metrics_unchanged(
+        metrics, command_bound(law, (x[0], x[1], x[2]), (x[3], x[4], x[5])), law.torque_limit
+    )
+
+
+@njit(cache=True, inline="always")
+def _dense_bound(y: np.ndarray, dense_coeffs: np.ndarray, i: int) -> float:
+    # |component i of the dense output| over the step, 0 < theta <= 1 + 1e-9.
+    c = dense_coeffs
+    return (abs(y[i]) + abs(c[i, 0]) + abs(c[i, 1]) + abs(c[i, 2]) + abs(c[i, 3])) * (1.0 + 1e-8)
 
 
 @kernel_jit

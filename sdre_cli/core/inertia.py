@@ -42,14 +42,11 @@ def inertia_problem(I: np.ndarray) -> str | None:
         return "has non-finite entries"
     if asym > _REL_TOL * (scale or 1.0):
         return "is not symmetric"
-    moments = np.array([m0, m1, m2])
-    if moments[0] <= 0.0:
-        return f"is not positive definite (principal moments {np.array2string(moments, precision=4)} kg m^2)"
-    if moments[0] + moments[1] < moments[2] * (1.0 - _REL_TOL):
-        return (
-            "breaks the triangle inequality of principal moments "
-            f"({moments[0]:.4g} + {moments[1]:.4g} < {moments[2]:.4g} kg m^2)"
-        )
+    if m0 <= 0.0:
+        moments = np.array2string(np.array([m0, m1, m2]), precision=4)
+        return f"is not positive definite (principal moments {moments} kg m^2)"
+    if m0 + m1 < m2 * (1.0 - _REL_TOL):
+        return f"breaks the triangle inequality of principal moments ({m0:.4g} + {m1:.4g} < {m2:.4g} kg m^2)"
     return None
 
 

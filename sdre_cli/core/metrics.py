@@ -28,13 +28,12 @@ torque, after the clip and, for a sampled law, the held one (§M11).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import namedtuple
 
 import numpy as np
 from numba import njit
-
-from sdre_cli.core.attitude import principal_angle
 
 METRIC_UNITS = {
     "max_torque_Nm": "N m",
@@ -97,20 +96,26 @@ def sample_metrics(threshold_deg: float, grid: tuple[np.ndarray, np.ndarray] | N
     ``grid`` is the concatenated breakpoints and axis offsets
     (:func:`sdre_cli.core.gain_table.flatten_breakpoints`) of a gain table law; None: no table.
     """
-    lo = np.full(6, -np.inf)
-    hi = np.full(6, np.inf)
-    if grid is not None:
+    if grid is None:
+        lo, hi = _NO_BOX
+    else:
         breakpoints, offsets = grid
-        for a in range(6):
-            lo[a] = breakpoints[offsets[a]]
-            hi[a] = breakpoints[offsets[a + 1] - 1]
+        lo, hi = breakpoints[offsets[:-1]], breakpoints[offsets[1:] - 1]
+    return SampleMetrics(_settle_sigma2(float(threshold_deg)), lo, hi, np.zeros(ACC_SIZE))
+
+
+_NO_BOX = (np.full(6, -np.inf), np.full(6, np.inf))
+
+
+@functools.lru_cache(maxsize=8)
+def _settle_sigma2(threshold_deg: float) -> np.ndarray:
     if threshold_deg <= 0.0:
         s2 = -1.0  # nothing is below
     elif threshold_deg >= 360.0:
         s2 = math.inf  # everything is (|sigma| <= 1: at most 180 deg)
     else:
         s2 = math.tan(math.radians(threshold_deg) / 4.0) ** 2
-    return SampleMetrics(np.array([s2, float(threshold_deg)]), lo, hi, np.zeros(ACC_SIZE))
+    return np.array([s2, threshold_deg])
 
 
 @njit(cache=True, inline="always")
@@ -211,6 +216,30 @@ def add_bounded_sample(m, k: int, sigma, omega_e) -> None:
     _add_state(m, k, sigma, omega_e)
 
 
+@njit(cache=True, inline="always")
+def settled_inside(m, x_bound) -> bool:
+    """Whether every state with ``|x_i| <= x_bound_i`` (6; ``[sigma, omega_e]``, either MRP set) is
+    inside the grid's box and below the settling threshold (with :data:`SETTLE_BAND`)."""
+    lo, hi = m.grid_lo, m.grid_hi
+    for i in range(6):
+        if not (lo[i] <= -x_bound[i] and x_bound[i] <= hi[i]):
+            return False
+    s2 = x_bound[0] ** 2 + x_bound[1] ** 2 + x_bound[2] ** 2
+    return s2 < m.settle_sigma2[0] * (1.0 - SETTLE_BAND)
+
+
+@njit(cache=True, inline="always")
+def add_quiet_sample(m, k: int) -> None:
+    """Add output sample ``k`` of a step proved quiet: its torque changes no metric
+    (:func:`torque_metrics_unchanged`) and its state is inside the grid and settled
+    (:func:`settled_inside`). What :func:`add_bounded_sample` would do, without looking at it."""
+    acc = m.acc
+    acc[ACC_GOOD] += 1.0
+    acc[ACC_LAST_GOOD] = k
+    if acc[ACC_UNSETTLED] >= 0.0 and acc[ACC_SETTLED_FROM] < 0.0:
+        acc[ACC_SETTLED_FROM] = k
+
+
 def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Ns: float, cost_J: float) -> dict:
     """All metrics of :data:`METRIC_UNITS` of a run, from its kernel's :class:`SampleMetrics`.
 
@@ -228,12 +257,14 @@ def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Ns: f
         settle = math.nan
     else:
         settle = float(t[int(acc[ACC_SETTLED_FROM])])
-    last = int(acc[ACC_LAST_GOOD])
+    s = sigma[int(acc[ACC_LAST_GOOD])].tolist()
     return {
         "max_torque_Nm": float(acc[ACC_PEAK_ABS]),
         "max_torque_norm_Nm": float(acc[ACC_PEAK_NORM]),
         "settling_time_s": settle,
-        "final_angle_deg": float(np.degrees(principal_angle(sigma[last]))),
+        # principal_angle's formula on floats, in a tenth of numpy's time (libm's atan may differ
+        # from numpy's in the last bit)
+        "final_angle_deg": math.degrees(4.0 * math.atan(math.sqrt(s[0] ** 2 + s[1] ** 2 + s[2] ** 2))),
         "effort_Ns": float(effort_Ns),
         "cost_J": float(cost_J),
         "max_command_torque_Nm": float(acc[ACC_PEAK_COMMAND]),

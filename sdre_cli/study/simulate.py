@@ -264,6 +264,17 @@ def simulate_closed_loop(
     return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, values, n_steps, n_rej, tau_cmd, law_state)
 
 
+def _cached_law(controller: Controller, mean_motion_rad_s: float, build) -> ControlLaw:
+    """``build(n)``, the controller's law pack for the mean motion ``n`` (rad/s), built once per
+    controller and orbit: the pack is read-only data, and building it cost a metrics-only run 1 to 2 %."""
+    laws = controller.__dict__.setdefault("_laws", {})  # not a field: a frozen dataclass's cache
+    n = float(mean_motion_rad_s)
+    law = laws.get(n)
+    if law is None:
+        law = laws[n] = build(n)
+    return law
+
+
 @dataclass(frozen=True)
 class GainTableController:
     """The paper's controller: SDRE gains interpolated from a table, nominal inertia.
@@ -285,9 +296,12 @@ class GainTableController:
 
     def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
         """The ``GAIN_TABLE`` pack of :mod:`sdre_cli.core.controllers`."""
-        c = self.case
-        t = self.table
-        return gain_table_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, *t.kernel_args(), t.gain_bound)
+        c, t = self.case, self.table
+        return _cached_law(
+            self,
+            mean_motion_rad_s,
+            lambda n: gain_table_law(self.inertia, n, c.q1, c.q2, c.r, *t.kernel_args(), t.gain_bound),
+        )
 
     def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
@@ -327,7 +341,9 @@ class LqrController:
     def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
         """The ``CONSTANT_GAIN`` pack of :mod:`sdre_cli.core.controllers`."""
         c = self.case
-        return constant_gain_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, self.gain)
+        return _cached_law(
+            self, mean_motion_rad_s, lambda n: constant_gain_law(self.inertia, n, c.q1, c.q2, c.r, self.gain)
+        )
 
     def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
@@ -362,7 +378,11 @@ class OnlineSdreController:
     def control_law(self, mean_motion_rad_s: float) -> ControlLaw:
         """The ``ONLINE_SDRE`` pack of :mod:`sdre_cli.core.controllers`."""
         c = self.case
-        return online_sdre_law(self.inertia, mean_motion_rad_s, c.q1, c.q2, c.r, self.max_iter, self.tol)
+        return _cached_law(
+            self,
+            mean_motion_rad_s,
+            lambda n: online_sdre_law(self.inertia, n, c.q1, c.q2, c.r, self.max_iter, self.tol),
+        )
 
     def simulate(self, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True) -> RunResult:
         """Run the closed loop on a plant with ``true_inertia`` (kg m^2); see :func:`simulate_closed_loop`."""
