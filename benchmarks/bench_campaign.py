@@ -7,7 +7,9 @@ reported as medians and ratios. Scenario: the paper's case 2, 3000 s, 1 s output
 1. **Whole command vs engine** (``--jobs 1``, ``--trajectories none``): the whole
    command's per-run time is ``(wall(--runs N) - wall(--runs 0)) / N``; the
    engine's is the CPU time per run of ``controller.simulate`` (as
-   ``benchmarks/bench_engine.py`` measures it). Goal: at most 1.3x.
+   ``benchmarks/bench_engine.py`` measures it, trajectory kept). Goal: at most 1.3x.
+   Also printed: the engine's metrics-only run (``keep_trajectory=False``, what the
+   study runs for a run it keeps no trajectory of), the like-for-like ratio.
 2. **Whole command vs plain scipy**: ``solve_ivp`` RK45, rtol 1e-6, ``t_eval`` at
    the output step, ``RegularGridInterpolator`` gains in a Python right-hand side,
    no torque evaluated at the samples. Goal: at least 400x.
@@ -75,8 +77,9 @@ def run_measured(cmd: list[str], env: dict | None = None) -> tuple[float, int]:
     return wall, peak
 
 
-def engine_per_run(runs: int, repeats: int) -> float:
-    """CPU time per run of the engine (s): ``controller.simulate`` over perturbed inertias."""
+def engine_per_run(runs: int, repeats: int) -> tuple:
+    """CPU time per run of the engine (s): ``controller.simulate`` over perturbed inertias, keeping
+    the trajectory (as ``bench_engine.py`` measures it) and metrics-only (as the study runs it)."""
     from sdre_cli.study.config import Level, load_config
     from sdre_cli.study.dispersion import sample_inertia
     from sdre_cli.study.simulate import Scenario, make_controller
@@ -89,13 +92,15 @@ def engine_per_run(runs: int, repeats: int) -> float:
     level = Level("bench", "principal", 10.0, 5.0)
     inertias = [sample_inertia(cfg.inertia, level, 1, k)[0] for k in range(1, runs + 1)]
     ctl.simulate(scenario, inertias[0])
-    passes = []
+    ctl.simulate(scenario, inertias[0], keep_trajectory=False)
+    passes = {True: [], False: []}
     for _ in range(repeats):
-        c0 = time.process_time()
-        for I_t in inertias:
-            ctl.simulate(scenario, I_t)
-        passes.append((time.process_time() - c0) / runs)
-    return statistics.median(passes), cfg, case, scenario, inertias
+        for keep in (True, False):
+            c0 = time.process_time()
+            for I_t in inertias:
+                ctl.simulate(scenario, I_t, keep_trajectory=keep)
+            passes[keep].append((time.process_time() - c0) / runs)
+    return statistics.median(passes[True]), statistics.median(passes[False]), cfg, case, scenario, inertias
 
 
 def free_port() -> int:
@@ -148,7 +153,7 @@ def main() -> None:
         out = tmp / "study"
         common = ["--out", str(out), "--overwrite", "--jobs", "1", "--trajectories", "none"]
         run_measured(sdre("montecarlo", str(cfg_path), *common, "--runs", "0"))  # warm caches and tables
-        e_s, cfg, case, scenario, inertias = engine_per_run(200, args.repeats)
+        e_s, lean_s, cfg, case, scenario, inertias = engine_per_run(200, args.repeats)
         w0, wn = [], []
         for _ in range(args.repeats):
             w0.append(run_measured(sdre("montecarlo", str(cfg_path), *common, "--runs", "0"))[0])
@@ -156,11 +161,13 @@ def main() -> None:
         whole_s = (statistics.median(wn) - statistics.median(w0)) / n
         print(f"case2, 3000 s, 1 s output, --jobs 1, --trajectories none, batch_size {args.batch_size}, N = {n:,}")
         print(f"  engine (controller.simulate, CPU)   {1e3 * e_s:7.3f} ms/run (median of {args.repeats} passes)")
+        print(f"  engine, metrics-only (CPU)          {1e3 * lean_s:7.3f} ms/run (keep_trajectory=False)")
         print(
             f"  whole command                        {1e3 * whole_s:7.3f} ms/run  (walls --runs {n}: "
             f"{', '.join(f'{w:.2f}' for w in wn)} s; --runs 0: {', '.join(f'{w:.2f}' for w in w0)} s)"
         )
         print(f"  whole / engine                       {whole_s / e_s:7.2f} x   (goal <= 1.3)")
+        print(f"  whole / engine metrics-only          {whole_s / lean_s:7.2f} x   (like for like)")
         if args.baseline_runs:
             from sdre_cli.study.tables import build_case_table
 

@@ -284,3 +284,26 @@ def test_existing_result_refused_by_cli_in_one_line(tmp_path):
     assert r.returncode == 2
     assert r.stderr.strip() == f"error: {out}: already holds a study result; pass --overwrite to replace it"
     assert (out / "runs.parquet").read_bytes() == before
+
+
+@pytest.mark.parametrize("seed", [0, 1, 7, 2**40 + 3, 2**80 + 5])
+def test_sample_run_is_the_seedsequence_stream(paper_cfg, seed):
+    """sample_run reseeds one PCG64 per thread with its own SeedSequence hash: the same draws, bit
+    for bit, as numpy's SeedSequence(seed, spawn_key=(level, run)) (run_rng), for every kind of level."""
+    from sdre_cli.study.dispersion import sample_inertia_rng, sample_initial_state, sample_run
+
+    levels = [
+        Level("10pct", "principal", 10.0, 5.0),
+        Level("elem", "elementwise", 30.0, 0.0),
+        Level("ic", "principal", 20.0, 10.0, initial_angle_deg=30.0, initial_rate_deg_s=0.05),
+    ]
+    sigma0, omega0 = paper_cfg.sigma0, np.radians([0.01, -0.02, 0.0])
+    for level in levels:
+        for run in (0, 1, 2, 17, 10**6, 2**33 + 1):
+            I, redraws, sigma, omega = sample_run(paper_cfg.inertia, level, seed, run, sigma0, omega0)
+            I_ref, redraws_ref, rng = sample_inertia_rng(paper_cfg.inertia, level, seed, run)
+            sigma_ref, omega_ref = sample_initial_state(sigma0, omega0, level, run, rng)
+            np.testing.assert_array_equal(I, I_ref)
+            np.testing.assert_array_equal(sigma, sigma_ref)
+            np.testing.assert_array_equal(omega, omega_ref)
+            assert redraws == redraws_ref

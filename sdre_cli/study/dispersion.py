@@ -33,9 +33,11 @@ Run 0 keeps the nominal initial state, as it keeps the nominal inertia.
 from __future__ import annotations
 
 import functools
+import threading
 import zlib
 
 import numpy as np
+from numba import njit
 
 from sdre_cli.core.attitude import dcm_to_mrp, mrp_to_dcm
 from sdre_cli.core.inertia import is_physical, rotated_inertia
@@ -56,6 +58,78 @@ def level_key(level_name: str) -> int:
 def run_rng(seed: int, level_name: str, run: int) -> np.random.Generator:
     """The random generator of one run, keyed by (master seed, level, run)."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(level_key(level_name), run)))
+
+
+_PCG_MULTIPLIER = (2549297995355413924 << 64) | 4865540595714422341
+_MASK128 = (1 << 128) - 1
+_THREAD = threading.local()
+
+
+def _uint32_words(n: int) -> list[int]:
+    # numpy's _int_to_uint32_array: little-endian 32-bit words, [0] for 0.
+    words = [n & 0xFFFFFFFF]
+    while n > 0xFFFFFFFF:
+        n >>= 32
+        words.append(n & 0xFFFFFFFF)
+    return words
+
+
+@njit(cache=True)
+def _seed_state_words(entropy: np.ndarray) -> np.ndarray:
+    """``SeedSequence(entropy words).generate_state(4, uint64)``: numpy's hash (pool of 4), on
+    uint32 words held in uint64s."""
+    mask, shift = np.uint64(0xFFFFFFFF), np.uint64(16)
+    mult_a, mix_l, mix_r = np.uint64(0x931E8875), np.uint64(0xCA01F9DD), np.uint64(0x4973F715)
+    h = np.uint64(0x43B0D7E5)
+    pool = np.zeros(4, np.uint64)
+    n = entropy.shape[0]
+    for i in range(4):
+        v = (entropy[i] if i < n else np.uint64(0)) ^ h
+        h = (h * mult_a) & mask
+        v = (v * h) & mask
+        pool[i] = v ^ (v >> shift)
+    for src in range(max(4, n)):
+        for dst in range(4):
+            if src < 4 and src == dst:
+                continue
+            v = (pool[src] if src < 4 else entropy[src]) ^ h
+            h = (h * mult_a) & mask
+            v = (v * h) & mask
+            v ^= v >> shift
+            r = (mix_l * pool[dst] - mix_r * v) & mask
+            pool[dst] = r ^ (r >> shift)
+    hb, mult_b = np.uint64(0x8B51F9DD), np.uint64(0x58F38DED)
+    out = np.zeros(4, np.uint64)
+    for i in range(8):
+        v = pool[i % 4] ^ hb
+        hb = (hb * mult_b) & mask
+        v = (v * hb) & mask
+        v ^= v >> shift
+        out[i // 2] |= v << np.uint64(32 * (i % 2))
+    return out
+
+
+def _reseeded_rng(seed: int, level_name: str, run: int) -> np.random.Generator:
+    """:func:`run_rng`'s stream, bit for bit, on this thread's one PCG64, reseeded: a fifth of the
+    cost (numpy's SeedSequence and PCG64 seeding take 50 us a run in Python). The generator is
+    valid until the next call on the thread, so it must not leave its caller (:func:`sample_run`)."""
+    bit_generator = getattr(_THREAD, "pcg64", None)
+    if bit_generator is None:
+        bit_generator = _THREAD.pcg64 = np.random.PCG64(0)
+    entropy = _uint32_words(seed)
+    entropy += [0] * (4 - len(entropy))  # numpy pads the run entropy when there is a spawn key
+    entropy += _uint32_words(level_key(level_name)) + _uint32_words(run)
+    w = _seed_state_words(np.array(entropy, dtype=np.uint64)).tolist()
+    # PCG64's seeding: inc = (seq << 1) | 1, one step from 0, add the initial state, one step.
+    inc = ((((w[2] << 64) | w[3]) << 1) | 1) & _MASK128
+    state = ((((inc + ((w[0] << 64) | w[1])) & _MASK128) * _PCG_MULTIPLIER) + inc) & _MASK128
+    bit_generator.state = {
+        "bit_generator": "PCG64",
+        "state": {"state": state, "inc": inc},
+        "has_uint32": 0,
+        "uinteger": 0,
+    }
+    return np.random.Generator(bit_generator)
 
 
 @functools.lru_cache(maxsize=16)
@@ -180,6 +254,12 @@ def sample_run(
     The inertia is :func:`sample_inertia`'s, bit for bit; the initial state is
     :func:`sample_initial_state`'s from the same stream after it.
     """
-    I, redraws, rng = sample_inertia_rng(nominal, level, seed, run)
+    if run == 0:
+        I, redraws, rng = np.array(nominal, dtype=float), 0, None
+    else:
+        if seed < 0:
+            raise ValueError(f"seed must be non-negative, got {seed}")  # as SeedSequence says
+        rng = _reseeded_rng(seed, level.name, run)
+        I, redraws = _physical_draw(np.asarray(nominal, dtype=float), level, rng)
     sigma, omega = sample_initial_state(sigma0, omega0_rad_s, level, run, rng)
     return I, redraws, sigma, omega
