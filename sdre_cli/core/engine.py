@@ -29,10 +29,14 @@ The integrator is split into named pieces: :func:`initial_step` (Hairer's
 selection), :func:`dp5_step` (stages, solution, error norm), :func:`emit_samples`
 (dense output) and the loop :func:`integrate`, all compiled with
 :data:`~sdre_cli.core.jit.kernel_jit` (no reference counting: they allocate
-nothing; :func:`simulate_kernel` allocates the buffers). :func:`closed_loop_rhs`
-is inlined into its four sites: called as a function it received every array of
-the law's packs as separate arguments (about 250 words, the CARE workspace included)
-at each of a run's 700 evaluations, which cost a fifth of a table run.
+nothing; :func:`simulate_kernel` allocates the buffers). :func:`rhs_inline`,
+the right-hand side, is inlined into the stages of :func:`dp5_step`, and
+:func:`sample_torque` into :func:`emit_samples`: called as functions they received
+every array of the law's packs as separate arguments (about 250 words, the CARE
+workspace included) at each of a run's 700 evaluations and 3,001 samples, which cost
+a fifth of a table run. Their other, rare sites call the compiled
+:func:`closed_loop_rhs` and :func:`sample_torque_at`: each inlined copy costs the
+first, uncached compile about 20 s.
 
 The control law's state advances (:func:`~sdre_cli.core.controllers.advance`)
 only where the solution is committed: at the initial state, then after every
@@ -215,7 +219,7 @@ def make_samples(t: np.ndarray, keep_torque: bool = True) -> Samples:
 
 
 @njit(cache=True, _nrt=False, inline="always")
-def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
+def rhs_inline(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
     """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop at time ``t`` (s), into ``dy``.
 
     The truth plant (docs/model.md §M2) under the law's applied torque
@@ -232,6 +236,12 @@ def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy
         dy[3 + i] = omegadot_e[i]
     dy[6] = cost_rate
     dy[7] = math.sqrt(tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2)
+
+
+@kernel_jit
+def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
+    """:func:`rhs_inline` as one compiled function, for the sites that run once or rarely a run."""
+    rhs_inline(t, y, plant, law, law_state, law_work, dy)
 
 
 @njit(cache=True, inline="always")
@@ -315,7 +325,7 @@ def dp5_step(t: float, h: float, plant, law, law_state, law_work, rtol: float, w
             for m in range(s):
                 acc += STAGE_COEFFS[s, m] * stage_derivs[m, i]
             y_s[i] = y[i] + h * acc
-        closed_loop_rhs(t + STAGE_NODES[s] * h, y_s, plant, law, law_state, law_work, stage_derivs[s])
+        rhs_inline(t + STAGE_NODES[s] * h, y_s, plant, law, law_state, law_work, stage_derivs[s])
     for i in range(N_STATE):
         acc = 0.0
         for m in range(7):
@@ -353,6 +363,12 @@ def sample_torque(k: int, sigma, omega_e, law, law_state, law_work, samples, met
         samples.tau[k, i] = tau[i]
         samples.tau_command[k, i] = cmd[i]
     add_sample(metrics, k, sigma_s, omega_e, tau, cmd, law.torque_limit)
+
+
+@kernel_jit
+def sample_torque_at(k: int, sigma, omega_e, law, law_state, law_work, samples, metrics) -> None:
+    """:func:`sample_torque` as one compiled function, for the initial sample and a hold boundary's."""
+    sample_torque(k, sigma, omega_e, law, law_state, law_work, samples, metrics)
 
 
 @kernel_jit
@@ -460,7 +476,8 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
         samples.sigma[0, i] = y[i]
         samples.omega_e[0, i] = y[3 + i]
     start_sample_metrics(metrics)
-    sample_torque(0, (y[0], y[1], y[2]), (y[3], y[4], y[5]), law, law_state, law_work, samples, metrics)
+    # np.int64(0), not the literal 0: sample_torque_at would compile once more for Literal[int](0).
+    sample_torque_at(np.int64(0), (y[0], y[1], y[2]), (y[3], y[4], y[5]), law, law_state, law_work, samples, metrics)
     j = np.int64(1)  # not the literal 1: emit_samples would compile once more for Literal[int](1)
     t0 = t
     k_hold = 1  # index of the next hold boundary t0 + k_hold * hold_period
@@ -531,7 +548,7 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
             if j > j_first and abs(t_out[j - 1] - t) <= 1e-9 * h:
                 k = j - 1
                 sigma_k, omega_k = samples.sigma[k], samples.omega_e[k]
-                sample_torque(
+                sample_torque_at(
                     k,
                     (sigma_k[0], sigma_k[1], sigma_k[2]),
                     (omega_k[0], omega_k[1], omega_k[2]),

@@ -159,7 +159,8 @@ def run_one(context: StudyContext, case: str, controller: str, level: str, run: 
         "reason": res.reason,
         "redraws": redraws,
     }
-    row.update({name: float(I_t[i, j]) for name, (i, j) in INERTIA_ENTRIES})
+    entries = I_t.tolist()
+    row.update({name: entries[i][j] for name, (i, j) in INERTIA_ENTRIES})
     row.update(res.metrics)
     row.update(n_steps=res.n_steps, n_rejected=res.n_rejected)
     return row, res
