@@ -24,6 +24,11 @@ Definitions (all evaluated on the output samples unless noted):
 
 ``max_torque_Nm``, ``max_torque_norm_Nm`` and ``effort_Ns`` are of the applied
 torque, after the clip and, for a sampled law, the held one (§M11).
+
+The kernel accumulates them sample by sample (:class:`SampleMetrics`, :func:`add_sample`),
+over the good samples (finite MRP and torque); :func:`run_metrics` reads them out. A
+metrics-only run skips the torque of the samples it proves change no metric
+(:func:`torque_metrics_unchanged`, docs/model.md §M13).
 """
 
 from __future__ import annotations
