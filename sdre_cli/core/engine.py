@@ -350,7 +350,7 @@ def sample_torque(k: int, sigma, omega_e, law, law_state, law_work, samples, met
     (``samples.keep_torque`` False) a sample whose torque provably changes no metric
     (:func:`~sdre_cli.core.controllers.command_bound`,
     :func:`~sdre_cli.core.metrics.torque_metrics_unchanged`) is counted without evaluating it:
-    its ``tau`` stays NaN.
+    its ``tau`` is not written.
     """
     sigma_s = shadow_set(sigma)
     if not samples.keep_torque:

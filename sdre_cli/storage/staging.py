@@ -144,10 +144,6 @@ class StudyStaging:
             total += pq.read_metadata(f).num_rows
         return total
 
-    def write(self, result: TaskResult) -> None:
-        """Store one finished task durably: its trajectory part, then its rows."""
-        commit_files(self.stage(result))
-
     def stage(self, result: TaskResult) -> list[tuple[Path, Path]]:
         """Write one finished task's files under temporary names; returns the (temporary, final)
         pairs for :func:`commit_files`, in order: its trajectory part, then its rows (which mark the
