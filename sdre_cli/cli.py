@@ -198,10 +198,13 @@ def montecarlo(
         _say(f"warning: {warning}")
     out_dir = _study_dir(cfg, out)
     _check_resources(cfg, out_dir, n_jobs, "montecarlo")
+    from sdre_cli.pipeline import check_study_target, run_study
+
+    # A refusal of the directory comes before any worker starts (whose shutdown could add noise).
+    check_study_target(cfg, out_dir, overwrite, resume)
     _say_if_compiling()
     # The workers boot while the tables load.
     executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
-    from sdre_cli.pipeline import run_study
     from sdre_cli.study.summary import scenario_summary
 
     with _Progress() as progress:

@@ -171,6 +171,28 @@ def simulate_nominal(
     return {key: c.simulate(scenario, cfg.inertia) for key, c in study_controllers(cfg, tables).items()}
 
 
+def check_study_target(cfg: StudyConfig, out_dir: Path, overwrite: bool = False, resume: bool = False) -> None:
+    """Raise the one-line error :func:`run_study` would give for an existing ``out_dir`` (not the
+    tool's, in use, a result there without ``overwrite``, a killed study without ``resume`` or
+    ``overwrite``, nothing to resume), changing nothing there but its lock file. The CLI asks before
+    it starts any worker; :func:`run_study` asks again under its own claim."""
+    out_dir = Path(out_dir)
+    if out_dir.exists():  # else there is nothing to refuse, and nothing may be created yet
+        with claimed(out_dir, ("study", "golden"), "study result"), storage_errors(out_dir):
+            _check_contents(cfg, out_dir, overwrite, resume)
+
+
+def _check_contents(cfg: StudyConfig, out_dir: Path, overwrite: bool, resume: bool) -> None:
+    state = result_state(out_dir)
+    if resume and state == "whole":
+        raise StorageError(f"{out_dir}: --resume: holds a complete study result, nothing to resume")
+    if state == "whole" and not overwrite:
+        raise StorageError(f"{out_dir}: already holds a study result; pass --overwrite to replace it")
+    if state == "incomplete" and not overwrite:
+        raise StorageError(f"{out_dir}: {INCOMPLETE}; pass --overwrite to replace it")
+    StudyStaging.check(out_dir, cfg.config_hash, resume, overwrite)
+
+
 def run_study(
     cfg: StudyConfig,
     out_dir: Path,
@@ -223,13 +245,7 @@ def run_study(
         out_dir = Path(out_dir)
         executor = executor if executor is not None else make_executor(jobs, warm_up)
         with claimed(out_dir, ("study", "golden"), "study result"), storage_errors(out_dir):
-            state = result_state(out_dir)
-            if resume and state == "whole":
-                raise StorageError(f"{out_dir}: --resume: holds a complete study result, nothing to resume")
-            if state == "whole" and not overwrite:
-                raise StorageError(f"{out_dir}: already holds a study result; pass --overwrite to replace it")
-            if state == "incomplete" and not overwrite:
-                raise StorageError(f"{out_dir}: {INCOMPLETE}; pass --overwrite to replace it")
+            _check_contents(cfg, out_dir, overwrite, resume)
             remove_dead_staging(out_dir, prefix=TABLE_STAGING)
             staging = StudyStaging.open(
                 out_dir,

@@ -64,7 +64,7 @@ def killed_staging(out_dir: Path) -> list[Path]:
 class StudyStaging:
     """The staging directory of one study (see the module docstring).
 
-    Use :meth:`open`; then :meth:`done_batches`, :meth:`write` for every finished
+    Use :meth:`open`; then :meth:`done_batches`, :meth:`stage` (then :func:`commit_files`) for every finished
     task, and :meth:`rows` once all are written.
     """
 
@@ -93,28 +93,36 @@ class StudyStaging:
             finds no killed study, or one of another config.
         """
         out_dir = Path(out_dir)
-        killed = killed_staging(out_dir)
+        killed = cls.check(out_dir, info["config_hash"], resume, overwrite)
         path = out_dir / STUDY_STAGING
         if resume:
-            old = _read_info(path)
-            if old is None:
-                what = "an unreadable one from an older sdre" if killed else "none"
-                raise StorageError(f"{out_dir}: --resume: no killed study to resume here ({what})")
-            if old.get("config_hash") != info["config_hash"]:
-                raise StorageError(
-                    f"{out_dir}: --resume: the killed study here ran another config (hash {old.get('config_hash')}, "
-                    f"this one {info['config_hash']}); rerun with --overwrite to discard it"
-                )
             remove_temporaries(path)  # files a killed writer had not renamed yet
             return cls(path)
-        if killed and not overwrite:
-            raise StorageError(f"{out_dir}: {KILLED}")
         for p in killed:
             remove(p)
         make_durable_dirs(path)
         with atomic_path(path / STAGING_INFO, durable=True) as tmp:
             tmp.write_text(json.dumps(info, sort_keys=True) + "\n")
         return cls(path)
+
+    @staticmethod
+    def check(out_dir: Path, config_hash: str, resume: bool = False, overwrite: bool = False) -> list[Path]:
+        """Raise what :meth:`open` would raise for ``out_dir``, writing nothing; returns the killed
+        studies' staging directories there (which ``overwrite`` discards)."""
+        killed = killed_staging(out_dir)
+        if resume:
+            old = _read_info(out_dir / STUDY_STAGING)
+            if old is None:
+                what = "an unreadable one from an older sdre" if killed else "none"
+                raise StorageError(f"{out_dir}: --resume: no killed study to resume here ({what})")
+            if old.get("config_hash") != config_hash:
+                raise StorageError(
+                    f"{out_dir}: --resume: the killed study here ran another config (hash {old.get('config_hash')}, "
+                    f"this one {config_hash}); rerun with --overwrite to discard it"
+                )
+        elif killed and not overwrite:
+            raise StorageError(f"{out_dir}: {KILLED}")
+        return killed
 
     def done_batches(self) -> set[tuple[str, str, str, int]]:
         """Keys (case, controller, level, batch) of the batches already finished (their rows file
