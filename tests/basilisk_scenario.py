@@ -57,7 +57,8 @@ class BasiliskRun:
     omega_e : ndarray, shape (N, 3)
         ``omega_BO`` in body axes (rad/s).
     tau : ndarray, shape (N, 3)
-        Torque commanded at ``t_k`` and held over ``[t_k, t_(k+1))`` (N m, body axes).
+        Torque commanded at ``t_k`` and held over ``[t_k, t_(k+1))`` (N m, body axes); the last
+        row's, at the horizon's end, is commanded but never applied.
     radius_m : ndarray, shape (N,)
         ``|r_BN|`` (m), to show the orbit stayed circular.
     """
@@ -361,14 +362,21 @@ def max_differences(run: BasiliskRun, ref: RunResult) -> tuple[float, float]:
     """Largest ``|d sigma|`` and ``|d tau|`` (N m), over all axes, at sdre's output samples.
 
     Every sdre sample must be one of Basilisk's control instants (matched on Basilisk's integer
-    nanoseconds): a sample there stores the torque held from that instant on (docs/model.md §M11),
-    as the flight software's row does.
+    nanoseconds). An sdre sample stores the torque the plant feels over the interval it opens
+    (docs/model.md §M11): the flight software's row at that instant, the torque it holds from then
+    on. The sample at the horizon's end opens no interval and stores the torque of the last one, the
+    one it closes: the row of the instant before. The flight software's row at the end commands a
+    torque that no step of Basilisk's applies, and is compared with nothing.
     """
     ns = np.round(run.t * 1e9).astype(np.int64)
     want = np.round(ref.t * 1e9).astype(np.int64)
     idx = np.searchsorted(ns, want)
     if np.any(idx >= ns.size) or np.any(ns[np.minimum(idx, ns.size - 1)] != want):
         raise ValueError("sdre's output samples are not all Basilisk control instants")
+    if ns[-1] != want[-1] or idx[-1] == 0:
+        raise ValueError("sdre's last sample is not Basilisk's last control instant, after a first one")
+    held = idx.copy()
+    held[-1] -= 1
     d_sigma = float(np.max(np.abs(run.sigma[idx] - ref.sigma)))
-    d_tau = float(np.max(np.abs(run.tau[idx] - ref.tau)))
+    d_tau = float(np.max(np.abs(run.tau[held] - ref.tau)))
     return d_sigma, d_tau

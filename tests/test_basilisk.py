@@ -142,7 +142,11 @@ def test_orbit_frame_and_attitude_conversions_match_basilisk_and_model_conventio
 
 @pytest.mark.parametrize("name", RUNS)
 def test_basilisk_agrees_with_sdre(name):
-    """Attitude relative to the orbit frame and torque, Basilisk against sdre, at every output sample (1 s)."""
+    """Attitude relative to the orbit frame and torque, Basilisk against sdre, at every output sample (1 s).
+
+    The torque of a sample is the one held over the interval it opens; at t = T, the one held over
+    the last interval, which it closes (docs/model.md §M11, :func:`basilisk_scenario.max_differences`).
+    """
     bsk = _basilisk()
     run, ref = _flown(name), _sdre(name)
     assert ref.t[-1] == pytest.approx(3000.0) and run.t[-1] == pytest.approx(3000.0)

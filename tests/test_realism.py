@@ -176,7 +176,7 @@ def _zoh_reference(K, I, n, y0, period, t_end):
         y = sol.y[:, -1]
         ts.append((k + 1) * period)
         sig.append(y[:3])
-    taus.append(ref.torque(K, y[:3], y[3:], I, n))
+    taus.append(taus[-1])  # the sample at t_end stores the torque of the interval it closes (§M11)
     return np.array(ts), np.array(sig), np.array(taus)
 
 

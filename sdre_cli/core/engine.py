@@ -53,7 +53,11 @@ between the boundaries ``t0 + k hold_period``: no step crosses one (a step that
 would is cut to end on it), and after the step that lands on it the law
 recomputes the held command (``advance`` with ``at_boundary``), the FSAL
 derivative is evaluated again, and an output sample at the boundary stores the
-new held torque. A continuous law never takes these branches.
+new held torque. A boundary at the horizon's end opens no interval: the step
+still ends on it, but the law recomputes nothing there, and the sample at ``T``
+stores the torque held over the last interval, the one it closes (the plant
+never feels a command computed at ``T``). A continuous law never takes these
+branches.
 
 The equations come from :mod:`sdre_cli.core.dynamics`, the laws from
 :mod:`sdre_cli.core.controllers` and the disturbances from
@@ -174,7 +178,9 @@ Samples.__doc__ = """Output times ``t`` (n,) in s, starting at the initial time,
 (n, 3) the kernel fills: ``sigma`` (|sigma| <= 1), ``omega_e`` (rad/s), ``tau`` (N m,
 the torque the plant felt, after the actuator clip) and ``tau_command`` (N m, the
 law's command before the clip, docs/model.md §M10); rows after a failure are NaN.
-At a hold boundary (§M11) a sample stores the torque held from that instant on.
+Every sample stores the torque the plant feels over the interval that the sample opens: at a hold
+boundary (§M11) the torque held from that instant on; the sample at the last time ``T`` stores the
+one held over the interval it closes.
 ``keep_torque`` False (a metrics-only run, docs/model.md §M13): the torques are evaluated
 only at the samples where they may change a metric, and the arrays are scratch that the
 kernel does not clear: they hold this run's samples up to its last emitted one, the torques
@@ -499,6 +505,7 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
         h = min(h, t_final - t)
         # A sampled law: no step crosses a hold boundary (the torque jumps there).
         at_boundary = False
+        landed = False  # the step ends on a hold boundary (at_boundary: and the law recomputes there)
         h_free = h
         t_hold = t_final
         if hold:
@@ -507,7 +514,11 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
             # so a sample there is never emitted with the torque held before it.
             if t + h >= t_hold - 1e-9 * h:
                 h = t_hold - t
-                at_boundary = True
+                # A boundary at the horizon's end (within the same tolerance) opens no interval: the
+                # command recomputed there would act on nothing, so it is not computed, and the
+                # sample at T keeps the torque held over the last interval, the one it closes.
+                at_boundary = t_hold < t_final - 1e-9 * h
+                landed = True
         err_norm = dp5_step(t, h, plant, law, law_state, law_work, rtol, work)
         if not math.isfinite(err_norm):
             n_rejected += 1
@@ -526,7 +537,7 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
         j = emit_samples(
             t, h, j, law, law_state, law_work, samples, metrics, work, t_hold if at_boundary else -math.inf
         )
-        t = t_hold if at_boundary else t + h
+        t = t_hold if landed else t + h
         for i in range(N_STATE):
             y[i] = y_new[i]
             f[i] = stage_derivs[6, i]
@@ -542,9 +553,10 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
         stale |= advance(law, law_state, t, y[0:3], y[3:6], law_work, at_boundary)
         if stale:
             closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
-        if at_boundary:
+        if landed:
             k_hold += 1
-            # A sample at the boundary stores the torque held from that instant on.
+        if at_boundary:
+            # A sample at the boundary stores the torque held from that instant on (the interval it opens).
             if j > j_first and abs(t_out[j - 1] - t) <= 1e-9 * h:
                 k = j - 1
                 sigma_k, omega_k = samples.sigma[k], samples.omega_e[k]
@@ -565,7 +577,7 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
             h *= 10.0
         else:
             h *= min(10.0, 0.9 * err_norm**-0.2)
-        if at_boundary:
+        if landed:
             # The step was cut short at the boundary: do not let that shrink the next one.
             h = max(h, h_free)
     if status == STATUS_OK and law_failed(law, law_state):

@@ -23,7 +23,10 @@ Definitions (all evaluated on the output samples unless noted):
   read from files older than schema version 3 (unknown).
 
 ``max_torque_Nm``, ``max_torque_norm_Nm`` and ``effort_Ns`` are of the applied
-torque, after the clip and, for a sampled law, the held one (§M11).
+torque, after the clip and, for a sampled law, the held one (§M11). A sample's torque
+(applied and command) is the one the plant feels over the interval the sample opens,
+or, at the last sample, closes: for a sampled law every torque metric counts only
+commands the plant felt, never one recomputed at the horizon's end.
 
 The kernel accumulates them sample by sample (:class:`SampleMetrics`, :func:`add_sample`),
 over the good samples (finite MRP and torque); :func:`run_metrics` reads them out. A
