@@ -63,9 +63,17 @@ def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: O
     check_resources(cfg, out_dir, jobs=jobs, runs=runs, what=what)
 
 
+def _say_cache_warning() -> None:
+    from sdre_cli.core import cache_warning
+
+    if cache_warning() is not None:  # a command says it once: it calls this once, after validation
+        _say(f"warning: {cache_warning()}")
+
+
 def _say_if_compiling() -> None:
     from sdre_cli.core import kernel_is_cached
 
+    _say_cache_warning()
     if not kernel_is_cached():
         _say("compiling the simulation kernel, once per machine, about 20 s")
 
@@ -90,6 +98,7 @@ def build_table(
     cfg = load_config(config)
     out_dir = _study_dir(cfg, out)
     _check_resources(cfg, out_dir, 1, "table")
+    _say_cache_warning()
     tables = build_tables(cfg, out_dir, rebuild=rebuild, say=_say)
     tables_dir = out_dir / "tables"
     rows = []

@@ -1,34 +1,121 @@
 """Pure numeric core: kinematics, dynamics, Riccati, interpolation, the integrator.
 
-Nothing here does I/O or knows of YAML, Parquet or the CLI.
+Nothing here does I/O or knows of YAML, Parquet or the CLI, but for choosing where numba
+caches the compiled code, at import.
 
 Numba caches compiled kernels on disk, but it invalidates a cached function
 only when its *own* source file changes, not when a callee in another file
 does. The cache therefore lives in a directory keyed by a hash of the whole
 core's source, so an edit anywhere in the core never runs a stale kernel.
 Set ``NUMBA_CACHE_DIR`` to override the location.
+
+A cache directory that cannot be written (``NUMBA_CACHE_DIR``, or the default
+under ``~/.cache/sdre``) is not handed to numba: numba would quietly fall back
+to the package's own ``__pycache__``, which the source-hash keying does not
+cover (a stale kernel could load there) and which is no place for generated
+files. numba then caches in a private directory of this user under the system's
+temporary directory, ``<tmp>/sdre-<uid>/numba-<hash>``, keyed like the normal
+one: the next commands and every worker process of a study load from it instead
+of each compiling the kernel (about 70 s) afresh. It is used only when it is a
+real directory, owned by this user and closed to everyone else (a shared
+``/tmp`` must not let another user plant the pickled code numba loads). When it
+is not, each command caches in a fresh private directory of its own (which its
+worker processes share and which is removed at exit), so the kernel compiles
+afresh by every command. :func:`cache_warning` describes the fallback, for the
+CLI to print; nothing here prints.
 """
 
 from __future__ import annotations
 
+import atexit
+import errno
+import functools
 import hashlib
 import os
+import shutil
+import stat
+import tempfile
 from pathlib import Path
 
 from numba.core import config as _numba_config
 
 
-def _cache_dir() -> str:
+@functools.cache
+def _source_digest() -> str:
     digest = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return str(base / "sdre" / f"numba-{digest.hexdigest()[:16]}")
+    return str(base / "sdre" / f"numba-{_source_digest()}")
 
 
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    _numba_config.CACHE_DIR = _cache_dir()
+def _writable(path: str) -> str | None:
+    """None when ``path`` is (or can be made) a directory a file can be created in, else why not;
+    numba's own check of its cache directory."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def _private_cache_dir() -> str:
+    """``<tmp>/sdre-<uid>/numba-<hash>``, made if need be; OSError unless ``sdre-<uid>`` is a real
+    directory of this user that no one else may enter and the cache dir inside is writable."""
+    root = Path(tempfile.gettempdir()) / f"sdre-{os.getuid()}"
+    try:
+        root.mkdir(mode=0o700)
+    except FileExistsError:
+        pass
+    st = os.lstat(root)  # not followed: a symlink planted there is refused, not used
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise PermissionError(errno.EACCES, "not a private directory of this user", str(root))
+    path = str(root / f"numba-{_source_digest()}")
+    if _writable(path) is not None:
+        raise PermissionError(errno.EACCES, "not writable", path)
+    return path
+
+
+def _per_command_cache_dir() -> str:
+    # mkdtemp makes it 0700 and new; worker processes inherit it through the environment.
+    path = tempfile.mkdtemp(prefix="sdre-numba-")
+    atexit.register(shutil.rmtree, path, True)
+    os.environ["NUMBA_CACHE_DIR"] = path
+    return path
+
+
+def _choose_cache_dir() -> tuple[str, str | None]:
+    """The directory numba caches in, and the warning of a fallback (None: the wanted one)."""
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    wanted = env or _cache_dir()
+    why = _writable(wanted)
+    if why is None:
+        return wanted, None
+    what = f"NUMBA_CACHE_DIR={env}" if env else f"the kernel cache directory {wanted}"
+    try:
+        private = _private_cache_dir()
+    except OSError:
+        # With no usable temporary directory at all, mkdtemp raises (an OSError, which the CLI turns
+        # into one line): there is nowhere for the compiled code but the package, so no import.
+        fresh = _per_command_cache_dir()
+        return fresh, (
+            f"{what} is not writable ({why}): the kernel is compiled afresh by every command (about 70 s), in {fresh}"
+        )
+    return private, f"{what} is not writable ({why}): the compiled kernel is cached in {private} instead"
+
+
+_numba_config.CACHE_DIR, _CACHE_WARNING = _choose_cache_dir()
+
+
+def cache_warning() -> str | None:
+    """Why numba does not cache where it was asked to, and where it caches instead; None when it does."""
+    return _CACHE_WARNING
 
 
 def kernel_is_cached() -> bool:
