@@ -112,3 +112,24 @@ def test_a_temporary_dir_that_is_not_private_is_not_used(tmp_path):
         assert not Path(fresh).exists()  # removed at exit
         assert list(elsewhere.iterdir()) == [] and (kind == "symlink" or list(shared.iterdir()) == [])
         shutil.rmtree(tmp_path / "tmp")
+
+
+def test_the_cache_key_covers_numba_llvmlite_and_python(monkeypatch):
+    """Two environments on one machine (the main one, the Basilisk tests') never share compiled code."""
+    import llvmlite
+    import numba
+
+    from sdre_cli import core
+
+    base = core._cache_dir()
+    for module, attr, other in (
+        (numba, "__version__", "0.0.1"),
+        (llvmlite, "__version__", "0.0.1"),
+        (sys, "version", "3.0"),
+    ):
+        monkeypatch.setattr(module, attr, other)
+        core._source_digest.cache_clear()
+        assert core._cache_dir() != base, (module, attr)
+        monkeypatch.undo()
+    core._source_digest.cache_clear()
+    assert core._cache_dir() == base

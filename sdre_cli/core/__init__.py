@@ -6,7 +6,8 @@ caches the compiled code, at import.
 Numba caches compiled kernels on disk, but it invalidates a cached function
 only when its *own* source file changes, not when a callee in another file
 does. The cache therefore lives in a directory keyed by a hash of the whole
-core's source, so an edit anywhere in the core never runs a stale kernel.
+core's source and of the numba, llvmlite and Python versions, so an edit
+anywhere in the core (or another toolchain) never runs a stale kernel.
 Set ``NUMBA_CACHE_DIR`` to override the location.
 
 A cache directory that cannot be written (``NUMBA_CACHE_DIR``, or the default
@@ -32,17 +33,26 @@ import errno
 import functools
 import hashlib
 import os
+import platform
 import shutil
 import stat
+import sys
 import tempfile
 from pathlib import Path
 
+import llvmlite
+import numba
 from numba.core import config as _numba_config
 
 
 @functools.cache
 def _source_digest() -> str:
+    """The cache key: the core's source, and the numba, llvmlite and Python that compile it (two
+    environments on one machine, e.g. the main one and the Basilisk tests', never load each
+    other's compiled code, nor recompile over it)."""
     digest = hashlib.sha256()
+    toolchain = (numba.__version__, llvmlite.__version__, sys.version, platform.machine())
+    digest.update(repr(toolchain).encode())
     for path in sorted(Path(__file__).parent.glob("*.py")):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
