@@ -176,6 +176,9 @@ def montecarlo(
     scheduler: Optional[str] = typer.Option(
         None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 [default: a local cluster]."
     ),
+    scheduler_wait: float = typer.Option(
+        60.0, "--scheduler-wait", help="Seconds to wait for a first worker at a --scheduler that has none."
+    ),
 ) -> None:
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config, validate_runs, with_overrides
@@ -204,7 +207,7 @@ def montecarlo(
     check_study_target(cfg, out_dir, overwrite, resume)
     _say_if_compiling()
     # The workers boot while the tables load.
-    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
+    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
     from sdre_cli.study.summary import scenario_summary
 
     with _Progress() as progress:

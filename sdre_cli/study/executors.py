@@ -32,6 +32,7 @@ import contextlib
 import functools
 import hashlib
 import itertools
+import math
 import os
 import pickle
 import threading
@@ -61,6 +62,10 @@ million items never sit in memory (client, scheduler or workers)."""
 
 DASK_LIMIT_REFRESH_S = 5.0
 """How often (s) the Dask executor re-reads the cluster's thread count, so workers that join later get work."""
+
+
+DASK_SCHEDULER_WAIT_S = 60.0
+"""How long (s) a study waits for a first worker at a scheduler that has none (``--scheduler-wait``)."""
 
 
 class BackendError(SdreError):
@@ -244,25 +249,17 @@ def _call_shipped(plugin_name: str, item: Any) -> Any:
     return get_worker().plugins[plugin_name].fn(item)
 
 
-def _probe_scheduler(address: str, timeout_s: float) -> None:
-    """Open and close one connection to ``address`` (raises ``OSError`` when nothing answers within ``timeout_s``).
-
-    Done before making a ``Client``: a client whose connection fails is left
-    half-made, and closing it when it is collected blocks and prints a traceback.
-    The probe runs on its own event loop in a thread, so it works under a
-    running loop too (a notebook).
-    """
-    import asyncio
-    from concurrent.futures import ThreadPoolExecutor
-
-    from distributed.comm import connect
-
-    async def probe() -> None:
-        comm = await connect(address, timeout=timeout_s)
-        await comm.close()
-
-    with ThreadPoolExecutor(1) as pool:
-        pool.submit(asyncio.run, probe()).result()
+def _killed_worker_error(exc: Exception) -> BackendError:
+    """The one line for a ``KilledWorker``: a task whose workers died while running it, too often."""
+    allowed = getattr(exc, "allowed_failures", None)
+    last = getattr(getattr(exc, "last_worker", None), "address", None)
+    if isinstance(allowed, int):
+        deaths = f"{allowed + 1} worker{'s' if allowed else ''} died while running it (more than "
+        deaths += f"distributed.scheduler.allowed-failures = {allowed})"
+    else:
+        deaths = "its workers died while running it"
+    where = f", the last at {last}" if isinstance(last, str) else ""
+    return BackendError(f"a Dask task failed: {deaths}{where}; see the worker logs")
 
 
 def _worker_import_error(exc: ImportError) -> BackendError:
@@ -295,13 +292,17 @@ class DaskExecutor:
         event loop stays responsive), for example to load the compiled kernel;
         the first :meth:`map_unordered` waits for it.
     connect_timeout_s : float
-        How long to try to reach ``scheduler`` (s).
+        How long to try to reach ``scheduler`` and complete a Dask handshake with it (s).
+    scheduler_wait_s : float
+        How long to wait for a first worker when the scheduler has none (s; ``--scheduler-wait``).
 
     Raises
     ------
     BackendError
-        When ``dask.distributed`` is not installed, ``scheduler`` is not an
-        address, or no scheduler answers there within ``connect_timeout_s``.
+        One line naming the address: ``dask.distributed`` is not installed,
+        ``scheduler`` is not an address, no scheduler answers there within
+        ``connect_timeout_s`` (nothing listens, something else does, or it never
+        completes the handshake), or it has no worker after ``scheduler_wait_s``.
     """
 
     def __init__(
@@ -310,6 +311,7 @@ class DaskExecutor:
         scheduler: str | None = None,
         warm_up: Callable[[], Any] | None = None,
         connect_timeout_s: float = 10.0,
+        scheduler_wait_s: float = DASK_SCHEDULER_WAIT_S,
     ):
         distributed = _import_distributed()
         self.scheduler = scheduler
@@ -339,7 +341,7 @@ class DaskExecutor:
                 self._cluster.close()
                 raise
         else:
-            self.client = self._connect(distributed, scheduler, connect_timeout_s)
+            self.client = self._connect(distributed, scheduler, connect_timeout_s, scheduler_wait_s)
         self.jobs = max(1, sum(self.client.nthreads().values()))
         self._limit, self._limit_at = DASK_TASKS_PER_THREAD * self.jobs, time.monotonic()
         self._warming: list = []
@@ -353,20 +355,42 @@ class DaskExecutor:
             ]
 
     @staticmethod
-    def _connect(distributed: Any, address: str, timeout_s: float) -> Any:
-        """A client of the scheduler at ``address``; the one-line error when none answers within ``timeout_s``."""
+    def _connect(distributed: Any, address: str, timeout_s: float, wait_s: float) -> Any:
+        """A client of the scheduler at ``address``, once it has a worker; else the one-line error.
+
+        The probe (:func:`~sdre_cli.study.dask_probe.scheduler_identity`) comes first: it
+        completes a Dask handshake within ``timeout_s`` whatever listens there, and a
+        client whose connection fails would be left half-made (closing it when it is
+        collected blocks and prints a traceback).
+        """
+        from sdre_cli.study.dask_probe import ProbeError, ProbeTimeout, scheduler_identity
+
         unreachable = f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s"
         try:
-            _probe_scheduler(address, timeout_s)
-        except (OSError, TimeoutError):
+            identity = scheduler_identity(address, timeout_s)
+        except ProbeTimeout:
             raise BackendError(unreachable) from None
+        except ProbeError as exc:
+            raise BackendError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
         except (ValueError, TypeError) as exc:  # not an address at all
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise BackendError(f"--scheduler: not a Dask scheduler address, {short_repr(address)} ({first})") from None
         try:
-            return distributed.Client(address, timeout=timeout_s, set_as_default=False)
+            client = distributed.Client(address, timeout=timeout_s, set_as_default=False)
         except (OSError, TimeoutError):  # it went away since the probe
             raise BackendError(unreachable) from None
+        try:
+            if not identity["n_workers"]:
+                client.wait_for_workers(1, timeout=wait_s)
+        except (TimeoutError, OSError):
+            client.close()
+            raise BackendError(
+                f"the Dask scheduler at {address} has no workers after {wait_s:g} s (--scheduler-wait)"
+            ) from None
+        except BaseException:
+            client.close()
+            raise
+        return client
 
     def _in_flight_limit(self) -> int:
         """Tasks to keep submitted: a few per worker thread the cluster has now (at least one thread's worth)."""
@@ -401,10 +425,14 @@ class DaskExecutor:
 
     def _finish_warm_up(self) -> None:
         warming, self._warming = self._warming, []
+        from distributed import KilledWorker
+
         try:
             self.client.gather(warming)
         except ImportError as exc:
             raise _worker_import_error(exc) from None
+        except KilledWorker as exc:
+            raise _killed_worker_error(exc) from None
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         """Yield ``fn(item)`` for each item in completion order; at most a few tasks per worker thread in flight.
@@ -412,7 +440,8 @@ class DaskExecutor:
         Raises
         ------
         BackendError
-            When a worker cannot import what ``fn`` needs.
+            When a worker cannot import what ``fn`` needs, or a task's workers died more often than
+            ``distributed.scheduler.allowed-failures`` allows (``KilledWorker``).
         Exception
             The first exception ``fn`` raised on a worker (the rest of the map is cancelled).
         """
@@ -443,6 +472,8 @@ class DaskExecutor:
                 yield from finished
             except ImportError as exc:  # a worker lacks a module a task needs
                 raise _worker_import_error(exc) from None
+            except distributed.KilledWorker as exc:  # the caller keeps what finished: a failed batch, not a crash
+                raise _killed_worker_error(exc) from None
 
         try:
             submit(self._limit)
@@ -469,6 +500,7 @@ def make_executor(
     backend: str = "loky",
     scheduler: str | None = None,
     connect_timeout_s: float = 10.0,
+    scheduler_wait_s: float = DASK_SCHEDULER_WAIT_S,
 ) -> Executor:
     """The executor for ``backend`` (``sdre montecarlo --backend``), started now so its workers boot early.
 
@@ -476,7 +508,8 @@ def make_executor(
     - ``loky`` (default): a :class:`SerialExecutor` for one job, else a :class:`LokyExecutor` of ``jobs``.
     - ``dask``: a :class:`DaskExecutor` on the cluster at ``scheduler``, or, without one, on a
       LocalCluster of ``jobs`` workers (``jobs`` is ignored with ``scheduler``), trying
-      ``connect_timeout_s`` (s) to reach ``scheduler``.
+      ``connect_timeout_s`` (s) to reach ``scheduler`` and waiting up to ``scheduler_wait_s`` (s)
+      for its first worker.
 
     Raises
     ------
@@ -484,13 +517,22 @@ def make_executor(
         One line: ``backend`` is not one of :data:`BACKENDS`; ``scheduler`` is given with a backend
         other than ``dask``; or, for ``dask``, ``dask.distributed`` is not installed (the message says
         ``pip install 'sdre-cli[dask]'``), ``scheduler`` is not an address, or no scheduler answers
-        there within ``connect_timeout_s`` ("cannot reach the Dask scheduler at ADDRESS within 10 s").
+        there within ``connect_timeout_s`` ("cannot reach the Dask scheduler at ADDRESS ..."), or it has
+        no worker after ``scheduler_wait_s``.
     """
     check_backend(backend)
+    if not (math.isfinite(scheduler_wait_s) and scheduler_wait_s >= 0):
+        raise BackendError(f"--scheduler-wait: must be a number of seconds >= 0, got {short_repr(scheduler_wait_s)}")
     if scheduler is not None and backend != "dask":
         raise BackendError(f"--scheduler: needs --backend dask, got --backend {backend}")
     if backend == "dask":
-        return DaskExecutor(jobs, scheduler=scheduler, warm_up=warm_up, connect_timeout_s=connect_timeout_s)
+        return DaskExecutor(
+            jobs,
+            scheduler=scheduler,
+            warm_up=warm_up,
+            connect_timeout_s=connect_timeout_s,
+            scheduler_wait_s=scheduler_wait_s,
+        )
     if backend == "serial" or jobs <= 1:
         return SerialExecutor()
     return LokyExecutor(jobs, warm_up)
