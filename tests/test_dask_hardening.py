@@ -270,20 +270,27 @@ def test_cli_refuses_non_dask_and_workerless_schedulers_in_one_line(tmp_path):
 # --- a task whose workers die -------------------------------------------------------------------
 
 
-async def _lose_worker(address, dask_scheduler=None):
-    """On the scheduler: drop ``address`` as when its process dies (not expected), so its tasks count a death."""
-    await dask_scheduler.remove_worker(address, stimulus_id="sdre-test-worker-died", expected=False, close=True)
+async def _lose_worker(address, expected, dask_scheduler=None):
+    """On the scheduler: drop ``address``, as when its process dies (``expected`` false: its tasks count a
+    death) or when it leaves (``expected`` true: its tasks go back to wait for another worker)."""
+    await dask_scheduler.remove_worker(address, stimulus_id="sdre-test-worker-lost", expected=expected, close=True)
 
 
 @needs_dask
-def test_killed_worker_is_a_failed_batch_that_resume_recomputes(tmp_path, monkeypatch):
-    """``allowed-failures: 0``: the first worker death fails its tasks with KilledWorker. The study stops with
-    one line, keeps its finished batches, and ``--resume`` (here on the serial backend) completes it, equal to
-    an uninterrupted run on every data column.
+@pytest.mark.parametrize("how", ["dies", "leaves"])
+def test_lost_worker_is_a_failed_batch_that_resume_recomputes(tmp_path, monkeypatch, how):
+    """The only worker is lost after 2 of 12 batches, while it runs the 3rd:
 
-    The death is the scheduler's view of one (what it does when a worker's process vanishes), on a thread
-    worker in this process: a SIGKILLed worker process would cost a nanny restart that closing waits for.
-    Being in this process, the worker's runs from run 2 on wait for the test, so the death finds it busy.
+    - ``dies`` (``allowed-failures: 0``): its tasks fail with KilledWorker at once;
+    - ``leaves``: its tasks wait for a worker, and none comes within ``--scheduler-wait`` (1 s).
+
+    Either way the study stops with one line, keeps its 2 finished batches, and ``--resume`` (here on the
+    serial backend) computes only the rest, equal to an uninterrupted run on every data column.
+
+    The loss is the scheduler's own handling of one (what it does when a worker's process vanishes), on
+    a thread worker in this process: a SIGKILLed worker process would cost a nanny restart that closing
+    waits for. Being in this process, the worker's runs from run 2 on wait for the test, so the loss finds
+    it busy.
     """
     import dask
     import distributed  # noqa: F401 - its config defaults first: leaving dask.config.set restores, not deletes, them
@@ -305,28 +312,35 @@ def test_killed_worker_is_a_failed_batch_that_resume_recomputes(tmp_path, monkey
     seen = {"runs": 0}
     said = []
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}), _scheduler(n_workers=1) as cluster:
+        address = cluster.scheduler_address
         (worker,) = cluster.scheduler_info["workers"]
-        executor = DaskExecutor(1, scheduler=cluster.scheduler_address, connect_timeout_s=PROBE_S)
+        executor = DaskExecutor(1, scheduler=address, connect_timeout_s=PROBE_S, scheduler_wait_s=1.0)
 
         def progress(n):
             # On the study's thread, after the 2nd batch is stored: the worker holds the next tasks.
             seen["runs"] += n
             if seen["runs"] == 2:
                 assert executor.client.processing()[worker]  # run 2, waiting
-                executor.client.run_on_scheduler(_lose_worker, worker)
+                executor.client.run_on_scheduler(_lose_worker, worker, how == "leaves")
                 release.set()
 
+        t0 = time.monotonic()
         try:
             with pytest.raises(SdreError) as err:
                 run_study(cfg, out, executor=executor, progress=progress, say=said.append)
         finally:
             release.set()
+        elapsed = time.monotonic() - t0
     msg = str(err.value)
     assert isinstance(err.value, BackendError) and "\n" not in msg
-    assert msg == (
-        "a Dask task failed: 1 worker died while running it (more than distributed.scheduler.allowed-failures"
-        f" = 0), the last at {worker}; see the worker logs"
-    )
+    if how == "dies":
+        assert msg == (
+            "a Dask task failed: 1 worker died while running it (more than distributed.scheduler.allowed-failures"
+            f" = 0), the last at {worker}; see the worker logs"
+        )
+    else:
+        assert msg == f"the Dask scheduler at {address} has had no workers for 1 s (--scheduler-wait)"
+        assert elapsed < 1.0 + 5.0  # the wait, the watch's period, loading the tables
     assert executor._closed and seen["runs"] == 2
     assert any("--resume continues the study" in s for s in said)
     assert not (out / "runs.parquet").exists()

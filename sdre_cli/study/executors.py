@@ -64,6 +64,9 @@ DASK_LIMIT_REFRESH_S = 5.0
 """How often (s) the Dask executor re-reads the cluster's thread count, so workers that join later get work."""
 
 
+DASK_WORKER_POLL_S = 1.0
+"""How often (s) a running Dask map checks that the cluster still has a worker."""
+
 DASK_SCHEDULER_WAIT_S = 60.0
 """How long (s) a study waits for a first worker at a scheduler that has none (``--scheduler-wait``)."""
 
@@ -262,6 +265,43 @@ def _killed_worker_error(exc: Exception) -> BackendError:
     return BackendError(f"a Dask task failed: {deaths}{where}; see the worker logs")
 
 
+class _WorkerWatch:
+    """While a map runs, on a thread of its own: notice a cluster that has had no worker for ``wait_s``.
+
+    Then it sets :attr:`starved` and calls ``cancel`` (which cancels the map's tasks), so that the map,
+    blocked waiting for a result no worker will compute, wakes up and can say so.
+    """
+
+    def __init__(self, client: Any, wait_s: float, cancel: Callable[[], None]):
+        self.starved = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._watch, args=(client, wait_s, cancel), name="sdre-dask-worker-watch", daemon=True
+        )
+        self._thread.start()
+
+    def _watch(self, client: Any, wait_s: float, cancel: Callable[[], None]) -> None:
+        since: float | None = None
+        while not self._stop.wait(min(DASK_WORKER_POLL_S, max(0.05, wait_s / 4))):
+            try:
+                threads = sum(client.nthreads().values())
+            except Exception:  # the connection is in trouble: the map hears of it itself
+                continue
+            if threads:
+                since = None
+                continue
+            since = time.monotonic() if since is None else since
+            if time.monotonic() - since >= wait_s:
+                self.starved = True
+                with contextlib.suppress(Exception):
+                    cancel()
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2 * DASK_WORKER_POLL_S)  # a call to a scheduler that hangs must not hold the map
+
+
 def _worker_import_error(exc: ImportError) -> BackendError:
     first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return BackendError(f"a Dask worker cannot import what the tasks need ({first}); {DASK_INSTALL} on every worker")
@@ -294,7 +334,8 @@ class DaskExecutor:
     connect_timeout_s : float
         How long to try to reach ``scheduler`` and complete a Dask handshake with it (s).
     scheduler_wait_s : float
-        How long to wait for a first worker when the scheduler has none (s; ``--scheduler-wait``).
+        How long to wait for a first worker when the scheduler has none, and how long a running
+        map waits when every worker has gone (s; ``--scheduler-wait``): then a one-line error.
 
     Raises
     ------
@@ -315,6 +356,7 @@ class DaskExecutor:
     ):
         distributed = _import_distributed()
         self.scheduler = scheduler
+        self._wait_s = scheduler_wait_s
         self._cluster: Any = None
         self._closed = False
         self._outstanding: set = set()  # futures submitted and not yet handed back, cancelled by close()
@@ -423,6 +465,13 @@ class DaskExecutor:
             if self._cluster is not None:
                 self._cluster.close()
 
+    def _cancelled_error(self, starved: bool) -> BackendError:
+        """The one line for a task of a running map that the map did not cancel itself."""
+        where = f"the Dask scheduler at {self.scheduler}" if self.scheduler else "the local Dask cluster"
+        if starved:
+            return BackendError(f"{where} has had no workers for {self._wait_s:g} s (--scheduler-wait)")
+        return BackendError(f"{where} cancelled a task of the study (was it closed or restarted?)")
+
     def _finish_warm_up(self) -> None:
         warming, self._warming = self._warming, []
         from distributed import KilledWorker
@@ -440,8 +489,9 @@ class DaskExecutor:
         Raises
         ------
         BackendError
-            When a worker cannot import what ``fn`` needs, or a task's workers died more often than
-            ``distributed.scheduler.allowed-failures`` allows (``KilledWorker``).
+            When a worker cannot import what ``fn`` needs, a task's workers died more often than
+            ``distributed.scheduler.allowed-failures`` allows (``KilledWorker``), the cluster has had
+            no worker for ``scheduler_wait_s``, or the cluster cancelled a task.
         Exception
             The first exception ``fn`` raised on a worker (the rest of the map is cancelled).
         """
@@ -475,9 +525,13 @@ class DaskExecutor:
             except distributed.KilledWorker as exc:  # the caller keeps what finished: a failed batch, not a crash
                 raise _killed_worker_error(exc) from None
 
+        # mine.copy() is one C call: safe beside the map's own changes to the set.
+        watch = _WorkerWatch(client, self._wait_s, lambda: client.cancel(list(mine.copy())))
         try:
             submit(self._limit)
             for future, result in results():
+                if future.status == "cancelled":  # not by this map: by the watch, or by the cluster
+                    raise self._cancelled_error(watch.starved)
                 mine.discard(future)
                 self._outstanding.discard(future)
                 del future  # the result is here: let the worker forget it
@@ -486,6 +540,7 @@ class DaskExecutor:
                 submit(max(0, self._limit - len(mine)))  # keep the workers busy while the caller takes the result
                 yield result
         finally:
+            watch.stop()
             # Whether the map ended, failed, or its caller stopped (Ctrl-C): nothing of it may keep running.
             with contextlib.suppress(Exception):
                 if mine:
