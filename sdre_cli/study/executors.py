@@ -12,8 +12,9 @@ Results must never depend on the executor: callers sort what they get.
 - :class:`DaskExecutor` runs on a ``dask.distributed`` cluster: one at a
   scheduler address, or a ``LocalCluster`` started for the study. ``fn`` (which
   may carry megabytes of shared context) goes to each worker once; only the
-  small items travel per task. Everything Dask-specific lives here, and Dask is
-  imported only when this executor is made (it is the optional extra
+  small items travel per task. Everything Dask-specific lives here and in
+  :mod:`sdre_cli.study.dask_checks` (what keeps a Dask study from hanging), and
+  Dask is imported only when this executor is made (it is the optional extra
   ``sdre-cli[dask]``).
 
 :func:`make_executor` picks one by backend name (``serial``, ``loky``, ``dask``).
@@ -63,9 +64,6 @@ million items never sit in memory (client, scheduler or workers)."""
 DASK_LIMIT_REFRESH_S = 5.0
 """How often (s) the Dask executor re-reads the cluster's thread count, so workers that join later get work."""
 
-
-DASK_WORKER_POLL_S = 1.0
-"""How often (s) a running Dask map checks that the cluster still has a worker."""
 
 DASK_SCHEDULER_WAIT_S = 60.0
 """How long (s) a study waits for a first worker at a scheduler that has none (``--scheduler-wait``)."""
@@ -265,43 +263,6 @@ def _killed_worker_error(exc: Exception) -> BackendError:
     return BackendError(f"a Dask task failed: {deaths}{where}; see the worker logs")
 
 
-class _WorkerWatch:
-    """While a map runs, on a thread of its own: notice a cluster that has had no worker for ``wait_s``.
-
-    Then it sets :attr:`starved` and calls ``cancel`` (which cancels the map's tasks), so that the map,
-    blocked waiting for a result no worker will compute, wakes up and can say so.
-    """
-
-    def __init__(self, client: Any, wait_s: float, cancel: Callable[[], None]):
-        self.starved = False
-        self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._watch, args=(client, wait_s, cancel), name="sdre-dask-worker-watch", daemon=True
-        )
-        self._thread.start()
-
-    def _watch(self, client: Any, wait_s: float, cancel: Callable[[], None]) -> None:
-        since: float | None = None
-        while not self._stop.wait(min(DASK_WORKER_POLL_S, max(0.05, wait_s / 4))):
-            try:
-                threads = sum(client.nthreads().values())
-            except Exception:  # the connection is in trouble: the map hears of it itself
-                continue
-            if threads:
-                since = None
-                continue
-            since = time.monotonic() if since is None else since
-            if time.monotonic() - since >= wait_s:
-                self.starved = True
-                with contextlib.suppress(Exception):
-                    cancel()
-                return
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2 * DASK_WORKER_POLL_S)  # a call to a scheduler that hangs must not hold the map
-
-
 def _worker_import_error(exc: ImportError) -> BackendError:
     first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return BackendError(f"a Dask worker cannot import what the tasks need ({first}); {DASK_INSTALL} on every worker")
@@ -400,12 +361,12 @@ class DaskExecutor:
     def _connect(distributed: Any, address: str, timeout_s: float, wait_s: float) -> Any:
         """A client of the scheduler at ``address``, once it has a worker; else the one-line error.
 
-        The probe (:func:`~sdre_cli.study.dask_probe.scheduler_identity`) comes first: it
+        The probe (:func:`~sdre_cli.study.dask_checks.scheduler_identity`) comes first: it
         completes a Dask handshake within ``timeout_s`` whatever listens there, and a
         client whose connection fails would be left half-made (closing it when it is
         collected blocks and prints a traceback).
         """
-        from sdre_cli.study.dask_probe import ProbeError, ProbeTimeout, scheduler_identity
+        from sdre_cli.study.dask_checks import ProbeError, ProbeTimeout, scheduler_identity
 
         unreachable = f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s"
         try:
@@ -498,6 +459,8 @@ class DaskExecutor:
         distributed = _import_distributed()
         from distributed.protocol.pickle import dumps
 
+        from sdre_cli.study.dask_checks import WorkerWatch
+
         client = self.client
         self._finish_warm_up()
         name = f"sdre-fn-{uuid.uuid4().hex}"
@@ -526,7 +489,7 @@ class DaskExecutor:
                 raise _killed_worker_error(exc) from None
 
         # mine.copy() is one C call: safe beside the map's own changes to the set.
-        watch = _WorkerWatch(client, self._wait_s, lambda: client.cancel(list(mine.copy())))
+        watch = WorkerWatch(client, self._wait_s, lambda: client.cancel(list(mine.copy())))
         try:
             submit(self._limit)
             for future, result in results():

@@ -1,4 +1,6 @@
-"""The probe of a Dask scheduler address: a real Dask handshake, bounded in time and in memory.
+"""What keeps a Dask study from hanging: the probe of a scheduler address, and the watch of its workers.
+
+:func:`scheduler_identity` is a real Dask handshake, bounded in time and in memory.
 
 ``dask.distributed``'s own comm trusts its peer: the first 8 bytes it reads are
 the length of the message to allocate. Pointed at a port where something else
@@ -12,21 +14,26 @@ within one deadline. Only a peer that passed this is handed to a
 distributed's comm, under the same deadline but without the length bounds.
 
 The framing (as ``distributed.comm.tcp`` writes it): an 8-byte little-endian
-length, then ``distributed.protocol.utils.pack_frames`` of the message's frames
-(a frame count, the frame lengths, the frames), where the lengths of some
-trailing frames may follow that first length; each message is
-``distributed.protocol.dumps`` of a msgpack-able dict.
+length, then that many bytes: a frame count, the frame lengths and the first
+frames (``distributed.protocol.utils.pack_frames``); the frames that did not fit
+follow, with the lengths given. A message is ``distributed.protocol.dumps`` of a
+msgpack-able dict.
+
+:class:`WorkerWatch` notices, while a study runs, a cluster that has had no
+worker for ``--scheduler-wait`` seconds.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import pickle
 import socket
 import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 HANDSHAKE_MAX_BYTES = 64 * 1024
@@ -34,6 +41,9 @@ HANDSHAKE_MAX_BYTES = 64 * 1024
 
 IDENTITY_MAX_BYTES = 64 * 1024 * 1024
 """The most the scheduler's identity reply may take (bytes; about 1 kB plus 0.5 kB per worker)."""
+
+WORKER_POLL_S = 1.0
+"""How often (s) a running Dask map checks that the cluster still has a worker."""
 
 _RETRY_S = 0.2
 """Pause between connection attempts while nothing listens (s): a scheduler being started still comes in."""
@@ -45,6 +55,43 @@ class ProbeError(Exception):
 
 class ProbeTimeout(ProbeError):
     """Nothing accepted a connection at the address within the deadline."""
+
+
+class WorkerWatch:
+    """While a map runs, on a thread of its own: notice a cluster that has had no worker for ``wait_s``.
+
+    Then it sets :attr:`starved` and calls ``cancel`` (which cancels the map's tasks), so that the map,
+    blocked waiting for a result no worker will compute, wakes up and can say so.
+    """
+
+    def __init__(self, client: Any, wait_s: float, cancel: Callable[[], None]):
+        self.starved = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._watch, args=(client, wait_s, cancel), name="sdre-dask-worker-watch", daemon=True
+        )
+        self._thread.start()
+
+    def _watch(self, client: Any, wait_s: float, cancel: Callable[[], None]) -> None:
+        since: float | None = None
+        while not self._stop.wait(min(WORKER_POLL_S, max(0.05, wait_s / 4))):
+            try:
+                threads = sum(client.nthreads().values())
+            except Exception:  # the connection is in trouble: the map hears of it itself
+                continue
+            if threads:
+                since = None
+                continue
+            since = time.monotonic() if since is None else since
+            if time.monotonic() - since >= wait_s:
+                self.starved = True
+                with contextlib.suppress(Exception):
+                    cancel()
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2 * WORKER_POLL_S)  # a call to a scheduler that hangs must not hold the map
 
 
 def _shown(data: bytes) -> str:
