@@ -128,6 +128,9 @@ def _scheduler(n_workers=0):
 
 def _refused(address, timeout_s=PROBE_S):
     """The BackendError message the executor gives for ``address``, and how long it took (s)."""
+    import distributed.comm.tcp  # noqa: F401 - imported before the clock starts (1 s on a loaded machine)
+    import distributed.comm.ws  # noqa: F401
+
     t0 = time.monotonic()
     with pytest.raises(BackendError) as err:
         DaskExecutor(1, scheduler=address, connect_timeout_s=timeout_s, scheduler_wait_s=1.0)
@@ -169,6 +172,23 @@ def test_probe_of_an_http_server_and_of_a_dask_worker():
         # The probe left the real scheduler as it was: a study's executor connects, and sees the one worker.
         with DaskExecutor(1, scheduler=cluster.scheduler_address, connect_timeout_s=PROBE_S) as ex:
             assert ex.jobs == 1
+
+
+@needs_dask
+def test_probe_through_dasks_own_comm_is_bounded_too():
+    """Other schemes than tcp:// go through distributed's comm: without length bounds, but under the same
+    deadline, and a failure is still one line naming the address."""
+    with _http_server() as address:
+        for scheme in ("ws", "tls"):  # tls without a TLS config fails at once, ws on the HTTP answer
+            addr = address.replace("tcp://", f"{scheme}://")
+            msg, elapsed = _refused(addr)
+            assert msg.startswith(f"cannot reach the Dask scheduler at {addr}: the handshake failed (")
+            assert "\n" not in msg and elapsed < 1.0
+    with _listener(_never_writes) as address:
+        addr = address.replace("tcp://", "ws://")
+        msg, elapsed = _refused(addr)
+        assert msg == f"cannot reach the Dask scheduler at {addr} within {PROBE_S:g} s"
+        assert PROBE_S - 0.1 < elapsed < PROBE_S + 1.0
 
 
 @needs_dask

@@ -224,6 +224,7 @@ def _identity_comm(address: str, timeout_s: float) -> Any:
 
     async def ask() -> Any:
         comm = await connect(address, timeout=timeout_s)
+        box["connected"] = True
         try:
             return await send_recv(comm, op="identity")
         finally:
@@ -245,15 +246,16 @@ def _identity_comm(address: str, timeout_s: float) -> Any:
     thread = threading.Thread(target=run, name="sdre-dask-probe", daemon=True)
     thread.start()
     thread.join(timeout_s + 2.0)
-    if thread.is_alive() or isinstance(box.get("error"), (TimeoutError, asyncio.TimeoutError)):
-        raise ProbeTimeout(f"no Dask handshake within {timeout_s:g} s")
-    if "error" in box:
-        exc = box["error"]
-        if isinstance(exc, (ValueError, TypeError)):
-            raise exc
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ProbeError(f"the handshake failed ({first})")
-    return box["ok"]
+    if "ok" in box:
+        return box["ok"]
+    exc = box.get("error")
+    timed_out = thread.is_alive() or isinstance(exc, (TimeoutError, asyncio.TimeoutError))
+    if not box.get("connected") and (timed_out or isinstance(exc, OSError)):  # connect() retries until its timeout
+        raise ProbeTimeout(f"nothing answers within {timeout_s:g} s")
+    if timed_out:
+        raise ProbeError(f"it accepted the connection but completed no Dask handshake within {timeout_s:g} s")
+    first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    raise ProbeError(f"the handshake failed ({first})")
 
 
 def scheduler_identity(address: str, timeout_s: float) -> dict[str, Any]:
@@ -285,9 +287,11 @@ def scheduler_identity(address: str, timeout_s: float) -> dict[str, Any]:
 
     scheme, loc = parse_address(address)
     get_backend(scheme)  # an unknown scheme is not an address
+    if scheme in ("tcp", "tls", "ws", "wss"):
+        host_port = parse_host_port(loc)  # no port: not an address
     if scheme == "tcp":
-        identity = _identity_tcp(*parse_host_port(loc), timeout_s)
-    else:
+        identity = _identity_tcp(*host_port, timeout_s)
+    else:  # the comm's own errors (a TLS setting missing, ...) say what failed, in ProbeError
         identity = _identity_comm(address, timeout_s)
     if not (isinstance(identity, dict) and "n_workers" in identity and "total_threads" in identity):
         kind = identity.get("type") if isinstance(identity, dict) else None
