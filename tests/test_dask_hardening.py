@@ -20,7 +20,6 @@ import yaml
 from conftest import ROOT
 from test_dask import _assert_bitwise_equal, _config, _data, needs_dask
 
-from sdre_cli.errors import SdreError
 from sdre_cli.pipeline import run_study
 from sdre_cli.study.executors import BackendError, DaskExecutor
 from sdre_cli.study.montecarlo import warm_up
@@ -31,8 +30,9 @@ PROBE_S = 1.5
 CLI_PROBE_S = 10.0
 """The CLI's probe deadline (s): fixed, as the README says."""
 
-STARTUP_SLACK_S = 15.0
-"""What starting ``sdre`` (Python, numpy, pandas, distributed) may add on a loaded 2-core machine (s)."""
+STARTUP_SLACK_S = 30.0
+"""What starting ``sdre`` (Python, numpy, pandas, distributed: 2 s of CPU) may add on a loaded machine (s;
+19 s were seen at a load of 9 on 2 cores). The executor-level tests check the deadlines to the second."""
 
 
 @contextlib.contextmanager
@@ -126,15 +126,34 @@ def _scheduler(n_workers=0):
         yield cluster
 
 
+def _raised(limit_s, fn, *args, **kwargs):
+    """The exception ``fn(*args, **kwargs)`` raises, run on a thread so that a hang fails the test after
+    ``limit_s`` (s) instead of stalling it (the thread, a daemon, is left behind)."""
+    box = {}
+
+    def run():
+        try:
+            box["value"] = fn(*args, **kwargs)
+        except BaseException as exc:
+            box["error"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(limit_s)
+    assert not thread.is_alive(), f"still running after {limit_s} s"
+    assert "error" in box, f"returned {box.get('value')!r}"
+    return box["error"]
+
+
 def _refused(address, timeout_s=PROBE_S):
     """The BackendError message the executor gives for ``address``, and how long it took (s)."""
     import distributed.comm.tcp  # noqa: F401 - imported before the clock starts (1 s on a loaded machine)
     import distributed.comm.ws  # noqa: F401
 
     t0 = time.monotonic()
-    with pytest.raises(BackendError) as err:
-        DaskExecutor(1, scheduler=address, connect_timeout_s=timeout_s, scheduler_wait_s=1.0)
-    return str(err.value), time.monotonic() - t0
+    err = _raised(timeout_s + 10, DaskExecutor, 1, scheduler=address, connect_timeout_s=timeout_s, scheduler_wait_s=1.0)
+    assert isinstance(err, BackendError), repr(err)
+    return str(err), time.monotonic() - t0
 
 
 @needs_dask
@@ -195,13 +214,17 @@ def test_probe_through_dasks_own_comm_is_bounded_too():
 def test_scheduler_without_workers_is_one_line_after_the_wait(tmp_path):
     with _scheduler() as cluster:
         address = cluster.scheduler_address
+        clients = set(cluster.scheduler.clients)
         t0 = time.monotonic()
-        with pytest.raises(BackendError) as err:
-            DaskExecutor(1, scheduler=address, connect_timeout_s=PROBE_S, scheduler_wait_s=1.0)
+        err = _raised(30, DaskExecutor, 1, scheduler=address, connect_timeout_s=PROBE_S, scheduler_wait_s=1.0)
         elapsed = time.monotonic() - t0
-        assert str(err.value) == f"the Dask scheduler at {address} has no workers after 1 s (--scheduler-wait)"
+        assert isinstance(err, BackendError)
+        assert str(err) == f"the Dask scheduler at {address} has no workers after 1 s (--scheduler-wait)"
         assert 1.0 <= elapsed < 1.0 + 1.5
-        assert len(cluster.scheduler.clients) <= 1  # our client is gone (the cluster's own may remain)
+        deadline = time.monotonic() + 5
+        while set(cluster.scheduler.clients) != clients:  # our client closed: the scheduler forgets it
+            assert time.monotonic() < deadline, set(cluster.scheduler.clients) - clients
+            time.sleep(0.05)
 
 
 def test_scheduler_wait_must_be_a_duration():
@@ -346,13 +369,12 @@ def test_lost_worker_is_a_failed_batch_that_resume_recomputes(tmp_path, monkeypa
 
         t0 = time.monotonic()
         try:
-            with pytest.raises(SdreError) as err:
-                run_study(cfg, out, executor=executor, progress=progress, say=said.append)
+            err = _raised(30, run_study, cfg, out, executor=executor, progress=progress, say=said.append)
         finally:
             release.set()
         elapsed = time.monotonic() - t0
-    msg = str(err.value)
-    assert isinstance(err.value, BackendError) and "\n" not in msg
+    msg = str(err)
+    assert isinstance(err, BackendError) and "\n" not in msg  # a domain error: the CLI prints it as one line
     if how == "dies":
         assert msg == (
             "a Dask task failed: 1 worker died while running it (more than distributed.scheduler.allowed-failures"
@@ -373,3 +395,43 @@ def test_lost_worker_is_a_failed_batch_that_resume_recomputes(tmp_path, monkeypa
     assert list(runs_r["run"]) == list(range(12))
     _assert_bitwise_equal(runs_w, runs_r)
     _assert_bitwise_equal(traj_w, traj_r)
+
+
+_WARM_UP_GATE = threading.Event()
+
+
+def _gated_warm_up():
+    """A warm-up that lasts until the test opens the gate (the worker runs in this process)."""
+    _WARM_UP_GATE.wait(30)
+
+
+def _square(x):
+    return x * x
+
+
+@needs_dask
+def test_worker_gone_during_the_warm_up_is_one_line():
+    """The only worker leaves while it runs its warm-up: the warm-up waits for a worker, and after
+    ``--scheduler-wait`` (1 s) the map says so in one line instead of waiting for ever."""
+    _WARM_UP_GATE.clear()
+    with _scheduler(n_workers=1) as cluster:
+        address = cluster.scheduler_address
+        (worker,) = cluster.scheduler_info["workers"]
+        ex = DaskExecutor(1, scheduler=address, warm_up=_gated_warm_up, scheduler_wait_s=1.0)
+        try:
+            deadline = time.monotonic() + 10
+            while not ex.client.processing()[worker]:  # the warm-up has reached the worker
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            ex.client.run_on_scheduler(_lose_worker, worker, True)
+            _WARM_UP_GATE.set()
+            t0 = time.monotonic()
+            err = _raised(30, lambda: list(ex.map_unordered(_square, range(3))))
+            assert (
+                isinstance(err, BackendError)
+                and str(err) == f"the Dask scheduler at {address} has had no workers for 1 s (--scheduler-wait)"
+            )
+            assert 1.0 <= time.monotonic() - t0 < 1.0 + 2.0
+        finally:
+            _WARM_UP_GATE.set()
+            ex.close()

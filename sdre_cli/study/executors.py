@@ -66,7 +66,8 @@ DASK_LIMIT_REFRESH_S = 5.0
 
 
 DASK_SCHEDULER_WAIT_S = 60.0
-"""How long (s) a study waits for a first worker at a scheduler that has none (``--scheduler-wait``)."""
+"""How long (s) a study waits for a first worker at a scheduler that has none, or for one to come back when
+every worker has gone mid-study (``--scheduler-wait``)."""
 
 
 class BackendError(SdreError):
@@ -433,8 +434,9 @@ class DaskExecutor:
             return BackendError(f"{where} has had no workers for {self._wait_s:g} s (--scheduler-wait)")
         return BackendError(f"{where} cancelled a task of the study (was it closed or restarted?)")
 
-    def _finish_warm_up(self) -> None:
-        warming, self._warming = self._warming, []
+    def _finish_warm_up(self, warming: list, watch: Any) -> None:
+        from concurrent.futures import CancelledError
+
         from distributed import KilledWorker
 
         try:
@@ -443,6 +445,8 @@ class DaskExecutor:
             raise _worker_import_error(exc) from None
         except KilledWorker as exc:
             raise _killed_worker_error(exc) from None
+        except CancelledError:  # by the watch (no worker left to run it), or by the cluster
+            raise self._cancelled_error(watch.starved) from None
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         """Yield ``fn(item)`` for each item in completion order; at most a few tasks per worker thread in flight.
@@ -462,16 +466,29 @@ class DaskExecutor:
         from sdre_cli.study.dask_checks import WorkerWatch
 
         client = self.client
-        self._finish_warm_up()
+        warming, self._warming = self._warming, []
+        mine: set = set()
+        # Watches the warm-up too: a worker that leaves before its warm-up ends leaves it waiting.
+        # mine.copy() is one C call: safe beside the map's own changes to the set.
+        watch = WorkerWatch(client, self._wait_s, lambda: client.cancel([*warming, *mine.copy()]))
+        try:
+            yield from self._map(distributed, client, dumps(fn), items, warming, mine, watch)
+        finally:
+            watch.stop()
+
+    def _map(
+        self, distributed: Any, client: Any, payload: bytes, items: Iterable[Any], warming: list, mine: set, watch: Any
+    ) -> Iterator[Any]:
+        """:meth:`map_unordered` under ``watch``; ``mine`` holds this map's futures not yet handed back."""
+        self._finish_warm_up(warming, watch)
         name = f"sdre-fn-{uuid.uuid4().hex}"
         try:
-            client.register_plugin(_shipped_fn_plugin()(dumps(fn)), name=name)
+            client.register_plugin(_shipped_fn_plugin()(payload), name=name)
         except ImportError as exc:
             raise _worker_import_error(exc) from None
         it = iter(items)
         counter = itertools.count()
         finished = distributed.as_completed(loop=client.loop, with_results=True, raise_errors=True)
-        mine: set = set()
 
         def submit(n: int) -> None:
             for item in itertools.islice(it, n):
@@ -488,8 +505,6 @@ class DaskExecutor:
             except distributed.KilledWorker as exc:  # the caller keeps what finished: a failed batch, not a crash
                 raise _killed_worker_error(exc) from None
 
-        # mine.copy() is one C call: safe beside the map's own changes to the set.
-        watch = WorkerWatch(client, self._wait_s, lambda: client.cancel(list(mine.copy())))
         try:
             submit(self._limit)
             for future, result in results():
@@ -503,7 +518,6 @@ class DaskExecutor:
                 submit(max(0, self._limit - len(mine)))  # keep the workers busy while the caller takes the result
                 yield result
         finally:
-            watch.stop()
             # Whether the map ended, failed, or its caller stopped (Ctrl-C): nothing of it may keep running.
             with contextlib.suppress(Exception):
                 if mine:
