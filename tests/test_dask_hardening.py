@@ -250,8 +250,8 @@ def _kernel_cached():
 @needs_dask
 def test_cli_refuses_non_dask_and_workerless_schedulers_in_one_line(tmp_path):
     """``sdre montecarlo --backend dask --scheduler ADDR`` against an HTTP server, a listener that never
-    writes and a scheduler without workers: exit 2, one ``error:`` line, within the limit, nothing written.
-    The three commands run side by side, so the test takes about the longest of them."""
+    writes, a closed port and a scheduler without workers: exit 2, one ``error:`` line, within the limit,
+    nothing written. The four commands run side by side, so the test takes about the longest of them."""
     _kernel_cached()
     cfg_path = tmp_path / "small.yaml"
     cfg_path.write_text(yaml.safe_dump(_config(cases=("case1",), levels=1, runs=1).document))
@@ -262,13 +262,22 @@ def test_cli_refuses_non_dask_and_workerless_schedulers_in_one_line(tmp_path):
         _scheduler() as cluster,
     ):
         idle_addr = cluster.scheduler_address
+        with socket.create_server(("127.0.0.1", 0)) as free:  # a port nothing listens on once closed
+            closed_addr = f"tcp://127.0.0.1:{free.getsockname()[1]}"
         cases = {
             # name: (address, extra options, what the line says, (least, most) seconds)
             "http": (
                 http_addr,
                 [],
-                f"cannot reach the Dask scheduler at {http_addr}: something other than Dask",
+                f"cannot reach the Dask scheduler at {http_addr}: something other than Dask answers there (it sent "
+                "'<!DOCTYPE HTML>')",
                 (0, CLI_PROBE_S + STARTUP_SLACK_S),
+            ),
+            "closed": (
+                closed_addr,
+                [],
+                f"cannot reach the Dask scheduler at {closed_addr} within 10 s",
+                (CLI_PROBE_S, CLI_PROBE_S + STARTUP_SLACK_S),
             ),
             "silent": (
                 silent_addr,
@@ -305,7 +314,7 @@ def test_cli_refuses_non_dask_and_workerless_schedulers_in_one_line(tmp_path):
     for name, (_, _, line, (least, most)) in cases.items():
         code, out, err, elapsed = results[name]
         assert (code, out) == (2, ""), (name, err)
-        assert err.endswith("\n") and err.count("\n") == 1 and err.startswith(f"error: {line}"), (name, err)
+        assert err == f"error: {line}\n", name  # one line, and only it
         assert least <= elapsed < most, (name, elapsed)
         assert not (tmp_path / name).exists(), name
 
