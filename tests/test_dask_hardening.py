@@ -221,8 +221,10 @@ def test_scheduler_without_workers_is_one_line_after_the_wait(tmp_path):
         assert isinstance(err, BackendError)
         assert str(err) == f"the Dask scheduler at {address} has no workers after 1 s (--scheduler-wait)"
         assert 1.0 <= elapsed < 1.0 + 1.5
+        err = _raised(30, DaskExecutor, 1, scheduler=address, connect_timeout_s=PROBE_S, scheduler_wait_s=0.0)
+        assert str(err) == f"the Dask scheduler at {address} has no workers after 0 s (--scheduler-wait)"
         deadline = time.monotonic() + 5
-        while set(cluster.scheduler.clients) != clients:  # our client closed: the scheduler forgets it
+        while set(cluster.scheduler.clients) != clients:  # our clients closed: the scheduler forgets them
             assert time.monotonic() < deadline, set(cluster.scheduler.clients) - clients
             time.sleep(0.05)
 

@@ -385,6 +385,8 @@ class DaskExecutor:
             raise BackendError(unreachable) from None
         try:
             if not identity["n_workers"]:
+                if wait_s <= 0:  # distributed reads a timeout of 0 as none at all
+                    raise TimeoutError
                 client.wait_for_workers(1, timeout=wait_s)
         except (TimeoutError, OSError):
             client.close()
