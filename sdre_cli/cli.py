@@ -177,7 +177,7 @@ def montecarlo(
         None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 [default: a local cluster]."
     ),
     scheduler_wait: float = typer.Option(
-        60.0, "--scheduler-wait", help="Seconds to wait for a first worker at a --scheduler that has none."
+        60.0, "--scheduler-wait", help="Seconds to wait while the Dask cluster has no worker (at start or later)."
     ),
 ) -> None:
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
