@@ -156,10 +156,11 @@ class _Wire:
             raise ProbeError(f"something other than Dask answers there (it sent {_shown(self.seen)})") from None
 
     def _more(self) -> None:
-        """Read a little more of what a non-Dask peer sent (its first line), waiting at most 0.2 s."""
-        self.sock.settimeout(0.2)
+        """Read a little more of what a non-Dask peer sent (its first line), for at most 0.2 s in all."""
+        end = min(self.deadline, time.monotonic() + 0.2)
         try:
-            while b"\n" not in self.seen and len(self.seen) < 64:
+            while b"\n" not in self.seen and len(self.seen) < 64 and time.monotonic() < end:
+                self.sock.settimeout(max(0.001, end - time.monotonic()))
                 chunk = self.sock.recv(64)
                 if not chunk:
                     return
