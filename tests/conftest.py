@@ -49,7 +49,7 @@ def interrupt_on_write(monkeypatch, nth: int) -> dict:
 
 def pytest_collection_modifyitems(session, config, items):
     """Start the fresh-compile probe of tests/test_kernel_cache.py now, when that test is to run: it
-    compiles the kernel for about 35 s on one core, beside the other tests, instead of after them."""
+    compiles the kernel for about 70 s on one core, beside the other tests, instead of after them."""
     import tempfile
 
     if any(item.nodeid.startswith("tests/test_kernel_cache.py") for item in items):
@@ -64,8 +64,9 @@ def pytest_unconfigure(config):
     if started is not None:
         import shutil
 
-        work, proc = started
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        work, procs = started
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         shutil.rmtree(work, ignore_errors=True)

@@ -1,12 +1,15 @@
-"""The compiled kernel gives the same bits freshly compiled and loaded from numba's on-disk cache.
+"""The compiled kernel is compiled once per machine, and gives the same bits freshly compiled and
+loaded from numba's on-disk cache.
 
-Two subprocesses share one empty cache directory: the first compiles the kernel
-(and fills the cache), the second loads it. The first takes about 35 s of one
-core, so conftest starts it (:func:`start_fresh_probe`) as soon as this test is
-collected, and it compiles beside the other tests; the test waits for it. Each runs the same short closed
-loops and saves every output array; the arrays must match bit for bit (a
-fastmath or a CPU-dependent code path would show up here as last-bit
-differences), and match the same runs in this process.
+Two subprocesses start at once on one empty cache directory, as two first runs (or two workers
+of a study) do: exactly one compiles the kernel (and fills the cache), under the compile lock of
+:func:`sdre_cli.study.kernel.ensure_kernel`; the other waits and loads it. numba's own cache log
+(``NUMBA_DEBUG_CACHE``) tells which saved and which loaded. The compile takes about 70 s of one
+core, so conftest starts both (:func:`start_fresh_probe`) as soon as this test is collected, and
+they compile beside the other tests; the test waits for them. Each then runs the same short closed
+loops and saves every output array; the arrays must match bit for bit (a fastmath or a
+CPU-dependent code path would show up here as last-bit differences), and match the same runs in
+this process.
 """
 
 import os
@@ -22,10 +25,10 @@ SCRIPT = """
 import sys
 
 import numpy as np
-from sdre_cli.core import kernel_is_cached
+from sdre_cli.study.kernel import ensure_kernel
 from tests_kernel_runs import runs
 
-print(kernel_is_cached())
+print("compiled" if ensure_kernel() is not None else "loaded", flush=True)
 np.savez(sys.argv[1], **runs())
 """
 
@@ -73,38 +76,46 @@ def _probe(work: Path, k: int) -> tuple[list[str], dict, Path]:
         **os.environ,
         "NUMBA_CACHE_DIR": str(work / "numba-cache"),
         "PYTHONPATH": os.pathsep.join([str(ROOT), str(work)]),
+        "NUMBA_DEBUG_CACHE": "1",
     }
     return [sys.executable, str(work / "probe.py"), str(work / f"run{k}.npz")], env, work / f"run{k}.npz"
 
 
-def start_fresh_probe(work: Path) -> subprocess.Popen:
-    """Start the first probe (a fresh compile into the empty cache ``work/numba-cache``)."""
+def start_fresh_probe(work: Path) -> list[subprocess.Popen]:
+    """Start both probes at once on the empty cache ``work/numba-cache``."""
     (work / "tests_kernel_runs.py").write_text(RUNS % str(ROOT))
     (work / "probe.py").write_text(SCRIPT)
     (work / "numba-cache").mkdir()
-    cmd, env, _ = _probe(work, 0)
-    return subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = []
+    for k in range(2):
+        cmd, env, _ = _probe(work, k)
+        # The cache log is long: into files, so that a full pipe never stalls a probe nobody reads yet.
+        with open(work / f"out{k}.txt", "w") as out, open(work / f"err{k}.txt", "w") as err:
+            procs.append(subprocess.Popen(cmd, cwd=work, env=env, stdout=out, stderr=err, text=True))
+    return procs
+
+
+def _saved_kernels(log: str) -> int:
+    """How many compiled kernels numba's cache log says this process saved (it compiled them)."""
+    return sum("data saved" in line and "simulate_kernel" in line for line in log.splitlines())
 
 
 def test_fresh_compile_and_cache_give_the_same_bits(request, tmp_path):
     started = getattr(request.config, "sdre_fresh_probe", None)
-    if started is None:  # not started by conftest (run on its own, say): start it now
+    if started is None:  # not started by conftest (run on its own, say): start them now
         started = (tmp_path, start_fresh_probe(tmp_path))
-    work, proc = started
-    out, err = proc.communicate(timeout=900)
-    results = []
-    for k in range(2):
-        if k == 1:
-            cmd, env, _ = _probe(work, 1)
-            r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=600)
-            out, err, code = r.stdout, r.stderr, r.returncode
-        else:
-            code = proc.returncode
-        assert code == 0, err
-        # The first process compiles into the empty cache, the second loads from it.
-        assert out.split()[0] == ("False" if k == 0 else "True")
-        results.append(dict(np.load(work / f"run{k}.npz")))
-    fresh, cached = results
+    work, procs = started
+    outcome = []
+    for k, proc in enumerate(procs):
+        proc.wait(timeout=900)
+        out, err = (work / f"out{k}.txt").read_text(), (work / f"err{k}.txt").read_text()
+        assert proc.returncode == 0, err
+        said = [line for line in out.splitlines() if line in ("compiled", "loaded")]
+        outcome.append((said[0], _saved_kernels(out), dict(np.load(work / f"run{k}.npz"))))
+    # Exactly one of the two compiled the kernel and saved it; the other saved none: it loaded.
+    assert sorted((said, saved > 0) for said, saved, _ in outcome) == [("compiled", True), ("loaded", False)]
+    fresh = next(arrays for said, _, arrays in outcome if said == "compiled")
+    cached = next(arrays for said, _, arrays in outcome if said == "loaded")
     assert sorted(fresh) == sorted(cached)
     sys.path.insert(0, str(work))
     try:

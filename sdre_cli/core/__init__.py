@@ -128,7 +128,11 @@ def cache_warning() -> str | None:
     return _CACHE_WARNING
 
 
+def cache_dir() -> Path:
+    """The directory numba caches the compiled kernel in (for this core's source and toolchain)."""
+    return Path(_numba_config.CACHE_DIR or _cache_dir())
+
+
 def kernel_is_cached() -> bool:
     """True when numba's on-disk cache holds the compiled simulation kernel for this core's source."""
-    cache = Path(_numba_config.CACHE_DIR or _cache_dir())
-    return any(cache.rglob("engine.simulate_kernel-*.nbi"))
+    return any(cache_dir().rglob("engine.simulate_kernel-*.nbi"))

@@ -230,16 +230,27 @@ def _shipped_fn_plugin() -> type:
     from distributed import WorkerPlugin
 
     class ShippedFn(WorkerPlugin):
-        def __init__(self, payload: bytes):
+        def __init__(self, payload: bytes, warm_up: bytes | None = None):
             self.payload = payload  # fn, pickled once on the client
+            self.warm_up = warm_up  # the executor's warm-up, pickled likewise (None: none)
             self.fn: Callable[[Any], Any] | None = None
 
         def setup(self, worker: Any) -> None:
             # Unpickled here, not as the plugin itself, so that a worker which cannot
             # import what fn needs reports the error to the client.
+            import logging
+
             from distributed.protocol.pickle import loads
 
             self.fn = loads(self.payload)
+            if self.warm_up is not None:
+                # Before the worker takes a task: a worker that joined after the executor's warm-up
+                # tasks loads (or compiles) the kernel here, so no task's time includes it.
+                t0 = time.perf_counter()
+                loads(self.warm_up)()
+                logging.getLogger("distributed.worker").info(
+                    "sdre: kernel ready on %s in %.1f s", worker.address, time.perf_counter() - t0
+                )
 
     return ShippedFn
 
@@ -349,6 +360,7 @@ class DaskExecutor:
         self.jobs = max(1, sum(self.client.nthreads().values()))
         self._limit, self._limit_at = DASK_TASKS_PER_THREAD * self.jobs, time.monotonic()
         self._warming: list = []
+        self._warm_up = warm_up  # also run by each map's worker plugin: a worker that joins later is warmed too
         if warm_up is not None:
             # One per worker, but not pinned hard: a worker that goes away must not leave its warm-up waiting.
             self._warming = [
@@ -482,10 +494,13 @@ class DaskExecutor:
         self, distributed: Any, client: Any, payload: bytes, items: Iterable[Any], warming: list, mine: set, watch: Any
     ) -> Iterator[Any]:
         """:meth:`map_unordered` under ``watch``; ``mine`` holds this map's futures not yet handed back."""
+        from distributed.protocol.pickle import dumps
+
         self._finish_warm_up(warming, watch)
         name = f"sdre-fn-{uuid.uuid4().hex}"
         try:
-            client.register_plugin(_shipped_fn_plugin()(payload), name=name)
+            warm = dumps(self._warm_up) if self._warm_up is not None else None
+            client.register_plugin(_shipped_fn_plugin()(payload, warm), name=name)
         except ImportError as exc:
             raise _worker_import_error(exc) from None
         it = iter(items)

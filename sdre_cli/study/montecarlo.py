@@ -30,6 +30,7 @@ import numpy as np
 from sdre_cli.study.config import Level, StudyConfig
 from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run
 from sdre_cli.study.executors import Executor
+from sdre_cli.study.kernel import ensure_kernel
 from sdre_cli.study.simulate import Controller, RunResult, Scenario
 
 TRAJECTORY_ARRAYS = (("sigma", "sigma"), ("omega", "omega_e"), ("tau", "tau"))
@@ -207,8 +208,8 @@ def execute(
 
 
 def warm_up() -> int:
-    """Load the compiled kernel in a worker (from numba's on-disk cache); returns the worker's PID."""
-    from sdre_cli.core.engine import warm_kernel
-
-    warm_kernel()
+    """Load the compiled kernel in a worker (from numba's on-disk cache; compiled there by one
+    process only when the cache is cold, :func:`~sdre_cli.study.kernel.ensure_kernel`); returns the
+    worker's PID."""
+    ensure_kernel()
     return os.getpid()
