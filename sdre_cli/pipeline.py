@@ -29,6 +29,7 @@ import pyarrow.dataset as ds
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.storage.atomic import remove
+from sdre_cli.storage.consistency import study_table
 from sdre_cli.storage.directory import (
     MARKER,
     claimed,
@@ -58,7 +59,6 @@ from sdre_cli.storage.tables import (
     content_hash,
     find_table,
     load_matching_table,
-    read_table,
     table_path,
     write_table,
 )
@@ -418,11 +418,8 @@ def rerun_run(
     spec = specs[controller]
     table = None
     if spec.uses_table:
-        path = find_table(study_dir, case, controller)
-        table, _ = read_table(path)
         key = f"{case}--{controller}" if not version_before_controllers(meta) else case
-        if content_hash(table) != (meta.get("table_hashes") or {}).get(key):
-            raise StorageError(f"{path}: is not the table the study ran with (content hash differs)")
+        table = study_table(study_dir, key, meta["table_hashes"].get(key))
     context = make_context(cfg, {(case, controller): make_controller(spec.kind, table, cfg.inertia, case_obj)})
     row, res = run_one(context, case, controller, level, run)
     if out is not None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import html
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,8 @@ from sdre_cli.storage.directory import (
 from sdre_cli.storage.parquet import write_parquet
 from sdre_cli.storage.results import RUNS_FILE, TRAJ_DIR, dataset_meta, kept_runs, read_runs, read_trajectories
 from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
-from sdre_cli.study.config import DEFAULT_CONTROLLER, Requirements, config_levels
+from sdre_cli.storage.validate import config_controllers, expected_scenarios, missing_runs
+from sdre_cli.study.config import Requirements, config_levels
 from sdre_cli.study.executors import make_executor, map_ordered, usable_cores
 from sdre_cli.study.summary import (
     PASS_FRACTION,
@@ -85,24 +87,15 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
     _check_out_dir(study_dir, out_dir)
     read_runs(study_dir)  # a study result, before its lock file is touched
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
-        runs, meta = read_runs(study_dir)
-        if kept_runs(meta) != 0:  # a study that keeps no trajectory (montecarlo.trajectories: none) has none
-            dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
-        index = check_consistent(study_dir)  # files of one study run, before anything is written
-        config = meta.get("config") or {}
+        checked = check_study(study_dir)
+        runs, meta, index, config = checked.runs, checked.meta, checked.index, checked.config
         req = Requirements(**config.get("requirements", {}))
-
-        expected = [
-            (c["name"], ctrl, lv["name"])
-            for c in config.get("cases", [])
-            for ctrl in _config_controllers(config, c)
-            for lv in config_levels(config)
-        ]
-        present = list(dict.fromkeys(zip(runs["case"], runs["controller"], runs["level"])))
-        missing = [s for s in expected if s not in present]
+        present, missing, lacking = checked.present, checked.missing, checked.lacking
         names = _Names(runs, config)
         if missing:
             say("missing scenarios (reported without them): " + ", ".join(names.scenario(*s) for s in missing))
+        for line in _lacking_lines(lacking, names):
+            say(line)
 
         with claimed(out_dir, ("report",), "report"), storage_errors(out_dir):
             # A report killed outright left its staging in the report (or, in older versions, beside it).
@@ -111,7 +104,7 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
             old = report_files(out_dir)
             staging = staging_dir(out_dir)
             try:
-                _render(staging, study_dir, runs, meta, config, req, present, missing, say, index, names)
+                _render(staging, study_dir, runs, meta, config, req, present, missing, say, index, names, lacking)
                 new = sorted(p.name for p in staging.iterdir())
                 commit_entries(
                     out_dir,
@@ -131,6 +124,61 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
     return out_dir
 
 
+@dataclass(frozen=True)
+class CheckedStudy:
+    """A study read and checked for its report (:func:`check_study`).
+
+    Attributes
+    ----------
+    runs, meta
+        ``runs.parquet`` and its provenance (:func:`~sdre_cli.storage.results.read_runs`).
+    index
+        The runs whose trajectories are on disk.
+    config
+        The stored (normalized) config.
+    present, missing
+        The scenarios ``(case, controller, level)`` with rows, in order, and those of the config without any.
+    lacking
+        Per present scenario, the run numbers of the config that have no row.
+    """
+
+    runs: pd.DataFrame
+    meta: dict
+    index: TrajectoryIndex
+    config: dict
+    present: list
+    missing: list
+    lacking: dict
+
+
+def check_study(study_dir: Path) -> CheckedStudy:
+    """Everything the report reads and checks before it writes anything: ``runs.parquet`` (every
+    column and provenance field, one row per run), every trajectory part file's provenance and
+    place, every gain table's content hash, and which scenarios and runs are missing. Writes nothing.
+
+    Raises
+    ------
+    StorageError
+        In one line naming the file and the field, the column or the row.
+    """
+    runs, meta = read_runs(study_dir)
+    index = check_consistent(study_dir)  # files of one study run, tables included, before anything is written
+    if kept_runs(meta) != 0:  # a study that keeps no trajectory (montecarlo.trajectories: none) has none
+        dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
+    config = meta["config"]
+    present = list(dict.fromkeys(zip(runs["case"], runs["controller"], runs["level"])))
+    missing = [s for s in expected_scenarios(config) if s not in present]
+    return CheckedStudy(runs, meta, index, config, present, missing, missing_runs(runs, meta))
+
+
+def _lacking_lines(lacking: dict, names: _Names) -> list[str]:
+    """One line per scenario with runs missing from ``runs.parquet``."""
+    return [
+        f"{names.scenario(*s)}: runs {run_ranges(r)} missing from {RUNS_FILE} (not in the counts or statistics)"
+        for s, r in lacking.items()
+    ]
+
+
 def _check_out_dir(study_dir: Path, out_dir: Path) -> None:
     """Refuse a report directory that is the study itself, a parent of it, or inside its data entries."""
     study, out = study_dir.resolve(), out_dir.resolve()
@@ -140,15 +188,6 @@ def _check_out_dir(study_dir: Path, out_dir: Path) -> None:
         data = study / entry
         if out == data or data in out.parents:
             raise StorageError(f"{out_dir}: is inside the study's {entry}; choose another --out")
-
-
-def _config_controllers(config: dict, case: dict) -> list[str]:
-    """The controllers a case of the stored config runs with: the top-level ``controllers`` list,
-    else the case's own ``controller``, else ``sdre-table``."""
-    top = config.get("controllers")
-    if top:
-        return [str(c["name"]) if isinstance(c, dict) else str(c) for c in top]
-    return [str(case.get("controller") or DEFAULT_CONTROLLER)]
 
 
 class _Names:
@@ -161,7 +200,7 @@ class _Names:
     """
 
     def __init__(self, runs: pd.DataFrame, config: dict):
-        order = [ctrl for c in config.get("cases", []) for ctrl in _config_controllers(config, c)]
+        order = [ctrl for c in config.get("cases", []) for ctrl in config_controllers(config, c)]
         ran = runs["controller"] if "controller" in runs.columns else []
         self.controllers = list(dict.fromkeys(order + [str(c) for c in ran]))
         self.several = len(self.controllers) > 1
@@ -188,13 +227,15 @@ def _render(
     say,
     index: TrajectoryIndex | None = None,
     names: _Names | None = None,
+    lacking: dict | None = None,
 ) -> None:
     """Write every file of the report into ``out``.
 
     ``index`` is the result of :func:`~sdre_cli.storage.consistency.check_consistent`
     (computed here when not given): the runs whose trajectories are on disk.
     Failed runs and runs whose trajectories are missing are listed in the report
-    and noted on their figures, never dropped silently. Runs the study did not keep
+    and noted on their figures, never dropped silently; so are runs without a row in ``runs.parquet``
+    (``lacking``, see :func:`check_study`: counted as missing in the summary). Runs the study did not keep
     trajectories for (``montecarlo.trajectories``, recorded in the provenance) are not
     missing: the Monte Carlo figures draw the kept runs and say so.
     """
@@ -203,7 +244,7 @@ def _render(
     if names is None:
         names = _Names(runs, config)
     kept = kept_runs(meta)
-    summary = scenario_summary(runs, req)
+    summary = _with_missing(scenario_summary(runs, req), lacking or {})
     t1 = table1(runs, summary, config, req.torque_limit_Nm)
     extra = _Extra(runs, config, req, names)
     if extra.sweep is not None:
@@ -281,11 +322,24 @@ def _render(
     t1_flat.to_csv(out / "table1.csv", index=False)
     failed.to_csv(out / "failed_runs.csv", index=False)
 
-    honesty = _Honesty(failed, gap_lines, _kept_text(kept))
+    honesty = _Honesty(failed, gap_lines, _kept_text(kept), _lacking_lines(lacking or {}, names))
     md = _markdown(meta, t1_flat, summary, req, missing, honesty, extra, names, comparison)
     (out / "summary.md").write_text(md)
     page = _html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty, extra, names, comparison)
     (out / "index.html").write_text(page)
+
+
+def _with_missing(summary: pd.DataFrame, lacking: dict) -> pd.DataFrame:
+    """``summary`` with the runs missing from ``runs.parquet`` counted: ``runs`` is then the config's
+    number of runs, of which ``ok``, ``failed`` and ``missing``. Unchanged when none is missing."""
+    if not lacking:
+        return summary
+    keys = zip(summary["case"], summary["controller"], summary["level"])
+    n = [len(lacking.get(k, [])) for k in keys]
+    out = summary.copy()
+    out.insert(out.columns.get_loc("failed") + 1, "missing", n)
+    out["runs"] = out["runs"] + out["missing"]
+    return out
 
 
 def _kept_text(kept: int | None) -> str | None:
@@ -486,10 +540,13 @@ MAX_LISTED = 200
 class _Honesty:
     """What the report must show besides the statistics: failed runs and missing trajectories."""
 
-    def __init__(self, failed: pd.DataFrame, gap_lines: list[str], kept_text: str | None = None):
+    def __init__(
+        self, failed: pd.DataFrame, gap_lines: list[str], kept_text: str | None = None, run_lines: list[str] = ()
+    ):
         self.failed = failed
         self.gap_lines = gap_lines
         self.kept_text = kept_text
+        self.run_lines = list(run_lines)  # runs without a row in runs.parquet
 
     @property
     def shown(self) -> pd.DataFrame:
@@ -642,6 +699,7 @@ def _summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "level": "level",
         "ok": "ok",
         "failed": "failed",
+        "missing": "missing",
         "max_torque_Nm_p50": "peak torque p50 [N m]",
         "max_torque_Nm_p95": "p95 [N m]",
         "max_torque_Nm_max": "max [N m]",
@@ -655,6 +713,8 @@ def _summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "frac_final_pointing_ok": "final pointing ok",
         "frac_meets_requirements": "meets all",
     }
+    if "missing" not in summary.columns:
+        del cols["missing"]
     if "frac_final_pointing_ok" not in summary.columns:
         del cols["frac_final_pointing_ok"]
         cols["frac_meets_requirements"] = "meets both"
@@ -730,6 +790,8 @@ def _markdown(
     parts += [f"- {k}: {v}" for k, v in _provenance_rows(meta)]
     if missing:
         parts += ["", "Missing scenarios: " + ", ".join(label(*m) for m in missing)]
+    if honesty.run_lines:
+        parts += ["", "Missing runs:", ""] + [f"- {line}" for line in honesty.run_lines]
     parts += ["", "## Missing trajectories", ""]
     if honesty.kept_text:
         parts += [honesty.kept_text, ""]
@@ -830,6 +892,9 @@ def _html(
         mc.append(fig.format(a, esc(f"Fig. 9 for {title}, {level}: attitude error, all kept runs")))
         mc.append(fig.format(b, esc(f"Fig. 10 for {title}, {level}: torque, all kept runs")))
     miss = f"<p class='warn'>Missing scenarios: {esc(', '.join(label(*m) for m in missing))}</p>" if missing else ""
+    if honesty.run_lines:
+        miss += "<p class='warn'>Missing runs:</p><ul class='warn'>"
+        miss += "".join(f"<li>{esc(line)}</li>" for line in honesty.run_lines) + "</ul>"
     gaps = f"<p>{esc(honesty.kept_text)}</p>" if honesty.kept_text else ""
     if honesty.gap_lines:
         gaps += "<ul class='warn'>" + "".join(f"<li>{esc(line)}</li>" for line in honesty.gap_lines) + "</ul>"

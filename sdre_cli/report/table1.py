@@ -14,7 +14,9 @@ Comment rule (applied to the nominal runs, run 0), first match wins:
 4. otherwise ``"normal"``.
 
 :func:`table1` appends ``" (run 0 failed)"`` to the comment of a case whose
-nominal run failed: its metrics then cover only the samples before the failure.
+nominal run failed: its metrics then cover only the samples before the failure. A case
+whose run 0 has no row in ``runs.parquet`` keeps its row, with no nominal values and the
+comment ``"run 0 missing"``.
 """
 
 from __future__ import annotations
@@ -28,13 +30,17 @@ from sdre_cli.study.config import DEFAULT_CONTROLLER
 
 SLOW_FACTOR = 3.0
 
+MISSING_NOMINAL = "run 0 missing"
+"""The comment of a (case, controller) whose run 0 has no row in ``runs.parquet``: no nominal values."""
+
 RULE = (
     "Comment rule, on the nominal run of each case, first match wins: 'exceeds {limit:g} N m' when its peak "
     "torque max|tau_i| exceeds {limit:g} N m; otherwise 'does not settle' when it never settles (no settling "
     "time within the run, or the run failed); otherwise 'low torque but slow' when its settling time is more than "
     f"{SLOW_FACTOR:g}x that of the fastest case within the torque limit that settles (among the cases run with "
     "the same controller); otherwise 'normal'. "
-    "'(run 0 failed)' marks a case whose nominal run failed (metrics up to the failure)."
+    "'(run 0 failed)' marks a case whose nominal run failed (metrics up to the failure); "
+    f"'{MISSING_NOMINAL}' a case whose nominal run has no row in runs.parquet (no nominal values)."
 )
 
 
@@ -83,10 +89,17 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
     if "controller" not in runs.columns:  # a table written before controllers were crossed with cases
         runs = runs.assign(controller=DEFAULT_CONTROLLER)
     cols = ["case", "controller", "status", "max_torque_Nm", "settling_time_s", "effort_Ns"]
-    nominal = runs[runs["run"] == 0].drop_duplicates(["case", "controller"])[cols]
+    ran = runs[runs["run"] == 0].drop_duplicates(["case", "controller"])[cols]
     notes: dict[tuple[str, str], str] = {}
-    for controller, g in nominal.groupby("controller", sort=False):
+    for controller, g in ran.groupby("controller", sort=False):
         notes.update({(case, controller): text for case, text in comments(g, limit_Nm).items()})
+    # A pair whose run 0 has no row (deleted from runs.parquet) keeps its row, without nominal values.
+    have = set(zip(ran["case"], ran["controller"]))
+    lost = [p for p in dict.fromkeys(zip(runs["case"], runs["controller"])) if p not in have]
+    for pair in lost:
+        notes[pair] = MISSING_NOMINAL
+    blank = pd.DataFrame([{"case": c, "controller": x, "status": MISSING_NOMINAL} for c, x in lost], columns=cols)
+    nominal = pd.concat([ran, blank.astype({m: float for m in cols[3:]})]) if lost else ran
     rows = []
     for r in nominal.itertuples():
         w = weights.get(r.case, {})
@@ -110,6 +123,7 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
             row[f"{lv} settling p50/p95 [s]"] = (s.settling_time_s_p50, s.settling_time_s_p95)
             row[f"{lv} effort p50/p95 [N m s]"] = (s.effort_Ns_p50, s.effort_Ns_p95)
             row[f"{lv} meeting requirements"] = s.frac_meets_requirements
-        row["comment"] = notes[(r.case, r.controller)] + ("" if r.status == "ok" else " (run 0 failed)")
+        failed = r.status not in ("ok", MISSING_NOMINAL)
+        row["comment"] = notes[(r.case, r.controller)] + (" (run 0 failed)" if failed else "")
         rows.append(row)
     return pd.DataFrame(rows)

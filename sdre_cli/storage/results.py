@@ -29,7 +29,8 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.parquet import provenance, read_meta, read_parquet, require_columns
+from sdre_cli.storage.consistency import controller_layout, trajectory_files
+from sdre_cli.storage.parquet import provenance, read_meta, read_parquet
 from sdre_cli.storage.schema import (
     DEFAULT_CONTROLLER,
     FILLED_BEFORE_V3,
@@ -37,6 +38,7 @@ from sdre_cli.storage.schema import (
     TRAJECTORY_COLUMNS,
     check_version,
 )
+from sdre_cli.storage.validate import check_runs_meta, check_runs_rows, check_runs_table
 from sdre_cli.study.config import StudyConfig
 
 RUNS_FILE = "runs.parquet"
@@ -95,10 +97,14 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V3`; see :mod:`sdre_cli.storage.schema`);
     the provenance then lists them under ``"filled_columns"``.
 
+    Every column and every provenance field is checked (:mod:`sdre_cli.storage.validate`): a
+    damaged or edited file gives one line naming the file and the field.
+
     Raises
     ------
     StorageError
-        When the directory is not a (whole) study result.
+        When the directory is not a (whole) study result, or a column, a provenance field or a
+        row of ``runs.parquet`` is not what sdre writes.
     """
     study_dir = Path(study_dir)
     if not study_dir.is_dir():
@@ -125,34 +131,41 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
             if name not in table.column_names:
                 table = table.append_column(name, fill[name])
                 filled.append(name)
-    require_columns(table, list(RUN_COLUMNS), path)
+    table = check_runs_table(table, path)
+    check_runs_meta(meta, path)
     if filled:
         # In the order of RUN_COLUMNS, as a version-3 file has them.
         extra = [c for c in table.column_names if c not in RUN_COLUMNS]
         table = table.select(list(RUN_COLUMNS) + extra)
         meta = {**meta, "filled_columns": filled}
-    return table.to_pandas(), meta
-
-
-def has_controller_partition(root: Path) -> bool:
-    """Whether a trajectory dataset is partitioned ``case=/controller=/level=`` (schema version 4 on)
-    rather than ``case=/level=``."""
-    for case_dir in Path(root).glob("case=*"):
-        for sub in case_dir.iterdir():
-            return sub.name.startswith("controller=")
-    return True
+    runs = table.to_pandas()
+    check_runs_rows(runs, meta, path)
+    return runs, meta
 
 
 def trajectory_dataset(study_dir: Path) -> ds.Dataset:
     """The hive-partitioned trajectory dataset of a study (``case``, ``controller`` and ``level`` as
-    string columns; a study of schema version 3 or older has no ``controller`` column)."""
+    string columns; a study of schema version 3 or older has no ``controller`` column).
+
+    Built from the explicit list of part files at the partition depth
+    (:func:`~sdre_cli.storage.consistency.trajectory_files`), never from every Parquet file below
+    ``trajectories/``.
+
+    Raises
+    ------
+    StorageError
+        When ``trajectories/`` is absent, a Parquet file lies outside the layout, or the files do
+        not parse or lack a column.
+    """
     root = Path(study_dir) / TRAJ_DIR
     if not root.is_dir():
         raise StorageError(f"{study_dir}: not a study result (no {TRAJ_DIR}/)")
-    keys = ["case", "controller", "level"] if has_controller_partition(root) else ["case", "level"]
+    controllers = controller_layout(study_dir)
+    files = [str(p) for p, _ in trajectory_files(study_dir, controllers)]
+    keys = ["case", "controller", "level"] if controllers else ["case", "level"]
     part = ds.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive")
     try:
-        dataset = ds.dataset(root, format="parquet", partitioning=part)
+        dataset = ds.dataset(files, format="parquet", partitioning=part, partition_base_dir=str(root))
         schema = dataset.schema
     except (pa.ArrowException, OSError) as exc:
         raise StorageError(f"{root}: not a readable Parquet dataset ({str(exc).splitlines()[0]})") from None
