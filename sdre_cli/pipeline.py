@@ -62,6 +62,7 @@ from sdre_cli.storage.tables import (
     table_path,
     write_table,
 )
+from sdre_cli.storage.validate import missing_runs
 from sdre_cli.study.config import StudyConfig, load_config, parse_config, short_repr, with_overrides
 from sdre_cli.study.executors import Executor, make_executor
 from sdre_cli.study.montecarlo import (
@@ -470,17 +471,31 @@ class StudyResult:
     def trajectories(
         self, case: str, level: str, runs: list[int] | None = None, controller: str = DEFAULT_CONTROLLER
     ) -> pd.DataFrame:
-        """One scenario's samples (optionally only some runs), sorted by run and t (s)."""
+        """One scenario's samples (optionally only some runs), sorted by run and t (s).
+
+        Only the part files at the partition depth are read; a Parquet file elsewhere below
+        ``trajectories/`` is refused, naming it (:func:`~sdre_cli.storage.consistency.trajectory_files`).
+        """
         return read_trajectories(self.path, case, level, runs, controller)
+
+    @property
+    def missing_runs(self) -> dict[tuple[str, str, str], list[int]]:
+        """Per scenario ``(case, controller, level)`` with rows, the runs of the stored config that have
+        none (the report names them as missing); empty for a whole study."""
+        return missing_runs(self.runs, self.meta)
 
 
 def open_study(path: str | Path) -> StudyResult:
     """Open a study result written by :func:`run_study` (or ``sdre montecarlo``).
 
+    ``runs.parquet`` is checked as :func:`~sdre_cli.storage.results.read_runs` checks it: every
+    column and provenance field, one row per scenario and run.
+
     Raises
     ------
     StorageError
-        When ``path`` is not a whole study result.
+        When ``path`` is not a whole study result, or its runs table is damaged (one line naming
+        the file and the field, column or row).
     """
     runs, meta = read_runs(Path(path))
     return StudyResult(Path(path), runs, meta)

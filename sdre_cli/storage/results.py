@@ -164,8 +164,11 @@ def trajectory_dataset(study_dir: Path) -> ds.Dataset:
     files = [str(p) for p, _ in trajectory_files(study_dir, controllers)]
     keys = ["case", "controller", "level"] if controllers else ["case", "level"]
     part = ds.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive")
+    # No part file (a study that keeps no trajectory): an empty dataset of the columns it would have.
+    empty = pa.schema([(c, pa.int32() if c == "run" else pa.float64()) for c in TRAJECTORY_COLUMNS])
+    empty = None if files else pa.unify_schemas([empty, pa.schema([(k, pa.string()) for k in keys])])
     try:
-        dataset = ds.dataset(files, format="parquet", partitioning=part, partition_base_dir=str(root))
+        dataset = ds.dataset(files, format="parquet", partitioning=part, partition_base_dir=str(root), schema=empty)
         schema = dataset.schema
     except (pa.ArrowException, OSError) as exc:
         raise StorageError(f"{root}: not a readable Parquet dataset ({str(exc).splitlines()[0]})") from None

@@ -31,7 +31,7 @@ import pyarrow.compute as pc
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.schema import DEFAULT_CONTROLLER, RUN_SCHEMA
-from sdre_cli.study.config import Requirements, config_levels, name_problem, short_repr
+from sdre_cli.study.config import Requirements, config_levels, name_problem, parse_trajectories, short_repr
 
 NULLABLE_RUN_COLUMNS = ("reason",)
 """Run columns that may hold nulls besides the float ones: an ok run has no failure reason."""
@@ -251,8 +251,8 @@ def check_runs_meta(meta: dict, path: Path) -> None:
                 fail("overrides", f"unknown key {short_repr(key, 40)} (known: runs, trajectories)")
         if _optional(overrides, "runs"):
             _count(overrides["runs"], "overrides.runs", fail)
-        if _optional(overrides, "trajectories") and overrides["trajectories"] != "none":
-            _trajectories_runs(overrides["trajectories"], "overrides.trajectories", fail)
+        if _optional(overrides, "trajectories"):  # as the CLI passed it: "all", "none", "2" or 2
+            parse_trajectories(overrides["trajectories"], "overrides.trajectories", fail)
 
 
 _REQUIREMENT_FIELDS = tuple(f.name for f in dataclasses.fields(Requirements))
