@@ -44,10 +44,15 @@ def study(S, tmp_path):
     return copy_study(S, tmp_path / "S")
 
 
-def _refused(study, expected: str, tmp_path) -> None:
-    """``sdre report``'s checks and ``open_study`` refuse ``study`` with exactly ``expected`` and write nothing."""
+def _trajectories(study):
+    return open_study(study).trajectories(CASE, LEVEL)
+
+
+def _refused(study, expected: str, tmp_path, api=open_study) -> None:
+    """``sdre report`` (its checks, then the whole command) and the Python API (``api``) refuse ``study``
+    with exactly ``expected`` and write nothing."""
     before = tree(study)
-    for read in (check_study, open_study, lambda s: build_report(s, tmp_path / "rep", say=lambda m: None)):
+    for read in (check_study, api, lambda s: build_report(s, tmp_path / "rep", say=lambda m: None)):
         with pytest.raises(StorageError) as err:
             read(study)
         assert str(err.value) == expected
@@ -78,10 +83,7 @@ def test_only_part_files_at_the_partition_depth_are_data(study, tmp_path):
             f"{stray}: a Parquet file outside the trajectory layout "
             f"trajectories/case=C/controller=X/level=L/part-*.parquet; move it out of {study / 'trajectories'}"
         )
-        _refused(study, expected, tmp_path)
-        with pytest.raises(StorageError) as err:
-            open_study(study).trajectories(CASE, LEVEL)
-        assert str(err.value) == expected
+        _refused(study, expected, tmp_path, api=_trajectories)
         stray.unlink()
 
 
@@ -187,7 +189,7 @@ def test_deleted_row_is_named_and_counted_missing(study, tmp_path):
     edit_runs(study, lambda t, m: (t.filter(pc.not_equal(t["run"], 2)), m))
     said = []
     out = build_report(study, tmp_path / "rep", say=said.append)
-    line = f"{CASE}/{LEVEL}: runs 2 missing from runs.parquet (not in the counts or statistics)"
+    line = f"{CASE}/{LEVEL}: runs 2 missing from runs.parquet (counted as missing, not in the statistics)"
     assert line in said
     summary = pd.read_csv(out / "summary.csv")
     # The config says 1 + 3 runs: the summary does not say 3.
@@ -203,7 +205,7 @@ def test_deleted_run_zero_keeps_its_table1_row(study, tmp_path):
     edit_runs(study, lambda t, m: (t.filter(pc.not_equal(t["run"], 0)), m))
     said = []
     out = build_report(study, tmp_path / "rep", say=said.append)
-    assert f"{CASE}/{LEVEL}: runs 0 missing from runs.parquet (not in the counts or statistics)" in said
+    assert f"{CASE}/{LEVEL}: runs 0 missing from runs.parquet (counted as missing, not in the statistics)" in said
     t1 = pd.read_csv(out / "table1.csv")
     assert list(t1["case"]) == [CASE] and list(t1["comment"]) == [MISSING_NOMINAL]
     assert t1["nominal peak torque [N m]"].isna().all()
@@ -255,7 +257,8 @@ def test_gain_table_edited_in_place_is_refused(study, tmp_path):
     table, meta = read_with_meta(path)
     k = table.column_names.index("k_11")
     write_with_meta(path, table.set_column(k, "k_11", pc.multiply(table["k_11"], 2.0)), meta)
-    _refused(study, f"{path}: content does not match its recorded hash (modified or corrupt)", tmp_path)
+    expected = f"{path}: content does not match its recorded hash (modified or corrupt)"
+    _refused(study, expected, tmp_path, api=lambda s: rerun_run(s, CASE, LEVEL, 1))
 
 
 # ---------------------------------------------------------------- reproduction 18, second half

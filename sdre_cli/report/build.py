@@ -173,10 +173,8 @@ def check_study(study_dir: Path) -> CheckedStudy:
 
 def _lacking_lines(lacking: dict, names: _Names) -> list[str]:
     """One line per scenario with runs missing from ``runs.parquet``."""
-    return [
-        f"{names.scenario(*s)}: runs {run_ranges(r)} missing from {RUNS_FILE} (not in the counts or statistics)"
-        for s, r in lacking.items()
-    ]
+    why = "(counted as missing, not in the statistics)"
+    return [f"{names.scenario(*s)}: runs {run_ranges(r)} missing from {RUNS_FILE} {why}" for s, r in lacking.items()]
 
 
 def _check_out_dir(study_dir: Path, out_dir: Path) -> None:

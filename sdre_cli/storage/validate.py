@@ -417,7 +417,7 @@ def check_runs_rows(runs: pd.DataFrame, meta: dict, path: Path) -> None:
     for i, (scenario, run) in enumerate(zip(scenarios, runs["run"])):
         if scenario not in expected:
             raise StorageError(
-                f"{path}: row {i}: scenario {'/'.join(short_repr(s, 40) for s in scenario)} is not one of the "
+                f"{path}: row {i}: scenario {'/'.join(_key(str(s)) for s in scenario)} is not one of the "
                 "stored config's"
             )
         if int(run) > last:
