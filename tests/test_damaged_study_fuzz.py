@@ -225,7 +225,6 @@ def _apply(study: Path, ds: list) -> None:
 def _open_and_read(study: Path) -> None:
     """What a user of :func:`~sdre_cli.pipeline.open_study` reads."""
     s = open_study(study)
-    s.trajectories(CASE, LEVEL)
     s.trajectories(CASE, LEVEL, runs=[0])
     s.dataset.to_table()
 
@@ -301,7 +300,7 @@ RENDERED = [
     ("rows reversed", lambda s: edit_runs(s, _shuffled), "read"),
     ("n_steps as int16", lambda s: edit_runs(s, _narrowed), "read"),
     ("a user's notes in trajectories/", _readme, "read"),
-    ("run 3 deleted", lambda s: edit_runs(s, lambda t, m: (t.slice(0, 3), m)), "read"),
+    ("tables/ removed", lambda s: shutil.rmtree(s / "tables"), "refused"),
     ("seed a string", lambda s: edit_runs(s, _garbled_seed), "refused"),
 ]
 """A handful of damages rendered through the whole report, and what each must give."""

@@ -4,15 +4,18 @@ Every file of a study records, in its Parquet footer (key ``sdre``), the config
 hash and the gain-table content hashes of the run that wrote it. A study
 directory is *consistent* when every trajectory part file has the config hash
 and the gain-table hashes of ``runs.parquet``, and every ``tables/<key>.parquet``
-has the content hash that ``runs.parquet`` records for its key (``<case>--<controller>``;
-``<case>`` in a study of schema version 3 or older). (A table's own
-``config_hash`` may legitimately differ: a table is reused by a later study
-with the same table key; its content hash is its identity.)
+that ``runs.parquet`` records is there and its content hashes to the recorded value
+(``<case>--<controller>``; ``<case>`` in a study of schema version 3 or older), as
+``sdre rerun`` requires. (A table's own ``config_hash`` may legitimately differ: a
+table is reused by a later study with the same table key; its content hash is its
+identity.)
 
-Only footers are read, never the data, so the check takes milliseconds per file
-even for thousands of part files. The same pass finds which runs each part file
+Only the part files at the partition depth are data (:func:`trajectory_files`); a
+Parquet file anywhere else below ``trajectories/`` is refused by name. Of the part
+files only footers are read, never the data, so the check takes milliseconds per
+file even for thousands of them. The same pass finds which runs each part file
 holds (from the ``run`` column's min/max statistics), so missing part files can
-be named as missing runs.
+be named as missing runs. The gain tables, a few MB at most, are read whole.
 """
 
 from __future__ import annotations

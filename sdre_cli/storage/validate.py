@@ -107,7 +107,10 @@ def _check_column(col: pa.ChunkedArray, field: pa.Field, path: Path) -> pa.Chunk
     elif pa.types.is_floating(target):
         if not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)):
             fail(f"must be numbers, got {t}")
-    return col.cast(target)
+    try:
+        return col.cast(target)
+    except pa.ArrowException:  # an integer metric beyond float64's exact range, say
+        fail(f"cannot be read as {target} (values out of range)")
 
 
 def _no_nulls(col: pa.ChunkedArray, fail: Callable[[str], NoReturn]) -> None:
@@ -278,9 +281,6 @@ def _check_config(config: Any, fail: _Fail) -> None:
         ctrl_names = []
         for i, c in enumerate(_list(config["controllers"], "config.controllers", fail)):
             at = f"config.controllers[{i}]"
-            if isinstance(c, str):
-                ctrl_names.append(_name(c, at, fail))
-                continue
             c = _mapping(c, at, fail)
             ctrl_names.append(_name(c.get("name"), f"{at}.name", fail))
             if _optional(c, "kind"):
