@@ -152,7 +152,9 @@ GARBLE = [b"", b"{", b"null", b"[]", b'"x"', b"\xff\xfe", b'{"kind": "runs"}', b
 @st.composite
 def file_damage(draw):
     """A function that damages the files of a study directory other than the runs table's columns."""
-    kind = draw(st.sampled_from(["garble_meta", "stray_parquet", "stray_text", "junk_parquet", "part_meta", "rm"]))
+    kind = draw(
+        st.sampled_from(["garble_meta", "stray_parquet", "stray_text", "junk_parquet", "part_meta", "table_meta", "rm"])
+    )
     where = draw(
         st.sampled_from(
             [
@@ -169,7 +171,12 @@ def file_damage(draw):
         )
     )
     garble = draw(st.sampled_from(GARBLE))
-    field = draw(st.sampled_from(["config_hash", "table_hashes", f"table_hashes.{CASE}--sdre-table", "kind"]))
+    field = draw(
+        st.sampled_from(
+            ["config_hash", "table_hashes", f"table_hashes.{CASE}--sdre-table", "kind", "content_hash"]
+            + ["breakpoints", "breakpoints.sigma_1", "breakpoints.omega_3", "schema_version"]
+        )
+    )
     value = draw(junk)
     gone = draw(st.sampled_from([str(PART), str(TABLE), "tables", "trajectories", "runs.parquet"]))
 
@@ -181,15 +188,17 @@ def file_damage(draw):
             dst = study / where
             dst.parent.mkdir(parents=True, exist_ok=True)
             if kind == "stray_parquet":
-                shutil.copyfile(study / PART, dst)
+                if (study / PART).is_file():  # else removed by an earlier damage
+                    shutil.copyfile(study / PART, dst)
             elif kind == "stray_text":
                 dst.with_name("README.user").write_text("a user's notes")
             else:
                 dst.write_bytes(garble + b"PAR1")
-        elif kind == "part_meta":
-            if (study / PART).is_file():
-                table, meta = read_with_meta(study / PART)
-                write(study / PART, table, set_field(meta, field, value))
+        elif kind in ("part_meta", "table_meta"):
+            path = study / (PART if kind == "part_meta" else TABLE)
+            if path.is_file():
+                table, meta = read_with_meta(path)
+                write(path, table, set_field(meta, field, value))
         else:
             path = study / gone
             if path.is_dir():

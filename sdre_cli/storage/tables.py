@@ -92,6 +92,10 @@ def read_table(path: Path) -> tuple[GainTable, dict]:
         breakpoints = tuple(np.array(meta["breakpoints"][a], dtype=float) for a in AXES)
     except (KeyError, TypeError):
         raise StorageError(f"{path}: gain-table metadata lacks the breakpoints") from None
+    except ValueError:  # not numbers, or rows of different lengths
+        raise StorageError(f"{path}: gain-table metadata: breakpoints must be lists of numbers") from None
+    if any(b.ndim != 1 for b in breakpoints):
+        raise StorageError(f"{path}: gain-table metadata: breakpoints must be lists of numbers")
     n = int(np.prod([len(b) for b in breakpoints]))
     if arrow.num_rows != n:
         raise StorageError(f"{path}: has {arrow.num_rows} rows, its grid has {n} points")
