@@ -146,7 +146,7 @@ def runs_damage(draw):
     return damage
 
 
-GARBLE = [b"", b"{", b"null", b"[]", b'"x"', b"\xff\xfe", b'{"kind": "runs"}', b"NaN"]
+GARBLE = [b"", b"{", b"null", b"[]", b'"x"', b"\xff\xfe", b'{"kind": "runs"}', b"NaN", b"[" * 10**5 + b"]" * 10**5]
 
 
 @st.composite

@@ -155,6 +155,16 @@ def test_edited_runs_file_is_one_line_naming_the_field(study, tmp_path, what, da
     _refused(study, f"{study / 'runs.parquet'}: {problem}", tmp_path)
 
 
+GARBLED = [b"{", b"\xff", b"[1, 2]", b"[" * 10**5 + b"]" * 10**5]
+
+
+@pytest.mark.parametrize("raw", GARBLED, ids=["cut", "bytes", "list", "deep"])
+def test_garbled_provenance_json_is_one_line(study, tmp_path, raw):
+    table, _ = read_with_meta(study / "runs.parquet")
+    write_with_meta(study / "runs.parquet", table, raw)
+    _refused(study, f"{study / 'runs.parquet'}: corrupt sdre metadata", tmp_path)
+
+
 def test_the_cli_says_it_in_one_line_with_status_2(study):
     edit_runs(study, _meta("trajectories", "all"))
     r = subprocess.run([sys.executable, "-m", "sdre_cli.cli", "report", str(study)], capture_output=True, text=True)

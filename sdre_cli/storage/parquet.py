@@ -73,7 +73,7 @@ def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:
         raise StorageError(f"{path}: not an sdre file (no sdre metadata)")
     try:
         meta = json.loads(raw)
-    except ValueError:
+    except (ValueError, RecursionError):  # not JSON (or not UTF-8), or nested past Python's recursion limit
         raise StorageError(f"{path}: corrupt sdre metadata") from None
     if not isinstance(meta, dict):
         raise StorageError(f"{path}: corrupt sdre metadata")
