@@ -70,7 +70,7 @@ def test_only_part_files_at_the_partition_depth_are_data(study, tmp_path):
     traj = open_study(study).trajectories(CASE, LEVEL)
     assert len(traj) == (RUNS + 1) * SAMPLES and sorted(set(traj["run"])) == list(range(RUNS + 1))
     assert [f for f in open_study(study).dataset.files] == [str(part)]
-    # A copy of a part file in trajectories/backup/ was read as data (82 samples instead of 51): named now.
+    # A part file copied into trajectories/backup/ was read as data (the issue: 82 samples, not 51): named now.
     for stray in (
         study / "trajectories" / "backup" / f"case={CASE}" / f"level={LEVEL}" / "part-00000.parquet",
         study / "trajectories" / f"case={CASE}" / "part-00000.parquet",
