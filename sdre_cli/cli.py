@@ -37,6 +37,7 @@ def _guarded(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
+            _check_working_directory()
             return fn(*args, **kwargs)
         except SdreError as exc:
             _say(f"error: {exc}")
@@ -50,6 +51,14 @@ def _guarded(fn):
             raise typer.Exit(130) from None
 
     return wrapper
+
+
+def _check_working_directory() -> None:
+    """Every relative path is resolved against it: a deleted one is named, not an ENOENT of some file."""
+    try:
+        os.getcwd()
+    except OSError:
+        raise UsageError("the working directory no longer exists (deleted?); cd to a directory that does") from None
 
 
 def _study_dir(cfg, out: Optional[Path]) -> Path:
@@ -192,8 +201,9 @@ def montecarlo(
     n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     if runs is not None:
         validate_runs(runs)
-    cfg = load_config(config)
-    cfg = with_overrides(cfg, runs=runs, trajectories=trajectories)
+    stored = load_config(config)
+    # The study applies the overrides itself, so that its provenance records them (sdre rerun needs them).
+    cfg = with_overrides(stored, runs=runs, trajectories=trajectories)
     if warning:
         _say(f"warning: {warning}")
     out_dir = _study_dir(cfg, out)
@@ -209,8 +219,10 @@ def montecarlo(
 
     with _Progress() as progress:
         runs_df = run_study(
-            cfg,
+            stored,
             out_dir,
+            runs=runs,
+            trajectories=trajectories,
             overwrite=overwrite,
             resume=resume,
             say=_say,

@@ -26,22 +26,26 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 
+from sdre_cli import __version__
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.directory import (
+    CUT_COMMIT,
     MARKER,
+    check_target,
     claimed,
+    claimed_file,
     commit_entries,
+    commit_pending,
+    owned_entries,
     owner_kind,
     read_marker,
-    remove_dead_staging,
     remove_if_empty,
-    report_files,
     staging_dir,
     storage_errors,
 )
-from sdre_cli.storage.parquet import provenance, write_parquet
+from sdre_cli.storage.parquet import provenance, write_parquet, write_parquet_to
 from sdre_cli.storage.results import (
     INCOMPLETE,
     RUNS_FILE,
@@ -177,9 +181,11 @@ def check_study_target(cfg: StudyConfig, out_dir: Path, overwrite: bool = False,
     ``overwrite``, nothing to resume), changing nothing there but its lock file. The CLI asks before
     it starts any worker; :func:`run_study` asks again under its own claim."""
     out_dir = Path(out_dir)
+    check_target(out_dir, ("study",), "study result")
     if out_dir.exists():  # else there is nothing to refuse, and nothing may be created yet
-        with claimed(out_dir, ("study", "golden"), "study result"), storage_errors(out_dir):
-            _check_contents(cfg, out_dir, overwrite, resume)
+        with claimed(out_dir, ("study",), "study result", recover=False), storage_errors(out_dir):
+            if not commit_pending(out_dir):  # else run_study finishes that commit first, then decides
+                _check_contents(cfg, out_dir, overwrite, resume)
 
 
 def _check_contents(cfg: StudyConfig, out_dir: Path, overwrite: bool, resume: bool) -> None:
@@ -244,9 +250,13 @@ def run_study(
             cfg = with_overrides(cfg, **overrides)
         out_dir = Path(out_dir)
         executor = executor if executor is not None else make_executor(jobs, warm_up)
-        with claimed(out_dir, ("study", "golden"), "study result"), storage_errors(out_dir):
+        with claimed(out_dir, (kind,), "study result") as claim, storage_errors(out_dir):
+            if claim.recovered and resume and result_state(out_dir) == "whole":
+                done, meta = read_runs(out_dir)
+                if meta.get("config_hash") == cfg.config_hash:
+                    say("resuming: the killed study had finished; its commit is now complete (nothing recomputed)")
+                    return done
             _check_contents(cfg, out_dir, overwrite, resume)
-            remove_dead_staging(out_dir, prefix=TABLE_STAGING)
             staging = StudyStaging.open(
                 out_dir,
                 {"config_hash": cfg.config_hash, "seed": cfg.montecarlo.seed, "study": cfg.name},
@@ -289,22 +299,9 @@ def run_study(
                     staging.path / RUNS_FILE,
                     pa.Table.from_pandas(runs_df, preserve_index=False),
                     study_provenance(cfg, table_hashes, "runs", document=cfg.document, overrides=overrides),
+                    durable=True,
                 )
-                (staging.path / TRAJ_DIR).mkdir(exist_ok=True)
-                # A report of the old result must go (never mix two studies), but only its own files.
-                report = out_dir / "report"
-                old_report = []
-                if owner_kind(report) == "report":
-                    old_report = [f"report/{f}" for f in report_files(report)] + [f"report/{MARKER}"]
-                commit_entries(
-                    out_dir,
-                    staging.path,
-                    ["tables", TRAJ_DIR, RUNS_FILE],
-                    last=RUNS_FILE,
-                    drop=old_report,
-                    marker={"kind": kind, "study": cfg.name, "config_hash": cfg.config_hash},
-                )
-                remove_if_empty(report)
+                _commit_study(cfg, out_dir, staging.path, kind)
             finally:
                 if not keep_staging:
                     remove(staging.path)
@@ -312,6 +309,32 @@ def run_study(
         if executor is not None:
             executor.close()
     return runs_df
+
+
+def _staged_files(staging: Path, entry: str) -> list[str]:
+    """The files staged under ``staging/entry``, as paths relative to ``staging``."""
+    root = Path(staging) / entry
+    return sorted(p.relative_to(staging).as_posix() for p in root.rglob("*.parquet") if p.is_file())
+
+
+def _commit_study(cfg: StudyConfig, out_dir: Path, staging: Path, kind: str) -> None:
+    """Commit a staged study: its tables, trajectory parts and runs table replace exactly the files
+    the old result listed; an old report of sdre's loses its own files (never mix two studies)."""
+    report = out_dir / "report"
+    old_report = []
+    if owner_kind(report) == "report":
+        old_report = [f"report/{f}" for f in owned_entries(report)] + [f"report/{MARKER}"]
+    commit_entries(
+        out_dir,
+        staging,
+        _staged_files(staging, "tables") + _staged_files(staging, TRAJ_DIR) + [RUNS_FILE],
+        last=RUNS_FILE,
+        replace=owned_entries(out_dir) + old_report,
+        marker={"kind": kind, "study": cfg.name, "config_hash": cfg.config_hash},
+        make=["tables", TRAJ_DIR],
+    )
+    if old_report:
+        remove_if_empty(report)
 
 
 def build_tables(
@@ -333,7 +356,6 @@ def build_tables(
     """
     out_dir = Path(out_dir)
     with claimed(out_dir, ("study",), "gain tables"), storage_errors(out_dir):
-        remove_dead_staging(out_dir, prefix=TABLE_STAGING)
         staging = staging_dir(out_dir, prefix=TABLE_STAGING)
         try:
             tables = obtain_tables(cfg, None if rebuild else out_dir, staging, say)
@@ -346,8 +368,19 @@ def build_tables(
                         "studies: choose another --out, or rerun `sdre montecarlo --overwrite`"
                     )
             marker = read_marker(out_dir) or {"kind": "study", "study": cfg.name, "config_hash": cfg.config_hash}
-            fields = {k: v for k, v in marker.items() if k not in ("package_version", "created_utc")}
-            commit_entries(out_dir, staging, ["tables"], marker=fields)
+            fields = {
+                k: v for k, v in marker.items() if k not in ("package_version", "created_utc", "entries", "files")
+            }
+            old = owned_entries(out_dir)
+            commit_entries(
+                out_dir,
+                staging,
+                _staged_files(staging, "tables"),
+                replace=[e for e in old if e.startswith("tables/")],
+                keep=[e for e in old if not e.startswith("tables/")],
+                marker=fields,
+                make=["tables"],
+            )
         finally:
             remove(staging)
     return tables
@@ -389,6 +422,8 @@ def rerun_run(
         When the case, level, controller or run is not one of the study's.
     """
     study_dir = Path(study_dir)
+    if commit_pending(study_dir):
+        raise StorageError(f"{study_dir}: {CUT_COMMIT}")
     _, meta = read_runs(study_dir)
     runs_file = study_dir / RUNS_FILE
     if not isinstance(meta.get("document"), dict):
@@ -396,11 +431,15 @@ def rerun_run(
             f"{runs_file}: holds no stored config (written by an older sdre); rerun the study to get one"
         )
     cfg = parse_config(meta["document"], f"{runs_file} (stored config)")
-    cfg = with_overrides(cfg, **(meta.get("overrides") or {}))
+    overrides = meta.get("overrides") or {}
+    if not isinstance(overrides, dict) or set(overrides) - {"runs", "trajectories"}:
+        raise StorageError(f"{runs_file}: sdre metadata: overrides: must map runs and trajectories, got {overrides!r}")
+    cfg = with_overrides(cfg, **overrides)
     if cfg.config_hash != meta.get("config_hash"):
+        written = meta.get("package_version")
+        why = f" (written by sdre {written}, this is {__version__})" if written != __version__ else ""
         raise StorageError(
-            f"{runs_file}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')} "
-            "(written by another sdre version?)"
+            f"{runs_file}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')}{why}"
         )
     case_obj = cfg.case(case)
     specs = {s.name: s for s in cfg.case_controllers(case_obj)}
@@ -424,26 +463,21 @@ def rerun_run(
         if content_hash(table) != (meta.get("table_hashes") or {}).get(key):
             raise StorageError(f"{path}: is not the table the study ran with (content hash differs)")
     context = make_context(cfg, {(case, controller): make_controller(spec.kind, table, cfg.inertia, case_obj)})
-    row, res = run_one(context, case, controller, level, run)
+    row, res = run_one(context, case, controller, level, run, keep=out is not None)
     if out is not None:
         out = Path(out)
-        if out.is_dir():
-            raise StorageError(f"{out}: is a directory; --out names the Parquet file to write")
         cols = trajectory_columns([(run, res)], context.trajectory_stride)
-        with storage_errors(out):
-            write_parquet(
-                out,
-                pa.table(cols),
-                provenance(
-                    kind="rerun",
-                    study=cfg.name,
-                    config_hash=cfg.config_hash,
-                    case=case,
-                    controller=controller,
-                    level=level,
-                    run=run,
-                ),
-            )
+        meta = provenance(
+            kind="rerun",
+            study=cfg.name,
+            config_hash=cfg.config_hash,
+            case=case,
+            controller=controller,
+            level=level,
+            run=run,
+        )
+        with storage_errors(out), claimed_file(out, "rerun", "--out") as tmp:
+            write_parquet_to(tmp, pa.table(cols), meta)
     return row, out
 
 

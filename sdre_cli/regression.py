@@ -309,7 +309,7 @@ def update(cfg: StudyConfig, golden: Path, say: Callable[[str], None] = print) -
         When ``golden`` is not a directory sdre wrote, or cannot be written.
     """
     golden = Path(golden)
-    check_target(golden, ("study", "golden"), "golden set")
+    check_target(golden, ("golden",), "golden set")
     outcome = None
     if result_state(golden) is not None:
         with tempfile.TemporaryDirectory(prefix="sdre-regress-") as tmp:

@@ -192,7 +192,7 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     interrupt_on_write(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         run_study(cfg, out, jobs=1, say=said.append)
-    assert sorted(p.name for p in out.iterdir()) == [".sdre.lock", ".study-staging"]
+    assert sorted(p.name for p in out.iterdir()) == [".study-staging"]  # the finished batches; the lock it made goes
     assert len(list((out / ".study-staging").rglob("rows-*.parquet"))) == 2
     assert any("--resume continues the study" in m for m in said)
 
@@ -223,7 +223,9 @@ def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path):
     assert "nothing was written under a final name" in err
     # Created by the study: removed with everything in it, unless finished batches are kept for --resume.
     if out.exists():
-        assert sorted(p.name for p in out.iterdir()) == [".sdre.lock", ".study-staging"]
+        assert sorted(p.name for p in out.iterdir()) == [
+            ".study-staging"
+        ]  # the finished batches; the lock it made goes
         assert list((out / ".study-staging").rglob("rows-*.parquet")) and "--resume continues" in err
 
 

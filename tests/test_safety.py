@@ -79,10 +79,12 @@ def _one_error_line(r, text):
 def test_every_written_directory_carries_its_marker(study, tmp_path):
     assert read_marker(study)["kind"] == "study"
     assert read_marker(study)["config_hash"] == read_runs(study)[1]["config_hash"]
+    # The marker lists exactly the files the study wrote.
+    assert set(read_marker(study)["entries"]) == set(_tree(study)) - {MARKER, LOCK}
     rep = build_report(study, **QUIET)
     marker = read_marker(rep)
-    assert marker["kind"] == "report" and "index.html" in marker["files"]
-    assert set(marker["files"]) == {p.name for p in rep.iterdir()} - {MARKER, LOCK}
+    assert marker["kind"] == "report" and "index.html" in marker["entries"]
+    assert set(marker["entries"]) == {p.name for p in rep.iterdir()} - {MARKER, LOCK}
     # Results written before markers existed are still the tool's own, by their provenance.
     (study / MARKER).unlink()
     (rep / MARKER).unlink()
@@ -120,7 +122,7 @@ def test_rerender_replaces_only_the_reports_own_files(study):
     stale = rep / "fig_attitude_oldcase.png"  # a figure of an earlier report (listed in its marker)
     stale.write_bytes(b"old")
     marker = json.loads((rep / MARKER).read_text())
-    marker["files"].append(stale.name)
+    marker["entries"].append(stale.name)
     (rep / MARKER).write_text(json.dumps(marker))
     build_report(study, **QUIET)
     assert (rep / "my_notes.txt").read_text() == "keep me"
@@ -205,7 +207,7 @@ def test_failed_riccati_solve_writes_no_table(tmp_path, monkeypatch):
     out.mkdir()
     with pytest.raises(RiccatiError):
         run_study(_cfg(runs=0), out, jobs=1, **QUIET)
-    assert sorted(p.name for p in out.iterdir()) == [LOCK]
+    assert sorted(p.name for p in out.iterdir()) == []  # not even the lock file it made
 
 
 def test_build_table_refuses_to_mix_tables_into_a_result(study):
@@ -371,6 +373,8 @@ def test_full_or_read_only_disk_in_report_leaves_nothing(study, tmp_path, monkey
 def test_regress_update_onto_read_only_golden_is_one_line(study, monkeypatch):
     from sdre_cli import regression
 
+    marker = json.loads((study / MARKER).read_text())
+    (study / MARKER).write_text(json.dumps({**marker, "kind": "golden"}))  # a golden set, as --update wrote it
     before = _tree(study)
     monkeypatch.setattr(pipeline, "write_parquet", _raise(errno.EROFS))
     with pytest.raises(StorageError, match="Read-only file system"):

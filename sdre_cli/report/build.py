@@ -36,11 +36,13 @@ from sdre_cli.report.text import fmt_value
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.consistency import TrajectoryIndex, check_consistent, run_ranges
 from sdre_cli.storage.directory import (
+    CUT_COMMIT,
     DirectoryLock,
     claimed,
     commit_entries,
+    commit_pending,
+    owned_entries,
     remove_dead_staging,
-    report_files,
     staging_dir,
     storage_errors,
 )
@@ -83,6 +85,8 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
     if not study_dir.is_dir():
         raise StorageError(f"{study_dir}: not a directory")
     _check_out_dir(study_dir, out_dir)
+    if commit_pending(study_dir):
+        raise StorageError(f"{study_dir}: {CUT_COMMIT}")
     read_runs(study_dir)  # a study result, before its lock file is touched
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
         runs, meta = read_runs(study_dir)
@@ -106,9 +110,9 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
 
         with claimed(out_dir, ("report",), "report"), storage_errors(out_dir):
             # A report killed outright left its staging in the report (or, in older versions, beside it).
-            remove_dead_staging(out_dir)
+            # Older versions staged a report beside its directory; a killed one's staging is ours.
             remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
-            old = report_files(out_dir)
+            old = owned_entries(out_dir)
             staging = staging_dir(out_dir)
             try:
                 _render(staging, study_dir, runs, meta, config, req, present, missing, say, index, names)
@@ -118,13 +122,8 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
                     staging,
                     new,
                     last="index.html",
-                    drop=[f for f in old if f not in new],
-                    marker={
-                        "kind": "report",
-                        "study": meta.get("study"),
-                        "config_hash": meta.get("config_hash"),
-                        "files": new,
-                    },
+                    replace=old,
+                    marker={"kind": "report", "study": meta.get("study"), "config_hash": meta.get("config_hash")},
                 )
             finally:
                 remove(staging)

@@ -26,7 +26,10 @@ def atomic_path(final: Path, durable: bool = False) -> Iterator[Path]:
     """
     final = Path(final)
     tmp = temp_name(final)
+    remove(tmp)  # a dead writer's, of a recycled PID
     try:
+        # Created exclusively and never through a link: the writer then opens our own empty file.
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
         yield tmp
         commit_file(tmp, final, durable)
     finally:
@@ -70,7 +73,10 @@ def make_durable_dirs(path: Path) -> None:
 
 
 def remove(path: Path) -> None:
-    """Delete a file or directory tree if it exists."""
+    """Delete a file or directory tree if it exists (a link itself, never what it points to).
+
+    Only for sdre's own temporary files and staging directories; what a result holds is
+    replaced through :mod:`sdre_cli.storage.directory`, which deletes only listed files."""
     path = Path(path)
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)

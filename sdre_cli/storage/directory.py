@@ -1,139 +1,148 @@
-"""Directories that sdre writes: marker, ownership, lock and staged commit.
+"""The one door for every write: what sdre may create, replace or delete, and how it commits.
 
-sdre never deletes what it did not write. Every directory it writes (a study,
-a report, a golden set) carries a marker file :data:`MARKER` (``.sdre.json``)
-with its kind and provenance. A directory counts as the tool's own when it has
-the marker or, for results written before markers existed, when its
-``runs.parquet`` (or a report's ``index.html`` beside ``summary.parquet``)
-carries the ``sdre`` provenance key. A target that is not the tool's own and
-not empty is refused, and left untouched.
+Every path that a command creates, replaces or deletes goes through this
+module, which alone decides. The rules:
 
-Replacing a result replaces only the entries the tool itself writes (for a
-study ``runs.parquet``, ``trajectories/``, ``tables/``, and ``report/`` when it
-is the tool's own); anything else in the directory stays.
+- **A target is new, or sdre's own for the same purpose**, proven by its marker
+  file :data:`MARKER` (``.sdre.json``): a study for a study, a report for a
+  report, a golden set for ``sdre regress --update``; for a single file
+  (``sdre rerun --out``) its Parquet provenance of the same kind. A directory
+  that is empty (but for sdre's lock or staging) counts as new.
+- **Every marker lists the entries its command wrote** (``entries``: file
+  paths relative to the directory). Replacing a result deletes exactly those
+  files and never one it did not write, inside ``tables/`` and
+  ``trajectories/`` too: a user's file left there stays (and readers ignore it).
+- **Older results** (schema 1-4, a marker without a list, or only a
+  ``runs.parquet`` with the ``sdre`` key) count as sdre's own for the known
+  entry names only (:func:`owned_entries`).
+- **Never inside another result's data**: no target below a study's
+  ``runs.parquet``, ``tables/``, ``trajectories/``, staging, marker or lock
+  (:func:`check_not_inside_data`).
+- **No link is followed** for the file or directory sdre creates or replaces,
+  nor for the lock or a marker; a link higher up the path stays allowed.
+  Paths are plain local paths: a URI (``file:/x``, ``s3://b``) is refused.
 
-One writer at a time: a writer holds an exclusive ``fcntl.flock`` on
-``DIR/.sdre.lock`` with its PID inside, and a reader (``sdre report``) a shared
-one. A second writer is refused with a one-line error naming the holder.
-
-A new result is built in a staging directory inside the target and moved in by
-:func:`commit_entries`, its ``last`` entry (``runs.parquet``, ``index.html``)
-last, with SIGINT and SIGTERM deferred for the few renames, and rolled back if a
-rename fails: the target holds either the old result or the new one (or, if the
-process is killed outright mid-commit, no whole result), never a mix that looks
-whole. Files are not fsynced: after a power cut the filesystem's own ordering
-decides what survives.
+A new result is built in a staging directory inside the target and moved in
+by :func:`commit_entries`. Its journal (:data:`JOURNAL`) is written, fsynced,
+before the first rename, so a kill at any moment of a commit is finished by the
+next writer that claims the directory (:func:`claimed`): the renames are
+replayed forward, never half kept. An error (not a kill) rolls the commit back:
+the old result stays as it was. SIGINT and SIGTERM wait for the few renames.
+One writer at a time: :class:`~sdre_cli.storage.lock.DirectoryLock`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import errno
-import fcntl
 import json
 import os
-import signal
-import threading
+import re
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import atomic_path, remove
-from sdre_cli.storage.parquet import META_KEY, provenance
+from sdre_cli.storage.atomic import atomic_path, fsync_path, remove, temp_name
+from sdre_cli.storage.lock import LOCK, DirectoryLock, pid_alive, signals_held
+from sdre_cli.storage.ownership import (
+    JOURNAL,
+    KINDS,
+    MARKER,
+    STAGING_NAME,
+    STUDY_STAGING,
+    is_empty,
+    owned_entries,
+    owner_kind,
+    read_json_nofollow,
+    read_marker,
+    safe_relative,
+    sdre_meta,
+)
+from sdre_cli.storage.parquet import provenance
 
-MARKER = ".sdre.json"
-STUDY_STAGING = ".study-staging"
-"""The staging directory of a study being written (:mod:`sdre_cli.storage.staging`)."""
-LOCK = ".sdre.lock"
-KINDS = ("study", "report", "golden")
-"""Kinds of directory the tool writes."""
+__all__ = [
+    "MARKER",
+    "LOCK",
+    "JOURNAL",
+    "STUDY_STAGING",
+    "DirectoryLock",
+    "signals_held",
+    "claimed",
+    "claimed_file",
+    "commit_entries",
+    "check_target",
+    "owner_kind",
+    "owned_entries",
+    "read_marker",
+    "write_marker",
+]
 
-_IGNORED_WHEN_EMPTY = {LOCK}
+DATA_ENTRIES = ("runs.parquet", "tables", "trajectories", STUDY_STAGING, MARKER, LOCK, JOURNAL)
+"""What of a study (or golden) directory is its data: no other result may be written inside it."""
+
+CUT_COMMIT = (
+    "a commit into it was cut short by a kill; the next `sdre montecarlo CONFIG --resume` "
+    "(or `sdre build-table CONFIG`) on it finishes it"
+)
+"""What a reader says of a directory whose commit a kill cut short (its journal is there)."""
+
+_TEMP = re.compile(r"^\..+\.tmp-(\d+)$")
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
+
+
+# ---------------------------------------------------------------- paths
+
+
+def check_local(path: Path, what: str) -> None:
+    """Refuse a path that is not a plain local one (a URI such as ``file:/x`` or ``s3://b/x``).
+
+    Raises
+    ------
+    StorageError
+        Naming the path.
+    """
+    text = os.fspath(path)
+    if not text:
+        raise StorageError(f"{what}: empty path")
+    if _URI.match(text) and not Path(text.split(":", 1)[0]).exists():
+        raise StorageError(f"{text}: looks like a URI; sdre writes only plain local paths (give /path or ./path)")
+    try:
+        Path.cwd()
+    except OSError:
+        if not os.path.isabs(text):
+            raise StorageError(f"{text}: the working directory no longer exists; give an absolute path") from None
+
+
+def check_not_inside_data(path: Path, what: str) -> None:
+    """Refuse ``path`` when it lies inside the data of an sdre result (a study's ``tables/``,
+    ``trajectories/``, ``runs.parquet``, staging, marker or lock; a report's files)."""
+    path = Path(os.path.abspath(path))
+    for parent in path.parents:
+        kind = owner_kind(parent)
+        if kind is None:
+            continue
+        first = path.relative_to(parent).parts[0]
+        data = first in DATA_ENTRIES or bool(STAGING_NAME.match(first)) or first.startswith(".staging")
+        if kind == "report":
+            data = data or first in {e.split("/", 1)[0] for e in owned_entries(parent)}
+        if data:
+            raise StorageError(
+                f"{path}: is inside the data of the sdre {kind} {parent} ({first}); sdre never writes into "
+                f"another result: choose another {what}"
+            )
 
 
 # ---------------------------------------------------------------- markers
 
 
-def write_marker(path: Path, kind: str, **fields: Any) -> None:
-    """Write ``path/.sdre.json``: the kind of directory, provenance and ``fields``."""
+def write_marker(path: Path, kind: str, entries: Iterable[str] = (), **fields: Any) -> None:
+    """Write ``path/.sdre.json``: the kind of directory, provenance, the ``entries`` it wrote and ``fields``."""
     if kind not in KINDS:
         raise ValueError(f"unknown directory kind {kind!r}")
+    record = provenance(kind=kind, entries=sorted(set(entries)), **fields)
     with atomic_path(Path(path) / MARKER) as tmp:
-        tmp.write_text(json.dumps(provenance(kind=kind, **fields), indent=1, sort_keys=True) + "\n")
-
-
-def read_marker(path: Path) -> dict[str, Any] | None:
-    """The marker of ``path``, or None when it has none (or an unreadable one)."""
-    try:
-        data = json.loads((Path(path) / MARKER).read_text())
-    except (OSError, ValueError, UnicodeDecodeError):
-        return None
-    return data if isinstance(data, dict) and data.get("kind") in KINDS else None
-
-
-def has_sdre_meta(file: Path) -> bool:
-    """True when ``file`` is a Parquet file whose schema carries the sdre provenance key."""
-    try:
-        return META_KEY in (pq.read_schema(file).metadata or {})
-    except (pa.ArrowException, OSError, ValueError):
-        return False
-
-
-def owner_kind(path: Path) -> str | None:
-    """The kind of sdre directory ``path`` is, or None when sdre did not write it.
-
-    Results written before markers existed are recognised by their files'
-    provenance: ``runs.parquet`` makes a study, ``index.html`` beside
-    ``summary.parquet`` a report.
-    """
-    path = Path(path)
-    if not path.is_dir():
-        return None
-    marker = read_marker(path)
-    if marker is not None:
-        return marker["kind"]
-    if has_sdre_meta(path / "runs.parquet"):
-        return "study"
-    if (path / STUDY_STAGING).is_dir():  # a study being written, or killed, before its first commit
-        return "study"
-    if (path / "index.html").is_file() and has_sdre_meta(path / "summary.parquet"):
-        return "report"
-    return None
-
-
-REPORT_FILES = ("index.html", "summary.md", "summary.csv", "summary.parquet", "table1.csv", "fig_*.png", "fig_*.svg")
-"""What a report written before markers existed holds of the tool's own (file patterns)."""
-
-
-def report_files(path: Path) -> list[str]:
-    """The files of a report directory that sdre wrote: those its marker lists, or for a report
-    written before markers existed, those of :data:`REPORT_FILES`."""
-    path = Path(path)
-    marker = read_marker(path)
-    if marker is not None and isinstance(marker.get("files"), list):
-        return [f for f in marker["files"] if isinstance(f, str) and "/" not in f and f not in ("", ".", "..")]
-    if not path.is_dir():
-        return []
-    return sorted({p.name for pattern in REPORT_FILES for p in path.glob(pattern) if p.is_file()})
-
-
-def remove_if_empty(path: Path) -> None:
-    """``rmdir`` a directory of ours once nothing but our lock file is left in it."""
-    if Path(path).is_dir() and is_empty(path):
-        _undo([Path(path)])
-
-
-def is_empty(path: Path) -> bool:
-    """True when ``path`` holds nothing but (possibly) our lock file and staging directories."""
-    return all(p.name in _IGNORED_WHEN_EMPTY or _is_staging(p.name) for p in Path(path).iterdir())
-
-
-def _is_staging(name: str) -> bool:
-    return name.startswith(".staging-") and name.removeprefix(".staging-").isdigit()
+        tmp.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
 def check_target(path: Path, kinds: tuple[str, ...], what: str) -> str | None:
@@ -144,9 +153,13 @@ def check_target(path: Path, kinds: tuple[str, ...], what: str) -> str | None:
     Raises
     ------
     StorageError
-        One line naming the directory, when it is not the tool's own.
+        One line naming the directory, when it is not a place sdre may write the ``what``.
     """
     path = Path(path)
+    check_local(path, "--out")
+    if path.is_symlink():
+        raise StorageError(f"{path}: is a symbolic link; sdre writes no {what} through a link: give the real path")
+    check_not_inside_data(path, "--out")
     if not path.exists():
         return None
     if not path.is_dir():
@@ -178,7 +191,7 @@ def make_dirs(path: Path) -> list[Path]:
     path = Path(path)
     missing = []
     p = path
-    while not p.exists() and p != p.parent:
+    while not p.exists() and not p.is_symlink() and p != p.parent:
         missing.append(p)
         p = p.parent
     missing.reverse()
@@ -187,13 +200,10 @@ def make_dirs(path: Path) -> list[Path]:
         for d in missing:
             d.mkdir()
             created.append(d)
-    except FileExistsError:
-        if not path.is_dir():
-            _undo(created, our_lock=False)
-            raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
-    except NotADirectoryError:
+    except (FileExistsError, NotADirectoryError):
         _undo(created, our_lock=False)
-        raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
+        if not path.is_dir():
+            raise StorageError(f"{path}: cannot create output directory: a file is in the way") from None
     except OSError as exc:
         _undo(created, our_lock=False)
         raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
@@ -202,11 +212,8 @@ def make_dirs(path: Path) -> list[Path]:
 
 def _undo(created: list[Path], our_lock: bool = True) -> None:
     """Remove the directories this process created, innermost first (with our lock file in them,
-    when ``our_lock``: only while we hold it).
-
-    Only ever ``rmdir``: a directory that holds anything else (another
-    process's work, its lock) stays.
-    """
+    when ``our_lock``: only while we hold it). Only ever ``rmdir``: a directory that holds anything
+    else (another process's work, its lock) stays."""
     for d in reversed(created):
         if our_lock:
             with contextlib.suppress(OSError):
@@ -215,88 +222,46 @@ def _undo(created: list[Path], our_lock: bool = True) -> None:
             d.rmdir()
 
 
-# ---------------------------------------------------------------- locking
+def remove_if_empty(path: Path) -> None:
+    """``rmdir`` a directory of ours once nothing but our lock file is left in it."""
+    if Path(path).is_dir() and not Path(path).is_symlink() and is_empty(path):
+        _undo([Path(path)])
 
 
-class DirectoryLock:
-    """An ``fcntl.flock`` on ``DIR/.sdre.lock``: exclusive for a writer (its PID inside), shared for a reader.
+def remove_dead_temporaries(path: Path) -> list[Path]:
+    """Delete the temporary files (``.<name>.tmp-<pid>``) that a killed writer left directly in ``path``."""
+    gone = []
+    for p in Path(path).glob(".*.tmp-*"):
+        m = _TEMP.match(p.name)
+        if m and not pid_alive(int(m.group(1))) and (p.is_file() or p.is_symlink()):
+            remove(p)
+            gone.append(p)
+    return gone
 
-    Never waits: a held lock is refused at once with a one-line
-    :class:`StorageError`. A reader of a directory it cannot write (read-only
-    results) proceeds without a lock.
+
+@dataclass
+class Claim:
+    """A directory claimed for writing (:func:`claimed`).
+
+    Attributes
+    ----------
+    path : Path
+    recovered : bool
+        Whether a commit that a kill had cut short was finished on claiming.
     """
 
-    def __init__(self, path: Path, exclusive: bool, what: str):
-        self.path = Path(path)
-        self.exclusive = exclusive
-        self.what = what
-        self.fd: int | None = None
-
-    def __enter__(self) -> DirectoryLock:
-        lock = self.path / LOCK
-        try:
-            self.fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            if self.exclusive:
-                raise StorageError(f"{self.path}: cannot write here: {exc.strerror}") from None
-            try:  # a read-only study: lock if a lock file is there, else go on without
-                self.fd = os.open(lock, os.O_RDONLY)
-            except OSError:
-                return self
-        try:
-            fcntl.flock(self.fd, (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
-        except OSError as exc:
-            holder = self._holder()
-            os.close(self.fd)
-            self.fd = None
-            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise StorageError(f"{self.path}: cannot lock {LOCK}: {exc.strerror}") from None
-            who = f"sdre process {holder}" if holder else "another sdre process (a report reading it)"
-            raise StorageError(f"{self.path}: in use by {who}; wait for it to finish, {self.what}") from None
-        try:
-            same = os.fstat(self.fd).st_ino == os.stat(lock).st_ino
-        except OSError:
-            same = False
-        if not same:  # the lock file was removed (with its directory) while we opened it
-            os.close(self.fd)
-            self.fd = None
-            raise StorageError(f"{self.path}: in use by another sdre process; wait for it to finish, {self.what}")
-        if self.exclusive:
-            os.ftruncate(self.fd, 0)
-            os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-        return self
-
-    def _holder(self) -> str:
-        try:
-            text = os.pread(self.fd, 32, 0).decode().strip()
-        except (OSError, UnicodeDecodeError):
-            return ""
-        if not text.isdigit():
-            return ""
-        try:  # a writer killed outright leaves its PID behind
-            os.kill(int(text), 0)
-        except ProcessLookupError:
-            return ""
-        except (PermissionError, OverflowError):
-            pass
-        return text
-
-    def __exit__(self, *exc) -> None:
-        if self.fd is None:
-            return
-        with contextlib.suppress(OSError):
-            if self.exclusive:
-                os.ftruncate(self.fd, 0)
-        os.close(self.fd)
-        self.fd = None
+    path: Path
+    recovered: bool = False
 
 
 @contextlib.contextmanager
-def claimed(path: Path, kinds: tuple[str, ...], what: str) -> Iterator[Path]:
+def claimed(path: Path, kinds: tuple[str, ...], what: str, recover: bool = True) -> Iterator[Claim]:
     """Claim ``path`` for writing a ``what``: check it is ours (or new), create it, lock it exclusively.
 
-    On an error or Ctrl-C inside the block, the directories this call created
-    are removed again, so an error leaves no empty directories behind.
+    With ``recover``, a commit that a kill cut short is finished first (its journal replayed)
+    and the temporary files of dead writers are removed. On an error or Ctrl-C inside the block,
+    the directories this call created are removed again, so an error leaves no empty
+    directories behind.
 
     Raises
     ------
@@ -312,14 +277,59 @@ def claimed(path: Path, kinds: tuple[str, ...], what: str) -> Iterator[Path]:
     except BaseException:
         _undo(created, our_lock=False)  # rmdir only: the holder's lock file keeps the directory
         raise
+    failed: tuple = (None, None, None)
     try:
         check_target(path, kinds, what)  # again, now that no other writer can change it
-        yield path
-    except BaseException:
+        claim = Claim(path)
+        if recover:
+            claim.recovered = finish_cut_commit(path)
+            remove_dead_temporaries(path)
+            remove_dead_staging(path)
+        yield claim
+    except BaseException as exc:
+        failed = (type(exc), exc, exc.__traceback__)
         _undo(created)  # still holding the lock, so no other writer is inside
         raise
     finally:
-        lock.__exit__(None, None, None)
+        lock.__exit__(*failed)
+
+
+@contextlib.contextmanager
+def claimed_file(path: Path, kind: str, what: str) -> Iterator[Path]:
+    """Claim the single file ``path`` for writing (``sdre rerun --out``); yields a temporary path
+    that is renamed to ``path`` when the block succeeds.
+
+    ``path`` must be new, or a regular file (not a link) whose sdre provenance has this ``kind``,
+    and must not lie inside the data of an sdre result. Missing parent directories are created
+    (and removed again on failure).
+
+    Raises
+    ------
+    StorageError
+        One line naming the file, when sdre may not write it.
+    """
+    path = Path(path)
+    check_local(path, what)
+    check_not_inside_data(path, what)
+    if path.is_symlink():
+        raise StorageError(f"{path}: is a symbolic link; sdre replaces no file through a link: choose another {what}")
+    if path.exists():
+        if path.is_dir():
+            raise StorageError(f"{path}: is a directory; {what} names the Parquet file to write")
+        if not path.is_file():
+            raise StorageError(f"{path}: is not a regular file (a device, FIFO or socket); choose another {what}")
+        meta = sdre_meta(path)
+        if meta is None or meta.get("kind") != kind:
+            raise StorageError(
+                f"{path}: not a file sdre wrote for {what} ({kind}); refusing to replace it: choose another {what}"
+            )
+    created = make_dirs(path.parent)
+    try:
+        with atomic_path(path) as tmp:
+            yield tmp
+    except BaseException:
+        _undo(created, our_lock=False)
+        raise
 
 
 # ---------------------------------------------------------------- staging and commit
@@ -336,44 +346,94 @@ def staging_dir(parent: Path, prefix: str = ".staging") -> Path:
     return staging
 
 
-def remove_dead_staging(parent: Path, prefix: str = ".staging") -> list[Path]:
-    """Delete ``parent/<prefix>-<pid>`` directories whose process is gone (killed outright); returns them."""
+def remove_dead_staging(parent: Path, prefix: str | None = None) -> list[Path]:
+    """Delete the staging directories (``<prefix>-<pid>``; any sdre staging name when None) of
+    processes that are gone (killed outright) directly in ``parent``; returns them. A staging
+    directory that a pending commit journal names is kept: the commit is finished, not dropped."""
+    pending = _read_journal(Path(parent))
+    keep = pending.get("staging") if isinstance(pending, dict) else None
     gone = []
-    for p in Path(parent).glob(f"{prefix}-*"):
-        pid = p.name.rsplit("-", 1)[1]
-        if not pid.isdigit():
+    pattern = f"{prefix}-*" if prefix is not None else ".*staging-*"
+    for p in Path(parent).glob(pattern):
+        if p.name == keep or not STAGING_NAME.match(p.name) or p.is_symlink() or not p.is_dir():
             continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
+        if not pid_alive(int(p.name.rsplit("-", 1)[1])):
             remove(p)
             gone.append(p)
-        except (PermissionError, OverflowError):  # pragma: no cover - alive, another user's
-            pass
     return gone
 
 
-@contextlib.contextmanager
-def signals_held() -> Iterator[None]:
-    """Defer SIGINT and SIGTERM until the block ends (main thread only).
+def _read_journal(target: Path) -> Any:
+    if not (target / JOURNAL).exists() and not (target / JOURNAL).is_symlink():
+        return None
+    return read_json_nofollow(target / JOURNAL) or {"corrupt": True}
 
-    A handler records the signal and it is raised again after the block. (A
-    thread signal mask would not do: the signal goes to any thread that does
-    not block it, and Python then interrupts the main thread anyway.)
+
+def commit_pending(target: Path) -> bool:
+    """Whether a commit into ``target`` was cut short by a kill (its journal is there)."""
+    return _read_journal(Path(target)) is not None
+
+
+def _journal_plan(target: Path, journal: Any) -> tuple[Path, list[str], str | None, list[str], dict | None]:
+    ok = isinstance(journal, dict) and isinstance(journal.get("staging"), str)
+    ok = ok and bool(STAGING_NAME.match(journal["staging"]) or journal["staging"] == STUDY_STAGING)
+    entries, replace = (journal.get("entries"), journal.get("replace")) if ok else (None, None)
+    last, marker = (journal.get("last"), journal.get("marker")) if ok else (None, None)
+    ok = ok and isinstance(entries, list) and isinstance(replace, list) and all(map(safe_relative, entries + replace))
+    ok = ok and (last is None or (safe_relative(last) and last in entries))
+    ok = ok and (marker is None or (isinstance(marker, dict) and marker.get("kind") in KINDS))
+    if not ok:
+        raise StorageError(
+            f"{target / JOURNAL}: the journal of a commit a kill cut short is unreadable; "
+            "remove it by hand, then rerun with --overwrite"
+        )
+    return target / journal["staging"], entries, last, replace, marker
+
+
+def finish_cut_commit(target: Path) -> bool:
+    """Replay the commit a kill cut short in ``target`` (its journal), forward; True if there was one.
+
+    Idempotent: a staged entry still in the staging directory has not moved yet (whatever is
+    under its final name is old, and goes); one no longer there has.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list[int] = []
-    held = (signal.SIGINT, signal.SIGTERM)
-    old = {sig: signal.signal(sig, lambda signum, frame: pending.append(signum)) for sig in held}
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-        for sig in pending:
-            signal.raise_signal(sig)
+    target = Path(target)
+    journal = _read_journal(target)
+    if journal is None:
+        return False
+    staging, entries, last, replace, marker = _journal_plan(target, journal)
+    with signals_held():
+        new = set(entries)
+        for rel in replace:
+            if rel not in new or (staging / rel).exists():
+                _unlink(target / rel)
+        for rel in [e for e in entries if e != last] + ([last] if last else []):
+            if rel == last and marker is not None:
+                write_marker(target, **marker)
+            src = staging / rel
+            if src.exists():
+                (target / rel).parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, target / rel)
+        if last is None and marker is not None:
+            write_marker(target, **marker)
+        _prune_dirs(target, replace)
+        remove(staging)
+        _unlink(target / JOURNAL)
+    return True
+
+
+def _unlink(path: Path) -> None:
+    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+        if path.is_dir() and not path.is_symlink():
+            return  # entries are files: a directory in the way is not ours to delete
+        path.unlink()
+
+
+def _prune_dirs(target: Path, removed: Iterable[str]) -> None:
+    """``rmdir`` the now empty directories that held removed entries (innermost first)."""
+    dirs = {p for rel in removed for p in Path(rel).parents if p != Path(".")}
+    for d in sorted(dirs, key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):
+            (target / d).rmdir()
 
 
 def commit_entries(
@@ -381,55 +441,71 @@ def commit_entries(
     staging: Path,
     entries: Iterable[str],
     last: str | None = None,
-    drop: Iterable[str] = (),
+    replace: Iterable[str] = (),
     marker: dict[str, Any] | None = None,
+    keep: Iterable[str] = (),
+    make: Iterable[str] = (),
 ) -> None:
-    """Move the staged ``entries`` (files or directories) into ``target``, replacing old ones.
+    """Move the staged files ``entries`` (paths relative to ``staging``) into ``target``.
 
-    The old ``last`` goes first, so that the target never looks whole while it
-    is half replaced; the marker (``{"kind": ..., **fields}``) is written just
-    before the new ``last`` moves in. ``drop`` names old entries (paths
-    relative to ``target``, the tool's own) to delete that have no
-    replacement. Every old entry is first moved into ``staging`` (the caller's
-    removal of ``staging`` deletes them); if anything fails, the old entries
-    are moved back, so a failed commit leaves the old result as it was.
-    SIGINT and SIGTERM wait until the commit is done or undone.
+    ``replace`` lists the old files (relative to ``target``, the tool's own: see
+    :func:`owned_entries`) that go; the old ``last`` goes first and the new ``last``
+    (``runs.parquet``, ``index.html``) moves in last, so the target never looks whole
+    while it is half replaced. The marker (``{"kind": ..., **fields}``) is written
+    just before, listing the new entries and those of ``keep`` (old entries that stay).
+    ``make`` names directories to create (``trajectories/`` of a study that keeps none).
+    The journal makes a kill recoverable (:func:`finish_cut_commit`); an error moves
+    the old files back, so a failed commit leaves the old result as it was. The
+    staging directory is removed at the end.
     """
     target, staging = Path(target), Path(staging)
-    entries = [e for e in entries if e != last]
-    old_names = ([last] if last is not None else []) + list(drop) + entries + ([MARKER] if marker else [])
-    for name in entries + ([last] if last is not None else []):
-        if not (staging / name).exists():
-            raise StorageError(f"{staging / name}: staged entry missing; nothing was replaced")
+    entries = [e for e in entries if e != last] + ([last] if last is not None else [])
+    replace = list(dict.fromkeys(([last] if last is not None else []) + list(replace)))
+    for rel in entries:
+        if not (staging / rel).is_file():
+            raise StorageError(f"{staging / rel}: staged entry missing; nothing was replaced")
+    if marker is not None:
+        marker = {**marker, "entries": sorted(set(entries) | set(keep))}
+    plan = {"staging": staging.name, "entries": entries, "last": last, "replace": replace, "marker": marker}
     backups: list[tuple[Path, Path]] = []
     placed: list[str] = []
+    made: list[Path] = []
     with signals_held():
+        with atomic_path(target / JOURNAL, durable=True) as tmp:
+            tmp.write_text(json.dumps(plan, sort_keys=True) + "\n")
         try:
-            for i, name in enumerate(old_names):
-                old = target / name
-                if old.exists() or old.is_symlink():
+            for i, rel in enumerate(replace + ([MARKER] if marker is not None else [])):
+                old = target / rel
+                if (old.is_file() or old.is_symlink()) and not (old.is_dir() and not old.is_symlink()):
                     backup = staging / f".old-{i}"
                     os.replace(old, backup)
                     backups.append((old, backup))
-            for name in entries:
-                os.replace(staging / name, target / name)
-                placed.append(name)
-            if marker is not None:
+            for rel in [*make, *{str(Path(e).parent) for e in entries if Path(e).parent != Path(".")}]:
+                made += make_dirs(target / rel)
+            for rel in entries:
+                if rel == last and marker is not None:
+                    write_marker(target, **marker)
+                os.replace(staging / rel, target / rel)
+                placed.append(rel)
+            if last is None and marker is not None:
                 write_marker(target, **marker)
-            if last is not None:
-                os.replace(staging / last, target / last)
         except BaseException:
-            if last is not None:
-                remove(target / last)
-            if marker is not None:
-                remove(target / MARKER)
-            for name in placed:
+            for rel in reversed(placed):
                 with contextlib.suppress(OSError):
-                    os.replace(target / name, staging / name)
+                    os.replace(target / rel, staging / rel)
+            if marker is not None and not any(old == target / MARKER for old, _ in backups):
+                _unlink(target / MARKER)
             for old, backup in reversed(backups):
                 with contextlib.suppress(OSError):
                     os.replace(backup, old)
+            _undo(made, our_lock=False)
+            _unlink(target / JOURNAL)
             raise
+        _prune_dirs(target, [r for r in replace if r not in set(entries)])
+        remove(staging)
+        _unlink(target / JOURNAL)
+        with contextlib.suppress(OSError):
+            fsync_path(target)
 
 
 @contextlib.contextmanager
@@ -444,3 +520,6 @@ def storage_errors(what: Path | str) -> Iterator[None]:
         where = getattr(exc, "filename", None) or what
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise StorageError(f"{where}: cannot write: {exc.strerror or text}") from None
+
+
+__all__ += ["temp_name", "remove_if_empty", "remove_dead_staging", "staging_dir", "storage_errors", "Claim"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,12 @@ def write_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = Non
         _write(tmp, table, meta)
 
 
+def write_parquet_to(tmp: Path, table: pa.Table, meta: dict[str, Any] | None = None) -> None:
+    """Write ``table`` into the temporary file ``tmp`` that a claim of the door handed out
+    (:func:`~sdre_cli.storage.directory.claimed_file`), which renames it when whole."""
+    _write(Path(tmp), table, meta)
+
+
 def stage_parquet(path: Path, table: pa.Table, meta: dict[str, Any] | None = None) -> Path:
     """Write ``table`` as :func:`write_parquet` does, but under the temporary name of ``path``, and
     return that name: :func:`~sdre_cli.storage.atomic.commit_file` renames it, maybe on another
@@ -61,9 +68,11 @@ def _write(path: Path, table: pa.Table, meta: dict[str, Any] | None) -> None:
     # writes about 3x faster; dictionaries only pay off for strings.
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     strings = [f.name for f in table.schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-    pq.write_table(
-        table, path, compression=COMPRESSION, use_dictionary=strings or False, use_byte_stream_split=floats or False
-    )
+    # A file of our own opened by hand: pyarrow would read a path string such as ``file:/x`` as a URI.
+    with pa.OSFile(os.fspath(path), mode="wb") as sink:
+        pq.write_table(
+            table, sink, compression=COMPRESSION, use_dictionary=strings or False, use_byte_stream_split=floats or False
+        )
 
 
 def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:

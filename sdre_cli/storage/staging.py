@@ -34,7 +34,7 @@ import pyarrow.parquet as pq
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
-from sdre_cli.storage.directory import STUDY_STAGING
+from sdre_cli.storage.ownership import STUDY_STAGING
 from sdre_cli.storage.parquet import stage_parquet
 from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA
 from sdre_cli.study.montecarlo import TaskResult

@@ -139,9 +139,11 @@ def plan_tasks(cfg: StudyConfig, done: Container[tuple[str, str, str, int]] = ()
                     yield task
 
 
-def run_one(context: StudyContext, case: str, controller: str, level: str, run: int) -> tuple[dict, RunResult]:
+def run_one(
+    context: StudyContext, case: str, controller: str, level: str, run: int, keep: bool | None = None
+) -> tuple[dict, RunResult]:
     """One run of a scenario: draw its inertia (and initial state), simulate; its row and result
-    (with the torques only when the run keeps its trajectory, :meth:`StudyContext.keeps`)."""
+    (with the trajectory only when the run keeps it, :meth:`StudyContext.keeps`, or ``keep``)."""
     lv = context.levels[level]
     scenario = context.scenario
     I_t, redraws, sigma0, omega0 = sample_run(
@@ -149,7 +151,9 @@ def run_one(context: StudyContext, case: str, controller: str, level: str, run: 
     )
     if lv.has_initial_dispersion and run > 0:
         scenario = dataclasses.replace(scenario, sigma0=sigma0, omega0_rad_s=omega0)
-    res = context.controllers[(case, controller)].simulate(scenario, I_t, keep_trajectory=context.keeps(run))
+    res = context.controllers[(case, controller)].simulate(
+        scenario, I_t, keep_trajectory=context.keeps(run) if keep is None else keep
+    )
     row = {
         "case": case,
         "controller": controller,
