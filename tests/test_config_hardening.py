@@ -238,9 +238,32 @@ def test_recursive_alias(tmp_path):
 def test_deep_nesting(tmp_path, opener):
     p = _write(tmp_path, "name: " + opener * 100_000)
     t0 = time.perf_counter()
-    _load_error(p, "not valid YAML at line 1", "nested more than 100 levels deep")
+    # The sentence is sdre's whichever of its checks or libyaml's (PyYAML >= 6.0.5 stops at
+    # 1000 levels while scanning ahead) sees the depth first.
+    msg = _load_error(p, "not valid YAML at line 1", "nested more than 100 levels deep")
+    assert msg.startswith(f"{p}: "), msg
     assert time.perf_counter() - t0 < 5
-    _cli_refuses(tmp_path, p, "nested more than 100 levels")
+    _cli_refuses(tmp_path, p, str(p), "nested more than 100 levels deep")
+
+
+@pytest.mark.parametrize("depth", [101, 999, 1001, 5000])
+def test_nesting_past_the_limit_gets_one_sentence(tmp_path, depth):
+    """Just past sdre's limit, at and past libyaml's: the same sentence, line and file."""
+    for text in ("x: 1\nname: " + "[" * depth + "]" * depth, "x: 1\nname: " + "{a: " * depth + "}" * depth):
+        p = _write(tmp_path, text)
+        _load_error(p, f"{p}: not valid YAML at line 2", "nested more than 100 levels deep")
+
+
+def test_nesting_at_the_limit_is_yaml(tmp_path):
+    # 100 levels below the top mapping's value: the YAML is fine (the field then is not).
+    p = _write(tmp_path, "name: " + "[" * 99 + "]" * 99)
+    _load_error(p, f"{p}: name: must be")
+
+
+def test_aliases_and_anchors_in_our_words(tmp_path):
+    _load_error(_write(tmp_path, "a: *nope\n"), "not valid YAML at line 1, column 4: undefined alias *nope")
+    dup = _write(tmp_path, "a: &x 1\nb: &x 2\n")
+    _load_error(dup, "not valid YAML at line 2, column 4: duplicate anchor &x (first at line 1)")
 
 
 def test_deep_block_nesting(tmp_path):
@@ -283,7 +306,7 @@ def test_duplicate_key_in_cli(tmp_path):
         (_set_line("seed", "s" * 900_000), ["montecarlo.seed: must be a non-negative integer"]),
         (_set_line("horizon_s", "[" + ", ".join(["x"] * 200_000) + "]"), ["not valid YAML", "more than 100000 nodes"]),
         (_set_line("horizon_s", "!" + "t" * 900_000 + " 3"), ["not valid YAML at line"]),
-        (_set_line("horizon_s", "*" + "u" * 900_000), ["not valid YAML at line", "found undefined alias"]),
+        (_set_line("horizon_s", "*" + "u" * 900_000), ["not valid YAML at line", "undefined alias *uuu", "..."]),
         (_set_line("sigma", "[" + "9" * 999 + ", 0, 0]"), ["initial_state.sigma[0]: must be a finite number"]),
     ],
     ids=["long-name", "escaped-newlines", "long-key", "long-seed", "long-list", "long-tag", "long-alias", "999-digits"],

@@ -1045,6 +1045,8 @@ _BAD_VALUE_ERRORS = (ValueError, TypeError, ArithmeticError, AttributeError, Loo
 """What PyYAML's safe constructors raise on a malformed value besides :class:`yaml.YAMLError`
 (``!!int zz``: ValueError, ``!!timestamp x``: AttributeError, ``2001-13-45``: ValueError)."""
 
+_TOO_DEEP = f"nested more than {MAX_YAML_DEPTH} levels deep"
+
 _FLOAT_WITHOUT_DOT = re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$")
 """YAML 1.2 floats that YAML 1.1 (PyYAML) reads as strings: ``1e-7``, ``2E5``, ``1.0e300``."""
 
@@ -1091,7 +1093,18 @@ class _Loader(yaml.composer.Composer, *_PARSER_BASES, yaml.constructor.SafeConst
             raise yaml.composer.ComposerError(None, None, f"more than {MAX_YAML_NODES} nodes", mark)
         if self._depth >= MAX_YAML_DEPTH:
             mark = self.peek_event().start_mark
-            raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep", mark)
+            raise yaml.composer.ComposerError(None, None, _TOO_DEEP, mark)
+        # The alias and anchor checks are this module's, before PyYAML's own, so the
+        # sentence does not depend on the PyYAML release.
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent) and event.anchor not in self.anchors:
+            raise yaml.composer.ComposerError(
+                None, None, f"undefined alias *{_cut(str(event.anchor), 60)}", event.start_mark
+            )
+        if not isinstance(event, yaml.AliasEvent) and event.anchor is not None and event.anchor in self.anchors:
+            first = self.anchors[event.anchor].start_mark.line + 1
+            problem = f"duplicate anchor &{_cut(str(event.anchor), 60)} (first at line {first})"
+            raise yaml.composer.ComposerError(None, None, problem, event.start_mark)
         self._depth += 1
         try:
             return super().compose_node(parent, index)
@@ -1216,12 +1229,14 @@ def parse_yaml(text: str, source: str = "<config>") -> Any:
         mark = exc.problem_mark or exc.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = exc.problem or exc.context or "malformed"
-        if exc.problem and exc.context:
+        if isinstance(exc, yaml.scanner.ScannerError) and "nesting depth" in (exc.problem or ""):
+            # libyaml >= 0.2.6 (PyYAML >= 6.0.5) scans ahead and stops at its own limit of
+            # 1000 levels, before the composer's check of MAX_YAML_DEPTH sees the nodes:
+            # past 1000 levels the file is past ours too, so it gets this module's sentence.
+            problem = _TOO_DEEP
+        elif exc.problem and exc.context:
             started = f" at line {exc.context_mark.line + 1}" if exc.context_mark else ""
-            if exc.problem == "second occurrence":  # the composer's duplicate anchor
-                problem = f"{exc.context.removesuffix('; first occurrence')} (first{started})"
-            else:
-                problem = f"{exc.problem} ({exc.context}{started})"
+            problem = f"{exc.problem} ({exc.context}{started})"
         raise ConfigError(f"{source}: not valid YAML{where}: {_cut(problem, 150)}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {_cut(str(exc), 150)}") from None
