@@ -7,6 +7,7 @@ Bad input (a :class:`~sdre_cli.errors.SdreError`) prints one line,
 from __future__ import annotations
 
 import atexit
+import errno
 import functools
 import os
 import sys
@@ -15,16 +16,203 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+import typer.core
 
 from sdre_cli.errors import SdreError, UsageError
 from sdre_cli.report.text import fmt_value, text_table
 
+try:  # typer >= 0.22 parses with its own copy of click
+    from typer._click import exceptions as _click_errors
+except ImportError:  # pragma: no cover - typer on click
+    from click import exceptions as _click_errors
+
+
+def _usage_line(exc) -> str:
+    """A click usage error (unknown option, bad or missing value) as one line naming the option."""
+    ctx = getattr(exc, "ctx", None)
+    see = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+    param = getattr(exc, "param", None)
+    where = None
+    if param is not None:
+        opts = [o for o in getattr(param, "opts", []) if o.startswith("-")]
+        where = "/".join(opts) if opts else (param.metavar or (param.name or "argument").upper())
+    message = " ".join(str(exc.message).split())
+    if isinstance(exc, _click_errors.MissingParameter) and where is not None:
+        return f"{where}: missing{see}"
+    if isinstance(exc, _click_errors.NoSuchOption):
+        maybe = getattr(exc, "possibilities", None)
+        hint = f"; did you mean {', '.join(sorted(maybe))}?" if maybe else ""
+        return f"{exc.option_name}: no such option{hint}{see}"
+    if isinstance(exc, _click_errors.BadParameter) and where is not None:
+        return f"{where}: {message}{see}"
+    return f"{message}{see}"
+
+
+EXIT_OUTPUT_GONE = 141
+"""Exit status when stdout or stderr is closed or its reader has gone (``| head``): 128 + SIGPIPE,
+the status of a coreutils command killed by the signal, so a shell pipeline reads it the same way."""
+
+
+class _OutputGone(Exception):
+    """stdout or stderr cannot be written (closed, or a pipe whose reader exited).
+
+    Not an :class:`OSError`, so that no handler of the user's paths mistakes it for one.
+    """
+
+
+class _Stream:
+    """A text stream whose broken pipe raises :class:`_OutputGone` (``None``: a closed stream)."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        if self._stream is None:
+            raise _OutputGone
+        try:
+            return self._stream.write(text)
+        except (BrokenPipeError, ValueError) as exc:  # ValueError: the stream was closed
+            raise _OutputGone from exc
+        except OSError as exc:
+            if exc.errno == errno.EBADF:
+                raise _OutputGone from exc
+            raise
+
+    def flush(self) -> None:
+        if self._stream is None:
+            return
+        try:
+            self._stream.flush()
+        except (BrokenPipeError, ValueError) as exc:
+            raise _OutputGone from exc
+        except OSError as exc:
+            if exc.errno == errno.EBADF:
+                raise _OutputGone from exc
+            raise
+
+    def isatty(self) -> bool:
+        return self._stream is not None and self._stream.isatty()
+
+    def __getattr__(self, name: str):
+        if self._stream is None:
+            raise AttributeError(name)
+        return getattr(self._stream, name)
+
+
+def _guard_std_streams() -> None:
+    """Make a closed stdout or a broken pipe end the command quietly with :data:`EXIT_OUTPUT_GONE`.
+
+    A closed descriptor 0, 1 or 2 gets ``/dev/null``, so that no file sdre opens takes
+    its number (a worker or a C library writing to "stdout" would write into it).
+    Then a write to a closed stdout, or to either stream once its reader has gone,
+    raises :class:`_OutputGone`. A closed stderr drops the diagnostics and lets the
+    command run.
+    """
+    import fcntl
+
+    closed = {}
+    for fd in (0, 1, 2):
+        try:
+            # A read-only descriptor 1 or 2 counts as closed: a launcher (a shell script
+            # run with the descriptor closed) can leave its own file there.
+            closed[fd] = fd > 0 and fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_ACCMODE == os.O_RDONLY
+        except OSError:
+            closed[fd] = True
+        if closed[fd]:
+            new = os.open(os.devnull, os.O_RDWR)
+            if new != fd:
+                os.dup2(new, fd)
+                os.close(new)
+    sys.stdout = _Stream(None if closed[1] or sys.stdout is None else sys.stdout)
+    sys.stderr = _Stream(open(os.devnull, "w") if closed[2] or sys.stderr is None else sys.stderr)
+
+
+class _OneLineGroup(typer.core.TyperGroup):
+    """The command group, whose parse errors are one ``error:`` line and exit status 2 (not a Rich box),
+    and whose lost stdout or stderr ends it with :data:`EXIT_OUTPUT_GONE`."""
+
+    def get_help_option(self, ctx):
+        return _flag_help_option(super().get_help_option(ctx))
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            code = self._main(args, prog_name, complete_var, **extra)
+        except _OutputGone:
+            code = EXIT_OUTPUT_GONE
+        if not standalone_mode:
+            return code
+        sys.exit(code)
+
+    def _main(self, args, prog_name, complete_var, **extra) -> int:
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _click_errors.NoArgsIsHelpError:
+            return 2  # the help is printed already
+        except _click_errors.UsageError as exc:
+            _say(f"error: {_usage_line(exc)}")
+            return 2
+        except _click_errors.ClickException as exc:
+            _say(f"error: {' '.join(exc.format_message().split())}")
+            return exc.exit_code
+        except typer.Abort:
+            return 1
+        return code if isinstance(code, int) else 0
+
+
+class _Command(typer.core.TyperCommand):
+    """A command whose help reads as the README's command table: ``CONFIG``, not ``{CONFIG}``,
+    and no ``<bool>`` after ``--help``."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        # typer >= 0.22 writes a required argument as {CONFIG}.
+        return [p[1:-1] if p.startswith("{") and p.endswith("}") else p for p in super().collect_usage_pieces(ctx)]
+
+    def get_help_option(self, ctx):
+        return _flag_help_option(super().get_help_option(ctx))
+
+
+def _flag_help_option(option):
+    if option is not None:
+        option.metavar = _FLAG
+    return option
+
+
+_FLAG = ""
+"""The metavar of a flag: nothing (typer >= 0.22 would show ``<bool>``)."""
+
+_STUDY_DIR_DEFAULT = "results/<study name>"
+"""How ``--help`` shows a default computed from the config (typer puts it in ``[default: ...]``)."""
+
+
 app = typer.Typer(
+    cls=_OneLineGroup,
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     help="Batch studies of SDRE attitude control with Modified Rodrigues Parameters (Doruk).",
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from sdre_cli import __version__
+
+        print(f"sdre {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False,
+        "--version",
+        metavar=_FLAG,
+        is_eager=True,
+        callback=_print_version,
+        help="Print the version (sdre X.Y.Z) and exit.",
+    ),
+) -> None:
+    """Batch studies of SDRE attitude control with Modified Rodrigues Parameters (Doruk)."""
 
 
 def _say(msg: str) -> None:
@@ -70,12 +258,16 @@ def _say_if_compiling() -> None:
         _say("compiling the simulation kernel, once per machine, about 20 s")
 
 
-@app.command("build-table")
+@app.command("build-table", cls=_Command)
 @_guarded
 def build_table(
-    config: Path = typer.Argument(..., help="Study config (YAML)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
-    rebuild: bool = typer.Option(False, "--rebuild", help="Solve every table afresh, even when a stored one matches."),
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Study config (YAML)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", metavar="DIR", show_default=_STUDY_DIR_DEFAULT, help="Study directory."
+    ),
+    rebuild: bool = typer.Option(
+        False, "--rebuild", metavar=_FLAG, help="Solve every table afresh, even when a stored one matches."
+    ),
 ) -> None:
     """Solve and validate the SDRE gain table of every case (and table controller); write
     DIR/tables/<case>--<controller>.parquet.
@@ -132,15 +324,19 @@ def build_table(
     _say(f"committed {len(rows)} tables to {tables_dir} in {time.perf_counter() - t0:.2f} s")
 
 
-@app.command("simulate")
+@app.command("simulate", cls=_Command)
 @_guarded
 def simulate(
-    config: Path = typer.Argument(..., help="Study config (YAML)."),
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Study config (YAML)."),
     tables: Optional[Path] = typer.Option(
-        None, "--tables", help="Study directory whose stored tables to reuse [default: results/<study name>]."
+        None,
+        "--tables",
+        metavar="DIR",
+        show_default=_STUDY_DIR_DEFAULT,
+        help="Study directory whose stored gain tables to reuse (a table not there is solved, not stored).",
     ),
 ) -> None:
-    """Run the nominal closed loop of every case and print its metrics (writes nothing)."""
+    """Run the nominal closed loop of every case x controller and print its metrics (writes nothing)."""
     from sdre_cli.core.metrics import METRIC_UNITS
     from sdre_cli.pipeline import simulate_nominal
     from sdre_cli.study.config import load_config
@@ -156,25 +352,49 @@ def simulate(
     print(text_table(["case", "controller", "status"] + [f"{m} [{u}]" for m, u in METRIC_UNITS.items()], rows))
 
 
-@app.command("montecarlo")
+@app.command("montecarlo", cls=_Command)
 @_guarded
 def montecarlo(
-    config: Path = typer.Argument(..., help="Study config (YAML) with a montecarlo section."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Study directory [default: results/<study name>]."),
-    jobs: Optional[int] = typer.Option(
-        None, "--jobs", help="Worker processes (with --backend dask: the local cluster's workers) [default: all cores]."
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Study config (YAML) with a montecarlo section."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", metavar="DIR", show_default=_STUDY_DIR_DEFAULT, help="Study directory."
     ),
-    runs: Optional[int] = typer.Option(None, "--runs", help="Perturbed runs per scenario (overrides the config)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing result (or a killed study)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue a killed study here from its finished batches."),
+    jobs: Optional[int] = typer.Option(
+        None,
+        "--jobs",
+        metavar="N",
+        show_default="all usable cores",
+        help="Worker processes (with --backend dask: the local cluster's workers).",
+    ),
+    runs: Optional[int] = typer.Option(
+        None,
+        "--runs",
+        metavar="N",
+        show_default="the config's montecarlo.runs",
+        help="Perturbed runs per scenario, besides the nominal run 0.",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", metavar=_FLAG, help="Replace an existing result (or a killed study)."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", metavar=_FLAG, help="Continue a killed study here from its finished batches."
+    ),
     trajectories: Optional[str] = typer.Option(
         None,
         "--trajectories",
-        help="Keep trajectories of: all runs, none, or runs 0..N-1 of each scenario (overrides the config).",
+        metavar="all|none|N",
+        show_default="the config's montecarlo.trajectories, else all",
+        help="Keep the trajectories of all runs, none, or runs 0..N-1 of each scenario.",
     ),
-    backend: str = typer.Option("loky", "--backend", help="Where the runs go: serial, loky (local processes), dask."),
+    backend: str = typer.Option(
+        "loky", "--backend", metavar="serial|loky|dask", help="Where the runs go: this process, local processes, Dask."
+    ),
     scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786 [default: a local cluster]."
+        None,
+        "--scheduler",
+        metavar="ADDR",
+        show_default="a local cluster",
+        help="Dask scheduler address, e.g. tcp://host:8786.",
     ),
 ) -> None:
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
@@ -224,19 +444,25 @@ def montecarlo(
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {workers}")
 
 
-@app.command("rerun")
+@app.command("rerun", cls=_Command)
 @_guarded
 def rerun(
-    study_dir: Path = typer.Argument(..., help="Study directory written by `sdre montecarlo`."),
-    case: str = typer.Option(..., "--case", help="Case name."),
-    level: str = typer.Option(..., "--level", help="Uncertainty level name."),
-    run: int = typer.Option(..., "--run", help="Run number (0: nominal)."),
+    study_dir: Path = typer.Argument(..., metavar="DIR", help="Study directory written by `sdre montecarlo`."),
+    case: str = typer.Option(..., "--case", metavar="C", help="Case name."),
+    level: str = typer.Option(..., "--level", metavar="L", help="Uncertainty level name."),
+    run: int = typer.Option(..., "--run", metavar="K", help="Run number (0: nominal)."),
     controller: Optional[str] = typer.Option(
-        None, "--controller", help="Controller name [default: the study's only one]."
+        None, "--controller", metavar="X", show_default="the study's only one", help="Controller name."
     ),
-    out: Optional[Path] = typer.Option(None, "--out", help="Write the run's trajectory here (Parquet)."),
+    out: Optional[Path] = typer.Option(
+        None,
+        "--out",
+        metavar="FILE",
+        show_default="print the metrics only",
+        help="Write the run's trajectory here (Parquet).",
+    ),
 ) -> None:
-    """Rebuild one run of a study from its stored provenance (config, master seed, gain tables)."""
+    """Rebuild one run of a study from its stored provenance (config, master seed, gain tables); print its metrics."""
     from sdre_cli.core.metrics import METRIC_UNITS
     from sdre_cli.pipeline import rerun_run
 
@@ -249,11 +475,13 @@ def rerun(
         _say(f"wrote the trajectory to {path}")
 
 
-@app.command("report")
+@app.command("report", cls=_Command)
 @_guarded
 def report(
-    study_dir: Path = typer.Argument(..., help="Study directory written by `sdre montecarlo`."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Report directory [default: DIR/report]."),
+    study_dir: Path = typer.Argument(..., metavar="DIR", help="Study directory written by `sdre montecarlo`."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", metavar="OUTDIR", show_default="DIR/report", help="Report directory."
+    ),
 ) -> None:
     """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
     from sdre_cli.report.build import build_report
@@ -263,21 +491,27 @@ def report(
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
 
 
-@app.command("regress")
+@app.command("regress", cls=_Command)
 @_guarded
 def regress(
     golden: Optional[Path] = typer.Option(
         None,
         "--golden",
-        help="Stored golden study directory [default: results/golden here, else in the sdre source repository].",
+        metavar="DIR",
+        show_default="results/golden here, else in the sdre source repository",
+        help="Stored golden study directory.",
     ),
     config: Optional[Path] = typer.Option(
         None,
         "--config",
-        help="The golden study's config [default: configs/regression.yaml of the repository holding --golden].",
+        metavar="FILE",
+        show_default="configs/regression.yaml of the repository holding --golden",
+        help="The golden study's config.",
     ),
-    update: bool = typer.Option(False, "--update", help="Regenerate the golden files (review the diff after)."),
-    max_rows: int = typer.Option(40, "--max-rows", help="Most differences to print."),
+    update: bool = typer.Option(
+        False, "--update", metavar=_FLAG, help="Regenerate the golden files (review the diff after)."
+    ),
+    max_rows: int = typer.Option(40, "--max-rows", metavar="N", help="Most differences to print."),
 ) -> None:
     """Rerun the golden study and compare every gain, metric and sample with the stored files.
 
@@ -414,6 +648,7 @@ def _summary_text(summary, req) -> str:
 
 
 def main() -> None:  # pragma: no cover - console-script entry point
+    _guard_std_streams()
     try:
         app()
         code = 0
@@ -423,8 +658,11 @@ def main() -> None:  # pragma: no cover - console-script entry point
     # written and renamed by now: run the exit handlers (joblib's clean-up among
     # them), flush, and skip the teardown.
     atexit._run_exitfuncs()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (_OutputGone, OSError):  # the reader went away after the last write
+            code = code or EXIT_OUTPUT_GONE
     os._exit(code)
 
 

@@ -337,7 +337,8 @@ class StudyConfig:
         for c in self.cases:
             if c.name == name:
                 return c
-        raise ConfigError(f"{self.source}: no case named {short_repr(name)}")
+        known = _cut(", ".join(c.name for c in self.cases), 150)
+        raise ConfigError(f"{self.source}: no case named {short_repr(name)}; known: {known}")
 
     def case_controllers(self, case: Case) -> tuple[ControllerSpec, ...]:
         """The controllers ``case`` runs with: the top-level ``controllers`` list when given,
