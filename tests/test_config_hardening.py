@@ -404,7 +404,7 @@ def _tiny_inertia(d):
         (lambda d: d["breakpoints"].update(sigma=[[-1, 1], [-1, 1], [-1, 1.5]]), ["breakpoints.sigma[2]: must lie"]),
         (
             lambda d: d["breakpoints"].update(omega_deg_s=[-1e6, 0, 1e6]),
-            ["breakpoints.omega_deg_s: must lie within +-572.958"],
+            ["breakpoints.omega_deg_s: must lie within +-572.9577951313962 (simulation.omega_limit_rad_s)"],
         ),
         (lambda d: d["breakpoints"].update(omega_deg_s=[-1.7e308, 1.7e308]), ["breakpoints.omega_deg_s: must lie"]),
         (lambda d: d["orbit"].update(altitude_km=1e300), ["orbit.altitude_km: must be <= 1e+06"]),
@@ -673,3 +673,68 @@ def test_issue12_keys_unset_keep_the_paper_hash():
         "requirements",
         "montecarlo",
     }
+
+
+# ---------------------------------------------------------------- values as given
+
+
+def _sweep(percent) -> dict:
+    d = _paper()
+    d["montecarlo"].pop("levels")
+    d["montecarlo"]["sweep"] = {"percent": percent}
+    return d
+
+
+@pytest.mark.parametrize(
+    "mutate,part",
+    [
+        (
+            lambda d: d["montecarlo"]["levels"][0].update(initial_angle_deg=180.0001),
+            "montecarlo.levels[0].initial_angle_deg: must be <= 180, got 180.0001",
+        ),
+        (
+            lambda d: d["montecarlo"]["levels"][0].update(initial_angle_deg=180.00000000000003),
+            "initial_angle_deg: must be <= 180, got 180.00000000000003",
+        ),
+        (
+            lambda d: d["montecarlo"]["levels"][1].update(percent=100.00000001),
+            "montecarlo.levels[1].percent: must be < 100, got 100.00000001",
+        ),
+        (lambda d: d["cases"][0].update(r=-1e-300), "cases[0].r: must be > 0, got -1e-300"),
+        (lambda d: d["orbit"].update(altitude_km=-0.0000001), "orbit.altitude_km: must be > 0, got -1e-07"),
+        (
+            lambda d: d.update(actuator={"torque_limit_Nm": [0.02, -0.0000123456789, 0.02]}),
+            "actuator.torque_limit_Nm[1]: must be > 0 N m (a positive actuator limit), got -1.23456789e-05",
+        ),
+    ],
+    ids=["180.0001", "180+ulp", "percent", "r", "altitude", "torque"],
+)
+def test_refusals_print_the_value_as_given(mutate, part):
+    d = _paper()
+    mutate(d)
+    msg = _parse_error(d, part)
+    assert msg.endswith(part), msg  # the value read back equals the one refused
+
+
+@pytest.mark.parametrize(
+    "percent,part",
+    [
+        ([99.9999999], "montecarlo.sweep.percent[0]: 99.9999999 would name its level '100pct'"),
+        ([0, 5, 5.0000001], "montecarlo.sweep.percent[2]: 5.0000001 would name its level '5pct'"),
+        ([12.3456789], "montecarlo.sweep.percent[0]: 12.3456789 would name its level '12.3457pct'"),
+        ([0, 5, 5.0], "montecarlo.sweep.percent[2]: duplicate percentage 5 (level '5pct', first at [1])"),
+    ],
+    ids=["100pct", "5-beside-5", "7-digits", "true-duplicate"],
+)
+def test_sweep_percent_must_round_trip_its_level_name(tmp_path, percent, part):
+    _parse_error(_sweep(percent), part)
+    config = _write(tmp_path, _sweep(percent))
+    _cli_refuses(tmp_path, config, part)
+
+
+def test_sweep_level_names_are_unchanged():
+    # Names seed the random streams: every name a sweep gave before stays the same.
+    percent = [0, 0.1, 2.5, 5, 12.5, 33.3333, 49.9999, 99.5, 1e-05]
+    cfg = parse_config(_sweep(percent), "x.yaml")
+    assert [lv.name for lv in cfg.montecarlo.levels] == [f"{float(p):g}pct" for p in percent]
+    assert [lv.name for lv in cfg.montecarlo.levels][:4] == ["0pct", "0.1pct", "2.5pct", "5pct"]

@@ -472,7 +472,7 @@ class _Fields:
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(path, f"must be an integer, got {short_repr(value)}")
         if ge is not None and value < ge:
-            self.fail(path, f"must be >= {ge}")
+            self.fail(path, f"must be >= {ge}, got {short_repr(value)}")
         if le is not None and value > le:
             self.fail(path, f"must be <= {le:_}, got {short_repr(value)}")
         return int(value)
@@ -535,14 +535,26 @@ def _number(
     if not math.isfinite(x):
         fail(path, f"must be a finite number, got {short_repr(value)}")
     if gt is not None and not x > gt:
-        fail(path, f"must be > {gt:g}")
+        fail(path, f"must be > {_num(gt)}, got {_num(value)}")
     if ge is not None and not x >= ge:
-        fail(path, f"must be >= {ge:g}")
+        fail(path, f"must be >= {_num(ge)}, got {_num(value)}")
     if lt is not None and not x < lt:
-        fail(path, f"must be < {lt:g}")
+        fail(path, f"must be < {_num(lt)}, got {_num(value)}")
     if le is not None and not x <= le:
-        fail(path, f"must be <= {le:g}, got {x:g}")
+        fail(path, f"must be <= {_num(le)}, got {_num(value)}")
     return x
+
+
+def _num(x: Any) -> str:
+    """A number as message text that reads back as the same value, so that a refusal never
+    contradicts itself ("must be <= 180, got 180"): compact where that is exact (``180``,
+    ``1e-07``), else the shortest round-trip repr (``180.0001``); an integer as given (cut
+    by :func:`short_repr`)."""
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return short_repr(int(x))
+    x = float(x)
+    text = f"{x:g}"
+    return text if not math.isfinite(x) or float(text) == x else repr(x)
 
 
 def _vector(value: Any, path: str, length: int | None, fail) -> np.ndarray:
@@ -570,7 +582,7 @@ def _breakpoints(f: _Fields, key: str, scale: float, bound: float, what: str) ->
         if len(b) < 2:
             f.fail(p, f"needs at least 2 breakpoints, got {len(b)}")
         if np.any(np.abs(b) > bound):
-            f.fail(p, f"must lie within +-{bound:g} ({what}), got {b.min():g} to {b.max():g}")
+            f.fail(p, f"must lie within +-{_num(bound)} ({what}), got {_num(b.min())} to {_num(b.max())}")
         if np.any(np.diff(b) <= 0):
             f.fail(p, "must be strictly increasing")
     return [b * scale for b in axes]
@@ -634,7 +646,7 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     inertia = np.array([_vector(r, f"{ipath}[{i}]", 3, sc.fail) for i, r in enumerate(rows)])
     for (i, j), v in np.ndenumerate(inertia):
         if abs(v) > MAX_MOMENT_KG_M2:
-            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{MAX_MOMENT_KG_M2:g} kg m^2, got {v:g}")
+            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{_num(MAX_MOMENT_KG_M2)} kg m^2, got {_num(v)}")
     problem = inertia_problem(inertia)
     if problem is not None:
         sc.fail(ipath, problem)
@@ -642,8 +654,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if moments[0] < MIN_MOMENT_KG_M2 or moments[2] > MAX_MOMENT_KG_M2:
         sc.fail(
             ipath,
-            f"principal moments must lie within [{MIN_MOMENT_KG_M2:g}, {MAX_MOMENT_KG_M2:g}] kg m^2, "
-            f"got {moments[0]:.4g} to {moments[2]:.4g}",
+            f"principal moments must lie within [{_num(MIN_MOMENT_KG_M2)}, {_num(MAX_MOMENT_KG_M2)}] kg m^2, "
+            f"got {_num(moments[0])} to {_num(moments[2])}",
         )
     sc.done()
 
@@ -675,8 +687,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if simulation.control_period_s is not None and simulation.control_period_s > simulation.horizon_s:
         sim.fail(
             sim.sub("control_period_s"),
-            f"must not be longer than simulation.horizon_s ({simulation.horizon_s:g} s), "
-            f"got {simulation.control_period_s:g}",
+            f"must not be longer than simulation.horizon_s ({_num(simulation.horizon_s)} s), "
+            f"got {_num(simulation.control_period_s)}",
         )
     ratio = simulation.horizon_s / simulation.output_step_s
     if not ratio <= MAX_SAMPLES_PER_RUN:
@@ -824,9 +836,9 @@ def _torque_limit(act: _Fields) -> np.ndarray:
         paths = [path] * 3
     for x, p in zip(limit, paths):
         if not x > 0.0:
-            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {x:g}")
+            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {_num(x)}")
         if x > MAX_TORQUE_LIMIT_NM:
-            act.fail(p, f"must be <= {MAX_TORQUE_LIMIT_NM:g} N m, got {x:g}")
+            act.fail(p, f"must be <= {_num(MAX_TORQUE_LIMIT_NM)} N m, got {_num(x)}")
     return limit
 
 
@@ -843,8 +855,8 @@ def _initial_dispersion(f: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s:
         if worst > omega_limit_deg_s:
             f.fail(
                 f.sub("initial_rate_deg_s"),
-                f"|omega0| + sqrt(3) r = {worst:.4g} deg/s exceeds simulation.omega_limit_rad_s "
-                f"({omega_limit_deg_s:.4g} deg/s)",
+                f"|omega0| + sqrt(3) r = {_num(worst)} deg/s exceeds simulation.omega_limit_rad_s "
+                f"({_num(omega_limit_deg_s)} deg/s)",
             )
         out["initial_rate_deg_s"] = r
     return out
@@ -862,9 +874,17 @@ def _sweep(sw: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> d
     percent = [_number(v, f"{path}[{i}]", sw.fail, ge=0.0, lt=100.0) for i, v in enumerate(raw)]
     seen: dict[str, int] = {}
     for i, p in enumerate(percent):
+        # The level's name seeds its random streams, so names stay f"{p:g}pct"; a percent
+        # that name does not read back as (99.9999999 -> '100pct') is refused, not renamed.
         name = f"{p:g}pct"
+        if float(name.removesuffix("pct")) != p:
+            sw.fail(
+                f"{path}[{i}]",
+                f"{_num(raw[i])} would name its level {name!r}, which reads back as another percentage; "
+                "give at most 6 significant digits",
+            )
         if name in seen:
-            sw.fail(f"{path}[{i}]", f"duplicate percentage {p:g} (level {name!r}, first at [{seen[name]}])")
+            sw.fail(f"{path}[{i}]", f"duplicate percentage {_num(p)} (level {name!r}, first at [{seen[name]}])")
         seen[name] = i
     per = sw.number("axis_angle_deg_per_percent", 0.0, ge=0.0)
     if mode == "elementwise" and per != 0.0:
@@ -873,7 +893,7 @@ def _sweep(sw: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> d
     if not worst < 180.0:
         sw.fail(
             sw.sub("axis_angle_deg_per_percent"),
-            f"gives an axis angle of {worst:g} deg at {max(percent):g} %; must be < 180 deg",
+            f"gives an axis angle of {_num(worst)} deg at {_num(max(percent))} %; must be < 180 deg",
         )
     out = {"mode": mode, "percent": percent, "axis_angle_deg_per_percent": per}
     out.update(_initial_dispersion(sw, omega0_deg_s, omega_limit_deg_s))
@@ -904,7 +924,8 @@ def _trajectory_step(mc: _Fields, simulation: Simulation) -> float:
     if ratio < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
         mc.fail(
             mc.sub("trajectory_step_s"),
-            f"must be a whole multiple of simulation.output_step_s ({simulation.output_step_s:g} s), got {step:g}",
+            f"must be a whole multiple of simulation.output_step_s ({_num(simulation.output_step_s)} s), "
+            f"got {_num(step)}",
         )
     return step
 
