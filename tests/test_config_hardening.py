@@ -738,3 +738,42 @@ def test_sweep_level_names_are_unchanged():
     cfg = parse_config(_sweep(percent), "x.yaml")
     assert [lv.name for lv in cfg.montecarlo.levels] == [f"{float(p):g}pct" for p in percent]
     assert [lv.name for lv in cfg.montecarlo.levels][:4] == ["0pct", "0.1pct", "2.5pct", "5pct"]
+
+
+# ---------------------------------------------------------------- not a regular file
+
+
+def test_fifo_config_is_refused_not_waited_on(tmp_path):
+    """A FIFO would block open() until a writer comes: one line at once, for the FIFO and a symlink to it."""
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "c.yaml"
+    os.mkfifo(fifo)
+    (tmp_path / "link.yaml").symlink_to(fifo)
+    for config in (fifo, tmp_path / "link.yaml"):
+        t0 = time.perf_counter()
+        r = subprocess.run(
+            [sys.executable, "-m", "sdre_cli.cli", "build-table", str(config), "--out", str(tmp_path / "out")],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert time.perf_counter() - t0 < 30
+        assert r.returncode == 2, r.stderr
+        _one_line(r.stderr.strip(), f"error: {config}: config must be a regular file", "a FIFO")
+        assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["directory", "char-device"])
+def test_config_that_is_not_a_regular_file(tmp_path, kind):
+    path = tmp_path if kind == "directory" else Path("/dev/null")
+    what = "a directory" if kind == "directory" else "a character device"
+    _load_error(path, f"{path}: config must be a regular file (or a symlink to one), not {what}")
+    _cli_refuses(tmp_path, path, f"{path}: config must be a regular file")
+
+
+def test_symlink_to_a_regular_config_is_read(tmp_path):
+    (tmp_path / "link.yaml").symlink_to(PAPER)
+    assert load_config(tmp_path / "link.yaml").config_hash == load_config(PAPER).config_hash

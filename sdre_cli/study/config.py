@@ -19,8 +19,10 @@ import functools
 import hashlib
 import json
 import math
+import os
 import re
 import reprlib
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1285,8 +1287,18 @@ def load_config(path: str | Path) -> StudyConfig:
     """
     p = Path(path)
     try:
-        with open(p, "rb") as fh:
-            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        # O_NONBLOCK: a FIFO opens at once instead of waiting for a writer, and is then
+        # refused by the fstat below, as is a device, a directory or a socket.
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        try:
+            mode = os.fstat(fd).st_mode
+            if not stat.S_ISREG(mode):
+                raise ConfigError(f"{p}: config must be a regular file (or a symlink to one), not {_file_kind(mode)}")
+            os.set_blocking(fd, True)
+            with os.fdopen(fd, "rb", closefd=False) as fh:
+                raw = fh.read(MAX_CONFIG_BYTES + 1)
+        finally:
+            os.close(fd)
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found") from None
     except OSError as exc:
@@ -1303,6 +1315,18 @@ def load_config(path: str | Path) -> StudyConfig:
             f"{p}: not valid UTF-8 at line {line} (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})"
         ) from None
     return parse_config(parse_yaml(text, str(p)), str(p))
+
+
+def _file_kind(mode: int) -> str:
+    """What a non-regular file is, for a refusal."""
+    kinds = [
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ]
+    return next((what for test, what in kinds if test(mode)), "a special file")
 
 
 def validate_runs(runs: Any, what: str = "--runs") -> int:
