@@ -225,6 +225,9 @@ def _guarded(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
+            from sdre_cli.study.resources import check_address_space_floor
+
+            check_address_space_floor()  # before a config is read: see its docstring
             return fn(*args, **kwargs)
         except SdreError as exc:
             _say(f"error: {exc}")
@@ -647,8 +650,20 @@ def _summary_text(summary, req) -> str:
     return text_table(header, rows)
 
 
+def _arrow_allocator_for_rlimit_as() -> None:
+    """Under a finite ``RLIMIT_AS`` (``ulimit -v``, as batch schedulers set it), have pyarrow use the
+    system allocator: its default, mimalloc, reserves a 1 GiB arena up front, which alone made a
+    2 GB limit fail the paper study (see :data:`sdre_cli.study.resources.MAIN_VM_BYTES`). Before
+    pyarrow is imported, and inherited by the workers; a user's own choice stays."""
+    import resource
+
+    if resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY:
+        os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+
+
 def main() -> None:  # pragma: no cover - console-script entry point
     _guard_std_streams()
+    _arrow_allocator_for_rlimit_as()
     try:
         app()
         code = 0

@@ -169,7 +169,10 @@ def test_file_over_1_mb_is_refused_before_parsing(tmp_path):
 
 @pytest.mark.skipif(not Path("/dev/zero").exists(), reason="needs /dev/zero")
 def test_endless_file_is_refused(tmp_path):
-    _load_error(Path("/dev/zero"), "larger than")
+    # An endless stream is not a regular file: refused before a byte is read, at once.
+    t0 = time.perf_counter()
+    _load_error(Path("/dev/zero"), "/dev/zero: config must be a regular file", "not a character device")
+    assert time.perf_counter() - t0 < 1
 
 
 def test_not_utf8(tmp_path):
@@ -777,3 +780,121 @@ def test_config_that_is_not_a_regular_file(tmp_path, kind):
 def test_symlink_to_a_regular_config_is_read(tmp_path):
     (tmp_path / "link.yaml").symlink_to(PAPER)
     assert load_config(tmp_path / "link.yaml").config_hash == load_config(PAPER).config_hash
+
+
+# ---------------------------------------------------------------- what the study writes, RLIMIT_AS
+
+
+def _mc(runs: int, **mc) -> object:
+    d = _paper()
+    d["montecarlo"].update(runs=runs, **mc)
+    return parse_config(d, "x.yaml")
+
+
+def test_disk_estimate_counts_only_what_is_written(machine, monkeypatch):
+    # 300,000 runs of 3000 s (8 scenarios x 37,500): metrics only, the rows are 77 MB, not 74 GiB.
+    cfg = _mc(37_499, trajectories="none")
+    est = estimate_study(cfg)
+    assert est.n_runs == 300_000 and est.kept_runs == 0
+    assert est.output_bytes == 300_000 * resources.RUN_ROW_DISK_BYTES
+    monkeypatch.setattr(resources, "_free_disk", lambda p: (1 * GiB, Path("/fake")))
+    check_resources(cfg, Path("/fake/out"), jobs=1)
+    # Keeping every trajectory does not fit 1 GiB, and the refusal says so.
+    with pytest.raises(ResourceError) as exc:
+        check_resources(_mc(37_499), Path("/fake/out"), jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.runs: the results (300,000 runs x 3,001 samples)", "GiB of disk")
+    # 5 kept runs per scenario every 10th sample: 8 x 5 runs x 301 samples.
+    est = estimate_study(_mc(37_499, trajectories=5, trajectory_step_s=10))
+    assert (est.kept_runs, est.kept_samples_per_run) == (40, 301)
+    assert est.output_bytes == 40 * 301 * 88 + 300_000 * resources.RUN_ROW_DISK_BYTES
+    # Kept trajectories that do not fit are blamed on montecarlo.trajectories.
+    monkeypatch.setattr(resources, "_free_disk", lambda p: (100 * 2**20, Path("/fake")))
+    with pytest.raises(ResourceError) as exc:
+        check_resources(_mc(37_499, trajectories=1000), Path("/fake/out"), jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.trajectories: the results (300,000 rows, 8,000 kept trajectories")
+
+
+def test_kept_trajectory_estimate_matches_a_real_study(tmp_path):
+    """The estimate's kept runs and samples are the rows the study really writes."""
+    import pyarrow.dataset as ds
+
+    from sdre_cli.pipeline import run_study
+
+    d = _paper()
+    d["cases"] = d["cases"][:1]
+    d["montecarlo"]["levels"] = d["montecarlo"]["levels"][:1]
+    d["simulation"].update(horizon_s=60, output_step_s=2)
+    d["montecarlo"].update(runs=4, batch_size=2, trajectories=2, trajectory_step_s=6)
+    cfg = parse_config(d, "x.yaml")
+    est = estimate_study(cfg)
+    run_study(cfg, tmp_path / "s", jobs=1, say=lambda m: None)
+    rows = ds.dataset(tmp_path / "s" / "trajectories", format="parquet").count_rows()
+    assert (est.kept_runs, est.kept_samples_per_run) == (2, 11)  # runs 0, 1; t = 0, 6, ..., 60
+    assert rows == est.kept_runs * est.kept_samples_per_run
+
+
+def _limit(monkeypatch, mib: float) -> None:
+    monkeypatch.setattr(resources, "address_space_limit", lambda: int(mib * 2**20))
+
+
+def test_rlimit_as_is_checked_per_process(machine, monkeypatch):
+    cfg = load_config(PAPER)
+    base = resources.MAIN_VM_BYTES + resources.EXECUTOR_VM_BYTES
+    # The paper study: its main process needs 900 MiB + its rows and one task, a worker 600 MiB + a task.
+    _limit(monkeypatch, 2048)
+    check_resources(cfg, None, jobs=2)
+    _limit(monkeypatch, 880)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, None, jobs=2)
+    _one_line(str(exc.value), "ulimit -v: the sdre process needs about", "RLIMIT_AS", "of 880 MiB")
+    # Big tasks are blamed on montecarlo.batch_size, whichever process they overflow.
+    d = _paper()
+    d["simulation"]["output_step_s"] = 0.1  # 30,001 samples: 7.2 MB per kept run in a worker
+    d["montecarlo"].update(runs=1000, batch_size=1000)
+    big = parse_config(d, "x.yaml")
+    task = estimate_study(big).worker_sample_bytes
+    assert task == 1000 * 30_001 * 80 * 3
+    _limit(monkeypatch, (base + task) / 2**20 - 1)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(big, None, jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.batch_size: the sdre process needs about", "of virtual memory")
+    # Metrics only: a worker holds one run at a time, and the same study fits.
+    d["montecarlo"]["trajectories"] = "none"
+    check_resources(parse_config(d, "x.yaml"), None, jobs=1)
+    # simulate and build-table need no executor.
+    _limit(monkeypatch, 850)
+    check_resources(cfg, None, jobs=1, what="simulate")
+    check_resources(cfg, None, jobs=1, what="table")
+    _limit(monkeypatch, 700)
+    for what in resources.WHAT:
+        with pytest.raises(ResourceError) as exc:
+            check_resources(cfg, None, jobs=1, what=what)
+        _one_line(str(exc.value), "ulimit -v: ", "of 700 MiB")
+
+
+def _rlimit_as(n_bytes: int):
+    def set_limit():
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (n_bytes, n_bytes))
+
+    return set_limit
+
+
+@pytest.mark.parametrize("mib,part", [(450, "before any data"), (880, "the sdre process needs about")])
+def test_montecarlo_under_ulimit_v_is_one_line(tmp_path, mib, part):
+    """A real ``ulimit -v``: one line naming the limit and exit 2, not a MemoryError (or a hang)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(PAPER), "--out", str(out), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=_rlimit_as(mib * 2**20),
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    _one_line(r.stderr.strip(), "error: ulimit -v: ", part, f"(RLIMIT_AS) of {mib} MiB")
+    assert "MemoryError" not in r.stderr and not out.exists()

@@ -74,6 +74,27 @@ WORKER_BASE_BYTES = 150 * 2**20
 """Memory of one worker process before any task: Python, numpy, numba, pyarrow and the compiled
 kernel (measured 127 MiB of RSS after the imports)."""
 
+MAIN_VM_BYTES = 800 * 2**20
+"""Virtual size of the ``sdre`` process before its data (RLIMIT_AS counts virtual memory, not RSS):
+Python, numpy, scipy, numba with LLVM's code and pyarrow, mapped and reserved. Measured: VmPeak of a
+warm ``sdre simulate configs/paper.yaml`` 805,544 kB (787 MiB, of which its samples and tables are
+under 35 MiB), with pyarrow's system allocator (the CLI picks it under a finite RLIMIT_AS: pyarrow's
+default mimalloc reserves a 1 GiB arena up front, VmPeak 1,854,112 kB, and then a 2 GB
+``ulimit -v`` fails the paper study)."""
+
+EXECUTOR_VM_BYTES = 100 * 2**20
+"""What the main process of ``montecarlo`` adds while it drives the workers (loky's threads, their
+stacks and glibc malloc arenas, the results in flight). Measured: VmPeak 1,159,712 kB (1.11 GiB)
+for the paper study with 2 loky workers and no limit, most of it 64 MiB arenas that glibc only
+reserves when it can: under ``ulimit -v 1000000`` (977 MiB) the study completes, under 900000 it
+fails. 800 + 100 MiB puts the refusal between the two."""
+
+WORKER_VM_BYTES = 600 * 2**20
+"""Virtual size of one loky worker before its task's data. Measured: VmPeak 654,536 kB and
+639,884 kB of the two workers of the paper study (numba's kernel loaded from its cache, one task of
+100 runs x 3001 samples: 69 MiB of samples by :data:`ARROW_COPY_FACTOR`), so about 570 MiB before
+the data; rounded up."""
+
 WHAT = ("table", "simulate", "montecarlo")
 """What :func:`check_resources` checks for: ``build-table``, ``simulate`` or ``montecarlo``."""
 
@@ -95,8 +116,8 @@ class StudyEstimate:
     grid_points : int
         Points of one gain table (product of the breakpoint counts).
     output_bytes : int
-        Trajectories (``n_runs x samples_per_run x`` :data:`TRAJECTORY_BYTES_PER_SAMPLE`) plus the runs
-        table (``n_runs x`` :data:`RUN_ROW_DISK_BYTES`), bytes.
+        What the study writes: the kept trajectories (``kept_runs x kept_samples_per_run x``
+        :data:`TRAJECTORY_BYTES_PER_SAMPLE`) plus the runs table (``n_runs x`` :data:`RUN_ROW_DISK_BYTES`), bytes.
     table_output_bytes : int
         The gain-table files of every case, bytes.
     run_memory_bytes : int
@@ -113,6 +134,14 @@ class StudyEstimate:
         Runs of one task (``min(batch_size, runs + 1)``).
     tables_held_bytes : int
         The built gain tables of every case, as one process holds them, bytes.
+    kept_runs : int
+        Runs whose trajectories the study writes (``montecarlo.trajectories``: all, none or runs
+        ``0 .. N-1`` of each scenario).
+    kept_samples_per_run : int
+        Samples of one kept trajectory (every ``trajectory_step_s / output_step_s``-th output sample).
+    worker_sample_bytes : int
+        The samples one worker holds at once: the kept runs of one task times :data:`ARROW_COPY_FACTOR`,
+        or one run's and its metrics' temporaries (:data:`RUN_COPY_FACTOR`) when it keeps fewer, bytes.
     """
 
     n_runs: int
@@ -126,6 +155,9 @@ class StudyEstimate:
     jobs: int
     batch_runs: int
     tables_held_bytes: int
+    kept_runs: int = 0
+    kept_samples_per_run: int = 0
+    worker_sample_bytes: int = 0
 
 
 def table_grid_points(cfg: StudyConfig) -> list[int]:
@@ -178,12 +210,25 @@ def estimate_study(cfg: StudyConfig, runs: int | None = None, jobs: int = 1) -> 
     table_points = table_grid_points(cfg)
     points = max(table_points, default=0)
     tables_held = sum(table_points) * TABLE_HELD_BYTES_PER_POINT
-    worker = batch * samples * SAMPLE_BYTES * ARROW_COPY_FACTOR + tables_held + WORKER_BASE_BYTES
+    # Runs 0 .. N-1 of each scenario keep their trajectories (None: all), every stride-th sample
+    # (as study.montecarlo.make_context and trajectory_columns pick them).
+    kept_per_scenario = per_scenario + 1
+    stride = 1
+    if mc is not None:
+        if mc.trajectories is not None:
+            kept_per_scenario = min(mc.trajectories, per_scenario + 1)
+        if mc.trajectory_step_s is not None:
+            stride = max(int(round(mc.trajectory_step_s / cfg.simulation.output_step_s)), 1)
+    kept_runs = n_scenarios * kept_per_scenario if mc is not None else 0
+    kept_samples = -(-samples // stride)
+    run_samples = samples * SAMPLE_BYTES
+    worker_samples = max(min(batch, kept_per_scenario) * ARROW_COPY_FACTOR, RUN_COPY_FACTOR) * run_samples
+    worker = worker_samples + tables_held + WORKER_BASE_BYTES
     return StudyEstimate(
         n_runs=n_runs,
         samples_per_run=samples,
         grid_points=points,
-        output_bytes=n_runs * (samples * TRAJECTORY_BYTES_PER_SAMPLE + RUN_ROW_DISK_BYTES),
+        output_bytes=kept_runs * kept_samples * TRAJECTORY_BYTES_PER_SAMPLE + n_runs * RUN_ROW_DISK_BYTES,
         table_output_bytes=sum(table_points) * TABLE_FILE_BYTES_PER_POINT,
         run_memory_bytes=samples * SAMPLE_BYTES * RUN_COPY_FACTOR,
         peak_memory_bytes=jobs * worker + tables_held + n_runs * RUN_ROW_MEMORY_BYTES,
@@ -192,6 +237,9 @@ def estimate_study(cfg: StudyConfig, runs: int | None = None, jobs: int = 1) -> 
         jobs=jobs,
         batch_runs=batch,
         tables_held_bytes=tables_held,
+        kept_runs=kept_runs,
+        kept_samples_per_run=kept_samples,
+        worker_sample_bytes=worker_samples,
     )
 
 
@@ -253,14 +301,29 @@ def check_resources(
             f"{src}: {_largest_grid_field(cfg)}: a gain table of {_count(est.grid_points)} points needs about "
             f"{format_bytes(est.table_memory_bytes)} of memory to build, {format_bytes(available)} available"
         )
+    _check_address_space(cfg, est, what, src, runs_field)
     if out_dir is not None and what in ("table", "montecarlo"):
         free, where = _free_disk(Path(out_dir))
         if what == "table":
             need, field, label = est.table_output_bytes, "breakpoints", f"{len(table_grid_points(cfg))} gain table(s)"
         else:
             need = est.output_bytes + est.table_output_bytes
-            field = "simulation" if free is not None and run_bytes > free else runs_field
-            label = f"the results ({_count(est.n_runs)} runs x {_count(est.samples_per_run)} samples)"
+            kept_bytes = est.kept_runs * est.kept_samples_per_run * TRAJECTORY_BYTES_PER_SAMPLE
+            if est.kept_runs == est.n_runs and est.kept_samples_per_run == est.samples_per_run:
+                field = "simulation" if free is not None and run_bytes > free else runs_field
+                label = f"the results ({_count(est.n_runs)} runs x {_count(est.samples_per_run)} samples)"
+            else:
+                one_kept = est.kept_samples_per_run * TRAJECTORY_BYTES_PER_SAMPLE
+                if est.kept_runs and free is not None and one_kept > free:
+                    field = "simulation"
+                elif kept_bytes > need // 2:
+                    field = "montecarlo.trajectories"
+                else:
+                    field = runs_field
+                label = (
+                    f"the results ({_count(est.n_runs)} rows, {_count(est.kept_runs)} kept trajectories x "
+                    f"{_count(est.kept_samples_per_run)} samples)"
+                )
         if free is not None and need > free:
             raise ResourceError(
                 f"{src}: {field}: {label} need about {format_bytes(need)} of disk, "
@@ -277,7 +340,7 @@ def check_resources(
         per_run = est.samples_per_run * SAMPLE_BYTES * ARROW_COPY_FACTOR
         parts = {
             "rows": est.n_runs * RUN_ROW_MEMORY_BYTES,
-            "samples": est.jobs * est.batch_runs * per_run,
+            "samples": est.jobs * est.worker_sample_bytes,
             "tables": (est.jobs + 1) * est.tables_held_bytes,
             "workers": est.jobs * WORKER_BASE_BYTES,
         }
@@ -299,6 +362,88 @@ def check_resources(
             f"{format_bytes(available)} available"
         )
     return est
+
+
+def address_space_limit() -> int | None:
+    """The soft ``RLIMIT_AS`` of this process (``ulimit -v``), bytes, or None when unlimited or unknown.
+
+    Worker processes inherit it, so it bounds each of them too.
+    """
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    return None if soft == resource.RLIM_INFINITY or soft < 0 else int(soft)
+
+
+def check_address_space_floor() -> None:
+    """Refuse at once an ``RLIMIT_AS`` below what any sdre process needs before its data
+    (:data:`MAIN_VM_BYTES`): under such a limit numba's first compile or cache load, which
+    reading a config already asks for, can spin for ever instead of failing (seen at 500 MB).
+
+    Raises
+    ------
+    ResourceError
+        ``ulimit -v: sdre needs about 800 MiB of virtual memory ..., more than ... of <limit>``.
+    """
+    limit = address_space_limit()
+    if limit is not None and limit < MAIN_VM_BYTES:
+        raise ResourceError(
+            f"ulimit -v: sdre needs about {format_bytes(MAIN_VM_BYTES)} of virtual memory before any data "
+            f"(Python, numba/LLVM and pyarrow), more than the address-space limit (RLIMIT_AS) of "
+            f"{format_bytes(limit)}"
+        )
+
+
+def _check_address_space(cfg: StudyConfig, est: StudyEstimate, what: str, src: str, runs_field: str) -> None:
+    """Refuse when one process's estimated virtual size exceeds ``RLIMIT_AS``: the main process
+    (building the tables, then a run for ``simulate``, or the rows and, with ``--backend serial``,
+    a task for ``montecarlo``) and, for ``montecarlo``, each worker."""
+    limit = address_space_limit()
+    if limit is None:
+        return
+    table = (
+        est.table_memory_bytes,
+        _largest_grid_field(cfg),
+        f"building a gain table of {_count(est.grid_points)} points",
+    )
+    one_run = est.samples_per_run * SAMPLE_BYTES
+    samples_field = "simulation" if one_run * ARROW_COPY_FACTOR > limit // 2 else "montecarlo.batch_size"
+    if what == "montecarlo":
+        rows = est.n_runs * RUN_ROW_MEMORY_BYTES
+        held = rows + est.tables_held_bytes + est.worker_sample_bytes
+        main = max(
+            table,
+            (held, runs_field if rows > est.worker_sample_bytes else samples_field, "the study's rows and a task"),
+        )
+        processes = [
+            ("the sdre process", MAIN_VM_BYTES + EXECUTOR_VM_BYTES, main),
+            (
+                "each worker process",
+                WORKER_VM_BYTES,
+                (est.worker_sample_bytes + est.tables_held_bytes, samples_field, "one task's samples"),
+            ),
+        ]
+    else:
+        data = table
+        if what == "simulate":
+            data = max(table, (est.run_memory_bytes + est.tables_held_bytes, "simulation", "one run's samples"))
+        processes = [("the sdre process", MAIN_VM_BYTES, data)]
+    for who, base, (data_bytes, field, what_for) in processes:
+        if base + data_bytes <= limit:
+            continue
+        if base > limit or base >= data_bytes:
+            raise ResourceError(
+                f"ulimit -v: {who} needs about {format_bytes(base + data_bytes)} of virtual memory "
+                f"({format_bytes(base)} for Python, numba/LLVM and pyarrow), more than the address-space "
+                f"limit (RLIMIT_AS) of {format_bytes(limit)}"
+            )
+        raise ResourceError(
+            f"{src}: {field}: {who} needs about {format_bytes(base + data_bytes)} of virtual memory "
+            f"({format_bytes(data_bytes)} for {what_for}), more than the address-space limit "
+            f"(RLIMIT_AS, ulimit -v) of {format_bytes(limit)}"
+        )
 
 
 def _count(n: int) -> str:
