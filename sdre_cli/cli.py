@@ -346,6 +346,9 @@ def simulate(
 
     cfg = load_config(config)
     _check_resources(cfg, None, 1, "simulate")
+    if tables is not None and not tables.is_dir():
+        problem = "not a directory" if tables.exists() or tables.is_symlink() else "no such directory"
+        raise UsageError(f"--tables: {tables}: {problem} (name a study directory written by sdre)")
     _say_if_compiling()
     results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)
     rows = [
@@ -410,24 +413,28 @@ def montecarlo(
     check_backend(backend)
     if resume and overwrite:
         raise UsageError("--resume and --overwrite: choose one (continue the killed study, or discard it)")
-    if scheduler is not None and jobs is not None:
-        _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
     n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     if runs is not None:
         validate_runs(runs)
     cfg = load_config(config)
     cfg = with_overrides(cfg, runs=runs, trajectories=trajectories)
-    if warning:
-        _say(f"warning: {warning}")
     out_dir = _study_dir(cfg, out)
     _check_resources(cfg, out_dir, n_jobs, "montecarlo")
     from sdre_cli.pipeline import check_study_target, run_study
 
     # A refusal of the directory comes before any worker starts (whose shutdown could add noise).
+    if resume and not out_dir.exists():  # check_study_target looks only at what exists
+        raise UsageError(f"{out_dir}: --resume: no killed study to resume here (no such directory)")
     check_study_target(cfg, out_dir, overwrite, resume)
-    _say_if_compiling()
-    # The workers boot while the tables load.
+    # Every check is done: a refusal above is the only line printed.
+    if scheduler is not None and jobs is not None:
+        _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
+    if warning:
+        _say(f"warning: {warning}")
+    # The workers boot while the tables load; a scheduler that cannot be reached is refused
+    # before the compile notice.
     executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
+    _say_if_compiling()
     from sdre_cli.study.summary import scenario_summary
 
     with _Progress() as progress:

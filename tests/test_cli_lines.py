@@ -186,3 +186,42 @@ def test_unknown_case_lists_the_cases(paper_cfg):
     with pytest.raises(ConfigError) as exc:
         paper_cfg.case("case9")
     assert str(exc.value).endswith("no case named 'case9'; known: case1, case2, case3, case4"), exc.value
+
+
+# ---------------------------------------------------------------- validation before any progress
+
+
+@pytest.fixture
+def cold_kernel(monkeypatch):
+    """As on a fresh machine: the commands would print "compiling the simulation kernel..." next."""
+    import sdre_cli.core
+
+    monkeypatch.setattr(sdre_cli.core, "kernel_is_cached", lambda: False)
+
+
+def _refusals(tmp_path):
+    config = _tiny(tmp_path)
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    return [
+        (["montecarlo", config, "--out", user, "--jobs", "999"], "not a directory sdre wrote"),
+        (["montecarlo", config, "--out", a_file, "--scheduler", "tcp://127.0.0.1:1", "--jobs", "2"], str(a_file)),
+        (["montecarlo", config, "--out", tmp_path / "new", "--resume"], "--resume: no killed study to resume here"),
+        (["montecarlo", config, "--out", tmp_path / "new", "--runs", str(2**40)], "--runs"),
+        (["simulate", config, "--tables", a_file], "--tables: "),
+        (["simulate", config, "--tables", tmp_path / "absent"], "no such directory"),
+        (["build-table", config, "--out", user], "not a directory sdre wrote"),
+        (["build-table", config, "--out", a_file], str(a_file)),
+    ]
+
+
+def test_refusals_come_before_any_progress_or_compile_line(tmp_path, cold_kernel):
+    for args, part in _refusals(tmp_path):
+        r = runner.invoke(app, [str(a) for a in args], prog_name="sdre")
+        assert r.exit_code == 2, (args, r.output)
+        _one_error_line(r.stderr, part)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "tiny.yaml", "user"]
+    assert [p.name for p in (tmp_path / "user").iterdir()] == ["notes.txt"]
