@@ -26,6 +26,8 @@ try:  # typer >= 0.22 parses with its own copy of click
 except ImportError:  # pragma: no cover - typer on click
     from click import exceptions as _click_errors
 
+_NO_ARGS_IS_HELP = getattr(_click_errors, "NoArgsIsHelpError", ())  # click >= 8.2
+
 
 def _usage_line(exc) -> str:
     """A click usage error (unknown option, bad or missing value) as one line naming the option."""
@@ -146,7 +148,7 @@ class _OneLineGroup(typer.core.TyperGroup):
     def _main(self, args, prog_name, complete_var, **extra) -> int:
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except _click_errors.NoArgsIsHelpError:
+        except _NO_ARGS_IS_HELP:
             return 2  # the help is printed already
         except _click_errors.UsageError as exc:
             _say(f"error: {_usage_line(exc)}")
