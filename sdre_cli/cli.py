@@ -71,24 +71,19 @@ class _Stream:
     def write(self, text: str) -> int:
         if self._stream is None:
             raise _OutputGone
+        return self._call("write", text)
+
+    def flush(self) -> None:
+        if self._stream is not None:
+            self._call("flush")
+
+    def _call(self, method: str, *args):
         try:
-            return self._stream.write(text)
+            return getattr(self._stream, method)(*args)
         except (BrokenPipeError, ValueError) as exc:  # ValueError: the stream was closed
             raise _OutputGone from exc
         except OSError as exc:
-            if exc.errno == errno.EBADF:
-                raise _OutputGone from exc
-            raise
-
-    def flush(self) -> None:
-        if self._stream is None:
-            return
-        try:
-            self._stream.flush()
-        except (BrokenPipeError, ValueError) as exc:
-            raise _OutputGone from exc
-        except OSError as exc:
-            if exc.errno == errno.EBADF:
+            if exc.errno == errno.EBADF:  # a descriptor that is not open for writing
                 raise _OutputGone from exc
             raise
 
