@@ -169,7 +169,10 @@ def test_file_over_1_mb_is_refused_before_parsing(tmp_path):
 
 @pytest.mark.skipif(not Path("/dev/zero").exists(), reason="needs /dev/zero")
 def test_endless_file_is_refused(tmp_path):
-    _load_error(Path("/dev/zero"), "larger than")
+    # An endless stream is not a regular file: refused before a byte is read, at once.
+    t0 = time.perf_counter()
+    _load_error(Path("/dev/zero"), "/dev/zero: config must be a regular file", "not a character device")
+    assert time.perf_counter() - t0 < 1
 
 
 def test_not_utf8(tmp_path):
@@ -238,9 +241,32 @@ def test_recursive_alias(tmp_path):
 def test_deep_nesting(tmp_path, opener):
     p = _write(tmp_path, "name: " + opener * 100_000)
     t0 = time.perf_counter()
-    _load_error(p, "not valid YAML at line 1", "nested more than 100 levels deep")
+    # The sentence is sdre's whichever of its checks or libyaml's (PyYAML >= 6.0.5 stops at
+    # 1000 levels while scanning ahead) sees the depth first.
+    msg = _load_error(p, "not valid YAML at line 1", "nested more than 100 levels deep")
+    assert msg.startswith(f"{p}: "), msg
     assert time.perf_counter() - t0 < 5
-    _cli_refuses(tmp_path, p, "nested more than 100 levels")
+    _cli_refuses(tmp_path, p, str(p), "nested more than 100 levels deep")
+
+
+@pytest.mark.parametrize("depth", [101, 999, 1001, 5000])
+def test_nesting_past_the_limit_gets_one_sentence(tmp_path, depth):
+    """Just past sdre's limit, at and past libyaml's: the same sentence, line and file."""
+    for text in ("x: 1\nname: " + "[" * depth + "]" * depth, "x: 1\nname: " + "{a: " * depth + "}" * depth):
+        p = _write(tmp_path, text)
+        _load_error(p, f"{p}: not valid YAML at line 2", "nested more than 100 levels deep")
+
+
+def test_nesting_at_the_limit_is_yaml(tmp_path):
+    # 100 levels below the top mapping's value: the YAML is fine (the field then is not).
+    p = _write(tmp_path, "name: " + "[" * 99 + "]" * 99)
+    _load_error(p, f"{p}: name: must be")
+
+
+def test_aliases_and_anchors_in_our_words(tmp_path):
+    _load_error(_write(tmp_path, "a: *nope\n"), "not valid YAML at line 1, column 4: undefined alias *nope")
+    dup = _write(tmp_path, "a: &x 1\nb: &x 2\n")
+    _load_error(dup, "not valid YAML at line 2, column 4: duplicate anchor &x (first at line 1)")
 
 
 def test_deep_block_nesting(tmp_path):
@@ -283,7 +309,7 @@ def test_duplicate_key_in_cli(tmp_path):
         (_set_line("seed", "s" * 900_000), ["montecarlo.seed: must be a non-negative integer"]),
         (_set_line("horizon_s", "[" + ", ".join(["x"] * 200_000) + "]"), ["not valid YAML", "more than 100000 nodes"]),
         (_set_line("horizon_s", "!" + "t" * 900_000 + " 3"), ["not valid YAML at line"]),
-        (_set_line("horizon_s", "*" + "u" * 900_000), ["not valid YAML at line", "found undefined alias"]),
+        (_set_line("horizon_s", "*" + "u" * 900_000), ["not valid YAML at line", "undefined alias *uuu", "..."]),
         (_set_line("sigma", "[" + "9" * 999 + ", 0, 0]"), ["initial_state.sigma[0]: must be a finite number"]),
     ],
     ids=["long-name", "escaped-newlines", "long-key", "long-seed", "long-list", "long-tag", "long-alias", "999-digits"],
@@ -381,7 +407,7 @@ def _tiny_inertia(d):
         (lambda d: d["breakpoints"].update(sigma=[[-1, 1], [-1, 1], [-1, 1.5]]), ["breakpoints.sigma[2]: must lie"]),
         (
             lambda d: d["breakpoints"].update(omega_deg_s=[-1e6, 0, 1e6]),
-            ["breakpoints.omega_deg_s: must lie within +-572.958"],
+            ["breakpoints.omega_deg_s: must lie within +-572.9577951313962 (simulation.omega_limit_rad_s)"],
         ),
         (lambda d: d["breakpoints"].update(omega_deg_s=[-1.7e308, 1.7e308]), ["breakpoints.omega_deg_s: must lie"]),
         (lambda d: d["orbit"].update(altitude_km=1e300), ["orbit.altitude_km: must be <= 1e+06"]),
@@ -650,3 +676,225 @@ def test_issue12_keys_unset_keep_the_paper_hash():
         "requirements",
         "montecarlo",
     }
+
+
+# ---------------------------------------------------------------- values as given
+
+
+def _sweep(percent) -> dict:
+    d = _paper()
+    d["montecarlo"].pop("levels")
+    d["montecarlo"]["sweep"] = {"percent": percent}
+    return d
+
+
+@pytest.mark.parametrize(
+    "mutate,part",
+    [
+        (
+            lambda d: d["montecarlo"]["levels"][0].update(initial_angle_deg=180.0001),
+            "montecarlo.levels[0].initial_angle_deg: must be <= 180, got 180.0001",
+        ),
+        (
+            lambda d: d["montecarlo"]["levels"][0].update(initial_angle_deg=180.00000000000003),
+            "initial_angle_deg: must be <= 180, got 180.00000000000003",
+        ),
+        (
+            lambda d: d["montecarlo"]["levels"][1].update(percent=100.00000001),
+            "montecarlo.levels[1].percent: must be < 100, got 100.00000001",
+        ),
+        (lambda d: d["cases"][0].update(r=-1e-300), "cases[0].r: must be > 0, got -1e-300"),
+        (lambda d: d["orbit"].update(altitude_km=-0.0000001), "orbit.altitude_km: must be > 0, got -1e-07"),
+        (
+            lambda d: d.update(actuator={"torque_limit_Nm": [0.02, -0.0000123456789, 0.02]}),
+            "actuator.torque_limit_Nm[1]: must be > 0 N m (a positive actuator limit), got -1.23456789e-05",
+        ),
+    ],
+    ids=["180.0001", "180+ulp", "percent", "r", "altitude", "torque"],
+)
+def test_refusals_print_the_value_as_given(mutate, part):
+    d = _paper()
+    mutate(d)
+    msg = _parse_error(d, part)
+    assert msg.endswith(part), msg  # the value read back equals the one refused
+
+
+@pytest.mark.parametrize(
+    "percent,part",
+    [
+        ([99.9999999], "montecarlo.sweep.percent[0]: 99.9999999 would name its level '100pct'"),
+        ([0, 5, 5.0000001], "montecarlo.sweep.percent[2]: 5.0000001 would name its level '5pct'"),
+        ([12.3456789], "montecarlo.sweep.percent[0]: 12.3456789 would name its level '12.3457pct'"),
+        ([0, 5, 5.0], "montecarlo.sweep.percent[2]: duplicate percentage 5 (level '5pct', first at [1])"),
+    ],
+    ids=["100pct", "5-beside-5", "7-digits", "true-duplicate"],
+)
+def test_sweep_percent_must_round_trip_its_level_name(tmp_path, percent, part):
+    _parse_error(_sweep(percent), part)
+    config = _write(tmp_path, _sweep(percent))
+    _cli_refuses(tmp_path, config, part)
+
+
+def test_sweep_level_names_are_unchanged():
+    # Names seed the random streams: every name a sweep gave before stays the same.
+    percent = [0, 0.1, 2.5, 5, 12.5, 33.3333, 49.9999, 99.5, 1e-05]
+    cfg = parse_config(_sweep(percent), "x.yaml")
+    assert [lv.name for lv in cfg.montecarlo.levels] == [f"{float(p):g}pct" for p in percent]
+    assert [lv.name for lv in cfg.montecarlo.levels][:4] == ["0pct", "0.1pct", "2.5pct", "5pct"]
+
+
+# ---------------------------------------------------------------- not a regular file
+
+
+def test_fifo_config_is_refused_not_waited_on(tmp_path):
+    """A FIFO would block open() until a writer comes: one line at once, for the FIFO and a symlink to it."""
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "c.yaml"
+    os.mkfifo(fifo)
+    (tmp_path / "link.yaml").symlink_to(fifo)
+    for config in (fifo, tmp_path / "link.yaml"):
+        t0 = time.perf_counter()
+        r = subprocess.run(
+            [sys.executable, "-m", "sdre_cli.cli", "build-table", str(config), "--out", str(tmp_path / "out")],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert time.perf_counter() - t0 < 30
+        assert r.returncode == 2, r.stderr
+        _one_line(r.stderr.strip(), f"error: {config}: config must be a regular file", "a FIFO")
+        assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["directory", "char-device"])
+def test_config_that_is_not_a_regular_file(tmp_path, kind):
+    path = tmp_path if kind == "directory" else Path("/dev/null")
+    what = "a directory" if kind == "directory" else "a character device"
+    _load_error(path, f"{path}: config must be a regular file (or a symlink to one), not {what}")
+    _cli_refuses(tmp_path, path, f"{path}: config must be a regular file")
+
+
+def test_symlink_to_a_regular_config_is_read(tmp_path):
+    (tmp_path / "link.yaml").symlink_to(PAPER)
+    assert load_config(tmp_path / "link.yaml").config_hash == load_config(PAPER).config_hash
+
+
+# ---------------------------------------------------------------- what the study writes, RLIMIT_AS
+
+
+def _mc(runs: int, **mc) -> object:
+    d = _paper()
+    d["montecarlo"].update(runs=runs, **mc)
+    return parse_config(d, "x.yaml")
+
+
+def test_disk_estimate_counts_only_what_is_written(machine, monkeypatch):
+    # 300,000 runs of 3000 s (8 scenarios x 37,500): metrics only, the rows are 77 MB, not 74 GiB.
+    cfg = _mc(37_499, trajectories="none")
+    est = estimate_study(cfg)
+    assert est.n_runs == 300_000 and est.kept_runs == 0
+    assert est.output_bytes == 300_000 * resources.RUN_ROW_DISK_BYTES
+    monkeypatch.setattr(resources, "_free_disk", lambda p: (1 * GiB, Path("/fake")))
+    check_resources(cfg, Path("/fake/out"), jobs=1)
+    # Keeping every trajectory does not fit 1 GiB, and the refusal says so.
+    with pytest.raises(ResourceError) as exc:
+        check_resources(_mc(37_499), Path("/fake/out"), jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.runs: the results (300,000 runs x 3,001 samples)", "GiB of disk")
+    # 5 kept runs per scenario every 10th sample: 8 x 5 runs x 301 samples.
+    est = estimate_study(_mc(37_499, trajectories=5, trajectory_step_s=10))
+    assert (est.kept_runs, est.kept_samples_per_run) == (40, 301)
+    assert est.output_bytes == 40 * 301 * 88 + 300_000 * resources.RUN_ROW_DISK_BYTES
+    # Kept trajectories that do not fit are blamed on montecarlo.trajectories.
+    monkeypatch.setattr(resources, "_free_disk", lambda p: (100 * 2**20, Path("/fake")))
+    with pytest.raises(ResourceError) as exc:
+        check_resources(_mc(37_499, trajectories=1000), Path("/fake/out"), jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.trajectories: the results (300,000 rows, 8,000 kept trajectories")
+
+
+def test_kept_trajectory_estimate_matches_a_real_study(tmp_path):
+    """The estimate's kept runs and samples are the rows the study really writes."""
+    import pyarrow.dataset as ds
+
+    from sdre_cli.pipeline import run_study
+
+    d = _paper()
+    d["cases"] = d["cases"][:1]
+    d["montecarlo"]["levels"] = d["montecarlo"]["levels"][:1]
+    d["simulation"].update(horizon_s=60, output_step_s=2)
+    d["montecarlo"].update(runs=4, batch_size=2, trajectories=2, trajectory_step_s=6)
+    cfg = parse_config(d, "x.yaml")
+    est = estimate_study(cfg)
+    run_study(cfg, tmp_path / "s", jobs=1, say=lambda m: None)
+    rows = ds.dataset(tmp_path / "s" / "trajectories", format="parquet").count_rows()
+    assert (est.kept_runs, est.kept_samples_per_run) == (2, 11)  # runs 0, 1; t = 0, 6, ..., 60
+    assert rows == est.kept_runs * est.kept_samples_per_run
+
+
+def _limit(monkeypatch, mib: float) -> None:
+    monkeypatch.setattr(resources, "address_space_limit", lambda: int(mib * 2**20))
+
+
+def test_rlimit_as_is_checked_per_process(machine, monkeypatch):
+    cfg = load_config(PAPER)
+    base = resources.MAIN_VM_BYTES + resources.EXECUTOR_VM_BYTES
+    # The paper study: its main process needs 900 MiB + its rows and one task, a worker 600 MiB + a task.
+    _limit(monkeypatch, 2048)
+    check_resources(cfg, None, jobs=2)
+    _limit(monkeypatch, 880)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(cfg, None, jobs=2)
+    _one_line(str(exc.value), "ulimit -v: the sdre process needs about", "RLIMIT_AS", "of 880 MiB")
+    # Big tasks are blamed on montecarlo.batch_size, whichever process they overflow.
+    d = _paper()
+    d["simulation"]["output_step_s"] = 0.1  # 30,001 samples: 7.2 MB per kept run in a worker
+    d["montecarlo"].update(runs=1000, batch_size=1000)
+    big = parse_config(d, "x.yaml")
+    task = estimate_study(big).worker_sample_bytes
+    assert task == 1000 * 30_001 * 80 * 3
+    _limit(monkeypatch, (base + task) / 2**20 - 1)
+    with pytest.raises(ResourceError) as exc:
+        check_resources(big, None, jobs=1)
+    _one_line(str(exc.value), "x.yaml: montecarlo.batch_size: the sdre process needs about", "of virtual memory")
+    # Metrics only: a worker holds one run at a time, and the same study fits.
+    d["montecarlo"]["trajectories"] = "none"
+    check_resources(parse_config(d, "x.yaml"), None, jobs=1)
+    # simulate and build-table need no executor.
+    _limit(monkeypatch, 850)
+    check_resources(cfg, None, jobs=1, what="simulate")
+    check_resources(cfg, None, jobs=1, what="table")
+    _limit(monkeypatch, 700)
+    for what in resources.WHAT:
+        with pytest.raises(ResourceError) as exc:
+            check_resources(cfg, None, jobs=1, what=what)
+        _one_line(str(exc.value), "ulimit -v: ", "of 700 MiB")
+
+
+def _rlimit_as(n_bytes: int):
+    def set_limit():
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (n_bytes, n_bytes))
+
+    return set_limit
+
+
+@pytest.mark.parametrize("mib,part", [(450, "before any data"), (880, "the sdre process needs about")])
+def test_montecarlo_under_ulimit_v_is_one_line(tmp_path, mib, part):
+    """A real ``ulimit -v``: one line naming the limit and exit 2, not a MemoryError (or a hang)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(PAPER), "--out", str(out), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=_rlimit_as(mib * 2**20),
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    _one_line(r.stderr.strip(), "error: ulimit -v: ", part, f"(RLIMIT_AS) of {mib} MiB")
+    assert "MemoryError" not in r.stderr and not out.exists()

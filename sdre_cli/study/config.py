@@ -19,8 +19,10 @@ import functools
 import hashlib
 import json
 import math
+import os
 import re
 import reprlib
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -337,7 +339,8 @@ class StudyConfig:
         for c in self.cases:
             if c.name == name:
                 return c
-        raise ConfigError(f"{self.source}: no case named {short_repr(name)}")
+        known = _cut(", ".join(c.name for c in self.cases), 150)
+        raise ConfigError(f"{self.source}: no case named {short_repr(name)}; known: {known}")
 
     def case_controllers(self, case: Case) -> tuple[ControllerSpec, ...]:
         """The controllers ``case`` runs with: the top-level ``controllers`` list when given,
@@ -471,7 +474,7 @@ class _Fields:
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(path, f"must be an integer, got {short_repr(value)}")
         if ge is not None and value < ge:
-            self.fail(path, f"must be >= {ge}")
+            self.fail(path, f"must be >= {ge}, got {short_repr(value)}")
         if le is not None and value > le:
             self.fail(path, f"must be <= {le:_}, got {short_repr(value)}")
         return int(value)
@@ -534,14 +537,26 @@ def _number(
     if not math.isfinite(x):
         fail(path, f"must be a finite number, got {short_repr(value)}")
     if gt is not None and not x > gt:
-        fail(path, f"must be > {gt:g}")
+        fail(path, f"must be > {_num(gt)}, got {_num(value)}")
     if ge is not None and not x >= ge:
-        fail(path, f"must be >= {ge:g}")
+        fail(path, f"must be >= {_num(ge)}, got {_num(value)}")
     if lt is not None and not x < lt:
-        fail(path, f"must be < {lt:g}")
+        fail(path, f"must be < {_num(lt)}, got {_num(value)}")
     if le is not None and not x <= le:
-        fail(path, f"must be <= {le:g}, got {x:g}")
+        fail(path, f"must be <= {_num(le)}, got {_num(value)}")
     return x
+
+
+def _num(x: Any) -> str:
+    """A number as message text that reads back as the same value, so that a refusal never
+    contradicts itself ("must be <= 180, got 180"): compact where that is exact (``180``,
+    ``1e-07``), else the shortest round-trip repr (``180.0001``); an integer as given (cut
+    by :func:`short_repr`)."""
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return short_repr(int(x))
+    x = float(x)
+    text = f"{x:g}"
+    return text if not math.isfinite(x) or float(text) == x else repr(x)
 
 
 def _vector(value: Any, path: str, length: int | None, fail) -> np.ndarray:
@@ -569,7 +584,7 @@ def _breakpoints(f: _Fields, key: str, scale: float, bound: float, what: str) ->
         if len(b) < 2:
             f.fail(p, f"needs at least 2 breakpoints, got {len(b)}")
         if np.any(np.abs(b) > bound):
-            f.fail(p, f"must lie within +-{bound:g} ({what}), got {b.min():g} to {b.max():g}")
+            f.fail(p, f"must lie within +-{_num(bound)} ({what}), got {_num(b.min())} to {_num(b.max())}")
         if np.any(np.diff(b) <= 0):
             f.fail(p, "must be strictly increasing")
     return [b * scale for b in axes]
@@ -633,7 +648,7 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     inertia = np.array([_vector(r, f"{ipath}[{i}]", 3, sc.fail) for i, r in enumerate(rows)])
     for (i, j), v in np.ndenumerate(inertia):
         if abs(v) > MAX_MOMENT_KG_M2:
-            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{MAX_MOMENT_KG_M2:g} kg m^2, got {v:g}")
+            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{_num(MAX_MOMENT_KG_M2)} kg m^2, got {_num(v)}")
     problem = inertia_problem(inertia)
     if problem is not None:
         sc.fail(ipath, problem)
@@ -641,8 +656,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if moments[0] < MIN_MOMENT_KG_M2 or moments[2] > MAX_MOMENT_KG_M2:
         sc.fail(
             ipath,
-            f"principal moments must lie within [{MIN_MOMENT_KG_M2:g}, {MAX_MOMENT_KG_M2:g}] kg m^2, "
-            f"got {moments[0]:.4g} to {moments[2]:.4g}",
+            f"principal moments must lie within [{_num(MIN_MOMENT_KG_M2)}, {_num(MAX_MOMENT_KG_M2)}] kg m^2, "
+            f"got {_num(moments[0])} to {_num(moments[2])}",
         )
     sc.done()
 
@@ -674,8 +689,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if simulation.control_period_s is not None and simulation.control_period_s > simulation.horizon_s:
         sim.fail(
             sim.sub("control_period_s"),
-            f"must not be longer than simulation.horizon_s ({simulation.horizon_s:g} s), "
-            f"got {simulation.control_period_s:g}",
+            f"must not be longer than simulation.horizon_s ({_num(simulation.horizon_s)} s), "
+            f"got {_num(simulation.control_period_s)}",
         )
     ratio = simulation.horizon_s / simulation.output_step_s
     if not ratio <= MAX_SAMPLES_PER_RUN:
@@ -823,9 +838,9 @@ def _torque_limit(act: _Fields) -> np.ndarray:
         paths = [path] * 3
     for x, p in zip(limit, paths):
         if not x > 0.0:
-            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {x:g}")
+            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {_num(x)}")
         if x > MAX_TORQUE_LIMIT_NM:
-            act.fail(p, f"must be <= {MAX_TORQUE_LIMIT_NM:g} N m, got {x:g}")
+            act.fail(p, f"must be <= {_num(MAX_TORQUE_LIMIT_NM)} N m, got {_num(x)}")
     return limit
 
 
@@ -842,8 +857,8 @@ def _initial_dispersion(f: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s:
         if worst > omega_limit_deg_s:
             f.fail(
                 f.sub("initial_rate_deg_s"),
-                f"|omega0| + sqrt(3) r = {worst:.4g} deg/s exceeds simulation.omega_limit_rad_s "
-                f"({omega_limit_deg_s:.4g} deg/s)",
+                f"|omega0| + sqrt(3) r = {_num(worst)} deg/s exceeds simulation.omega_limit_rad_s "
+                f"({_num(omega_limit_deg_s)} deg/s)",
             )
         out["initial_rate_deg_s"] = r
     return out
@@ -861,9 +876,17 @@ def _sweep(sw: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> d
     percent = [_number(v, f"{path}[{i}]", sw.fail, ge=0.0, lt=100.0) for i, v in enumerate(raw)]
     seen: dict[str, int] = {}
     for i, p in enumerate(percent):
+        # The level's name seeds its random streams, so names stay f"{p:g}pct"; a percent
+        # that name does not read back as (99.9999999 -> '100pct') is refused, not renamed.
         name = f"{p:g}pct"
+        if float(name.removesuffix("pct")) != p:
+            sw.fail(
+                f"{path}[{i}]",
+                f"{_num(raw[i])} would name its level {name!r}, which reads back as another percentage; "
+                "give at most 6 significant digits",
+            )
         if name in seen:
-            sw.fail(f"{path}[{i}]", f"duplicate percentage {p:g} (level {name!r}, first at [{seen[name]}])")
+            sw.fail(f"{path}[{i}]", f"duplicate percentage {_num(p)} (level {name!r}, first at [{seen[name]}])")
         seen[name] = i
     per = sw.number("axis_angle_deg_per_percent", 0.0, ge=0.0)
     if mode == "elementwise" and per != 0.0:
@@ -872,7 +895,7 @@ def _sweep(sw: _Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> d
     if not worst < 180.0:
         sw.fail(
             sw.sub("axis_angle_deg_per_percent"),
-            f"gives an axis angle of {worst:g} deg at {max(percent):g} %; must be < 180 deg",
+            f"gives an axis angle of {_num(worst)} deg at {_num(max(percent))} %; must be < 180 deg",
         )
     out = {"mode": mode, "percent": percent, "axis_angle_deg_per_percent": per}
     out.update(_initial_dispersion(sw, omega0_deg_s, omega_limit_deg_s))
@@ -903,7 +926,8 @@ def _trajectory_step(mc: _Fields, simulation: Simulation) -> float:
     if ratio < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
         mc.fail(
             mc.sub("trajectory_step_s"),
-            f"must be a whole multiple of simulation.output_step_s ({simulation.output_step_s:g} s), got {step:g}",
+            f"must be a whole multiple of simulation.output_step_s ({_num(simulation.output_step_s)} s), "
+            f"got {_num(step)}",
         )
     return step
 
@@ -1045,6 +1069,8 @@ _BAD_VALUE_ERRORS = (ValueError, TypeError, ArithmeticError, AttributeError, Loo
 """What PyYAML's safe constructors raise on a malformed value besides :class:`yaml.YAMLError`
 (``!!int zz``: ValueError, ``!!timestamp x``: AttributeError, ``2001-13-45``: ValueError)."""
 
+_TOO_DEEP = f"nested more than {MAX_YAML_DEPTH} levels deep"
+
 _FLOAT_WITHOUT_DOT = re.compile(r"^[-+]?[0-9][0-9_]*(?:\.[0-9_]*)?[eE][-+]?[0-9]+$")
 """YAML 1.2 floats that YAML 1.1 (PyYAML) reads as strings: ``1e-7``, ``2E5``, ``1.0e300``."""
 
@@ -1091,7 +1117,18 @@ class _Loader(yaml.composer.Composer, *_PARSER_BASES, yaml.constructor.SafeConst
             raise yaml.composer.ComposerError(None, None, f"more than {MAX_YAML_NODES} nodes", mark)
         if self._depth >= MAX_YAML_DEPTH:
             mark = self.peek_event().start_mark
-            raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep", mark)
+            raise yaml.composer.ComposerError(None, None, _TOO_DEEP, mark)
+        # The alias and anchor checks are this module's, before PyYAML's own, so the
+        # sentence does not depend on the PyYAML release.
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent) and event.anchor not in self.anchors:
+            raise yaml.composer.ComposerError(
+                None, None, f"undefined alias *{_cut(str(event.anchor), 60)}", event.start_mark
+            )
+        if not isinstance(event, yaml.AliasEvent) and event.anchor is not None and event.anchor in self.anchors:
+            first = self.anchors[event.anchor].start_mark.line + 1
+            problem = f"duplicate anchor &{_cut(str(event.anchor), 60)} (first at line {first})"
+            raise yaml.composer.ComposerError(None, None, problem, event.start_mark)
         self._depth += 1
         try:
             return super().compose_node(parent, index)
@@ -1216,12 +1253,14 @@ def parse_yaml(text: str, source: str = "<config>") -> Any:
         mark = exc.problem_mark or exc.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = exc.problem or exc.context or "malformed"
-        if exc.problem and exc.context:
+        if isinstance(exc, yaml.scanner.ScannerError) and "nesting depth" in (exc.problem or ""):
+            # libyaml >= 0.2.6 (PyYAML >= 6.0.5) scans ahead and stops at its own limit of
+            # 1000 levels, before the composer's check of MAX_YAML_DEPTH sees the nodes:
+            # past 1000 levels the file is past ours too, so it gets this module's sentence.
+            problem = _TOO_DEEP
+        elif exc.problem and exc.context:
             started = f" at line {exc.context_mark.line + 1}" if exc.context_mark else ""
-            if exc.problem == "second occurrence":  # the composer's duplicate anchor
-                problem = f"{exc.context.removesuffix('; first occurrence')} (first{started})"
-            else:
-                problem = f"{exc.problem} ({exc.context}{started})"
+            problem = f"{exc.problem} ({exc.context}{started})"
         raise ConfigError(f"{source}: not valid YAML{where}: {_cut(problem, 150)}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {_cut(str(exc), 150)}") from None
@@ -1248,8 +1287,18 @@ def load_config(path: str | Path) -> StudyConfig:
     """
     p = Path(path)
     try:
-        with open(p, "rb") as fh:
-            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        # O_NONBLOCK: a FIFO opens at once instead of waiting for a writer, and is then
+        # refused by the fstat below, as is a device, a directory or a socket.
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        try:
+            mode = os.fstat(fd).st_mode
+            if not stat.S_ISREG(mode):
+                raise ConfigError(f"{p}: config must be a regular file (or a symlink to one), not {_file_kind(mode)}")
+            os.set_blocking(fd, True)
+            with os.fdopen(fd, "rb", closefd=False) as fh:
+                raw = fh.read(MAX_CONFIG_BYTES + 1)
+        finally:
+            os.close(fd)
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found") from None
     except OSError as exc:
@@ -1266,6 +1315,18 @@ def load_config(path: str | Path) -> StudyConfig:
             f"{p}: not valid UTF-8 at line {line} (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})"
         ) from None
     return parse_config(parse_yaml(text, str(p)), str(p))
+
+
+def _file_kind(mode: int) -> str:
+    """What a non-regular file is, for a refusal."""
+    kinds = [
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ]
+    return next((what for test, what in kinds if test(mode)), "a special file")
 
 
 def validate_runs(runs: Any, what: str = "--runs") -> int:
