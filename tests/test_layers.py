@@ -4,7 +4,7 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "sdre_cli"
-ORDER = ["errors", "core", "study", "storage", "pipeline", "report", "regression", "cli"]
+ORDER = ["errors", "core", "study", "storage", "pipeline", "report", "regression", "console", "cli"]
 
 
 def _layer(path: Path) -> str:

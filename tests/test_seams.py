@@ -158,4 +158,5 @@ def test_cold_cache_is_detected_and_announced(tmp_path, monkeypatch):
     cfg.write_text(yaml.safe_dump(d))
     r = CliRunner().invoke(app, ["simulate", str(cfg)])
     assert r.exit_code == 0, r.output
-    assert "compiling the simulation kernel, once per machine, about 20 s" in r.output
+    assert "compiling the simulation kernel (once per machine; about" in r.output
+    assert "compiled the simulation kernel in" in r.output

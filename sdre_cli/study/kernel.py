@@ -16,7 +16,8 @@ import os
 import time
 from pathlib import Path
 
-from sdre_cli.core import cache_dir, kernel_is_cached
+from sdre_cli import core as _core
+from sdre_cli.core import cache_dir
 
 COMPILE_LOCK = ".sdre-compile.lock"
 LAST_COMPILE = ".sdre-compile-seconds"
@@ -26,6 +27,14 @@ TYPICAL_COMPILE_S = 70.0
 when this machine has measured none yet."""
 
 __all__ = ["ensure_kernel", "compile_estimate_s", "kernel_is_cached"]
+
+MIN_MEASURED_COMPILE_S = 5.0
+"""A shorter "compile" loaded the code another process had just written: it is no estimate."""
+
+
+def kernel_is_cached() -> bool:
+    """Whether this machine's cache holds the compiled kernel (:func:`sdre_cli.core.kernel_is_cached`)."""
+    return _core.kernel_is_cached()
 
 
 def _lock_path() -> Path:
@@ -58,8 +67,9 @@ def ensure_kernel() -> float | None:
     if not cold:
         return None
     elapsed = time.perf_counter() - t0
-    with contextlib.suppress(OSError):
-        (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed:.1f}\n")
+    if elapsed >= MIN_MEASURED_COMPILE_S:
+        with contextlib.suppress(OSError):
+            (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed:.1f}\n")
     return elapsed
 
 

@@ -1,0 +1,333 @@
+"""The terminal side of the ``sdre`` command line: one-line errors, lost streams, progress, tables.
+
+:mod:`sdre_cli.cli` declares the commands; this module is how they talk to a terminal (or a
+pipe, or nothing): a usage error as one ``error:`` line, a closed stdout or a reader gone away
+as exit status 141, the study's progress bar or plain lines, the live status of a compile,
+and the text tables of results.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import typer
+import typer.core
+
+from sdre_cli.report.text import fmt_value, text_table
+
+try:  # typer >= 0.22 parses with its own copy of click
+    from typer._click import exceptions as _click_errors
+except ImportError:  # pragma: no cover - typer on click
+    from click import exceptions as _click_errors
+
+_NO_ARGS_IS_HELP = getattr(_click_errors, "NoArgsIsHelpError", ())  # click >= 8.2
+
+
+def _usage_line(exc) -> str:
+    """A click usage error (unknown option, bad or missing value) as one line naming the option."""
+    ctx = getattr(exc, "ctx", None)
+    see = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+    param = getattr(exc, "param", None)
+    where = None
+    if param is not None:
+        opts = [o for o in getattr(param, "opts", []) if o.startswith("-")]
+        where = "/".join(opts) if opts else (param.metavar or (param.name or "argument").upper())
+    message = " ".join(str(exc.message).split())
+    if isinstance(exc, _click_errors.MissingParameter) and where is not None:
+        return f"{where}: missing{see}"
+    if isinstance(exc, _click_errors.NoSuchOption):
+        maybe = getattr(exc, "possibilities", None)
+        hint = f"; did you mean {', '.join(sorted(maybe))}?" if maybe else ""
+        return f"{exc.option_name}: no such option{hint}{see}"
+    if isinstance(exc, _click_errors.BadParameter) and where is not None:
+        return f"{where}: {message}{see}"
+    return f"{message}{see}"
+
+
+EXIT_OUTPUT_GONE = 141
+"""Exit status when stdout or stderr is closed or its reader has gone (``| head``): 128 + SIGPIPE,
+the status of a coreutils command killed by the signal, so a shell pipeline reads it the same way."""
+
+
+class OutputGone(Exception):
+    """stdout or stderr cannot be written (closed, or a pipe whose reader exited).
+
+    Not an :class:`OSError`, so that no handler of the user's paths mistakes it for one.
+    """
+
+
+class _Stream:
+    """A text stream whose broken pipe raises :class:`OutputGone` (``None``: a closed stream)."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        if self._stream is None:
+            raise OutputGone
+        return self._call("write", text)
+
+    def flush(self) -> None:
+        if self._stream is not None:
+            self._call("flush")
+
+    def _call(self, method: str, *args):
+        try:
+            return getattr(self._stream, method)(*args)
+        except (BrokenPipeError, ValueError) as exc:  # ValueError: the stream was closed
+            raise OutputGone from exc
+        except OSError as exc:
+            if exc.errno == errno.EBADF:  # a descriptor that is not open for writing
+                raise OutputGone from exc
+            raise
+
+    def isatty(self) -> bool:
+        return self._stream is not None and self._stream.isatty()
+
+    def __getattr__(self, name: str):
+        if self._stream is None:
+            raise AttributeError(name)
+        return getattr(self._stream, name)
+
+
+def guard_std_streams() -> None:
+    """Make a closed stdout or a broken pipe end the command quietly with :data:`EXIT_OUTPUT_GONE`.
+
+    A closed descriptor 0, 1 or 2 gets ``/dev/null``, so that no file sdre opens takes
+    its number (a worker or a C library writing to "stdout" would write into it).
+    Then a write to a closed stdout, or to either stream once its reader has gone,
+    raises :class:`OutputGone`. A closed stderr drops the diagnostics and lets the
+    command run.
+    """
+    import fcntl
+
+    closed = {}
+    for fd in (0, 1, 2):
+        try:
+            # A read-only descriptor 1 or 2 counts as closed: a launcher (a shell script
+            # run with the descriptor closed) can leave its own file there.
+            closed[fd] = fd > 0 and fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_ACCMODE == os.O_RDONLY
+        except OSError:
+            closed[fd] = True
+        if closed[fd]:
+            new = os.open(os.devnull, os.O_RDWR)
+            if new != fd:
+                os.dup2(new, fd)
+                os.close(new)
+    sys.stdout = _Stream(None if closed[1] or sys.stdout is None else sys.stdout)
+    sys.stderr = _Stream(open(os.devnull, "w") if closed[2] or sys.stderr is None else sys.stderr)
+
+
+class OneLineGroup(typer.core.TyperGroup):
+    """The command group, whose parse errors are one ``error:`` line and exit status 2 (not a Rich box),
+    and whose lost stdout or stderr ends it with :data:`EXIT_OUTPUT_GONE`."""
+
+    def get_help_option(self, ctx):
+        return _flag_help_option(super().get_help_option(ctx))
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            code = self._main(args, prog_name, complete_var, **extra)
+        except OutputGone:
+            code = EXIT_OUTPUT_GONE
+        if not standalone_mode:
+            return code
+        sys.exit(code)
+
+    def _main(self, args, prog_name, complete_var, **extra) -> int:
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _NO_ARGS_IS_HELP:
+            return 2  # the help is printed already
+        except _click_errors.UsageError as exc:
+            say(f"error: {_usage_line(exc)}")
+            return 2
+        except _click_errors.ClickException as exc:
+            say(f"error: {' '.join(exc.format_message().split())}")
+            return exc.exit_code
+        except typer.Abort:
+            return 1
+        return code if isinstance(code, int) else 0
+
+
+class Command(typer.core.TyperCommand):
+    """A command whose help reads as the README's command table: ``CONFIG``, not ``{CONFIG}``,
+    and no ``<bool>`` after ``--help``."""
+
+    def collect_usage_pieces(self, ctx) -> list[str]:
+        # typer >= 0.22 writes a required argument as {CONFIG}.
+        return [p[1:-1] if p.startswith("{") and p.endswith("}") else p for p in super().collect_usage_pieces(ctx)]
+
+    def get_help_option(self, ctx):
+        return _flag_help_option(super().get_help_option(ctx))
+
+
+def _flag_help_option(option):
+    if option is not None:
+        option.metavar = FLAG
+    return option
+
+
+FLAG = ""
+"""The metavar of a flag: nothing (typer >= 0.22 would show ``<bool>``)."""
+
+STUDY_DIR_DEFAULT = "results/<study name>"
+"""How ``--help`` shows a default computed from the config (typer puts it in ``[default: ...]``)."""
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def compile_kernel(say: Callable[[str], None]) -> None:
+    """Load the simulation kernel, compiling it first when this machine's cache lacks it, with a live
+    status (the seconds elapsed against the measured estimate) instead of a progress bar stuck at 0.
+
+    One process compiles (:func:`~sdre_cli.study.kernel.ensure_kernel`): the workers started after
+    this load what it compiled.
+    """
+    from sdre_cli.study.kernel import compile_estimate_s, ensure_kernel, kernel_is_cached
+
+    if kernel_is_cached():
+        return
+    estimate = compile_estimate_s()
+    what = f"compiling the simulation kernel (once per machine; about {estimate:.0f} s)"
+    t0 = time.perf_counter()
+    done = threading.Event()
+    if sys.stderr.isatty():
+        from rich.console import Console
+
+        status = Console(stderr=True).status(what)
+        status.start()
+
+        def tick() -> None:
+            while not done.wait(1.0):
+                status.update(f"{what}: {time.perf_counter() - t0:.0f} s")
+
+    else:
+        say(what)
+        status = None
+
+        def tick() -> None:
+            while not done.wait(15.0):
+                say(f"still compiling: {time.perf_counter() - t0:.0f} s of about {estimate:.0f} s")
+
+    ticker = threading.Thread(target=tick, name="sdre-compile-status", daemon=True)
+    ticker.start()
+    try:
+        ensure_kernel()
+    finally:
+        done.set()
+        ticker.join()
+        if status is not None:
+            status.stop()
+    say(f"compiled the simulation kernel in {time.perf_counter() - t0:.0f} s (cached: the next runs load it)")
+
+
+def differences_text(diffs, max_rows: int) -> str:
+    header = ["scenario", "run", "column", "time [s]", "stored", "new", "difference", "tolerance"]
+    rows = [[d.where, d.run, d.column, d.time, d.stored, d.new, d.difference, d.tolerance] for d in diffs[:max_rows]]
+    text = text_table(header, rows)
+    if len(diffs) > max_rows:
+        text += f"\n... and {len(diffs) - max_rows} more"
+    return text
+
+
+class Progress:
+    """Progress of a study: a rich bar with ETA on a terminal, plain lines otherwise."""
+
+    def __init__(self) -> None:
+        self.total = 0
+        self.done = 0
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.done0 = 0
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def start(self, total: int, done: int = 0) -> None:
+        self.total = total
+        self.done = done
+        self.t0 = time.perf_counter()
+        self.done0 = done
+        if sys.stderr.isatty():
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                "runs",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                "ETA",
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task("runs", total=total, completed=done)
+        else:
+            say(f"running {total - done:,} runs" + (f" ({done:,} done before)" if done else ""))
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        if self.bar is not None:
+            self.bar.update(self.task, completed=self.done)
+            return
+        now = time.perf_counter()
+        if now - self.last >= 5.0 or self.done == self.total:
+            self.last = now
+            elapsed = now - self.t0
+            new = self.done - self.done0
+            eta = elapsed / new * (self.total - self.done) if new else float("nan")
+            say(
+                f"{self.done}/{self.total} runs ({100 * self.done / max(self.total, 1):.0f} %), "
+                f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s"
+            )
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def summary_text(summary, req) -> str:
+    rows = []
+    for r in summary.itertuples():
+        rows.append(
+            [r.case, r.controller, r.level, f"{r.ok}/{r.failed}"]
+            + [fmt_value(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "p95", "max")]
+            + [fmt_value(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "p95", "max")]
+            + [f"{100 * r.frac_within_torque_limit:.0f} %"]
+        )
+    header = [
+        "case",
+        "controller",
+        "level",
+        "ok/failed",
+        "torque p50 [N m]",
+        "p95 [N m]",
+        "max [N m]",
+        "settle p50 [s]",
+        "p95 [s]",
+        "max [s]",
+        f"<= {req.torque_limit_Nm:g} N m",
+    ]
+    return text_table(header, rows)
+
+
+def arrow_allocator_for_rlimit_as() -> None:
+    """Under a finite ``RLIMIT_AS`` (``ulimit -v``, as batch schedulers set it), have pyarrow use the
+    system allocator: its default, mimalloc, reserves a 1 GiB arena up front, which alone made a
+    2 GB limit fail the paper study (see :data:`sdre_cli.study.resources.MAIN_VM_BYTES`). Before
+    pyarrow is imported, and inherited by the workers; a user's own choice stays."""
+    import resource
+
+    if resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY:
+        os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
