@@ -446,3 +446,35 @@ def test_worker_gone_during_the_warm_up_is_one_line():
         finally:
             _WARM_UP_GATE.set()
             ex.close()
+
+
+@needs_dask
+def test_a_worker_that_joins_late_loads_the_kernel_before_its_first_task(tmp_path):
+    """The warm-up reaches a worker that joins mid-study through the map's worker plugin, before the
+    worker runs any task (each process records when its warm-up and its tasks ran)."""
+    from distributed import LocalCluster
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+
+    def warm():
+        (marks / f"warm-{os.getpid()}").write_text(repr(time.time()))
+
+    def task(item):
+        (marks / f"task-{os.getpid()}-{item}").write_text(repr(time.time()))
+        time.sleep(0.25)
+        return os.getpid()
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        with DaskExecutor(1, scheduler=cluster.scheduler_address, warm_up=warm) as executor:
+            results = executor.map_unordered(task, range(40))
+            pids = {next(results)}
+            cluster.scale(2)  # a worker joins while the map runs
+            pids |= set(results)
+    assert len(pids) == 2, "the late worker took no task"
+    for pid in pids:
+        warmed = float((marks / f"warm-{pid}").read_text())
+        first_task = min(float(p.read_text()) for p in marks.glob(f"task-{pid}-*"))
+        assert warmed <= first_task, pid

@@ -226,6 +226,13 @@ def test_a_deleted_working_directory_is_named(tmp_path):
     _refused(r, "the working directory no longer exists")
 
 
+@pytest.mark.parametrize("command", ["build-table", "montecarlo"])
+def test_an_out_on_a_virtual_filesystem_names_the_path_not_a_config_field(tmp_path, command):
+    """Reproduction 23: --out /proc/self/x blamed the config's field ``simulation`` (0 B free)."""
+    r = _sdre(command, _cfg_file(tmp_path), "--out", "/proc/self/x")
+    _refused(r, "/proc/self/x: cannot write results there: '/proc/self' is a virtual filesystem")
+
+
 def _cfg_file(tmp_path: Path, **montecarlo) -> Path:
     p = tmp_path / "base.yaml"
     p.write_text(yaml.safe_dump(_doc(**montecarlo)))

@@ -304,6 +304,11 @@ def check_resources(
     _check_address_space(cfg, est, what, src, runs_field)
     if out_dir is not None and what in ("table", "montecarlo"):
         free, where = _free_disk(Path(out_dir))
+        if free == 0 and _disk_size(where) == 0:  # /proc, /sys: not the config's fault, nor a full disk
+            raise ResourceError(
+                f"{out_dir}: cannot write results there: {short_repr(str(where), 60)} is a virtual filesystem "
+                "that holds no files (0 B in all); choose another --out"
+            )
         if what == "table":
             need, field, label = est.table_output_bytes, "breakpoints", f"{len(table_grid_points(cfg))} gain table(s)"
         else:
@@ -505,6 +510,14 @@ def _free_disk(out_dir: Path) -> tuple[int | None, Path]:
         return shutil.disk_usage(p).free, p
     except OSError:
         return None, p
+
+
+def _disk_size(path: Path) -> int | None:
+    """Total bytes of the filesystem that holds ``path``, or None."""
+    try:
+        return shutil.disk_usage(path).total
+    except OSError:
+        return None
 
 
 _UNITS = ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB")
