@@ -1,7 +1,7 @@
 """The Basilisk cross-validation in an environment of its own: ``nox -s basilisk``.
 
 Basilisk (``bsk==2.12.1``, the ``validate`` extra) pins matplotlib, pandas, pillow and numpy at
-or below releases that ``pip install -e .`` passes (README "Dependencies and why"). Installed
+or below the releases that ``pip install -e .`` takes (README "Dependencies and why"). Installed
 beside the tool it would downgrade the user's environment, so its tests run here, in a venv under
 ``.nox/`` that nox makes afresh on every run, with the ``test`` and ``validate`` extras. The main
 run deselects them (``python -m pytest -m 'not basilisk'``).
