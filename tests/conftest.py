@@ -47,6 +47,15 @@ def interrupt_on_write(monkeypatch, nth: int) -> dict:
     return calls
 
 
+def pytest_report_header(config):
+    """The resolved versions of every installed distribution (``pip freeze`` without pip), at the top
+    of the log: a break can be traced to a release."""
+    from importlib.metadata import distributions
+
+    names = sorted({f"{d.metadata['Name']}=={d.version}" for d in distributions() if d.metadata["Name"]}, key=str.lower)
+    return ["installed: " + " ".join(names)]
+
+
 def pytest_collection_modifyitems(session, config, items):
     """Start the fresh-compile probe of tests/test_kernel_cache.py now, when that test is to run: it
     compiles the kernel for about 70 s on one core, beside the other tests, instead of after them."""
