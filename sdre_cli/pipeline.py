@@ -442,6 +442,9 @@ def rerun_run(
         raise StorageError(
             f"{runs_file}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')}{why}"
         )
+    cases = [c.name for c in cfg.cases]
+    if case not in cases:
+        raise ConfigError(f"--case: {short_repr(case)} is not one of the study's ({', '.join(cases)})")
     case_obj = cfg.case(case)
     specs = {s.name: s for s in cfg.case_controllers(case_obj)}
     if controller is None:

@@ -239,6 +239,11 @@ def _cfg_file(tmp_path: Path, **montecarlo) -> Path:
     return p
 
 
+def test_rerun_names_the_option_of_an_unknown_case(S):
+    r = _sdre("rerun", S, "--case", "case9", "--level", "10pct", "--run", "1")
+    _refused(r, "--case: 'case9' is not one of the study's (case1)")
+
+
 # ---------------------------------------------------------------- 17. rerun after CLI overrides
 
 
