@@ -25,10 +25,12 @@ from sdre_cli.console import (
     OneLineGroup,
     OutputGone,
     Progress,
+    ReportProgress,
     arrow_allocator_for_rlimit_as,
     compile_kernel,
     differences_text,
     guard_std_streams,
+    preflight_text,
     say,
     summary_text,
 )
@@ -106,11 +108,11 @@ def _study_dir(cfg, out: Optional[Path]) -> Path:
     return out if out is not None else Path("results") / cfg.name
 
 
-def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: Optional[int] = None) -> None:
-    """Refuse, before anything is written, work that the memory or the disk cannot hold."""
+def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: Optional[int] = None):
+    """Refuse, before anything is written, work that the memory or the disk cannot hold; else its estimate."""
     from sdre_cli.study.resources import check_resources
 
-    check_resources(cfg, out_dir, jobs=jobs, runs=runs, what=what)
+    return check_resources(cfg, out_dir, jobs=jobs, runs=runs, what=what)
 
 
 def _say_cache_warning() -> None:
@@ -275,6 +277,12 @@ def montecarlo(
         metavar="S",
         help="Seconds to wait while the Dask cluster has no worker (at start or later).",
     ),
+    dry_run: bool = typer.Option(
+        False,
+        "--dry-run",
+        metavar=FLAG,
+        help="Check everything and print the plan (runs, disk, memory, expected time); write nothing, start no worker.",
+    ),
 ) -> None:
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config, validate_runs, with_overrides
@@ -293,7 +301,7 @@ def montecarlo(
     # The study applies the overrides itself, so that its provenance records them (sdre rerun needs them).
     cfg = with_overrides(stored, runs=runs, trajectories=trajectories)
     out_dir = _study_dir(cfg, out)
-    _check_resources(cfg, out_dir, n_jobs, "montecarlo")
+    estimate = _check_resources(cfg, out_dir, n_jobs, "montecarlo")
     from sdre_cli.pipeline import check_study_target, run_study
 
     # A refusal of the directory comes before any worker starts (whose shutdown could add noise).
@@ -301,6 +309,10 @@ def montecarlo(
         raise UsageError(f"{out_dir}: --resume: no killed study to resume here (no such directory)")
     check_study_target(cfg, out_dir, overwrite, resume)
     # Every check is done: a refusal above is the only line printed.
+    plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
+    _say(preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()]))
+    if dry_run:
+        return
     if scheduler is not None and jobs is not None:
         _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
     if warning:
@@ -376,7 +388,8 @@ def report(
     from sdre_cli.report.build import build_report
 
     t0 = time.perf_counter()
-    path = build_report(study_dir, out, say=_say)
+    with ReportProgress() as progress:
+        path = build_report(study_dir, out, say=_say, progress=progress)
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
 
 

@@ -238,6 +238,80 @@ def differences_text(diffs, max_rows: int) -> str:
     return text
 
 
+PLAIN_EVERY_S = 5.0
+"""Seconds between two plain progress lines (off a terminal)."""
+
+ETA_MIN_UPDATES = 3
+"""Updates after the first one before an ETA is printed (and :data:`ETA_MIN_S` seconds of them)."""
+
+ETA_MIN_S = 2.0
+"""Seconds after the first update before an ETA is printed (and :data:`ETA_MIN_UPDATES` updates)."""
+
+
+class Rate:
+    """The ETA of work measured from its first finished piece on.
+
+    The first piece carries the start-up (workers booting, a kernel loading, the context
+    shipped), so the rate is counted from the moment it finished, and an ETA is given only
+    once :data:`ETA_MIN_UPDATES` more updates and :data:`ETA_MIN_S` seconds have followed it:
+    a study whose first batch came after a 300 s compile had printed "ETA 13111.8 s" for
+    what then took 4 s.
+    """
+
+    def __init__(self) -> None:
+        self.t_first: float | None = None
+        self.done_first = 0
+        self.updates = 0
+
+    def update(self, done: int, now: float) -> None:
+        """Record that ``done`` pieces are finished at ``now`` (``time.perf_counter()``, s)."""
+        if self.t_first is None:
+            self.t_first, self.done_first = now, done
+        else:
+            self.updates += 1
+
+    def eta_s(self, done: int, total: int, now: float) -> float | None:
+        """Seconds left for ``total - done`` pieces at the rate since the first one; None while unknown."""
+        if done >= total:
+            return 0.0
+        if self.t_first is None or self.updates == 0 or done <= self.done_first:
+            return None
+        span = now - self.t_first
+        if self.updates < ETA_MIN_UPDATES or span < ETA_MIN_S:
+            return None
+        return (total - done) * span / (done - self.done_first)
+
+
+def eta_text(eta_s: float | None) -> str:
+    """``ETA 12.3 s``, or ``ETA estimating`` while :class:`Rate` has too little to go on."""
+    return "ETA estimating" if eta_s is None else f"ETA {eta_s:.1f} s"
+
+
+def _rich_progress(*after_count: str):
+    """A transient rich bar on stderr: the task's description, the bar, ``done/total``, ``after_count``, times."""
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        *after_count,
+        TimeElapsedColumn(),
+        "ETA",
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+
+
 class Progress:
     """Progress of a study: a rich bar with ETA on a terminal, plain lines otherwise."""
 
@@ -247,7 +321,7 @@ class Progress:
         self.bar = None
         self.t0 = time.perf_counter()
         self.last = 0.0
-        self.done0 = 0
+        self.rate = Rate()
 
     def __enter__(self) -> Progress:
         return self
@@ -256,21 +330,8 @@ class Progress:
         self.total = total
         self.done = done
         self.t0 = time.perf_counter()
-        self.done0 = done
         if sys.stderr.isatty():
-            from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
-
-            self.bar = Progress(
-                "runs",
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                "ETA",
-                TimeRemainingColumn(),
-                console=Console(stderr=True),
-                transient=True,
-            )
+            self.bar = _rich_progress()
             self.bar.start()
             self.task = self.bar.add_task("runs", total=total, completed=done)
         else:
@@ -282,19 +343,122 @@ class Progress:
             self.bar.update(self.task, completed=self.done)
             return
         now = time.perf_counter()
-        if now - self.last >= 5.0 or self.done == self.total:
+        self.rate.update(self.done, now)
+        if now - self.last >= PLAIN_EVERY_S or self.done == self.total:
             self.last = now
-            elapsed = now - self.t0
-            new = self.done - self.done0
-            eta = elapsed / new * (self.total - self.done) if new else float("nan")
             say(
                 f"{self.done}/{self.total} runs ({100 * self.done / max(self.total, 1):.0f} %), "
-                f"{elapsed:.1f} s elapsed, ETA {eta:.1f} s"
+                f"{now - self.t0:.1f} s elapsed, {eta_text(self.rate.eta_s(self.done, self.total, now))}"
             )
 
     def __exit__(self, *exc) -> None:
         if self.bar is not None:
             self.bar.stop()
+
+
+class ReportProgress:
+    """Progress of ``sdre report``: its stages and a figure count.
+
+    Called as ``progress(stage, figures done, figures planned)`` by
+    :func:`~sdre_cli.report.build.build_report`. On a terminal, a rich bar whose label is the stage;
+    otherwise a plain line ``report: <stage>: 12/40 figures, 8.1 s elapsed, ETA ...`` at each new stage
+    and every :data:`PLAIN_EVERY_S` seconds, and on leaving ``report: 40/40 figures, 77.4 s``.
+    """
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.stage = None
+        self.done = 0
+        self.total = 0
+        self.last = 0.0
+        self.rate = Rate()
+        self.bar = None
+        if sys.stderr.isatty():
+            self.bar = _rich_progress("figures")
+            self.bar.start()
+            self.task = self.bar.add_task("report", total=None)
+
+    def __enter__(self) -> ReportProgress:
+        return self
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if done > self.done:
+            self.rate.update(done, now)
+        new_stage, self.stage, self.done, self.total = stage != self.stage, stage, done, total
+        if self.bar is not None:
+            self.bar.update(self.task, description=stage, completed=done, total=total or None)
+            return
+        if not new_stage and now - self.last < PLAIN_EVERY_S:
+            return
+        self.last = now
+        count = f": {done}/{total} figures" if total else ""
+        eta = f", {eta_text(self.rate.eta_s(done, total, now))}" if 0 < done < total else ""
+        say(f"report: {stage}{count}, {now - self.t0:.1f} s elapsed{eta}")
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+        if exc_type is None:
+            say(f"report: {self.done}/{self.total} figures, {time.perf_counter() - self.t0:.1f} s")
+
+
+PLAN_SAMPLES = 3001
+"""Samples of the runs :data:`RUN_S_PER_SAMPLE` was measured on: the paper's 3000 s at 1 s."""
+
+RUN_S_PER_SAMPLE = {k: ms * 1e-3 / PLAN_SAMPLES for k, ms in (("sdre-table", 1.2), ("lqr", 1.3), ("sdre-online", 26.0))}
+"""Seconds per output sample of one run on one job, per controller kind: the run and its metrics row,
+no trajectory. Measured on the 2-core development machine, shared (load about 5), with a warm kernel:
+``sdre montecarlo configs/paper.yaml --trajectories none --jobs 1`` (808 runs, 0.8 to 1.1 s of
+runs: 1.2 ms per run), and ``configs/controllers.yaml`` reduced to one controller, ``--runs 50``
+(204 runs, the rate after the first batch: 26 ms per ``sdre-online`` run, 1.3 ms per ``lqr`` run).
+A run's cost scales with its samples (``horizon_s / output_step_s``); see :func:`preflight_text`."""
+
+KEPT_S_PER_SAMPLE = 2.2e-3 / PLAN_SAMPLES
+"""Seconds per sample of a kept trajectory, written, on one job: ``configs/paper.yaml --trajectories
+all --jobs 1`` took 2.3 to 2.8 s of runs, 2.2 ms per run more than with ``none`` (same machine)."""
+
+
+def preflight_text(est, jobs: int | None, kinds: list[str]) -> str:
+    """The line before a study: its runs, the estimated disk and memory (``est``, the
+    :class:`~sdre_cli.study.resources.StudyEstimate` the resource checks computed) and the expected
+    wall time of its runs on ``jobs`` workers (None: a cluster's, unknown here), from
+    :data:`RUN_S_PER_SAMPLE` (of the slowest controller kind in ``kinds``) and :data:`KEPT_S_PER_SAMPLE`.
+    Start-up and a first compile come on top."""
+    from sdre_cli.study.executors import usable_cores
+    from sdre_cli.study.resources import format_bytes
+
+    unknown = max(RUN_S_PER_SAMPLE.values())  # a kind not measured: the slowest known
+    slowest = max(kinds or ["sdre-table"], key=lambda k: RUN_S_PER_SAMPLE.get(k, unknown))
+    per_sample = RUN_S_PER_SAMPLE.get(slowest, unknown)
+    kept_samples = est.kept_runs * est.kept_samples_per_run
+    one_job = est.n_runs * est.samples_per_run * per_sample + kept_samples * KEPT_S_PER_SAMPLE
+    run_ms, kept_ms = 1e3 * PLAN_SAMPLES * per_sample, 1e3 * PLAN_SAMPLES * KEPT_S_PER_SAMPLE
+    basis = (
+        f"basis: {run_ms:.2g} ms per {slowest} run and {kept_ms:.2g} ms per kept trajectory of {PLAN_SAMPLES} "
+        "samples on one job, measured on a shared 2-core machine and scaled by samples; start-up and a first "
+        "compile come on top"
+    )
+    if jobs is None:
+        when = f"about {_duration(one_job)} of runs in worker time on the cluster"
+    else:
+        when = f"about {_duration(one_job / min(jobs, usable_cores()))} of runs with {jobs} job(s)"
+    disk = format_bytes(est.output_bytes + est.table_output_bytes)
+    return (
+        f"plan: {est.n_runs:,} runs, about {disk} of disk and {format_bytes(est.peak_memory_bytes)} of memory, "
+        f"{when} ({basis})"
+    )
+
+
+def _duration(seconds: float) -> str:
+    """``0.8 s``, ``42 s``, ``12 min``, ``3.5 h``."""
+    if seconds < 10:
+        return f"{seconds:.1f} s"
+    if seconds < 600:
+        return f"{seconds:.0f} s"
+    if seconds < 3 * 3600:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def summary_text(summary, req) -> str:

@@ -66,8 +66,22 @@ MIN_PASSING_RUNS = next(n for n in range(1, 10_000) if wilson_interval(n, n)[0] 
 """Fewest runs per level with which a sweep level can pass at all (73: every run meeting the requirements)."""
 
 
-def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[str], None] = print) -> Path:
+Stage = Callable[[str, int, int], None]
+"""``progress(stage, figures done, figures planned)``: what the report is doing (see :func:`build_report`)."""
+
+
+def _no_progress(stage: str, done: int, total: int) -> None:
+    return None
+
+
+def build_report(
+    study_dir: Path, out_dir: Path | None = None, say: Callable[[str], None] = print, progress: Stage | None = None
+) -> Path:
     """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``).
+
+    ``progress(stage, done, total)`` is called at each stage (once the study is read and checked,
+    then each group of figures as they are written, the tables and pages, the commit) with the PNG
+    figures written so far and planned (0 planned until the figures are known).
 
     The study is read under a shared lock (no ``sdre montecarlo`` can replace
     it meanwhile). The report is rendered into ``out_dir/.staging-<pid>`` and
@@ -89,9 +103,12 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
     _check_out_dir(study_dir, out_dir)
     if commit_pending(study_dir):
         raise StorageError(f"{study_dir}: {CUT_COMMIT}")
+    progress = progress or _no_progress
     read_runs(study_dir)  # a study result, before its lock file is touched
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
         checked = check_study(study_dir)
+        # Only now: a refusal above is the one line printed (no progress line before it).
+        progress("read and checked the study", 0, 0)
         runs, meta, index, config = checked.runs, checked.meta, checked.index, checked.config
         req = Requirements(**config.get("requirements", {}))
         present, missing, lacking = checked.present, checked.missing, checked.lacking
@@ -108,7 +125,10 @@ def build_report(study_dir: Path, out_dir: Path | None = None, say: Callable[[st
             old = owned_entries(out_dir)
             staging = staging_dir(out_dir)
             try:
-                _render(staging, study_dir, runs, meta, config, req, present, missing, say, index, names, lacking)
+                figures = _render(
+                    staging, study_dir, runs, meta, config, req, present, missing, say, index, names, lacking, progress
+                )
+                progress("commit", figures.done, figures.total)
                 new = sorted(p.name for p in staging.iterdir())
                 commit_entries(
                     out_dir,
@@ -225,8 +245,9 @@ def _render(
     index: TrajectoryIndex | None = None,
     names: _Names | None = None,
     lacking: dict | None = None,
-) -> None:
-    """Write every file of the report into ``out``.
+    progress: Stage | None = None,
+) -> _Figures:
+    """Write every file of the report into ``out``; return its figure count.
 
     ``index`` is the result of :func:`~sdre_cli.storage.consistency.check_consistent`
     (computed here when not given): the runs whose trajectories are on disk.
@@ -244,17 +265,17 @@ def _render(
     summary = _with_missing(scenario_summary(runs, req), lacking or {})
     t1 = table1(runs, summary, config, req.torque_limit_Nm)
     extra = _Extra(runs, config, req, names)
+    comparison = _Comparison(runs, config, names)
+    figures = _Figures(progress or _no_progress)
     if extra.sweep is not None:
         t1[SWEEP_T1_COLUMN] = [extra.largest.get(p) or "none" for p in zip(t1["case"], t1["controller"])]
         extra.sweep.to_csv(out / "sweep.csv", index=False)
-        F.save(F.sweep(extra.sweep, PASS_FRACTION), out / "fig_sweep.png", svg=True)
     failed = failed_runs(runs)
     gaps = _missing_runs(runs, present, index, kept)
     gap_lines = _gap_lines(gaps, names)
     for line in gap_lines:
         say(line)
 
-    comparison = _Comparison(runs, config, names)
     pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
     case_no = {c: k for k, c in enumerate(dict.fromkeys(runs["case"]))}
     sources = {p: _nominal_source(runs, present, index, *p, kept=kept) for p in pairs}
@@ -295,18 +316,37 @@ def _render(
                 "files": (f"fig_compare_{case}.png",),
             }
         )
-    done = _parallel_map(_render_job, [(study_dir, out, req, {**j, "kept": kept}) for j in jobs])
+    # Every figure is planned before the first is drawn, so that the count runs against its whole.
+    sweep = extra.sweep is not None
+    figures.plan(sweep + sum(_png_count(j) for j in jobs) + comparison.n_refinement_figures + 1)
+    if sweep:
+        figures.stage("sweep figure")
+        F.save(F.sweep(extra.sweep, PASS_FRACTION), out / "fig_sweep.png", svg=True)
+        figures.wrote("sweep figure", 1)
+    # The jobs finish out of order: the stage is the latest group any finished job belongs to.
+    group = [0]
+
+    def job_done(d: dict) -> None:
+        group[0] = max(group[0], _GROUPS.index(d["kind"]))
+        figures.wrote(_GROUP[_GROUPS[group[0]]], _png_count(d))
+
+    if jobs:
+        figures.stage(_GROUP[jobs[0]["kind"]])
+    done = _parallel_map(_render_job, [(study_dir, out, req, {**j, "kept": kept}) for j in jobs], on_done=job_done)
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     extra.set_steady(runs, {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}, config)
     mc_figs = [(d["label"], d["level"], *d["files"]) for d in done if d["kind"] == "montecarlo"]
     comparison.overlays = {d["case"]: d["files"][0] for d in done if d["kind"] == "overlay"}
+    figures.stage("refinement figures" if comparison.n_refinement_figures else "distribution figure")
     comparison.render(out)
+    figures.wrote("distribution figure", comparison.n_refinement_figures)
     say(f"rendered {2 * len(nominal_figs)} nominal-run and {2 * len(mc_figs)} Monte Carlo figures")
     if comparison.cases:
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
         say(f"{len(failed)} failed run(s), listed in the report")
     F.save(F.distributions(runs, req.torque_limit_Nm, req.settling_time_max_s), out / "fig_distributions.png", svg=True)
+    figures.wrote("tables and pages", 1)
 
     # Tables for other tools.
     summary.to_csv(out / "summary.csv", index=False)
@@ -324,6 +364,38 @@ def _render(
     (out / "summary.md").write_text(md)
     page = _html(meta, t1_flat, summary, req, missing, nominal_figs, mc_figs, honesty, extra, names, comparison)
     (out / "index.html").write_text(page)
+    return figures
+
+
+_GROUP = {"nominal": "nominal-run figures", "montecarlo": "Monte Carlo figures", "overlay": "controller overlays"}
+"""The figure group of each render job's kind, as the progress names it."""
+
+_GROUPS = list(_GROUP)
+"""The render jobs' kinds in the order :func:`_render` submits them."""
+
+
+def _png_count(job: dict) -> int:
+    return sum(f.endswith(".png") for f in job["files"])
+
+
+class _Figures:
+    """The report's PNG figures, planned and written, told to ``progress`` as they are written."""
+
+    def __init__(self, progress: Stage):
+        self.progress = progress
+        self.done = 0
+        self.total = 0
+
+    def plan(self, n: int) -> None:
+        self.total += n
+
+    def stage(self, name: str) -> None:
+        self.progress(name, self.done, self.total)
+
+    def wrote(self, stage: str, n: int) -> None:
+        """``n`` more figures are written; the report is now at ``stage``."""
+        self.done += n
+        self.progress(stage, self.done, self.total)
 
 
 def _with_missing(summary: pd.DataFrame, lacking: dict) -> pd.DataFrame:
@@ -363,6 +435,11 @@ class _Comparison:
         self.overlays: dict[str, str] = {}
         self.refinement_figs: dict[str, str] = {}
         self.paragraphs = C.paragraph(self.table, self.kinds) if self.table is not None else []
+
+    @property
+    def n_refinement_figures(self) -> int:
+        """The refinement figures :meth:`render` writes: one per case of a refinement study."""
+        return 0 if self.refinement is None else self.refinement["case"].nunique()
 
     def render(self, out: Path) -> None:
         """Write ``comparison.csv`` and the refinement figures (the overlays are render jobs)."""
@@ -667,11 +744,12 @@ def _render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dic
     return job
 
 
-def _parallel_map(fn, arg_list: list[tuple]) -> list:
-    """``fn(*args)`` for each entry, in order, on all cores when there is enough work."""
+def _parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+    """``fn(*args)`` for each entry, in order, on all cores when there is enough work;
+    ``on_done(result)`` as each finishes."""
     jobs = usable_cores() if len(arg_list) >= 4 else 1
     with make_executor(jobs) as executor:
-        return map_ordered(executor, functools.partial(_star, fn), arg_list)
+        return map_ordered(executor, functools.partial(_star, fn), arg_list, on_done=on_done)
 
 
 def _star(fn, args: tuple):

@@ -36,6 +36,7 @@ import itertools
 import math
 import os
 import pickle
+import sys
 import threading
 import time
 import uuid
@@ -119,12 +120,51 @@ class SerialExecutor:
             yield fn(item)
 
 
+LOKY_TRACKER_QUIET = "ignore:resource_tracker:UserWarning:joblib.externals.loky.backend.resource_tracker"
+"""The warnings filter (``-W``) that loky's resource tracker process gets (see :func:`_quiet_resource_tracker`)."""
+
+
+def _quiet_resource_tracker() -> None:
+    """Silence loky's resource tracker about the semaphores of a killed sdre, not the clean-up itself.
+
+    Each loky pool's semaphores are named, registered with a tracker process that loky starts
+    once per sdre process, and unregistered when the pool shuts down. When sdre is killed
+    outright (SIGKILL), its tracker outlives it: once the workers have gone too (they exit
+    within :data:`PARENT_POLL_S`, see :func:`_watch_parent`) it unlinks the semaphores, as it
+    should, and warns "resource_tracker: There appear to be 8 leaked semlock objects to clean
+    up at shutdown" on the stderr it inherited from the dead sdre: the user's terminal, where
+    it lands under the next command. It is the killed process's own tracker speaking, about
+    a clean-up it is doing; the next sdre has nothing to clean. The tracker is started with
+    this process's ``-W`` options (``sys.warnoptions``), so the filter goes there before the
+    first pool starts it. It is narrow: warnings that start with ``resource_tracker`` from
+    that one module, in the tracker (sdre's own process is not filtered; the parent-side
+    "resource_tracker: process died unexpectedly" is a warning of this process and still shows).
+    """
+    if LOKY_TRACKER_QUIET not in sys.warnoptions:
+        sys.warnoptions.append(LOKY_TRACKER_QUIET)
+
+
 def _watch_parent(parent_pid: int) -> None:
-    """Worker initializer: exit as soon as the parent process is gone.
+    """Worker initializer: exit as soon as the parent process is gone, and keep loky's leak guard off.
 
     A worker whose parent was killed outright (SIGKILL) would otherwise sit
     blocked reading its task queue forever, holding its memory.
+
+    loky restarts a worker whose resident memory has grown 300 MB beyond its size after its
+    first task, taking that for a leak, and warns "A worker stopped while some jobs were given
+    to the executor". An sdre worker's growth is not a leak: a report job that draws one
+    scenario's 201 kept runs leaves about 170 MB resident after it has freed them (the
+    allocators, glibc's and Arrow's pool, keep the pages for the next job), and a worker that
+    started on a lighter job crossed 300 MB in ``sdre report`` of a 200-run sweep. What a worker
+    holds is bounded by design (one task's runs, one scenario's trajectories) and checked
+    before a study starts (:mod:`sdre_cli.study.resources`); a restart only costs a fresh
+    process (imports, the kernel loaded again) and the warning. Without the guard, loky
+    collects garbage every second instead, as it does when psutil is not installed.
     """
+    from joblib.externals.loky import process_executor
+
+    if hasattr(process_executor, "_USE_PSUTIL"):  # read by the worker loop after every task
+        process_executor._USE_PSUTIL = False
 
     def watch() -> None:
         while True:
@@ -151,6 +191,7 @@ class LokyExecutor:
     def __init__(self, jobs: int, warm_up: Callable[[], Any] | None = None):
         from joblib.externals.loky import ProcessPoolExecutor
 
+        _quiet_resource_tracker()
         self.jobs = jobs
         self._pool = ProcessPoolExecutor(
             max_workers=jobs, initializer=_watch_parent, initargs=(os.getpid(),), env=dict(_ONE_THREAD)
@@ -597,7 +638,16 @@ def _indexed(fn: Callable[[Any], Any], pair: tuple[int, Any]) -> tuple[int, Any]
     return pair[0], fn(pair[1])
 
 
-def map_ordered(executor: Executor, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]:
-    """``[fn(item) for item in items]``, run on ``executor``."""
-    done = dict(executor.map_unordered(functools.partial(_indexed, fn), enumerate(items)))
+def map_ordered(
+    executor: Executor,
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    on_done: Callable[[Any], None] | None = None,
+) -> list[Any]:
+    """``[fn(item) for item in items]``, run on ``executor``; ``on_done(result)`` as each one finishes."""
+    done = {}
+    for i, result in executor.map_unordered(functools.partial(_indexed, fn), enumerate(items)):
+        done[i] = result
+        if on_done is not None:
+            on_done(result)
     return [done[i] for i in range(len(done))]
