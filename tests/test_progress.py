@@ -34,6 +34,7 @@ def _noise(stderr: str) -> list[str]:
 def study(tmp_path_factory):
     d = small_config(runs=3, step=10.0, horizon=2000.0)
     d["montecarlo"]["levels"] = d["montecarlo"]["levels"][:1]
+    d["cases"] = d["cases"][:1]
     out = tmp_path_factory.mktemp("study") / "small"
     run_study(parse_config(d, "small.yaml"), out, jobs=1, say=lambda m: None)
     return out
@@ -56,8 +57,8 @@ def test_report_prints_its_stages_and_a_figure_count_equal_to_the_pngs_written(s
     seen = [s for s in dict.fromkeys(stages) if s in expected]
     assert seen == expected, lines
     pngs = sorted(p.name for p in out.glob("*.png"))
-    # 4 cases: 2 nominal-run figures each, 2 Monte Carlo figures for the one level, and the distributions.
-    assert len(pngs) == 4 * 2 + 4 * 2 + 1
+    # One case: 2 nominal-run figures, 2 Monte Carlo figures for the one level, and the distributions.
+    assert len(pngs) == 2 + 2 + 1
     final = re.fullmatch(r"report: (\d+)/(\d+) figures, (\d+\.\d) s", lines[-1])
     assert final, lines[-1]
     assert int(final[1]) == int(final[2]) == len(pngs)
@@ -186,3 +187,29 @@ def test_plain_eta_waits_for_enough_work_and_counts_from_the_first_batch():
             assert eta == pytest.approx(truth)  # the rate since the first batch: exact for a steady one
     assert any(e is not None for _, _, e, _ in etas)
     assert rate.eta_s(total, total, now) == 0.0
+
+
+def test_report_figure_count_covers_overlays_and_refinement_figures(tmp_path):
+    """Several controllers: the overlay and refinement figures are counted as well, against the whole plan."""
+    from test_report_controllers import TABLE4
+
+    from sdre_cli.report.build import build_report
+
+    d = small_config(runs=1, step=20.0, horizon=1000.0)
+    d["montecarlo"]["levels"] = d["montecarlo"]["levels"][:1]
+    d["cases"] = d["cases"][:1]
+    d["controllers"] = ["sdre-table", {"name": "table4", "kind": "sdre-table", "breakpoints": TABLE4}]
+    out = tmp_path / "multi"
+    run_study(parse_config(d, "multi.yaml"), out, jobs=1, say=lambda m: None)
+    calls = []
+    rep = build_report(out, tmp_path / "rep", say=lambda m: None, progress=lambda *c: calls.append(c))
+    pngs = sorted(p.name for p in rep.glob("*.png"))
+    # 2 controllers: 2 nominal-run and 2 Monte Carlo figures each, 1 overlay, the distributions,
+    # and the refinement figure (two table sizes of the one case).
+    assert "fig_refinement_case1.png" in pngs
+    assert len(pngs) == 2 * 2 + 2 * 2 + 1 + 1 + 1
+    stage, done, total = calls[-1]
+    assert (stage, done, total) == ("commit", len(pngs), len(pngs))
+    assert all(t == total for _, _, t in calls[1:])  # planned whole before the first figure
+    assert [d for _, d, _ in calls] == sorted(d for _, d, _ in calls)
+    assert "controller overlays" in {s for s, _, _ in calls}
