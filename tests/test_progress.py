@@ -63,9 +63,13 @@ def test_report_prints_its_stages_and_a_figure_count_equal_to_the_pngs_written(s
     assert final, lines[-1]
     assert int(final[1]) == int(final[2]) == len(pngs)
     assert _noise(r.stderr) == []
-    # A refusal is the one line printed: no progress line comes before the checks are done.
-    r = _sdre("report", tmp_path / "nothing")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error: ")
+    # A refusal is the one line printed, also one that comes after the study was read (a foreign --out):
+    # no progress line before the checks are done.
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "mine.txt").write_text("not sdre's")
+    r = _sdre("report", study, "--out", foreign)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith(f"error: {foreign}: ")
 
 
 def test_a_loky_worker_holding_memory_is_neither_restarted_nor_warned_about(tmp_path):

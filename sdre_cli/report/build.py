@@ -107,8 +107,6 @@ def build_report(
     read_runs(study_dir)  # a study result, before its lock file is touched
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
         checked = check_study(study_dir)
-        # Only now: a refusal above is the one line printed (no progress line before it).
-        progress("read and checked the study", 0, 0)
         runs, meta, index, config = checked.runs, checked.meta, checked.index, checked.config
         req = Requirements(**config.get("requirements", {}))
         present, missing, lacking = checked.present, checked.missing, checked.lacking
@@ -124,6 +122,8 @@ def build_report(
             remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
             old = owned_entries(out_dir)
             staging = staging_dir(out_dir)
+            # Only now, the study and the report directory accepted: a refusal is the one line printed.
+            progress("read and checked the study", 0, 0)
             try:
                 figures = _render(
                     staging, study_dir, runs, meta, config, req, present, missing, say, index, names, lacking, progress
