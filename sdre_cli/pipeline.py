@@ -21,10 +21,9 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
 import pyarrow as pa
-import pyarrow.dataset as ds
 
 from sdre_cli import __version__
 from sdre_cli.core.gain_table import GainTable
@@ -80,6 +79,10 @@ from sdre_cli.study.montecarlo import (
 )
 from sdre_cli.study.simulate import Controller, RunResult, Scenario, make_controller
 from sdre_cli.study.tables import build_case_table
+
+if TYPE_CHECKING:  # annotations only: pandas and pyarrow.dataset load when a DataFrame is made
+    import pandas as pd
+    import pyarrow.dataset as ds
 
 
 def _quiet(message: str) -> None:

@@ -23,10 +23,9 @@ whole. A crash or Ctrl-C leaves no partial result under the final names. See
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
 import pyarrow as pa
-import pyarrow.dataset as ds
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.consistency import controller_layout, trajectory_files
@@ -40,6 +39,10 @@ from sdre_cli.storage.schema import (
 )
 from sdre_cli.storage.validate import check_runs_meta, check_runs_rows, check_runs_table
 from sdre_cli.study.config import StudyConfig
+
+if TYPE_CHECKING:  # annotations only: pandas and pyarrow.dataset load where they are used
+    import pandas as pd
+    import pyarrow.dataset as ds
 
 RUNS_FILE = "runs.parquet"
 TRAJ_DIR = "trajectories"
@@ -157,6 +160,8 @@ def trajectory_dataset(study_dir: Path) -> ds.Dataset:
         When ``trajectories/`` is absent, a Parquet file lies outside the layout, or the files do
         not parse or lack a column.
     """
+    import pyarrow.dataset as ds  # only readers of trajectories need it
+
     root = Path(study_dir) / TRAJ_DIR
     if not root.is_dir():
         raise StorageError(f"{study_dir}: not a study result (no {TRAJ_DIR}/)")
@@ -188,6 +193,8 @@ def read_trajectories(
     StorageError
         When a file of the dataset does not parse.
     """
+    import pyarrow.dataset as ds
+
     dataset = trajectory_dataset(study_dir)
     flt = (ds.field("case") == case) & (ds.field("level") == level)
     if "controller" in dataset.schema.names:

@@ -26,11 +26,13 @@ import queue
 import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
@@ -180,6 +182,8 @@ class StudyStaging:
         the config's order) and run."""
         files = sorted((self.path / BATCH_DIR).glob("case=*/controller=*/level=*/rows-*.parquet"))
         if not files:
+            import pandas as pd  # loaded when the rows are, not by every command
+
             return pd.DataFrame({c: [] for c in RUN_COLUMNS})
         frame = pa.concat_tables([pq.read_table(f) for f in files], promote_options="permissive").to_pandas()
         keys = [frame[c].map(order[c]) for c in ("case", "controller", "level")]

@@ -23,11 +23,13 @@ import math
 import re
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.schema import DEFAULT_CONTROLLER, RUN_SCHEMA

@@ -30,10 +30,11 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sdre_cli.core.gain_table import AXES
-from sdre_cli.core.inertia import inertia_problem
-from sdre_cli.core.orbit import MU_EARTH_M3_S2, R_EARTH_M, mean_motion
 from sdre_cli.errors import ConfigError
+from sdre_cli.study.registry import CONTROLLERS
+
+# The core is imported where it is used: importing sdre_cli.core imports numba (~0.4 s), which
+# neither this module's importers (the workers' start-up, --help) nor a refusal need.
 
 DISPERSION_MODES = ("principal", "elementwise")
 DEFAULT_CONTROLLER = "sdre-table"
@@ -327,6 +328,8 @@ class StudyConfig:
     @property
     def mean_motion_rad_s(self) -> float:
         """Orbit mean motion ``n`` (rad/s)."""
+        from sdre_cli.core.orbit import MU_EARTH_M3_S2, R_EARTH_M, mean_motion
+
         return mean_motion(self.altitude_km * 1e3, MU_EARTH_M3_S2, R_EARTH_M)
 
     @property
@@ -649,6 +652,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     for (i, j), v in np.ndenumerate(inertia):
         if abs(v) > MAX_MOMENT_KG_M2:
             sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{_num(MAX_MOMENT_KG_M2)} kg m^2, got {_num(v)}")
+    from sdre_cli.core.inertia import inertia_problem
+
     problem = inertia_problem(inertia)
     if problem is not None:
         sc.fail(ipath, problem)
@@ -712,8 +717,6 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     raw_cases = top.get("cases")
     if not isinstance(raw_cases, list) or not raw_cases:
         top.fail("cases", "must be a non-empty list")
-    from sdre_cli.study.simulate import CONTROLLERS  # the registry; it imports this module
-
     cases = []
     for i, rc in enumerate(raw_cases):
         c = _Fields(rc, f"cases[{i}]", source)
@@ -1019,6 +1022,8 @@ def _unique(names: list[str], path: str, f: _Fields) -> None:
 
 def _normalized(cfg: StudyConfig) -> dict:
     """Plain-JSON view of every value of the config (defaults filled in), for hashing."""
+    from sdre_cli.core.gain_table import AXES
+
     mc = cfg.montecarlo
     out = {
         "name": cfg.name,

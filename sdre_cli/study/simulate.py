@@ -55,9 +55,7 @@ from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
-
-CONTROLLERS = ("sdre-table", "lqr", "sdre-online")
-"""Names of the known controllers (:func:`make_controller`)."""
+from sdre_cli.study.registry import CONTROLLERS
 
 
 @dataclass(frozen=True)

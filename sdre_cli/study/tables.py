@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import warnings
 
-from scipy.linalg import LinAlgWarning
-
 from sdre_cli.core.gain_table import GainTable, build_gain_table
 from sdre_cli.errors import RiccatiError
 from sdre_cli.study.config import Case, ControllerSpec, StudyConfig
@@ -19,6 +17,8 @@ def build_case_table(cfg: StudyConfig, case: Case, spec: ControllerSpec | None =
     RiccatiError
         Naming the case and the first breakpoint that fails validation.
     """
+    from scipy.linalg import LinAlgWarning  # scipy.linalg costs ~0.3 s: only a build needs it
+
     try:
         # Ill-conditioned points warn from inside scipy; the validation of every point decides
         # the outcome, and a warning line would only stand before the one-line error.
