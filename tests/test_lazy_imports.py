@@ -1,0 +1,66 @@
+"""Start-up: what a command does not use, it does not import.
+
+Each check runs in a fresh interpreter and inspects its ``sys.modules`` (no timing: the figures
+are ``benchmarks/bench_startup.py``'s).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "configs" / "paper.yaml"
+
+HEAVY = ("numba", "pandas", "matplotlib", "dask", "distributed", "control", "rich", "pyarrow.dataset", "scipy.linalg")
+
+
+def loaded_after(code: str, cwd: Path = ROOT) -> tuple[dict[str, bool], subprocess.CompletedProcess]:
+    """Which of :data:`HEAVY` a fresh interpreter has imported after running ``code``."""
+    probe = f"{code}\nimport json, sys\nprint(json.dumps({{m: m in sys.modules for m in {HEAVY!r}}}))"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, "-c", probe], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout.strip().splitlines()[-1]), run
+
+
+def test_config_module_imports_no_numba_nor_the_engine():
+    loaded, _ = loaded_after(
+        "import sys, sdre_cli.study.config\n"
+        "assert not [m for m in sys.modules if m.startswith(('sdre_cli.core', 'sdre_cli.study.simulate'))]"
+    )
+    assert not any(loaded.values()), loaded
+
+
+def test_loading_a_config_imports_no_engine():
+    # The controller names come from study/registry.py: checking them needs no simulation module.
+    loaded, run = loaded_after(
+        f"import sys\nfrom sdre_cli.study.config import load_config\ncfg = load_config({str(PAPER)!r})\n"
+        "assert 'sdre_cli.study.simulate' not in sys.modules and 'sdre_cli.core.engine' not in sys.modules\n"
+        "print([c.name for c in cfg.cases])"
+    )
+    assert "['case1', 'case2', 'case3', 'case4']" in run.stdout
+    assert not loaded["pandas"] and not loaded["matplotlib"] and not loaded["rich"]
+
+
+def test_pipeline_imports_no_pandas():
+    loaded, _ = loaded_after("import sdre_cli.pipeline")
+    assert loaded["numba"]  # the engine's home; its import is cheap next to pandas' or scipy's
+    assert not loaded["pandas"] and not loaded["pyarrow.dataset"] and not loaded["scipy.linalg"], loaded
+    assert not loaded["matplotlib"] and not loaded["dask"] and not loaded["rich"]
+
+
+def test_simulate_imports_no_dataframe_plot_or_cluster_library(tmp_path):
+    # The command itself, in an empty directory (no stored tables: it solves them); app() rather than
+    # main(), which ends with os._exit before the probe could print.
+    loaded, run = loaded_after(
+        f"import sys\nsys.argv = ['sdre', 'simulate', {str(PAPER)!r}]\nfrom sdre_cli.cli import app\n"
+        "try:\n    app()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code",
+        cwd=tmp_path,
+    )
+    lines = [ln.split() for ln in run.stdout.splitlines()]
+    assert [ln[0] for ln in lines if len(ln) > 1 and ln[1] == "sdre-table"] == ["case1", "case2", "case3", "case4"]
+    for name in ("pandas", "matplotlib", "dask", "distributed", "control", "rich", "pyarrow.dataset"):
+        assert not loaded[name], name
+    assert not list(tmp_path.iterdir())  # simulate writes nothing
