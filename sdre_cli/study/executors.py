@@ -170,16 +170,18 @@ class LokyExecutor:
         self._pool.shutdown(wait=True, kill_workers=True)
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
-        for f in self._warming:  # the warm-up must finish before the pool takes new work
-            f.result()
-        self._warming = []
         # fn carries the study's shared context (gain tables: up to tens of MB): pickled once
         # here, and unpickled once per worker (_call_cached), not once per task.
         payload = pickle.dumps(fn, protocol=pickle.HIGHEST_PROTOCOL)
         digest = hashlib.sha256(payload).hexdigest()
         it = iter(items)
-        pending: set = set()
-        limit = 2 * self.jobs
+        # The tasks queue behind the warm-ups at once (the pool hands out calls in order), so that
+        # a worker that is warm starts its first task while another still loads the kernel; a
+        # warm-up that fails still ends the map with its error.
+        warming = set(self._warming)
+        self._warming = []
+        pending: set = set(warming)
+        limit = 2 * self.jobs + len(warming)
         try:
             while True:
                 for item in it:
@@ -190,7 +192,12 @@ class LokyExecutor:
                     return
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
-                    yield f.result()
+                    if f in warming:
+                        f.result()
+                        warming.discard(f)
+                        limit -= 1
+                    else:
+                        yield f.result()
         finally:
             for f in pending:
                 f.cancel()
