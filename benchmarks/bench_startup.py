@@ -149,6 +149,9 @@ def main() -> None:
         print(row)
     for label in labels:
         print(f"{label}: {trees[label]}")
+        for name, values in seen[label].items():
+            print(f"  {name:32s}" + " ".join(f"{v:.3f}" for v in values))
+    print(f"scipy runs: {' '.join(f'{v:.3f}' for v in base)}")
 
 
 if __name__ == "__main__":
