@@ -33,6 +33,7 @@ from sdre_cli.storage.consistency import study_table
 from sdre_cli.storage.directory import (
     CUT_COMMIT,
     MARKER,
+    check_creatable,
     check_target,
     claimed,
     claimed_file,
@@ -186,6 +187,7 @@ def check_study_target(cfg: StudyConfig, out_dir: Path, overwrite: bool = False,
     it starts any worker; :func:`run_study` asks again under its own claim."""
     out_dir = Path(out_dir)
     check_target(out_dir, ("study",), "study result")
+    check_creatable(out_dir)
     if out_dir.exists():  # else there is nothing to refuse, and nothing may be created yet
         with claimed(out_dir, ("study",), "study result", recover=False), storage_errors(out_dir):
             if not commit_pending(out_dir):  # else run_study finishes that commit first, then decides

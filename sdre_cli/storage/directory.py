@@ -72,6 +72,7 @@ __all__ = [
     "claimed_file",
     "commit_entries",
     "check_target",
+    "check_creatable",
     "owner_kind",
     "owned_entries",
     "read_marker",
@@ -208,6 +209,14 @@ def make_dirs(path: Path) -> list[Path]:
         _undo(created, our_lock=False)
         raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
     return created
+
+
+def check_creatable(path: Path) -> None:
+    """Refuse, in one line, a new directory that cannot be created (a read-only or immutable
+    parent, a file in the way), before a command prints any progress: it is created and removed
+    again, since permission bits do not tell for root. Nothing is left behind."""
+    if not Path(path).exists():
+        _undo(make_dirs(Path(path)), our_lock=False)
 
 
 def _undo(created: list[Path], our_lock: bool = True) -> None:
