@@ -308,18 +308,19 @@ def montecarlo(
     if resume and not out_dir.exists():  # check_study_target looks only at what exists
         raise UsageError(f"{out_dir}: --resume: no killed study to resume here (no such directory)")
     check_study_target(cfg, out_dir, overwrite, resume)
-    # Every check is done: a refusal above is the only line printed.
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
-    _say(preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()]))
-    if dry_run:
+    plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
+    if dry_run:  # every check is done, and no worker starts
+        _say(plan)
         return
+    # The workers boot while the tables load; a scheduler that cannot be reached is refused here,
+    # still as the only line printed.
+    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
+    _say(plan)
     if scheduler is not None and jobs is not None:
         _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
     if warning:
         _say(f"warning: {warning}")
-    # The workers boot while the tables load; a scheduler that cannot be reached is refused
-    # before the compile notice.
-    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
     if scheduler is None:  # the workers share this machine's cache: they wait for this compile, then load
         _load_kernel()
     else:
