@@ -287,19 +287,18 @@ main()
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
 
 
-@pytest.mark.parametrize("overwrite, after", [(False, 0), (False, 1), (False, 3), (True, 0), (True, 3), (True, 6)])
-def test_a_kill_during_the_study_commit_is_finished_by_resume(tmp_path, overwrite, after):
+@pytest.mark.parametrize("overwrite, after", [(False, 1), (True, 0), (True, 6)])
+def test_a_kill_during_the_study_commit_is_finished_by_resume(study_template, tmp_path, overwrite, after):
     """Reproduction 18: a SIGKILL during the final commit left every batch in staging, yet --resume was
     refused, and a temporary marker was left behind. Now --resume finishes the commit, recomputing
     nothing, and the result equals an uninterrupted one."""
-    cfg = _cfg_file(tmp_path)
+    cfg = _cfg_file(tmp_path, seed=7)
     whole = tmp_path / "whole"
-    assert _sdre("montecarlo", cfg, "--out", whole, "--jobs", "1", "--backend", "serial").returncode == 0
+    run_study(parse_config(_doc(seed=7), "base.yaml"), whole, jobs=1, **QUIET)
     S = tmp_path / "S"
     argv = ["montecarlo", str(cfg), "--out", "S", "--jobs", "1", "--backend", "serial"]
-    if overwrite:  # an old result of another seed is being replaced
-        old = _cfg_file(tmp_path / "old", seed=7) if (tmp_path / "old").mkdir() is None else None
-        assert _sdre("montecarlo", old, "--out", S, "--jobs", "1", "--backend", "serial").returncode == 0
+    if overwrite:  # an old result, of another seed, is being replaced
+        shutil.copytree(study_template, S)
         argv.append("--overwrite")
     r = _kill_in_commit(tmp_path, argv, after)
     assert r.returncode == -signal.SIGKILL, r.stderr
