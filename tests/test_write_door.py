@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from test_path_matrix import _snapshot, _study_doc
+from test_path_matrix import _invoke, _snapshot, _study_doc
 
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
@@ -54,9 +54,10 @@ def S(study_template, tmp_path):
 
 
 def _sdre(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "sdre_cli.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300
-    )
+    """The command, run in this process (the matrix's runner: milliseconds instead of a second of
+    start-up), as a ``CompletedProcess`` with its exit status and output."""
+    result = _invoke([str(a) for a in args], Path(cwd) if cwd is not None else Path.cwd())
+    return subprocess.CompletedProcess(args, result.exit_code, result.stdout, result.stderr)
 
 
 def _refused(r, text):
