@@ -415,19 +415,31 @@ def finish_cut_commit(target: Path) -> bool:
         for rel in replace:
             if rel not in new or (staging / rel).exists():
                 _unlink(target / rel)
-        for rel in [e for e in entries if e != last] + ([last] if last else []):
-            if rel == last and marker is not None:
-                write_marker(target, **marker)
-            src = staging / rel
-            if src.exists():
-                (target / rel).parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, target / rel)
-        if last is None and marker is not None:
-            write_marker(target, **marker)
+        _move_in(target, staging, entries, last, marker)
         _prune_dirs(target, replace)
         remove(staging)
         _unlink(target / JOURNAL)
     return True
+
+
+def _move_in(
+    target: Path, staging: Path, entries: list[str], last: str | None, marker: dict | None, placed: list | None = None
+) -> None:
+    """The forward half of a commit, shared by :func:`commit_entries` and its replay after a kill
+    (:func:`finish_cut_commit`): the staged ``entries`` in order (``last`` is the last of them), the
+    marker written just before ``last`` (after all of them, without one). An entry no longer in
+    ``staging`` has moved already; ``placed`` collects those moved here, for a rollback."""
+    for rel in entries:
+        if rel == last and marker is not None:
+            write_marker(target, **marker)
+        src = staging / rel
+        if src.exists():
+            (target / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, target / rel)
+            if placed is not None:
+                placed.append(rel)
+    if last is None and marker is not None:
+        write_marker(target, **marker)
 
 
 def _unlink(path: Path) -> None:
@@ -485,19 +497,13 @@ def commit_entries(
         try:
             for i, rel in enumerate(replace + ([MARKER] if marker is not None else [])):
                 old = target / rel
-                if (old.is_file() or old.is_symlink()) and not (old.is_dir() and not old.is_symlink()):
+                if old.is_file() or old.is_symlink():  # entries are files: a directory in the way is not ours
                     backup = staging / f".old-{i}"
                     os.replace(old, backup)
                     backups.append((old, backup))
             for rel in [*make, *{str(Path(e).parent) for e in entries if Path(e).parent != Path(".")}]:
                 made += make_dirs(target / rel)
-            for rel in entries:
-                if rel == last and marker is not None:
-                    write_marker(target, **marker)
-                os.replace(staging / rel, target / rel)
-                placed.append(rel)
-            if last is None and marker is not None:
-                write_marker(target, **marker)
+            _move_in(target, staging, entries, last, marker, placed)
         except BaseException:
             for rel in reversed(placed):
                 with contextlib.suppress(OSError):
@@ -510,7 +516,8 @@ def commit_entries(
             _undo(made, our_lock=False)
             _unlink(target / JOURNAL)
             raise
-        _prune_dirs(target, [r for r in replace if r not in set(entries)])
+        new = set(entries)
+        _prune_dirs(target, [r for r in replace if r not in new])
         remove(staging)
         _unlink(target / JOURNAL)
         with contextlib.suppress(OSError):
