@@ -213,10 +213,23 @@ def make_dirs(path: Path) -> list[Path]:
 
 def check_creatable(path: Path) -> None:
     """Refuse, in one line, a new directory that cannot be created (a read-only or immutable
-    parent, a file in the way), before a command prints any progress: it is created and removed
-    again, since permission bits do not tell for root. Nothing is left behind."""
-    if not Path(path).exists():
-        _undo(make_dirs(Path(path)), our_lock=False)
+    parent, a file in the way), before a command prints any progress. Permission bits do not tell
+    for root, so a hidden probe directory is made in the nearest existing parent and removed
+    again: ``path`` itself never appears (another process may be watching for it)."""
+    path = Path(path)
+    if path.exists() or path.is_symlink():
+        return
+    parent = path.parent
+    while not parent.exists() and not parent.is_symlink() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise StorageError(f"{path}: cannot create output directory: a file is in the way")
+    probe = parent / f".sdre-probe-{os.getpid()}"
+    try:
+        probe.mkdir()
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot create output directory: {exc.strerror}") from None
+    probe.rmdir()
 
 
 def _undo(created: list[Path], our_lock: bool = True) -> None:
