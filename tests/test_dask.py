@@ -24,7 +24,8 @@ from conftest import PAPER, ROOT
 from sdre_cli.pipeline import run_study
 from sdre_cli.storage.results import read_runs, read_trajectories
 from sdre_cli.study.config import parse_config
-from sdre_cli.study.executors import _ONE_THREAD, DASK_INSTALL, BackendError, DaskExecutor, make_executor, map_ordered
+from sdre_cli.study.executors import DASK_INSTALL, BackendError, DaskExecutor, make_executor, map_ordered
+from sdre_cli.study.loky_pool import ONE_THREAD_ENV
 from sdre_cli.study.montecarlo import warm_up
 
 HAVE_DASK = importlib.util.find_spec("distributed") is not None
@@ -86,7 +87,7 @@ def _tcp_cluster(tmp_path, n_workers=2):
     """
     # This worktree first, so the workers import the same sdre_cli as the test (and this module's functions).
     path = [str(ROOT), str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]
-    env = {**os.environ, **_ONE_THREAD, "PYTHONPATH": os.pathsep.join(path)}
+    env = {**os.environ, **ONE_THREAD_ENV, "PYTHONPATH": os.pathsep.join(path)}
     sched_file = tmp_path / "scheduler.json"
     log = open(tmp_path / "cluster.log", "w")  # noqa: SIM115 - closed below
     common = dict(env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path)
