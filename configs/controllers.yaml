@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schema/sdre-config.schema.json
 # How suboptimal is the paper's lookup table? The paper's four weight cases
 # (Table 1), each flown with three controllers on the same 101 spacecraft of the
 # 10 % level (run k meets the same perturbed inertia under every controller):

@@ -1,6 +1,6 @@
-# The study of Doruk, "SDRE Based Attitude Control Using Modified Rodriguez
-# Parameters": four weight cases (Table 1), each repeated under inertia
-# uncertainty. Units are in the key names; omega keys are deg/s.
+# yaml-language-server: $schema=../schema/sdre-config.schema.json
+# Doruk, "SDRE Based Attitude Control Using Modified Rodriguez Parameters": four weight cases
+# (Table 1), each repeated under inertia uncertainty. Units are in the key names; omega in deg/s.
 name: paper
 
 spacecraft:

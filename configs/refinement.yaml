@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schema/sdre-config.schema.json
 # Table refinement: case 2 of the paper flown with gain tables of 3, 5 and 7
 # breakpoints per axis (3^6 = 729, 5^6 = 15,625 and 7^6 = 117,649 points) and
 # with the exact pointwise SDRE (sdre-online) as the reference, on the same

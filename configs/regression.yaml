@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schema/sdre-config.schema.json
 # The golden study guarded by `sdre regress` (CI): the paper's four cases,
 # one uncertainty level, a handful of runs, a coarser output step.
 # Regenerate its stored results with `sdre regress --update`.

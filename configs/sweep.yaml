@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../schema/sdre-config.schema.json
 # The study of Doruk, "SDRE Based Attitude Control Using Modified Rodriguez
 # Parameters": four weight cases (Table 1), each repeated under inertia
 # uncertainty. Units are in the key names; omega keys are deg/s.

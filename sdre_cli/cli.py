@@ -457,6 +457,15 @@ def regress(
     print(f"regression ok: {outcome.compared} values within tolerance ({time.perf_counter() - t0:.1f} s)")
 
 
+@app.command("schema", cls=Command)
+@_guarded
+def schema() -> None:
+    """Print the JSON Schema (draft 2020-12) of a study config, for editors (schema/sdre-config.schema.json)."""
+    from sdre_cli.study.config_schema import schema_text
+
+    sys.stdout.write(schema_text())
+
+
 def main() -> None:  # pragma: no cover - console-script entry point
     guard_std_streams()
     arrow_allocator_for_rlimit_as()

@@ -46,3 +46,20 @@ def test_comments_do_not_enter_the_hash(name):
     other = "# yaml-language-server: $schema=elsewhere.json\n# another comment\n" + bare
     hashes = {parse_config(parse_yaml(t, name), name).config_hash for t in (text, bare, other)}
     assert hashes == {PINNED[name][0]}
+
+
+def test_a_config_loads_in_under_50_ms_once_imported():
+    # The modules a load needs are imported (the core's inertia and grid axes too); each shipped
+    # config is then loaded for the first time. The median is judged, so one scheduling hiccup
+    # of a shared machine does not decide. Measured: about 3 ms each on a busy 2-core machine.
+    import time
+
+    import sdre_cli.core.gain_table
+    import sdre_cli.core.inertia  # noqa: F401
+
+    times = []
+    for path in sorted(CONFIGS.glob("*.yaml")):
+        t0 = time.perf_counter()
+        load_config(path)
+        times.append(time.perf_counter() - t0)
+    assert sorted(times)[len(times) // 2] < 0.050, times

@@ -34,3 +34,20 @@ def test_core_does_no_io():
         mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert "open" not in names, path
         assert not mods & {"yaml", "pyarrow", "pandas", "typer", "matplotlib"}, path
+
+
+# Within study/, the config's own modules are layered too (each imports only those before it), and
+# none of them imports the rest of study/ (the simulation, the runner): reading a config needs neither.
+CONFIG_ORDER = ["registry", "quoting", "keys", "yaml_reader", "fields", "model", "config_schema", "config"]
+
+
+def test_config_modules_are_layered():
+    bad = []
+    for i, name in enumerate(CONFIG_ORDER):
+        path = PKG / "study" / f"{name}.py"
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sdre_cli.study."):
+                other = node.module.split(".")[2]
+                if other not in CONFIG_ORDER[:i]:
+                    bad.append(f"study/{name}.py imports {node.module}")
+    assert not bad, bad

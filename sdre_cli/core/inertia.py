@@ -28,16 +28,18 @@ def _figures(I: np.ndarray) -> tuple:
     return True, asym, scale, m[0], m[1], m[2]
 
 
-def inertia_problem(I: np.ndarray) -> str | None:
+def inertia_problem(I: np.ndarray, compiled: bool = True) -> str | None:
     """Say why ``I`` (kg m^2) is not a physical inertia tensor, or ``None`` if it is.
 
     A physical tensor is symmetric, positive definite, and its principal
-    moments satisfy the triangle inequality ``I_i + I_j >= I_k``.
+    moments satisfy the triangle inequality ``I_i + I_j >= I_k``. ``compiled=False`` runs the
+    same check interpreted (numba's ``py_func``): for a one-off check, such as a config load,
+    that should not wait for the compiled code to load from numba's cache (about 0.5 s, once).
     """
     I = np.ascontiguousarray(I, dtype=float)
     if I.shape != (3, 3):
         return f"must be a 3x3 matrix, got shape {I.shape}"
-    finite, asym, scale, m0, m1, m2 = _figures(I)
+    finite, asym, scale, m0, m1, m2 = (_figures if compiled else _figures.py_func)(I)
     if not finite:
         return "has non-finite entries"
     if asym > _REL_TOL * (scale or 1.0):

@@ -23,30 +23,9 @@ import numpy as np
 
 from sdre_cli.errors import ConfigError
 from sdre_cli.study.fields import Fields, name_problem, number, vector
-from sdre_cli.study.keys import (
-    MAX_ALTITUDE_KM,
-    MAX_ATOL,
-    MAX_BATCH_SIZE,
-    MAX_HORIZON_S,
-    MAX_INITIAL_ANGLE_DEG,
-    MAX_MOMENT_KG_M2,
-    MAX_OMEGA_LIMIT_RAD_S,
-    MAX_RUNS,
-    MAX_SAMPLES_PER_RUN,
-    MAX_SEED,
-    MAX_STEPS,
-    MAX_SWEEP_LEVELS,
-    MAX_TORQUE_LIMIT_NM,
-    MAX_WEIGHT,
-    MIN_ATOL,
-    MIN_HORIZON_S,
-    MIN_MOMENT_KG_M2,
-    MIN_RTOL,
-    MIN_WEIGHT,
-)
+from sdre_cli.study.keys import KEY, MAX_MOMENT_KG_M2, MAX_RUNS, MAX_SAMPLES_PER_RUN, MIN_MOMENT_KG_M2
 from sdre_cli.study.model import (
     DEFAULT_CONTROLLER,
-    DISPERSION_MODES,
     Case,
     ControllerSpec,
     Level,
@@ -116,7 +95,7 @@ def _grid(f: Fields, omega_limit_deg_s: float) -> tuple[np.ndarray, ...]:
     """The ``breakpoints`` section of ``f`` (the study's, or a controller entry's): six axes, omega in rad/s."""
     bp = f.section("breakpoints")
     grid = tuple(
-        _breakpoints(bp, "sigma", 1.0, 1.0, "a shadow-switched MRP has |sigma_i| <= 1")
+        _breakpoints(bp, "sigma", 1.0, bp.key("sigma").le, "a shadow-switched MRP has |sigma_i| <= 1")
         + _breakpoints(
             bp, "omega_deg_s", math.pi / 180.0, omega_limit_deg_s * (1 + 1e-12), "simulation.omega_limit_rad_s"
         )
@@ -168,15 +147,13 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if not isinstance(rows, list) or len(rows) != 3:
         sc.fail(ipath, "must be a 3x3 matrix (three rows of three numbers)")
     inertia = np.array([vector(r, f"{ipath}[{i}]", 3, sc.fail) for i, r in enumerate(rows)])
+    bound = sc.key("inertia_kg_m2").le
     for (i, j), v in np.ndenumerate(inertia):
-        if abs(v) > MAX_MOMENT_KG_M2:
-            sc.fail(
-                f"{ipath}[{i}][{j}]",
-                f"must lie within +-{format_number(MAX_MOMENT_KG_M2)} kg m^2, got {format_number(v)}",
-            )
+        if abs(v) > bound:
+            sc.fail(f"{ipath}[{i}][{j}]", f"must lie within +-{format_number(bound)} kg m^2, got {format_number(v)}")
     from sdre_cli.core.inertia import inertia_problem
 
-    problem = inertia_problem(inertia)
+    problem = inertia_problem(inertia, compiled=False)  # one check: no wait for the compiled code
     if problem is not None:
         sc.fail(ipath, problem)
     moments = np.linalg.eigvalsh(inertia)
@@ -190,28 +167,17 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     sc.done()
 
     orbit = top.section("orbit")
-    altitude_km = orbit.number("altitude_km", gt=0.0, le=MAX_ALTITUDE_KM)
+    altitude_km = orbit.number("altitude_km")
     orbit.done()
 
     init = top.section("initial_state")
-    sigma0 = init.vector("sigma", 3)
-    omega0_deg_s = init.vector("omega_deg_s", 3, default=[0.0, 0.0, 0.0])
+    sigma0 = init.vector("sigma")
+    omega0_deg_s = init.vector("omega_deg_s")
     omega0 = np.radians(omega0_deg_s)
     init.done()
 
     sim = top.section("simulation")
-    simulation = Simulation(
-        horizon_s=sim.number("horizon_s", gt=0.0, ge=MIN_HORIZON_S, le=MAX_HORIZON_S),
-        output_step_s=sim.number("output_step_s", gt=0.0),
-        rtol=sim.number("rtol", Simulation.rtol, gt=0.0, ge=MIN_RTOL, lt=1.0),
-        atol_sigma=sim.number("atol_sigma", Simulation.atol_sigma, gt=0.0, ge=MIN_ATOL, le=MAX_ATOL),
-        atol_omega_rad_s=sim.number("atol_omega_rad_s", Simulation.atol_omega_rad_s, gt=0.0, ge=MIN_ATOL, le=MAX_ATOL),
-        max_steps=sim.integer("max_steps", Simulation.max_steps, ge=1, le=MAX_STEPS),
-        omega_limit_rad_s=sim.number(
-            "omega_limit_rad_s", Simulation.omega_limit_rad_s, gt=0.0, le=MAX_OMEGA_LIMIT_RAD_S
-        ),
-        control_period_s=sim.number("control_period_s", gt=0.0) if "control_period_s" in sim.data else None,
-    )
+    simulation = Simulation(**sim.values())
     if simulation.output_step_s > simulation.horizon_s:
         sim.fail(sim.sub("output_step_s"), "must not be longer than simulation.horizon_s")
     if simulation.control_period_s is not None and simulation.control_period_s > simulation.horizon_s:
@@ -242,10 +208,9 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         top.fail("cases", "must be a non-empty list")
     cases = []
     for i, rc in enumerate(raw_cases):
-        c = Fields(rc, f"cases[{i}]", source)
-        w = {"gt": 0.0, "ge": MIN_WEIGHT, "le": MAX_WEIGHT}
-        controller = c.string("controller", None, choices=CONTROLLERS) if "controller" in c.data else None
-        cases.append(Case(c.string("name"), c.number("q1", **w), c.number("q2", **w), c.number("r", **w), controller))
+        c = top.entry("cases", i, rc)
+        controller = c.read("controller")
+        cases.append(Case(c.string("name"), c.number("q1"), c.number("q2"), c.number("r"), controller))
         c.done()
     _unique([c.name for c in cases], "cases", top)
     controllers = None
@@ -258,15 +223,8 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
                     "cannot be given beside the top-level controllers list (every case runs with each of them)",
                 )
 
-    req = top.section("requirements", default={})
-    requirements = Requirements(
-        torque_limit_Nm=req.number("torque_limit_Nm", Requirements.torque_limit_Nm, gt=0.0),
-        settle_threshold_deg=req.number("settle_threshold_deg", Requirements.settle_threshold_deg, gt=0.0),
-        settling_time_max_s=req.number("settling_time_max_s", Requirements.settling_time_max_s, gt=0.0),
-        final_angle_max_deg=req.number("final_angle_max_deg", gt=0.0, le=180.0)
-        if "final_angle_max_deg" in req.data
-        else None,
-    )
+    req = top.section("requirements")
+    requirements = Requirements(**req.values())
     req.done()
 
     torque_limit = None
@@ -279,16 +237,14 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     if "environment" in top.data:
         env = top.section("environment")
         if "gravity_gradient" in env.data:
-            gravity_gradient = env.get("gravity_gradient")
-            if not isinstance(gravity_gradient, bool):
-                env.fail(env.sub("gravity_gradient"), f"must be true or false, got {short_repr(gravity_gradient)}")
+            gravity_gradient = env.boolean("gravity_gradient")
         env.done()
 
     montecarlo = None
     if "montecarlo" in top.data:
         mc = top.section("montecarlo")
         seed = mc.get("seed")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 or seed > MAX_SEED:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not mc.key("seed").ge <= seed <= mc.key("seed").le:
             mc.fail(mc.sub("seed"), f"must be a non-negative integer below 2**128, got {short_repr(seed)}")
         sweep = None
         if "sweep" in mc.data:
@@ -297,19 +253,19 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
             sweep = _sweep(mc.section("sweep"), omega0_deg_s, omega_limit_deg_s)
             levels = sweep_levels(sweep)
         else:
-            raw_levels = mc.get("levels")
+            raw_levels = mc.get("levels", ...)  # required unless a sweep
             if not isinstance(raw_levels, list) or not raw_levels:
                 mc.fail(mc.sub("levels"), "must be a non-empty list")
             levels = []
             for i, rl in enumerate(raw_levels):
-                lv = Fields(rl, f"montecarlo.levels[{i}]", source)
-                mode = lv.string("mode", "principal", choices=DISPERSION_MODES)
+                lv = mc.entry("levels", i, rl)
+                mode = lv.string("mode")
                 levels.append(
                     Level(
                         name=lv.string("name"),
                         mode=mode,
-                        percent=lv.number("percent", ge=0.0, lt=100.0),
-                        axis_angle_deg=lv.number("axis_angle_deg", 0.0, ge=0.0, lt=180.0),
+                        percent=lv.number("percent"),
+                        axis_angle_deg=lv.number("axis_angle_deg"),
                         **_initial_dispersion(lv, omega0_deg_s, omega_limit_deg_s),
                     )
                 )
@@ -318,10 +274,10 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
                 lv.done()
             _unique([lv.name for lv in levels], "montecarlo.levels", top)
         montecarlo = MonteCarlo(
-            runs=mc.integer("runs", ge=0, le=MAX_RUNS),
+            runs=mc.integer("runs"),
             seed=int(seed),
             levels=tuple(levels),
-            batch_size=mc.integer("batch_size", MonteCarlo.batch_size, ge=1, le=MAX_BATCH_SIZE),
+            batch_size=mc.integer("batch_size"),
             sweep=sweep,
             trajectories=parse_trajectories(mc.get("trajectories"), mc.sub("trajectories"), mc.fail)
             if "trajectories" in mc.data
@@ -378,11 +334,12 @@ def _torque_limit(act: Fields) -> np.ndarray:
     else:
         limit = np.full(3, number(value, path, act.fail))
         paths = [path] * 3
+    key = act.key("torque_limit_Nm")
     for x, p in zip(limit, paths):
-        if not x > 0.0:
-            act.fail(p, f"must be > 0 N m (a positive actuator limit), got {format_number(x)}")
-        if x > MAX_TORQUE_LIMIT_NM:
-            act.fail(p, f"must be <= {format_number(MAX_TORQUE_LIMIT_NM)} N m, got {format_number(x)}")
+        if not x > key.gt:
+            act.fail(p, f"must be > {format_number(key.gt)} N m (a positive actuator limit), got {format_number(x)}")
+        if x > key.le:
+            act.fail(p, f"must be <= {format_number(key.le)} N m, got {format_number(x)}")
     return limit
 
 
@@ -392,9 +349,9 @@ def _initial_dispersion(f: Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: 
     ``|omega0| + sqrt(3) r``, must stay within ``simulation.omega_limit_rad_s``."""
     out = {}
     if "initial_angle_deg" in f.data:
-        out["initial_angle_deg"] = f.number("initial_angle_deg", ge=0.0, le=MAX_INITIAL_ANGLE_DEG)
+        out["initial_angle_deg"] = f.number("initial_angle_deg")
     if "initial_rate_deg_s" in f.data:
-        r = f.number("initial_rate_deg_s", ge=0.0)
+        r = f.number("initial_rate_deg_s")
         worst = math.hypot(*omega0_deg_s) + math.sqrt(3.0) * r
         if worst > omega_limit_deg_s:
             f.fail(
@@ -408,14 +365,15 @@ def _initial_dispersion(f: Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: 
 
 def _sweep(sw: Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> dict:
     """``montecarlo.sweep`` validated and normalized (defaults filled in; see :func:`sweep_levels`)."""
-    mode = sw.string("mode", "principal", choices=DISPERSION_MODES)
+    mode = sw.string("mode")
     raw = sw.get("percent")
     path = sw.sub("percent")
     if not isinstance(raw, list) or not raw:
         sw.fail(path, "must be a non-empty list of percentages")
-    if len(raw) > MAX_SWEEP_LEVELS:
-        sw.fail(path, f"must have at most {MAX_SWEEP_LEVELS} entries, got {len(raw)}")
-    percent = [number(v, f"{path}[{i}]", sw.fail, ge=0.0, lt=100.0) for i, v in enumerate(raw)]
+    key = sw.key("percent")
+    if len(raw) > key.length:
+        sw.fail(path, f"must have at most {key.length} entries, got {len(raw)}")
+    percent = [number(v, f"{path}[{i}]", sw.fail, ge=key.ge, lt=key.lt) for i, v in enumerate(raw)]
     seen: dict[str, int] = {}
     for i, p in enumerate(percent):
         # The level's name seeds its random streams, so names stay f"{p:g}pct"; a percent
@@ -432,7 +390,7 @@ def _sweep(sw: Fields, omega0_deg_s: np.ndarray, omega_limit_deg_s: float) -> di
                 f"{path}[{i}]", f"duplicate percentage {format_number(p)} (level {name!r}, first at [{seen[name]}])"
             )
         seen[name] = i
-    per = sw.number("axis_angle_deg_per_percent", 0.0, ge=0.0)
+    per = sw.number("axis_angle_deg_per_percent")
     if mode == "elementwise" and per != 0.0:
         sw.fail(sw.sub("axis_angle_deg_per_percent"), "applies only to mode 'principal'")
     worst = max(percent) * per
@@ -458,14 +416,15 @@ def parse_trajectories(value: Any, path: str, fail) -> int | None:
             value = int(value.strip())
         except ValueError:
             fail(path, f"must be all, none or a number of runs N >= 0, got {short_repr(value)}")
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value > MAX_RUNS + 1:
+    key = KEY["montecarlo.trajectories"]
+    if isinstance(value, bool) or not isinstance(value, int) or not key.ge <= value <= key.le:
         fail(path, f"must be all, none or a number of runs N >= 0, got {short_repr(value)}")
     return int(value)
 
 
 def _trajectory_step(mc: Fields, simulation: Simulation) -> float:
     """``montecarlo.trajectory_step_s``: a whole multiple of ``simulation.output_step_s``."""
-    step = mc.number("trajectory_step_s", gt=0.0, le=simulation.horizon_s)
+    step = mc.number("trajectory_step_s", le=simulation.horizon_s)
     ratio = step / simulation.output_step_s
     if ratio < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
         mc.fail(
@@ -489,9 +448,9 @@ def _controllers(top: Fields, known: tuple[str, ...], omega_limit_deg_s: float) 
                 top.fail(path, f"unknown controller {short_repr(entry)}; known: {', '.join(known)}")
             specs.append(ControllerSpec(entry, entry))
             continue
-        f = Fields(entry, path, top.source)
+        f = top.entry("controllers", i, entry)
         name = f.string("name")
-        kind = f.string("kind", name if name in known else ..., choices=known)
+        kind = f.string("kind", name if name in known else ...)
         grid = None
         if "breakpoints" in f.data:
             if kind != DEFAULT_CONTROLLER:

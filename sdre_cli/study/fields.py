@@ -12,16 +12,33 @@ from typing import Any
 import numpy as np
 
 from sdre_cli.errors import ConfigError
-from sdre_cli.study.keys import NAME_PATTERN
+from sdre_cli.study.keys import KEY, KEYS, NAME_PATTERN, REQUIRED, UNSET, Key
 from sdre_cli.study.quoting import format_number, join_path, short_repr
+
+_DECLARED: Any = object()
+"""A method's default argument: the key's declared default."""
 
 
 class Fields:
-    """Reads one mapping of the YAML, naming every problem by its path."""
+    """Reads one mapping of the YAML, naming every problem by its path.
 
-    def __init__(self, data: Any, path: str, source: str):
+    Parameters
+    ----------
+    data : Any
+        The mapping (anything else is refused).
+    path : str
+        Its field path in the file (``cases[2]``), for the messages.
+    source : str
+        The file, for the messages.
+    decl : str
+        Its path among the declarations (``cases[]``); every key read is declared there, and
+        takes its type, bounds and default from :data:`~sdre_cli.study.keys.KEYS`.
+    """
+
+    def __init__(self, data: Any, path: str, source: str, decl: str | None = None):
         self.path = path
         self.source = source
+        self.decl = path if decl is None else decl
         if not isinstance(data, dict):
             self.fail(path, f"must be a mapping, got {short_repr(data)}")
         self.data = data
@@ -33,38 +50,45 @@ class Fields:
     def sub(self, key: str) -> str:
         return join_path(self.path, key)
 
-    def get(self, key: str, default: Any = ..., required: bool = True) -> Any:
+    def key(self, key: str) -> Key:
+        """The declaration of ``key`` in this mapping."""
+        return KEY[f"{self.decl}.{key}" if self.decl else key]
+
+    def get(self, key: str, default: Any = _DECLARED) -> Any:
+        """The raw value of ``key``, else ``default`` (the declared one; None for an unset optional key)."""
         self.used.add(key)
         if key in self.data:
             return self.data[key]
-        if default is not ...:
-            return default
-        self.fail(self.sub(key), "is required")
+        if default is _DECLARED:
+            default = self.key(key).default
+        if default is UNSET:
+            return None
+        if default is REQUIRED or default is ...:
+            self.fail(self.sub(key), "is required")
+        return default
 
-    def number(
-        self,
-        key: str,
-        default: Any = ...,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        lt: float | None = None,
-        le: float | None = None,
-    ) -> float:
-        return number(self.get(key, default), self.sub(key), self.fail, gt=gt, ge=ge, lt=lt, le=le)
+    def number(self, key: str, default: Any = _DECLARED, **bounds: float) -> float:
+        """``key`` as a finite float within its declared bounds (or those given)."""
+        k = self.key(key)
+        limits = {"gt": k.gt, "ge": k.ge, "lt": k.lt, "le": k.le, **bounds}
+        return number(self.get(key, default), self.sub(key), self.fail, **limits)
 
-    def integer(self, key: str, default: Any = ..., *, ge: int | None = None, le: int | None = None) -> int:
+    def integer(self, key: str, default: Any = _DECLARED) -> int:
+        """``key`` as an int (not a bool) within its declared bounds."""
+        k = self.key(key)
         value = self.get(key, default)
         path = self.sub(key)
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(path, f"must be an integer, got {short_repr(value)}")
-        if ge is not None and value < ge:
-            self.fail(path, f"must be >= {ge}, got {short_repr(value)}")
-        if le is not None and value > le:
-            self.fail(path, f"must be <= {le:_}, got {short_repr(value)}")
+        if k.ge is not None and value < k.ge:
+            self.fail(path, f"must be >= {k.ge}, got {short_repr(value)}")
+        if k.le is not None and value > k.le:
+            self.fail(path, f"must be <= {k.le:_}, got {short_repr(value)}")
         return int(value)
 
-    def string(self, key: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
+    def string(self, key: str, default: Any = _DECLARED) -> str:
+        """``key`` as one of its declared choices, or as a safe name."""
+        choices = self.key(key).choices
         value = self.get(key, default)
         path = self.sub(key)
         if not isinstance(value, str) or not value.strip():
@@ -77,12 +101,50 @@ class Fields:
                 self.fail(path, problem)
         return value
 
-    def vector(self, key: str, length: int | None = None, default: Any = ...) -> np.ndarray:
-        value = self.get(key, default)
-        return vector(value, self.sub(key), length, self.fail)
+    def boolean(self, key: str) -> bool:
+        """``key`` as true or false."""
+        value = self.get(key)
+        if not isinstance(value, bool):
+            self.fail(self.sub(key), f"must be true or false, got {short_repr(value)}")
+        return value
 
-    def section(self, key: str, default: Any = ...) -> Fields:
-        return Fields(self.get(key, default), self.sub(key), self.source)
+    def vector(self, key: str, default: Any = _DECLARED) -> np.ndarray:
+        """``key`` as its declared number of finite numbers."""
+        return vector(self.get(key, default), self.sub(key), self.key(key).length, self.fail)
+
+    def section(self, key: str, default: Any = _DECLARED) -> Fields:
+        """The mapping under ``key``."""
+        return Fields(self.get(key, default), self.sub(key), self.source, self.key(key).path)
+
+    def entry(self, key: str, i: int, value: Any) -> Fields:
+        """Entry ``i`` (the mapping ``value``) of the list under ``key``."""
+        return Fields(value, f"{self.sub(key)}[{i}]", self.source, self.key(key).path + "[]")
+
+    def read(self, key: str) -> Any:
+        """``key`` read by its declared type (one of the plain types), or None for an unset optional key."""
+        k = self.key(key)
+        if k.default is UNSET and key not in self.data:
+            self.used.add(key)
+            return None
+        reader = {
+            "number": self.number,
+            "integer": self.integer,
+            "name": self.string,
+            "choice": self.string,
+            "boolean": self.boolean,
+            "vector": self.vector,
+        }[k.type]
+        return reader(key)
+
+    def values(self) -> dict[str, Any]:
+        """Every declared key of this mapping, read by :meth:`read` in declaration order.
+
+        For a section of plain keys only (``simulation``): a key declared there is read with
+        no more code, and its dataclass gets it by name.
+        """
+        prefix = f"{self.decl}." if self.decl else ""
+        names = [k.name for k in KEYS if k.parent == self.decl and k.path.startswith(prefix)]
+        return {name: self.read(name) for name in names}
 
     def done(self) -> None:
         extra = sorted(set(self.data) - self.used, key=short_repr)

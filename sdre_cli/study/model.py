@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 
 from sdre_cli.errors import ConfigError
+from sdre_cli.study.keys import default_of
 from sdre_cli.study.quoting import cut, short_repr
 
 # The core is imported where it is used: importing sdre_cli.core imports numba (~0.4 s), which
 # neither this module's importers (the workers' start-up, --help) nor a refusal need.
 
-DISPERSION_MODES = ("principal", "elementwise")
 DEFAULT_CONTROLLER = "sdre-table"
 
 
@@ -30,7 +30,7 @@ class Case:
     """A weight case of Table 1: ``Q = diag(q1 I3, q2 I3)``, ``R = r I3`` (paper eq. 26).
 
     ``controller`` is the case's controller (one of
-    :data:`sdre_cli.study.simulate.CONTROLLERS`), or None for the default,
+    :data:`sdre_cli.study.registry.CONTROLLERS`), or None for the default,
     ``sdre-table``; only a set value enters the normalized config and its hash.
     """
 
@@ -56,7 +56,7 @@ class ControllerSpec:
         The entry's label: the ``controller`` column of its runs, its trajectory partition
         ``controller=<name>`` and its table file ``tables/<case>--<name>.parquet``.
     kind : str
-        The controller (one of :data:`sdre_cli.study.simulate.CONTROLLERS`). A plain name
+        The controller (one of :data:`sdre_cli.study.registry.CONTROLLERS`). A plain name
         entry (``- lqr``) has ``kind == name``.
     breakpoints : tuple of 6 ndarrays, optional
         A ``sdre-table`` entry's own grid (omega in rad/s); None: the study's ``breakpoints``.
@@ -110,11 +110,12 @@ class Simulation:
 
     horizon_s: float
     output_step_s: float
-    rtol: float = 1e-7
-    atol_sigma: float = 1e-9
-    atol_omega_rad_s: float = 1e-11
-    max_steps: int = 200_000
-    omega_limit_rad_s: float = 10.0
+    # The defaults are the declared ones (sdre_cli.study.keys); the fields are the section's keys.
+    rtol: float = default_of("simulation.rtol")
+    atol_sigma: float = default_of("simulation.atol_sigma")
+    atol_omega_rad_s: float = default_of("simulation.atol_omega_rad_s")
+    max_steps: int = default_of("simulation.max_steps")
+    omega_limit_rad_s: float = default_of("simulation.omega_limit_rad_s")
     control_period_s: float | None = None
     """Sampled controller period (s), zero-order hold; None: continuous. Hashed only when set."""
 
@@ -168,9 +169,9 @@ class Requirements:
     None: no final-pointing requirement (and it is not hashed).
     """
 
-    torque_limit_Nm: float = 0.02
-    settle_threshold_deg: float = 1.0
-    settling_time_max_s: float = 1000.0
+    torque_limit_Nm: float = default_of("requirements.torque_limit_Nm")
+    settle_threshold_deg: float = default_of("requirements.settle_threshold_deg")
+    settling_time_max_s: float = default_of("requirements.settling_time_max_s")
     final_angle_max_deg: float | None = None
 
 
@@ -187,7 +188,7 @@ class MonteCarlo:
     runs: int
     seed: int
     levels: tuple[Level, ...]
-    batch_size: int = 100
+    batch_size: int = default_of("montecarlo.batch_size")
     sweep: dict | None = None
     trajectories: int | None = None
     trajectory_step_s: float | None = None
