@@ -107,31 +107,22 @@ def _grid(f: Fields, omega_limit_deg_s: float) -> tuple[np.ndarray, ...]:
 def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
     """Validate a parsed YAML document and build the :class:`StudyConfig`.
 
-    Bounds beyond the obvious ones (each named by its constant in this module):
+    Each key's type, bounds and default are its declaration's (:data:`~sdre_cli.study.keys.KEYS`,
+    the README's configuration table). Checked here besides, between keys or beyond one value:
 
-    - inertia: every entry within ``+-MAX_MOMENT_KG_M2`` and the principal moments
-      within ``[MIN_MOMENT_KG_M2, MAX_MOMENT_KG_M2]`` = [1e-6, 1e9] kg m^2;
-    - ``orbit.altitude_km`` within (0, 1e6] km;
+    - inertia: symmetric, positive definite, the triangle inequality, principal moments within
+      ``[MIN_MOMENT_KG_M2, MAX_MOMENT_KG_M2]`` (:func:`sdre_cli.core.inertia.inertia_problem`);
     - ``initial_state.omega_deg_s``: ``|omega| <= simulation.omega_limit_rad_s``;
-    - ``simulation.horizon_s`` within [1e-3, 1e12] s, ``horizon_s / output_step_s <= 1e12``
-      samples, ``rtol`` within [1e-14, 1), ``atol_*`` within [1e-20, 1],
-      ``max_steps`` within [1, 1e8], ``omega_limit_rad_s`` within (0, 1e3] rad/s;
-    - sigma breakpoints within [-1, 1] (a shadow-switched MRP has ``|sigma_i| <= 1``, so a
-      wider grid is never used); omega breakpoints within ``+-omega_limit_rad_s``;
-    - weights ``q1``, ``q2``, ``r`` within [1e-12, 1e12];
-    - ``montecarlo.runs`` within [0, 2**31 - 2] (run numbers are int32), ``batch_size``
-      within [1, 2**31 - 1], ``seed`` within [0, 2**128 - 1];
-    - names: see :func:`name_problem`; case names (and level names) must differ in more
-      than letter case;
-    - optional (each enters the normalized config only when set): ``actuator.torque_limit_Nm``
-      one number or three, each within (0, 1e6] N m; ``environment.gravity_gradient`` a bool;
-      ``simulation.control_period_s`` within (0, ``horizon_s``] s;
-      ``requirements.final_angle_max_deg`` within (0, 180] deg;
-      ``levels[i].initial_angle_deg`` within [0, 180] deg, ``levels[i].initial_rate_deg_s`` >= 0 with
-      ``|omega0| + sqrt(3) r`` within ``omega_limit_rad_s``;
-    - ``montecarlo.sweep`` (instead of ``levels``): ``percent`` a non-empty list of distinct values
-      within [0, 100) (at most 1000), ``axis_angle_deg_per_percent`` >= 0 with
-      ``max(percent) * axis_angle_deg_per_percent < 180`` deg (see :func:`sweep_levels`).
+    - ``simulation``: ``output_step_s`` and ``control_period_s`` at most ``horizon_s``,
+      ``horizon_s / output_step_s <= MAX_SAMPLES_PER_RUN`` samples;
+    - breakpoints: at least 2 per axis, strictly increasing; omega within ``+-omega_limit_rad_s``;
+    - names: case names (and level and controller names) must differ in more than letter case;
+      a controller's name has no ``--``; ``cases[i].controller`` not beside ``controllers``;
+    - levels: ``axis_angle_deg`` only for mode ``principal``; ``|omega0| + sqrt(3) r`` within
+      ``omega_limit_rad_s``;
+    - ``montecarlo.sweep`` (instead of ``levels``): distinct percentages that round-trip their
+      level names, ``max(percent) * axis_angle_deg_per_percent < 180`` deg (:func:`sweep_levels`);
+    - ``montecarlo.trajectory_step_s``: a whole multiple of ``simulation.output_step_s``.
 
     Raises
     ------
