@@ -164,15 +164,12 @@ def name_problem(name: str) -> str | None:
     return None
 
 
+Bound = float | None
+"""A bound of :func:`number`; None: none."""
+
+
 def number(
-    value: Any,
-    path: str,
-    fail,
-    *,
-    gt: float | None = None,
-    ge: float | None = None,
-    lt: float | None = None,
-    le: float | None = None,
+    value: Any, path: str, fail, *, gt: Bound = None, ge: Bound = None, lt: Bound = None, le: Bound = None
 ) -> float:
     """``value`` as a finite float within the given bounds (checked in that order), or ``fail``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
