@@ -45,6 +45,7 @@ from sdre_cli.core.engine import (
     STATUS_NONFINITE,
     STATUS_OK,
     STATUS_REASONS,
+    Plant,
     Samples,
     make_plant,
     make_samples,
@@ -202,6 +203,24 @@ def _scratch_samples(t: np.ndarray) -> Samples:
     return samples
 
 
+def closed_loop_packs(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> tuple[ControlLaw, Plant]:
+    """The kernel's law and plant packs of ``controller``'s run on a plant with ``true_inertia`` (kg m^2).
+
+    Raises
+    ------
+    InertiaError
+        When ``true_inertia`` is not physical.
+    """
+    I_t = check_inertia(true_inertia, "true inertia")
+    # The actuator (limit, zero-order hold) wraps whatever law the controller
+    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
+    law = with_actuator(
+        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
+    )
+    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
+    return law, make_plant(I_t, scenario.mean_motion_rad_s, disturbance)
+
+
 def simulate_closed_loop(
     controller: Controller, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True
 ) -> RunResult:
@@ -219,14 +238,8 @@ def simulate_closed_loop(
     InertiaError
         When ``true_inertia`` is not physical (checked before integrating).
     """
-    I_t = check_inertia(true_inertia, "true inertia")
     sim = scenario.simulation
-    # The actuator (limit, zero-order hold) wraps whatever law the controller
-    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
-    law = with_actuator(
-        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
-    )
-    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
+    law, plant = closed_loop_packs(controller, scenario, true_inertia)
     t = sim.output_times()
     samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
     metrics = sample_metrics(
@@ -235,7 +248,7 @@ def simulate_closed_loop(
     law_state = initial_law_state(law)
     status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
-        make_plant(I_t, scenario.mean_motion_rad_s, disturbance),
+        plant,
         law,
         law_state,
         make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
