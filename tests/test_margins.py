@@ -11,6 +11,7 @@ module's frequency grid. The poles must agree to 1e-6 relative and the disk marg
 
 import dataclasses
 import math
+import warnings
 
 import control
 import numpy as np
@@ -195,7 +196,9 @@ def test_linearisation_and_margins_match_an_independent_reference(paper_cfg, cas
     top = 10.0 ** (math.ceil(math.log10(mag.max())) + 2)
     assert grid[-1] == pytest.approx(top if period is None else min(top, math.pi / period))
     dm_ref = control.disk_margins(L_ref, grid, skew=0.0, returnall=True)[0]
-    dm, dgm, dpm, w = disk_margins_of(lin)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # python-control's "above Nyquist frequency", among others
+        dm, dgm, dpm, w = disk_margins_of(lin)
     assert abs(dm - dm_ref.min()) <= 1e-4
     assert dm <= dm_ref.min() + 1e-9  # the refinement only goes down
     assert grid[max(np.argmin(dm_ref) - 1, 0)] <= w <= grid[min(np.argmin(dm_ref) + 1, grid.size - 1)]
@@ -213,6 +216,16 @@ def test_an_unstable_hold_has_no_margin(paper_cfg):
     m = loop_margins(make_controller("lqr", None, paper_cfg.inertia, case), scenario, paper_cfg.inertia)
     assert m.slowest_time_constant_s == math.inf
     assert (m.disk_margin, m.disk_gain_margin_dB, m.disk_phase_margin_deg) == (0.0, 0.0, 0.0)
+
+
+def test_sampled_grid_stays_below_nyquist(paper_cfg):
+    # python-control refuses (warns) at omega T > pi; 10 ** log10(pi / T) can round above it.
+    controller = make_controller("lqr", None, paper_cfg.inertia, paper_cfg.case("case1"))
+    for period in np.linspace(0.5, 12.0, 24):
+        scenario = dataclasses.replace(Scenario.from_config(paper_cfg), control_period_s=float(period))
+        grid = frequency_grid(linearise_run(controller, scenario, paper_cfg.inertia))
+        assert grid[-1] * period <= math.pi
+        assert grid[-1] == pytest.approx(math.pi / period, rel=1e-9)
 
 
 def test_nominal_margins_rows(paper_cfg, monkeypatch):

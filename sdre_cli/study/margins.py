@@ -104,7 +104,10 @@ def frequency_grid(lin: Linearisation, points: int = GRID_POINTS) -> np.ndarray:
     lo = math.floor(math.log10(float(mag.min()))) - DECADES_AROUND
     hi = math.ceil(math.log10(float(mag.max()))) + DECADES_AROUND
     if lin.period_s is not None:
-        hi = min(hi, math.log10(math.pi / lin.period_s))  # up to the Nyquist frequency
+        # Up to the Nyquist frequency, a hair below it: python-control warns at omega T > pi, and
+        # 10 ** log10(pi / T) may round above.
+        hi = min(hi, math.log10(math.pi / lin.period_s * (1.0 - 1e-12)))
+        lo = min(lo, math.floor(hi) - 2 * DECADES_AROUND)  # a hold slower than the loop: still a span
     return np.logspace(lo, hi, points)
 
 
