@@ -48,8 +48,19 @@ from ``sigma = 0``, with the Jacobian of the linearisation at each iterate. In a
 without gravity gradient the origin is exact (the feedforward cancels the plant's terms there);
 otherwise ``x*`` is within a fraction of a degree (§M4's ``K_s sigma* = tau_dist - S(w*) dI w*``).
 
-Every evaluation goes through compiled functions the kernel already has (no new compile); the
-matrices are numpy arrays, and ``scipy.linalg.expm`` is imported only for a sampled loop.
+Every evaluation goes through compiled functions the kernel already has (no new compile but
+``torque_law``'s, once); the matrices are numpy arrays, and ``scipy.linalg.expm`` is imported only
+for a sampled loop. Cost from Python: 1.4 ms at an exact origin, about 15 ms with a Newton solve
+(three linearisations of about 60 evaluations, at some 25 us of call overhead each).
+
+Per run in compiled code (the ``cl_`` columns): the loop here is plain arithmetic over functions
+that are already compiled, so numba compiles it as it is; what a kernel without reference
+counting lacks is an allocation-free 6x6 eigenvalue solver (a Hessenberg QR; or the figures are
+computed in ``simulate_kernel``'s frame, which allocates) and, for a sampled loop, ``expm``
+(a Pade scaling and squaring of the 9x9 block matrix). Inlined, an evaluation costs well under a
+microsecond; to stay within a few per cent of a 1.2 ms table run, the Newton steps would reuse the
+Jacobian at the origin (it moves by ``|x*|``, about 1e-4 relative, so each step gains four digits)
+and only the final linearisation be taken afresh.
 """
 
 from __future__ import annotations
