@@ -50,8 +50,9 @@ otherwise ``x*`` is within a fraction of a degree (§M4's ``K_s sigma* = tau_dis
 
 Every evaluation goes through compiled functions the kernel already has (no new compile but
 ``torque_law``'s, once); the matrices are numpy arrays, and ``scipy.linalg.expm`` is imported only
-for a sampled loop. Cost from Python: 1.4 ms at an exact origin, about 15 ms with a Newton solve
-(three linearisations of about 60 evaluations, at some 25 us of call overhead each).
+for a sampled loop. CPU cost from Python (case 2): about 1 ms at an exact origin, 2 to 5 ms with a
+Newton solve (three linearisations of about 60 evaluations, mostly call overhead), and 4 to 9 ms
+more for a sampled loop.
 
 Per run in compiled code (the ``cl_`` columns): the loop here is plain arithmetic over functions
 that are already compiled, so numba compiles it as it is; what a kernel without reference

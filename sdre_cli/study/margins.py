@@ -186,7 +186,9 @@ def run_margins(
 def nominal_margins(cfg: StudyConfig, controllers: Mapping[tuple[str, str], Controller]) -> list[dict[str, Any]]:
     """The disk margins of the nominal run (run 0) of every scenario of ``cfg``'s study, for the report's
     ``margins.csv``: one row per (case, controller, level) with the keys ``case, controller, level, run``
-    and :data:`MARGIN_COLUMNS`, in config order. ``controllers`` as in :func:`run_margins`.
+    and :data:`MARGIN_COLUMNS`, in config order. ``controllers`` as in :func:`run_margins`; for a
+    stored study, ``pipeline.study_controllers(cfg, pipeline.study_tables(cfg, study_dir)[0])``
+    reuses its gain tables. About 1.2 s of CPU per (case, controller), the disk margins' grid.
 
     Run 0 of every level flies the nominal inertia, so a (case, controller) is computed once and its
     row repeated for each level.
