@@ -117,7 +117,7 @@ class Linearisation:
     tau_eq : ndarray, shape (3,)
         Torque applied there (N m).
     A, B : ndarray, shapes (6, 6), (6, 3)
-        Plant at ``x*``: ``dF/dx`` (1/s for the kinematics rows, 1/s^2 and rad/s^2 for the dynamics)
+        Plant at ``x*``: ``dF/dx`` (the state's rate per unit of the state; SI, omega in rad/s)
         and ``dF/dtau`` (rad/s^2 per N m).
     K : ndarray, shape (3, 6)
         Linearised controller, ``dtau = -K dx`` (N m per unit of the state).
