@@ -19,6 +19,7 @@ import typer.core
 
 from sdre_cli.console import (
     EXIT_OUTPUT_GONE,
+    EXIT_VERDICT_FAILS,
     FLAG,
     STUDY_DIR_DEFAULT,
     Command,
@@ -326,6 +327,7 @@ def montecarlo(
     else:
         _say_cache_warning()
     from sdre_cli.study.summary import scenario_summary
+    from sdre_cli.study.verdict import verdict_table
 
     with Progress() as progress:
         runs_df = run_study(
@@ -341,7 +343,7 @@ def montecarlo(
             executor=executor,
         )
     summary = scenario_summary(runs_df, cfg.requirements)
-    print(summary_text(summary, cfg.requirements))
+    print(summary_text(summary, verdict_table(runs_df, cfg.requirements, cfg.torque_limit_Nm is not None)))
     workers = f"{executor.jobs} job(s)" if scheduler is None else f"the cluster at {scheduler}"
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {workers}")
 
@@ -384,14 +386,28 @@ def report(
     out: Optional[Path] = typer.Option(
         None, "--out", metavar="OUTDIR", show_default="DIR/report", help="Report directory."
     ),
+    fail_on_verdict: bool = typer.Option(
+        False,
+        "--fail-on-verdict",
+        metavar=FLAG,
+        help="Exit with status 1 when any scenario fails a requirement (the report is written all the same).",
+    ),
 ) -> None:
     """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
+    from sdre_cli.report import verdict
     from sdre_cli.report.build import build_report
+    from sdre_cli.study.verdict import failure_line
 
     t0 = time.perf_counter()
     with ReportProgress() as progress:
         path = build_report(study_dir, out, say=_say, progress=progress)
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
+    if fail_on_verdict:
+        table, _ = verdict.read_csv(path / verdict.FILE)
+        line = failure_line(table, table["controller"].nunique() > 1)
+        if line is not None:
+            _say(line)
+            raise typer.Exit(EXIT_VERDICT_FAILS)
 
 
 @app.command("regress", cls=Command)

@@ -49,6 +49,9 @@ def _usage_line(exc) -> str:
     return f"{message}{see}"
 
 
+EXIT_VERDICT_FAILS = 1
+"""Exit status of ``sdre report --fail-on-verdict`` when some scenario fails a requirement."""
+
 EXIT_OUTPUT_GONE = 141
 """Exit status when stdout or stderr is closed or its reader has gone (``| head``): 128 + SIGPIPE,
 the status of a coreutils command killed by the signal, so a shell pipeline reads it the same way."""
@@ -461,29 +464,50 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def summary_text(summary, req) -> str:
+def summary_text(summary, verdict) -> str:
+    """The console summary of ``sdre montecarlo``: per scenario its percentiles (``summary``, of
+    :func:`~sdre_cli.study.summary.scenario_summary`) and its verdict (``verdict``, of
+    :func:`~sdre_cli.study.verdict.verdict_table`, the one the report opens with): per requirement
+    the percent of perturbed runs that pass, then PASS or FAIL and the deciding requirement."""
+    from sdre_cli.study.verdict import ALL, scenario_verdicts
+
+    names = list(dict.fromkeys(verdict.loc[verdict["requirement"] != ALL, "requirement"]))
+    headers = {
+        r.requirement: f"{r.requirement} <= {r.limit:g} {r.unit}"
+        for r in verdict.drop_duplicates("requirement").itertuples()
+        if r.requirement != ALL
+    }
+    cell = {(r.case, r.controller, r.level, r.requirement): r for r in verdict.itertuples()}
+    overall = {(r.case, r.controller, r.level): r for r in scenario_verdicts(verdict).itertuples()}
     rows = []
     for r in summary.itertuples():
+        key = (r.case, r.controller, r.level)
+        v = overall.get(key)
         rows.append(
             [r.case, r.controller, r.level, f"{r.ok}/{r.failed}"]
-            + [fmt_value(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "p95", "max")]
-            + [fmt_value(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "p95", "max")]
-            + [f"{100 * r.frac_within_torque_limit:.0f} %"]
+            + [fmt_value(getattr(r, f"max_torque_Nm_{k}"), ".3e") for k in ("p50", "max")]
+            + [fmt_value(getattr(r, f"settling_time_s_{k}"), ".0f") for k in ("p50", "max")]
+            + [_pass_cell(cell.get((*key, n))) for n in names]
+            + [_verdict_cell(v)]
         )
-    header = [
-        "case",
-        "controller",
-        "level",
-        "ok/failed",
-        "torque p50 [N m]",
-        "p95 [N m]",
-        "max [N m]",
-        "settle p50 [s]",
-        "p95 [s]",
-        "max [s]",
-        f"<= {req.torque_limit_Nm:g} N m",
-    ]
+    header = ["case", "controller", "level", "ok/failed", "torque p50 [N m]", "max [N m]", "settle p50 [s]"]
+    header += ["max [s]"] + [headers[n] for n in names] + ["verdict"]
     return text_table(header, rows)
+
+
+def _verdict_cell(v) -> str:
+    """``PASS``, ``FAIL (settling)``, or ``FAIL (too few runs)`` when every run passes but not enough ran."""
+    if v is None or v.verdict == "PASS":
+        return "" if v is None else v.verdict
+    return f"FAIL ({'too few runs' if v.passing == v.runs else v.deciding})"
+
+
+def _pass_cell(r) -> str:
+    """``"100 %"`` or ``"96 % FAIL"``: the percent of perturbed runs passing one requirement."""
+    if r is None:
+        return ""
+    pct = f"{100 * r.fraction:.0f} %" if r.passing in (0, r.runs) else f"{100 * r.fraction:.1f} %"
+    return pct if r.verdict == "PASS" else f"{pct} FAIL"
 
 
 def arrow_allocator_for_rlimit_as() -> None:

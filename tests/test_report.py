@@ -53,9 +53,10 @@ def test_report_files_and_content(study, tmp_path):
     page = (out / "index.html").read_text()
     refs = re.findall(r'(?:src|href)="([^"]+)"', page)
     assert len([r for r in refs if r.endswith(".png")]) == len(pngs)
+    ids = set(re.findall(r'id="([^"]+)"', page))
     for r in refs:
         assert not r.startswith(("http:", "https:", "//")), r
-        assert (out / r).is_file(), r
+        assert r[1:] in ids if r.startswith("#") else (out / r).is_file(), r
     for key in ("config hash", "master seed", "package version", "results created"):
         assert key in page
     md = (out / "summary.md").read_text()

@@ -357,10 +357,10 @@ def test_full_disk_in_build_table_leaves_nothing(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS])
 def test_full_or_read_only_disk_in_report_leaves_nothing(study, tmp_path, monkeypatch, code):
-    import sdre_cli.report.build as build
+    import sdre_cli.report.jobs as jobs
 
-    monkeypatch.setattr(build, "usable_cores", lambda: 1)  # render in this process, where the patch holds
-    monkeypatch.setattr(build.F, "save", _raise(code))  # the first figure written fails
+    monkeypatch.setattr(jobs, "usable_cores", lambda: 1)  # render in this process, where the patch holds
+    monkeypatch.setattr(jobs.F, "save", _raise(code))  # the first figure written fails
     before = _tree(study)
     with pytest.raises(StorageError, match=os.strerror(code)):
         build_report(study, **QUIET)

@@ -459,12 +459,16 @@ def test_sweep_report(sweep_study, tmp_path):
 
 
 def test_report_without_sweep_has_no_sweep_section(tmp_path):
-    from sdre_cli.report.build import _Extra
+    from sdre_cli.report.build import actuator_text
+    from sdre_cli.report.montecarlo import off_grid_table
+    from sdre_cli.report.names import Names
+    from sdre_cli.report.sweep import Sweep
 
     runs = _runs("a", "x", 0, n=3)
-    extra = _Extra(runs, {"montecarlo": {"levels": [{"name": "x", "percent": 1}]}}, Requirements())
-    assert extra.sweep is None and extra.actuator_limit is None and extra.off_grid is None
-    assert extra.actuator_text() == ""
+    config = {"montecarlo": {"levels": [{"name": "x", "percent": 1}]}}
+    assert Sweep.of(runs, config, Requirements(), Names(runs, config)) is None
+    assert (config.get("actuator") or {}).get("torque_limit_Nm") is None and off_grid_table(runs) is None
+    assert actuator_text(None) == ""
 
 
 def test_steady_state_pointing_under_gravity_gradient_is_reported(tmp_path):

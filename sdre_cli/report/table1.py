@@ -26,7 +26,9 @@ import math
 import numpy as np
 import pandas as pd
 
-from sdre_cli.study.config import DEFAULT_CONTROLLER
+from sdre_cli.report.page import Files, Section, Table, Text
+from sdre_cli.report.text import fmt_value
+from sdre_cli.study.config import DEFAULT_CONTROLLER, Requirements
 
 SLOW_FACTOR = 3.0
 
@@ -127,3 +129,67 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
         row["comment"] = notes[(r.case, r.controller)] + (" (run 0 failed)" if failed else "")
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def flatten(t1: pd.DataFrame) -> pd.DataFrame:
+    """Table 1 with its (p50, p95) pairs as text cells and its fractions in percent (``table1.csv``)."""
+    out = t1.copy()
+    for col in out.columns:
+        if out[col].map(lambda v: isinstance(v, tuple)).any():
+            out[col] = out[col].map(lambda v: " / ".join(fmt_value(x) for x in v) if isinstance(v, tuple) else v)
+        elif col.endswith("meeting requirements"):
+            out[col] = out[col].map(lambda v: f"{100 * v:.0f} %")
+    return out
+
+
+def per_level(summary: pd.DataFrame) -> pd.DataFrame:
+    """Table 1's Monte Carlo columns, one row per scenario instead of four columns per level (so that
+    the table fits the page however many levels the study has)."""
+    pair = lambda s, m: f"{fmt_value(getattr(s, m + '_p50'))} / {fmt_value(getattr(s, m + '_p95'))}"  # noqa: E731
+    rows = [
+        {
+            "case": s.case,
+            "controller": s.controller,
+            "level": s.level,
+            "peak torque p50/p95 [N m]": pair(s, "max_torque_Nm"),
+            "settling p50/p95 [s]": pair(s, "settling_time_s"),
+            "effort p50/p95 [N m s]": pair(s, "effort_Ns"),
+            "meeting requirements": f"{100 * s.frac_meets_requirements:.0f} %",
+        }
+        for s in summary.itertuples()
+    ]
+    return pd.DataFrame(rows)
+
+
+def nominal_columns(flat: pd.DataFrame) -> pd.DataFrame:
+    """The columns of a flattened Table 1 that are not per level: weights, nominal metrics, comment
+    (and a sweep's largest passing level)."""
+    per = ("peak torque p50/p95", "settling p50/p95", "effort p50/p95", "meeting requirements")
+    return flat[[c for c in flat.columns if not any(p in c for p in per) or c.startswith("largest")]]
+
+
+def requirements_text(req: Requirements) -> str:
+    """The requirements in one sentence."""
+    final = (
+        ""
+        if req.final_angle_max_deg is None
+        else f"; final pointing: principal angle at the last sample <= {req.final_angle_max_deg:g} deg"
+    )
+    return (
+        f"Requirements: peak torque max|tau_i| <= {req.torque_limit_Nm:g} N m; settling (principal angle "
+        f"below {req.settle_threshold_deg:g} deg to the end) within {req.settling_time_max_s:g} s{final}."
+    )
+
+
+def section(flat: pd.DataFrame, summary: pd.DataFrame, req: Requirements) -> Section:
+    """Table 1 as the paper has it (weights, nominal metrics, comment), then its Monte Carlo columns
+    one row per scenario."""
+    blocks = [
+        Table(nominal_columns(flat), keys=2),
+        Text(RULE.format(limit=req.torque_limit_Nm)),
+        Text(requirements_text(req)),
+        Table(per_level(summary), keys=3),
+        Text("Monte Carlo columns of Table 1: p50 / p95 over the ok runs of each scenario."),
+        Files(["table1.csv"]),
+    ]
+    return Section("table1", "Table 1, reproduced from the results", blocks)

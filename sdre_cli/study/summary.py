@@ -20,6 +20,7 @@ largest such level per (case, controller).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -32,18 +33,63 @@ PASS_FRACTION = 0.95
 """A sweep level passes when the 95 % Wilson lower bound of its fraction meeting the requirements is at least this."""
 
 
-def requirement_flags(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
-    """Boolean columns ``within_torque_limit``, ``settled_in_time``, ``final_pointing_ok`` (only when
-    ``req.final_angle_max_deg`` is set) and ``meets_requirements`` (all of them)."""
-    ok = runs["status"] == "ok"
-    torque = ok & (runs["max_torque_Nm"] <= req.torque_limit_Nm)
-    settled = ok & (runs["settling_time_s"] <= req.settling_time_max_s)
-    cols = {"within_torque_limit": torque, "settled_in_time": settled}
-    meets = torque & settled
+@dataclass(frozen=True)
+class Requirement:
+    """One pass/fail requirement of a run: ``runs[column] <= limit`` (and the run ok).
+
+    Attributes
+    ----------
+    name : str
+        What it is called in the report and the console (``"peak torque"``).
+    flag : str
+        Its boolean column in :func:`requirement_flags` (``"within_torque_limit"``).
+    column : str
+        The ``runs.parquet`` metric it bounds (NaN never passes: a settling time that never comes).
+    limit : float
+        The bound, in ``unit``.
+    unit : str
+        The metric's unit.
+    """
+
+    name: str
+    flag: str
+    column: str
+    limit: float
+    unit: str
+
+    @property
+    def header(self) -> str:
+        """``"peak torque <= 0.02 N m"``."""
+        return f"{self.name} <= {self.limit:g} {self.unit}"
+
+
+def requirements(req: Requirements) -> list[Requirement]:
+    """The requirements of a config, in the order the report and the console show them.
+
+    A new requirement is one more entry here (its metric a column of ``runs.parquet``, its limit a
+    field of :class:`~sdre_cli.study.config.Requirements`): the flags, the summary fractions, the
+    verdict, ``verdict.csv`` and the console all follow.
+    """
+    out = [
+        Requirement("peak torque", "within_torque_limit", "max_torque_Nm", req.torque_limit_Nm, "N m"),
+        Requirement("settling", "settled_in_time", "settling_time_s", req.settling_time_max_s, "s"),
+    ]
     if req.final_angle_max_deg is not None:
-        pointing = ok & (runs["final_angle_deg"] <= req.final_angle_max_deg)
-        cols["final_pointing_ok"] = pointing
-        meets = meets & pointing
+        out.append(
+            Requirement("final pointing", "final_pointing_ok", "final_angle_deg", req.final_angle_max_deg, "deg")
+        )
+    return out
+
+
+def requirement_flags(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
+    """Boolean columns, one per requirement of :func:`requirements` (``within_torque_limit``,
+    ``settled_in_time``, ``final_pointing_ok`` only when ``req.final_angle_max_deg`` is set), and
+    ``meets_requirements`` (all of them). A failed run meets none."""
+    ok = runs["status"] == "ok"
+    cols = {r.flag: ok & (runs[r.column] <= r.limit) for r in requirements(req)}
+    meets = ok
+    for flag in cols.values():
+        meets = meets & flag
     cols["meets_requirements"] = meets
     return pd.DataFrame(cols, index=runs.index)
 

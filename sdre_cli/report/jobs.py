@@ -1,0 +1,176 @@
+"""The report's figures: one render job per (case, controller)'s nominal run, per scenario's Monte
+Carlo runs and per case's controller overlay, run on all cores, each reading only the trajectories
+it draws (memory stays bounded); and the count of figures written, told to the progress callback."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+
+from sdre_cli.report import figures as F
+from sdre_cli.report.montecarlo import scenario_note
+from sdre_cli.report.names import Names
+from sdre_cli.report.nominal import nominal_source, steady_angle_deg
+from sdre_cli.storage.consistency import TrajectoryIndex
+from sdre_cli.storage.results import read_trajectories
+from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
+from sdre_cli.study.config import Requirements
+from sdre_cli.study.executors import make_executor, map_ordered, usable_cores
+
+Stage = Callable[[str, int, int], None]
+"""``progress(stage, figures done, figures planned)``: what the report is doing."""
+
+GROUP = {"nominal": "nominal-run figures", "montecarlo": "Monte Carlo figures", "overlay": "controller overlays"}
+"""The figure group of each render job's kind, as the progress names it."""
+
+GROUPS = list(GROUP)
+"""The render jobs' kinds in the order :func:`plan` lists them."""
+
+
+def no_progress(stage: str, done: int, total: int) -> None:
+    return None
+
+
+class Counter:
+    """The report's PNG figures, planned and written, told to ``progress`` as they are written."""
+
+    def __init__(self, progress: Stage):
+        self.progress = progress
+        self.done = 0
+        self.total = 0
+
+    def plan(self, n: int) -> None:
+        self.total += n
+
+    def stage(self, name: str) -> None:
+        self.progress(name, self.done, self.total)
+
+    def wrote(self, stage: str, n: int) -> None:
+        """``n`` more figures are written; the report is now at ``stage``."""
+        self.done += n
+        self.progress(stage, self.done, self.total)
+
+
+def png_count(job: dict) -> int:
+    return sum(f.endswith(".png") for f in job["files"])
+
+
+def plan(
+    runs: pd.DataFrame,
+    present: list,
+    index: TrajectoryIndex,
+    kept: int | None,
+    gaps: dict,
+    names: Names,
+    compared: dict[str, list[str]],
+) -> list[dict]:
+    """Every render job: the nominal runs, the scenarios' Monte Carlo runs, the overlays of the
+    ``compared`` cases (case -> its controllers)."""
+    pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
+    case_no = {c: k for k, c in enumerate(dict.fromkeys(runs["case"]))}
+    sources = {p: nominal_source(runs, present, index, *p, kept=kept) for p in pairs}
+    jobs = []
+    for case, ctrl in pairs:
+        tag = names.tag(case, ctrl)
+        level, note = sources[(case, ctrl)]
+        jobs.append(
+            {
+                "kind": "nominal",
+                "case": case,
+                "controller": ctrl,
+                "label": names.label(case, ctrl),
+                "k": case_no[case],
+                "level": level,
+                "note": note,
+                "files": (f"fig_attitude_{tag}.png", f"fig_torque_{tag}.png"),
+            }
+        )
+    for case, ctrl, level in present:
+        tag = names.tag(case, ctrl)
+        jobs.append(
+            {
+                "kind": "montecarlo",
+                "case": case,
+                "controller": ctrl,
+                "label": names.label(case, ctrl),
+                "level": level,
+                "note": scenario_note(runs, gaps, case, ctrl, level, kept),
+                "files": (f"fig_mc_attitude_{tag}_{level}.png", f"fig_mc_torque_{tag}_{level}.png"),
+            }
+        )
+    for case, ctrls in compared.items():
+        jobs.append(
+            {
+                "kind": "overlay",
+                "case": case,
+                "sources": [(c, *sources[(case, c)]) for c in ctrls],
+                "files": (f"fig_compare_{case}.png",),
+            }
+        )
+    return [{**j, "kept": kept} for j in jobs]
+
+
+def draw(study_dir: Path, out: Path, req: Requirements, jobs: list[dict], counter: Counter) -> list[dict]:
+    """Run the render jobs on all cores; tell ``counter`` as each group of figures is written."""
+    group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
+
+    def job_done(d: dict) -> None:
+        group[0] = max(group[0], GROUPS.index(d["kind"]))
+        counter.wrote(GROUP[GROUPS[group[0]]], png_count(d))
+
+    if jobs:
+        counter.stage(GROUP[jobs[0]["kind"]])
+    return parallel_map(render_job, [(study_dir, out, req, j) for j in jobs], on_done=job_done)
+
+
+def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
+    """The trajectories a job draws; none (an empty frame) when the study keeps none."""
+    if job.get("kept") == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in TRAJECTORY_COLUMNS})
+    return read_trajectories(study_dir, case, level, runs=runs, controller=ctrl)
+
+
+def render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dict:
+    """Render the figures of one (case, controller)'s nominal run, of one scenario's Monte Carlo runs,
+    or the overlay of one case's nominal runs under every controller.
+
+    ``job["note"]`` (failed, missing or not-kept runs) is shown on the figures.
+    Returns ``job`` with what was drawn (and, for a nominal run, its steady-state angle).
+    """
+    kind, case, files = job["kind"], job["case"], job["files"]
+    if kind == "overlay":
+        traj, notes = {}, {}
+        for ctrl, level, note in job["sources"]:
+            traj[ctrl] = _read(study_dir, job, case, level, [0], ctrl)
+            if note:
+                notes[ctrl] = note
+        fig = F.controller_overlay(traj, case, req.settle_threshold_deg, req.torque_limit_Nm, notes)
+        F.save(fig, out / files[0], svg=True)
+        return job
+    ctrl, label, level, note = job["controller"], job["label"], job["level"], job["note"]
+    a, b = files
+    if kind == "nominal":
+        run0 = _read(study_dir, job, case, level, [0], ctrl)
+        k = job["k"]
+        F.save(F.nominal_attitude(run0, label, req.settle_threshold_deg, 2 * k + 1, note), out / a, svg=True)
+        F.save(F.nominal_torque(run0, label, req.torque_limit_Nm, 2 * k + 2, note), out / b, svg=True)
+        return {**job, "steady": steady_angle_deg(run0)}
+    traj = _read(study_dir, job, case, level, None, ctrl)
+    F.save(F.montecarlo_attitude(traj, label, level, 9, note), out / a)
+    F.save(F.montecarlo_torque(traj, label, level, req.torque_limit_Nm, 10, note), out / b)
+    return job
+
+
+def parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+    """``fn(*args)`` for each entry, in order, on all cores when there is enough work;
+    ``on_done(result)`` as each finishes."""
+    jobs = usable_cores() if len(arg_list) >= 4 else 1
+    with make_executor(jobs) as executor:
+        return map_ordered(executor, functools.partial(_star, fn), arg_list, on_done=on_done)
+
+
+def _star(fn, args: tuple):
+    return fn(*args)

@@ -1,0 +1,115 @@
+"""The verdict section, the page's first: one compact matrix per case, and ``verdict.csv``.
+
+Each matrix has a row per controller and level and, per requirement of the config (its limit in the
+header), the percent of the perturbed runs that pass with its 95 % Wilson interval and the verdict;
+then all requirements together, the deciding requirement (lowest pass fraction), the nominal run 0
+(shown apart: it does not count) and, with an actuator limit, the percent of runs that reached it.
+The numbers are those of :func:`~sdre_cli.study.verdict.verdict_table`, which the console summary of
+``sdre montecarlo`` and ``sdre report --fail-on-verdict`` read too.
+
+``verdict.csv`` is that table, one row per scenario and requirement, under one first line
+``# sdre: <provenance JSON>`` (read it with ``pandas.read_csv(path, skiprows=1)``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pandas as pd
+
+from sdre_cli.errors import StorageError
+from sdre_cli.report.names import Names
+from sdre_cli.report.page import Files, Section, Table, Text, anchor
+from sdre_cli.storage.parquet import provenance
+from sdre_cli.study.verdict import ALL, FAIL, NONE, PASS, RULE, failure_line
+
+FILE = "verdict.csv"
+PROVENANCE_PREFIX = "# sdre: "
+"""The first line of ``verdict.csv`` starts so; the rest of it is the provenance record (JSON)."""
+
+
+def percent(x: float) -> str:
+    """A fraction in percent: whole when it is, else to 0.1 % (never ``100.0 %`` for 99.96 %)."""
+    if math.isnan(x):
+        return "n/a"
+    p = 100 * x
+    if p == round(p):
+        return f"{p:.0f} %"
+    return f"{min(max(p, 0.1), 99.9):.1f} %"
+
+
+def _pct(x: float) -> str:
+    return percent(x).removesuffix(" %")
+
+
+def _cell(r) -> str:
+    """``"97 % [91.5, 99.0] PASS"``: pass percent, 95 % Wilson interval in percent, verdict."""
+    if not r.runs:
+        return "no runs"
+    return f"{percent(r.fraction)} [{_pct(r.wilson_low)}, {_pct(r.wilson_high)}] {r.verdict}"
+
+
+def _run0(g: pd.DataFrame) -> str:
+    single = g[g["requirement"] != ALL]
+    if single["run0_passes"].isna().all():
+        return "missing"
+    failing = [r.requirement for r in single.itertuples() if not pd.isna(r.run0_passes) and not r.run0_passes]
+    return "meets all" if not failing else "fails " + ", ".join(failing)
+
+
+def matrix(table: pd.DataFrame, case: str, several: bool) -> pd.DataFrame:
+    """The verdict matrix of one case (see the module docstring)."""
+    mine = table[table["case"] == case]
+    rows = []
+    for (ctrl, level), g in mine.groupby(["controller", "level"], sort=False, observed=True):
+        by = {r.requirement: r for r in g.itertuples()}
+        allr = by[ALL]
+        row = {"controller": ctrl} if several else {}
+        row |= {"level": level, "runs": allr.runs}
+        for r in g.itertuples():
+            head = ALL if r.requirement == ALL else f"{r.requirement} <= {r.limit:g} {r.unit}"
+            row[head] = _cell(r)
+        row["deciding"] = next((r.requirement for r in g.itertuples() if r.deciding), NONE)
+        row["run 0"] = _run0(g)
+        if not math.isnan(allr.saturated_runs_fraction):
+            row["runs reaching the actuator limit"] = percent(allr.saturated_runs_fraction)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def section(table: pd.DataFrame, names: Names, actuator_text: str = "") -> Section:
+    """The verdict: a one-line outcome, a matrix per case, the rule."""
+    line = failure_line(table, names.several)
+    n = table.loc[table["requirement"] == ALL, "verdict"].size
+    if line is None:
+        head = Text(f"{PASS}: all {n} scenario(s) meet every requirement.")
+    else:
+        head = Text(line.replace("verdict: ", "", 1), warn=True)
+    blocks = [head, Text(RULE)] + ([Text(actuator_text)] if actuator_text else []) + [Files([FILE])]
+    subs = []
+    for case in dict.fromkeys(table["case"]):
+        m = matrix(table, case, names.several)
+        keys = 2 if names.several else 1
+        verdicts = table[(table["case"] == case) & (table["requirement"] == ALL)]["verdict"]
+        title = f"Verdict: {case}, {FAIL if (verdicts == FAIL).any() else PASS}"
+        subs.append(Section(anchor("verdict", case), title, [Table(m, keys=keys)]))
+    return Section("verdict", "Verdict", blocks, subs)
+
+
+def write_csv(path: Path, table: pd.DataFrame, meta: dict) -> None:
+    """``verdict.csv`` at ``path`` (the report's staging directory: the door commits it whole)."""
+    record = provenance(kind="verdict", study=meta.get("study"), config_hash=meta.get("config_hash"))
+    with open(path, "w", newline="") as f:
+        f.write(PROVENANCE_PREFIX + json.dumps(record) + "\n")
+        table.to_csv(f, index=False)
+
+
+def read_csv(path: Path) -> tuple[pd.DataFrame, dict]:
+    """A ``verdict.csv`` and its provenance record."""
+    with open(path) as f:
+        first = f.readline()
+        if not first.startswith(PROVENANCE_PREFIX):
+            raise StorageError(f"{path}: first line is not the sdre provenance ({PROVENANCE_PREFIX.strip()} ...)")
+        return pd.read_csv(f), json.loads(first[len(PROVENANCE_PREFIX) :])
