@@ -18,7 +18,7 @@ from collections.abc import Callable
 import typer
 import typer.core
 
-from sdre_cli.report.text import fmt_value, text_table
+from sdre_cli.report.text import fmt_value, percent, text_table
 
 try:  # typer >= 0.22 parses with its own copy of click
     from typer._click import exceptions as _click_errors
@@ -506,8 +506,7 @@ def _pass_cell(r) -> str:
     """``"100 %"`` or ``"96 % FAIL"``: the percent of perturbed runs passing one requirement."""
     if r is None:
         return ""
-    pct = f"{100 * r.fraction:.0f} %" if r.passing in (0, r.runs) else f"{100 * r.fraction:.1f} %"
-    return pct if r.verdict == "PASS" else f"{pct} FAIL"
+    return percent(r.fraction) if r.verdict == "PASS" else f"{percent(r.fraction)} FAIL"
 
 
 def arrow_allocator_for_rlimit_as() -> None:

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from sdre_cli.core.gain_table import AXES
+from sdre_cli.report.page import cell
 
 EXACT = "sdre-online"
 """The kind (and default name) of the exact pointwise SDRE: the comparison's reference when present."""
@@ -168,13 +169,30 @@ def comparison_table(runs: pd.DataFrame, order: list[str], kinds: dict[str, str]
     return table.iloc[sorted(range(len(table)), key=key.__getitem__)].reset_index(drop=True)
 
 
+ROUND_OFF_PCT = 1e-9
+"""A relative difference below this (%) is round-off (1e-11 of the value): shown as ``0 %``."""
+
+
 def fmt_pct(v: float) -> str:
-    """A relative difference as text: ``+1.23 %``, ``n/a`` for NaN."""
+    """A relative difference as text: ``+1.23 %``, ``+1.5×10⁻⁵ %``, ``0 %`` below round-off
+    (:data:`ROUND_OFF_PCT`), ``n/a`` for NaN."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
     if math.isinf(v):
         return "+inf %" if v > 0 else "-inf %"
-    return f"{v:+.3g} %"
+    if abs(v) < ROUND_OFF_PCT:
+        return "0 %"
+    return f"{'+' if v > 0 else ''}{cell(float(v), 3)} %"
+
+
+def fmt_pair(a: float, b: float, digits: int) -> tuple[str, str]:
+    """``a`` and ``b`` to ``digits`` significant digits, or to as many more (up to 12) as it takes
+    for two different values not to read the same (``2.7 against 2.7``)."""
+    for d in range(digits, 13):
+        x, y = cell(float(a), d), cell(float(b), d)
+        if x != y or a == b:
+            break
+    return x, y
 
 
 def _more(v: float, what: str) -> str:
@@ -207,11 +225,12 @@ def paragraph(table: pd.DataFrame, kinds: dict[str, str]) -> list[str]:
         parts = []
         for c in others:
             r = nominal.loc[c]
+            j_own, j_ref = fmt_pair(r[j], nominal.loc[ref, j], 4)
+            tq_own, tq_ref = fmt_pair(r[tq], nominal.loc[ref, tq], 3)
             parts.append(
                 f"{_controller_phrase(c, kinds)} costs {_more(r[diff_header('cost J')], 'J')} than {ref_text} "
-                f"(J = {r[j]:.4g} against {nominal.loc[ref, j]:.4g}) with "
-                f"{_more(r[diff_header('peak torque')], 'peak torque')} ({r[tq]:.3g} N m against "
-                f"{nominal.loc[ref, tq]:.3g} N m)"
+                f"(J = {j_own} against {j_ref}) with "
+                f"{_more(r[diff_header('peak torque')], 'peak torque')} ({tq_own} N m against {tq_ref} N m)"
             )
         text = f"{case}, nominal run: " + "; ".join(parts) + "."
         p50 = g[g["statistic"] == "p50"]

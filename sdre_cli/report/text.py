@@ -21,6 +21,17 @@ def fmt_value(v: object, spec: str = ".4g") -> str:
     return format(v, spec)
 
 
+def percent(x: float) -> str:
+    """A fraction in percent: whole when it is (``97 %``), else to 0.1 % and never rounded to 0 % or
+    100 % (``99.9 %`` for 0.9996); ``n/a`` for NaN."""
+    if math.isnan(x):
+        return "n/a"
+    p = 100 * x
+    if p == round(p):
+        return f"{p:.0f} %"
+    return f"{min(max(p, 0.1), 99.9):.1f} %"
+
+
 def text_table(header: list[str], rows: list[list[str]]) -> str:
     """A right-aligned plain-text table with a rule under the header."""
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]

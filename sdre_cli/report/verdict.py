@@ -22,22 +22,13 @@ import pandas as pd
 from sdre_cli.errors import StorageError
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Files, Section, Table, Text, anchor
+from sdre_cli.report.text import percent
 from sdre_cli.storage.parquet import provenance
 from sdre_cli.study.verdict import ALL, FAIL, NONE, PASS, RULE, failure_line
 
 FILE = "verdict.csv"
 PROVENANCE_PREFIX = "# sdre: "
 """The first line of ``verdict.csv`` starts so; the rest of it is the provenance record (JSON)."""
-
-
-def percent(x: float) -> str:
-    """A fraction in percent: whole when it is, else to 0.1 % (never ``100.0 %`` for 99.96 %)."""
-    if math.isnan(x):
-        return "n/a"
-    p = 100 * x
-    if p == round(p):
-        return f"{p:.0f} %"
-    return f"{min(max(p, 0.1), 99.9):.1f} %"
 
 
 def _pct(x: float) -> str:
