@@ -175,7 +175,9 @@ def test_numbers_read_without_float_noise():
     assert cell(0.06376) == "0.06376" and cell(1584.0) == "1584" and cell(0.1 + 0.2) == "0.3"
     assert fmt_pct(-1.32e-14) == "0 %" and fmt_pct(0.0106) == "+0.0106 %" and fmt_pct(-2.5) == "-2.5 %"
     # "J = 2.7 against 2.7" (issue 21, item 10): as many digits as tell the two apart.
-    assert fmt_pair(2.70003, 2.69974, 4) == ("2.7", "2.6997")
+    assert fmt_pair(2.70003, 2.69974, 4) == ("2.7000", "2.6997")
+    # ... but a difference the paragraph calls "the same" (round-off) is not spelled out to 12 digits.
+    assert fmt_pair(0.105399041533, 0.1053990415331, 3) == ("0.105", "0.105")
     assert fmt_pair(0.5, 0.5, 4) == ("0.5", "0.5")
 
 

@@ -185,12 +185,24 @@ def fmt_pct(v: float) -> str:
     return f"{'+' if v > 0 else ''}{cell(float(v), 3)} %"
 
 
+SAME_PCT = 5e-4
+"""Two values whose relative difference is below this (%) are "the same" in the paragraph."""
+
+
 def fmt_pair(a: float, b: float, digits: int) -> tuple[str, str]:
     """``a`` and ``b`` to ``digits`` significant digits, or to as many more (up to 12) as it takes
-    for two different values not to read the same (``2.7 against 2.7``)."""
-    for d in range(digits, 13):
-        x, y = cell(float(a), d), cell(float(b), d)
-        if x != y or a == b:
+    for two values the paragraph calls different (by more than :data:`SAME_PCT`) not to read the
+    same (``2.7 against 2.7``)."""
+    same = not math.isfinite(relative_diff(a, b)) or abs(relative_diff(a, b)) < SAME_PCT
+    x, y = cell(float(a), digits), cell(float(b), digits)
+    if same or x != y:
+        return x, y
+    for d in range(digits + 1, 13):  # trailing zeros kept: 2.7000 against 2.6997
+        x, y = (
+            format(float(v), f"#.{d}g").rstrip(".") if "e" not in format(float(v), f".{d}g") else cell(v, d)
+            for v in (a, b)
+        )
+        if x != y:
             break
     return x, y
 
@@ -201,7 +213,7 @@ def _more(v: float, what: str) -> str:
         return f"an undefined difference in {what}"
     if math.isinf(v):
         return f"infinitely more {what}"
-    if abs(v) < 5e-4:
+    if abs(v) < SAME_PCT:
         return f"the same {what}"
     return f"{abs(v):.3g} % {'more' if v > 0 else 'less'} {what}"
 

@@ -22,8 +22,7 @@ class Comparison:
         "Nominal: run 0 (nominal inertia). p50/p95: over the ok perturbed runs (run >= 1) of the level; the "
         "runs are paired, run k meets the same spacecraft under every controller. 'vs X [%]' is "
         "100 (value - value of X) / value of X, X being the exact SDRE (sdre-online) when the study has it, "
-        "else the first listed controller. A settling time that never comes counts as infinite. "
-        "File: comparison.csv."
+        "else the first listed controller. A settling time that never comes counts as infinite."
     )
 
     def __init__(self, runs: pd.DataFrame, config: dict, names: Names):
