@@ -7,10 +7,12 @@ import pandas as pd
 
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
+from sdre_cli.report.text import percent
 from sdre_cli.storage.consistency import run_ranges
 
 STATISTICS_TEXT = (
-    "Percentiles over the runs with status ok; a run that never settles counts as an infinite settling time."
+    "Percentiles over the runs with status ok; a run that never settles counts as an infinite settling time. "
+    "The fractions are over every run of the scenario, run 0 included (the verdict counts the perturbed runs only)."
 )
 
 
@@ -78,7 +80,7 @@ def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
     d = summary[list(cols)].rename(columns=cols).copy()
     for c in list(cols.values())[-4:]:
         if c.startswith(("within", "settled", "final", "meets")):
-            d[c] = d[c].map(lambda v: f"{100 * v:.0f} %")
+            d[c] = d[c].map(percent)
     return d
 
 

@@ -174,9 +174,20 @@ def _toc(sections: list[Section], depth: int = 0) -> str:
     return "<ul>" + "".join(items) + "</ul>"
 
 
+def _unique(sections: list[Section], seen: set[str]) -> None:
+    """Make every anchor unique (two case names may reduce to one id), in place."""
+    for s in sections:
+        base, k = s.anchor, 2
+        while s.anchor in seen:
+            s.anchor, k = f"{base}-{k}", k + 1
+        seen.add(s.anchor)
+        _unique(s.subsections, seen)
+
+
 def html_page(title: str, sections: list[Section]) -> str:
     """``index.html``: the title, a table of contents (sections and their subsections), the sections."""
     esc = html.escape
+    _unique(sections, {"contents"})
     body = "\n".join(_html_section(s, 2) for s in sections)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">

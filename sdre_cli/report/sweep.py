@@ -7,6 +7,7 @@ import pandas as pd
 
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Items, Section, Table, Text
+from sdre_cli.report.text import percent
 from sdre_cli.study.config import Requirements, config_levels
 from sdre_cli.study.summary import PASS_FRACTION, largest_passing_level, sweep_table, wilson_interval
 from sdre_cli.study.verdict import MIN_PASSING_RUNS
@@ -38,7 +39,7 @@ class Sweep:
 
     def display(self) -> pd.DataFrame:
         d = self.table.copy()
-        d["fraction"] = d["fraction"].map(lambda v: f"{100 * v:.1f} %")
+        d["fraction"] = d["fraction"].map(percent)
         d["95 % Wilson interval"] = [f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(d["wilson_low"], d["wilson_high"])]
         d["passes"] = d["passes"].map(lambda v: "yes" if v else "no")
         d = d.rename(columns={"n": "runs", "k": "meeting requirements", "percent": "percent [%]"})

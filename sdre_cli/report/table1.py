@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from sdre_cli.report.page import Files, Section, Table, Text
-from sdre_cli.report.text import fmt_value
+from sdre_cli.report.text import fmt_value, percent
 from sdre_cli.study.config import DEFAULT_CONTROLLER, Requirements
 
 SLOW_FACTOR = 3.0
@@ -154,7 +154,7 @@ def per_level(summary: pd.DataFrame) -> pd.DataFrame:
             "peak torque p50/p95 [N m]": pair(s, "max_torque_Nm"),
             "settling p50/p95 [s]": pair(s, "settling_time_s"),
             "effort p50/p95 [N m s]": pair(s, "effort_Ns"),
-            "meeting requirements": f"{100 * s.frac_meets_requirements:.0f} %",
+            "meeting requirements (run 0 included)": percent(s.frac_meets_requirements),
         }
         for s in summary.itertuples()
     ]

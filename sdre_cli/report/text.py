@@ -22,14 +22,14 @@ def fmt_value(v: object, spec: str = ".4g") -> str:
 
 
 def percent(x: float) -> str:
-    """A fraction in percent: whole when it is (``97 %``), else to 0.1 % and never rounded to 0 % or
-    100 % (``99.9 %`` for 0.9996); ``n/a`` for NaN."""
+    """A fraction in percent to 0.1 %, whole when it is (``97 %``, ``95.5 %``), never rounded to 0 %
+    or 100 % when it is not (``99.9 %`` for 0.9996); ``n/a`` for NaN."""
     if math.isnan(x):
         return "n/a"
-    p = 100 * x
-    if p == round(p):
-        return f"{p:.0f} %"
-    return f"{min(max(p, 0.1), 99.9):.1f} %"
+    if x in (0, 1):
+        return f"{100 * x:.0f} %"
+    p = min(max(round(100 * x, 1), 0.1), 99.9)
+    return f"{p:.0f} %" if p == round(p) else f"{p:.1f} %"
 
 
 def text_table(header: list[str], rows: list[list[str]]) -> str:
