@@ -459,10 +459,10 @@ def test_sweep_report(sweep_study, tmp_path):
 
 
 def test_report_without_sweep_has_no_sweep_section(tmp_path):
-    from sdre_cli.report.build import actuator_text
     from sdre_cli.report.montecarlo import off_grid_table
     from sdre_cli.report.names import Names
     from sdre_cli.report.sweep import Sweep
+    from sdre_cli.report.verdict import actuator_text
 
     runs = _runs("a", "x", 0, n=3)
     config = {"montecarlo": {"levels": [{"name": "x", "percent": 1}]}}

@@ -25,23 +25,21 @@ ones and say so.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
-import pandas as pd
 import pyarrow as pa
 
 from sdre_cli.errors import StorageError
 from sdre_cli.report import figures as F
 from sdre_cli.report import honesty, montecarlo, nominal, page, table1
 from sdre_cli.report import verdict as V
+from sdre_cli.report.checks import CheckedStudy, check_out_dir, check_study
 from sdre_cli.report.comparison import Comparison
 from sdre_cli.report.honesty import lacking_lines
 from sdre_cli.report.jobs import Counter, Stage, draw, no_progress, plan, png_count
 from sdre_cli.report.names import Names
 from sdre_cli.report.sweep import T1_COLUMN, Sweep
 from sdre_cli.storage.atomic import remove
-from sdre_cli.storage.consistency import TrajectoryIndex, check_consistent
 from sdre_cli.storage.directory import (
     CUT_COMMIT,
     DirectoryLock,
@@ -54,8 +52,7 @@ from sdre_cli.storage.directory import (
     storage_errors,
 )
 from sdre_cli.storage.parquet import write_parquet
-from sdre_cli.storage.results import RUNS_FILE, TRAJ_DIR, dataset_meta, kept_runs, read_runs
-from sdre_cli.storage.validate import expected_scenarios, missing_runs
+from sdre_cli.storage.results import kept_runs, read_runs
 from sdre_cli.study.config import Requirements
 from sdre_cli.study.summary import PASS_FRACTION, failed_runs, scenario_summary
 from sdre_cli.study.verdict import verdict_table
@@ -87,7 +84,7 @@ def build_report(
     out_dir = Path(out_dir) if out_dir is not None else study_dir / "report"
     if not study_dir.is_dir():
         raise StorageError(f"{study_dir}: not a directory")
-    _check_out_dir(study_dir, out_dir)
+    check_out_dir(study_dir, out_dir)
     if commit_pending(study_dir):
         raise StorageError(f"{study_dir}: {CUT_COMMIT}")
     progress = progress or no_progress
@@ -126,64 +123,6 @@ def build_report(
             finally:
                 remove(staging)
     return out_dir
-
-
-@dataclass(frozen=True)
-class CheckedStudy:
-    """A study read and checked for its report (:func:`check_study`).
-
-    Attributes
-    ----------
-    runs, meta
-        ``runs.parquet`` and its provenance (:func:`~sdre_cli.storage.results.read_runs`).
-    index
-        The runs whose trajectories are on disk.
-    config
-        The stored (normalized) config.
-    present, missing
-        The scenarios ``(case, controller, level)`` with rows, in order, and those of the config without any.
-    lacking
-        Per present scenario, the run numbers of the config that have no row.
-    """
-
-    runs: pd.DataFrame
-    meta: dict
-    index: TrajectoryIndex
-    config: dict
-    present: list
-    missing: list
-    lacking: dict
-
-
-def check_study(study_dir: Path) -> CheckedStudy:
-    """Everything the report reads and checks before it writes anything: ``runs.parquet`` (every
-    column and provenance field, one row per run), every trajectory part file's provenance and
-    place, every gain table's content hash, and which scenarios and runs are missing. Writes nothing.
-
-    Raises
-    ------
-    StorageError
-        In one line naming the file and the field, the column or the row.
-    """
-    runs, meta = read_runs(study_dir)
-    index = check_consistent(study_dir)  # files of one study run, tables included, before anything is written
-    if kept_runs(meta) != 0:  # a study that keeps no trajectory (montecarlo.trajectories: none) has none
-        dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
-    config = meta["config"]
-    present = list(dict.fromkeys(zip(runs["case"], runs["controller"], runs["level"])))
-    missing = [s for s in expected_scenarios(config) if s not in present]
-    return CheckedStudy(runs, meta, index, config, present, missing, missing_runs(runs, meta))
-
-
-def _check_out_dir(study_dir: Path, out_dir: Path) -> None:
-    """Refuse a report directory that is the study itself, a parent of it, or inside its data entries."""
-    study, out = study_dir.resolve(), out_dir.resolve()
-    if out == study or out in study.parents:
-        raise StorageError(f"{out_dir}: is the study directory {study_dir} or holds it; choose another --out")
-    for entry in (RUNS_FILE, TRAJ_DIR, "tables"):
-        data = study / entry
-        if out == data or data in out.parents:
-            raise StorageError(f"{out_dir}: is inside the study's {entry}; choose another --out")
 
 
 def render(
@@ -260,7 +199,7 @@ def render(
     # The page, in the order a reader needs it: the verdict first.
     record = honesty.Honesty(failed, gap_lines, honesty.kept_text(kept), honesty.lacking_lines(study.lacking, names))
     sections = [
-        V.section(verdict, names, actuator_text(actuator)),
+        V.section(verdict, names, V.actuator_text(actuator)),
         *honesty.sections(meta, study.missing, record, names),
         table1.section(t1_flat, summary, req),
         comparison.section(),
@@ -274,15 +213,3 @@ def render(
     (out / "summary.md").write_text(page.markdown_page(title, sections))
     (out / "index.html").write_text(page.html_page(title, sections))
     return counter
-
-
-def actuator_text(limit: float | list | None) -> str:
-    """What an actuator limit does to the torque requirement ("" without one)."""
-    if limit is None:
-        return ""
-    text = ", ".join(f"{v:g}" for v in limit) if isinstance(limit, list) else f"{limit:g}"
-    return (
-        f"Actuator limit: the applied torque is clipped to |tau_i| <= ({text}) N m per axis, so the torque "
-        "requirement is met by construction wherever the limit is within it; pass/fail then rests on "
-        "settling and final pointing."
-    )

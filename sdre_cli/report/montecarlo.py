@@ -67,20 +67,16 @@ def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "settling_time_s_max": "max [s]",
         "effort_Ns_p50": "effort p50 [N m s]",
         "effort_Ns_p95": "p95 [N m s]",
-        "frac_within_torque_limit": "within torque limit",
-        "frac_settled_in_time": "settled in time",
-        "frac_final_pointing_ok": "final pointing ok",
-        "frac_meets_requirements": "meets all",
     }
     if "missing" not in summary.columns:
         del cols["missing"]
-    if "frac_final_pointing_ok" not in summary.columns:
-        del cols["frac_final_pointing_ok"]
-        cols["frac_meets_requirements"] = "meets both"
+    # One fraction per requirement (frac_<flag>), then all of them.
+    fracs = [c for c in summary.columns if c.startswith("frac_") and c != "frac_meets_requirements"]
+    cols |= {c: c.removeprefix("frac_").replace("_", " ") for c in fracs}
+    cols["frac_meets_requirements"] = "meets all" if len(fracs) != 2 else "meets both"
     d = summary[list(cols)].rename(columns=cols).copy()
-    for c in list(cols.values())[-4:]:
-        if c.startswith(("within", "settled", "final", "meets")):
-            d[c] = d[c].map(percent)
+    for c in [*fracs, "frac_meets_requirements"]:
+        d[cols[c]] = d[cols[c]].map(percent)
     return d
 
 

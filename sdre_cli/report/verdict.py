@@ -104,3 +104,15 @@ def read_csv(path: Path) -> tuple[pd.DataFrame, dict]:
         if not first.startswith(PROVENANCE_PREFIX):
             raise StorageError(f"{path}: first line is not the sdre provenance ({PROVENANCE_PREFIX.strip()} ...)")
         return pd.read_csv(f), json.loads(first[len(PROVENANCE_PREFIX) :])
+
+
+def actuator_text(limit: float | list | None) -> str:
+    """What an actuator limit does to the torque requirement ("" without one)."""
+    if limit is None:
+        return ""
+    text = ", ".join(f"{v:g}" for v in limit) if isinstance(limit, list) else f"{limit:g}"
+    return (
+        f"Actuator limit: the applied torque is clipped to |tau_i| <= ({text}) N m per axis, so the torque "
+        "requirement is met by construction wherever the limit is within it; pass/fail then rests on "
+        "settling and final pointing."
+    )

@@ -231,11 +231,8 @@ def scenario_summary(runs: pd.DataFrame, req: Requirements) -> pd.DataFrame:
             for name, q in (("p50", 50), ("p95", 95)):
                 row[f"{m}_{name}"] = _percentile(vals, q)
             row[f"{m}_max"] = float(np.max(vals)) if len(vals) else np.nan
-        row["frac_within_torque_limit"] = float(g["within_torque_limit"].mean())
-        row["frac_settled_in_time"] = float(g["settled_in_time"].mean())
-        if "final_pointing_ok" in g:
-            row["frac_final_pointing_ok"] = float(g["final_pointing_ok"].mean())
-        row["frac_meets_requirements"] = float(g["meets_requirements"].mean())
+        for flag in flags.columns:  # frac_within_torque_limit, ..., frac_meets_requirements
+            row[f"frac_{flag}"] = float(g[flag].mean())
         out.append(row)
     return pd.DataFrame(out)
 
