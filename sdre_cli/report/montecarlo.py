@@ -51,7 +51,8 @@ def off_grid_table(runs: pd.DataFrame) -> pd.DataFrame | None:
 
 
 def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
-    """The statistics per scenario with readable headers and percent fractions."""
+    """The statistics per scenario with readable headers (each whole: the table may be split) and percent
+    fractions."""
     cols = {
         "case": "case",
         "controller": "controller",
@@ -60,13 +61,13 @@ def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "failed": "failed",
         "missing": "missing",
         "max_torque_Nm_p50": "peak torque p50 [N m]",
-        "max_torque_Nm_p95": "p95 [N m]",
-        "max_torque_Nm_max": "max [N m]",
+        "max_torque_Nm_p95": "peak torque p95 [N m]",
+        "max_torque_Nm_max": "peak torque max [N m]",
         "settling_time_s_p50": "settling p50 [s]",
-        "settling_time_s_p95": "p95 [s]",
-        "settling_time_s_max": "max [s]",
+        "settling_time_s_p95": "settling p95 [s]",
+        "settling_time_s_max": "settling max [s]",
         "effort_Ns_p50": "effort p50 [N m s]",
-        "effort_Ns_p95": "p95 [N m s]",
+        "effort_Ns_p95": "effort p95 [N m s]",
     }
     if "missing" not in summary.columns:
         del cols["missing"]
