@@ -57,7 +57,13 @@ from sdre_cli.storage.results import (
     study_provenance,
     trajectory_dataset,
 )
-from sdre_cli.storage.schema import DEFAULT_CONTROLLER, version_before_controllers
+from sdre_cli.storage.schema import (
+    DEFAULT_CONTROLLER,
+    RUN_COLUMNS,
+    TRAJECTORY_COLUMNS,
+    version_before_controllers,
+    with_units,
+)
 from sdre_cli.storage.staging import BatchWriter, StudyStaging
 from sdre_cli.storage.tables import (
     content_hash,
@@ -303,7 +309,7 @@ def run_study(
                 runs_df = staging.rows(order)
                 write_parquet(
                     staging.path / RUNS_FILE,
-                    pa.Table.from_pandas(runs_df, preserve_index=False),
+                    with_units(pa.Table.from_pandas(runs_df, preserve_index=False), RUN_COLUMNS),
                     study_provenance(cfg, table_hashes, "runs", document=cfg.document, overrides=overrides),
                     durable=True,
                 )
@@ -483,7 +489,7 @@ def rerun_run(
             run=run,
         )
         with storage_errors(out), claimed_file(out, "rerun", "--out") as tmp:
-            write_parquet_to(tmp, pa.table(cols), meta)
+            write_parquet_to(tmp, with_units(pa.table(cols), TRAJECTORY_COLUMNS), meta)
     return row, out
 
 

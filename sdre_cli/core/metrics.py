@@ -10,15 +10,16 @@ Definitions (all evaluated on the output samples unless noted):
 - ``final_angle_deg``: principal angle at the last sample (deg);
 - ``effort_Ns``: ``integral ||tau|| dt`` over the run, integrated with the state (N m s);
 - ``cost_J``: ``integral x'Qx + u'Ru dt`` of paper eq. 18 with the case's ``Q`` and
-  ``R`` and the virtual input ``u = -K(x) x``, integrated with the state;
+  ``R`` and the virtual input ``u = -K(x) x``, integrated with the state (dimensionless:
+  the weights are numbers, not energies, despite the ``J``);
 - ``max_command_torque_Nm``: ``max_k max_i |tau_cmd_i(t_k)|`` of the law's command
   before the actuator clip (N m, docs/model.md §M10); equals ``max_torque_Nm``
   without a limit;
 - ``saturated_fraction``: fraction of the samples at which some axis is at its
-  limit, ``|tau_i| >= limit_i (1 - 1e-12)`` (-); 0 without a limit;
+  limit, ``|tau_i| >= limit_i (1 - 1e-12)`` (1); 0 without a limit;
 - ``off_grid_fraction``: fraction of the samples whose state ``[sigma_s, omega_e]``
   lies outside the gain table's box (some coordinate beyond its first or last
-  breakpoint; there the gain is clamped, docs/model.md §M6) (-); 0 for a law
+  breakpoint; there the gain is clamped, docs/model.md §M6) (1); 0 for a law
   without a table (the LQR's gain is the same at every state). NaN only in rows
   read from files older than schema version 3 (unknown).
 
@@ -49,12 +50,12 @@ METRIC_UNITS = {
     "settling_time_s": "s",
     "final_angle_deg": "deg",
     "effort_Ns": "N m s",
-    "cost_J": "-",
+    "cost_J": "1",
     "max_command_torque_Nm": "N m",
-    "saturated_fraction": "-",
-    "off_grid_fraction": "-",
+    "saturated_fraction": "1",
+    "off_grid_fraction": "1",
 }
-"""Every metric of a run and its unit."""
+"""Every metric of a run and its unit (UDUNITS spelling; ``"1"``: dimensionless)."""
 
 
 SATURATION_RTOL = 1e-12

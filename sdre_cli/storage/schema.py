@@ -13,6 +13,13 @@ Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the ru
 of a version 1 or 2 file they fill the missing metrics (:data:`FILLED_BEFORE_V3`):
 ``max_command_torque_Nm = max_torque_Nm`` (there was no actuator clip),
 ``saturated_fraction = 0.0`` (no limit) and ``off_grid_fraction = NaN`` (unknown).
+
+Units. Every column's unit is declared here (:data:`RUN_COLUMNS`, :data:`TRAJECTORY_COLUMNS`,
+:data:`TABLE_COLUMNS`) and nowhere else, and every file sdre writes carries it in its Arrow
+field metadata under the key ``unit`` (:func:`with_units`). The spelling is UDUNITS':
+``"N m"``, ``"kg m^2"``, ``"rad/s"``, and ``"1"`` for a dimensionless number (counts, fractions,
+MRP components, ``cost_J``). A column that holds no number (``case``, ``controller``, ``level``,
+``status``, ``reason``) has no unit: its value here is None and its field no ``unit`` key.
 """
 
 from __future__ import annotations
@@ -38,20 +45,27 @@ DEFAULT_CONTROLLER = "sdre-table"
 FILLED_BEFORE_V3 = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
 """Run columns added in schema version 3, filled when reading an older file (see the module docstring)."""
 
-RUN_COLUMNS: dict[str, str] = {
-    "case": "-",
-    "controller": "-",
-    "level": "-",
-    "run": "-",
-    "status": "-",
-    "reason": "-",
-    "redraws": "-",
+DIMENSIONLESS = "1"
+"""The unit of a dimensionless number (the SI and UDUNITS convention)."""
+
+UNIT_KEY = b"unit"
+"""The Arrow field metadata key of a column's unit."""
+
+RUN_COLUMNS: dict[str, str | None] = {
+    "case": None,
+    "controller": None,
+    "level": None,
+    "run": DIMENSIONLESS,
+    "status": None,
+    "reason": None,
+    "redraws": DIMENSIONLESS,
     **{name: "kg m^2" for name, _ in INERTIA_ENTRIES},
     **METRIC_UNITS,
-    "n_steps": "-",
-    "n_rejected": "-",
+    "n_steps": DIMENSIONLESS,
+    "n_rejected": DIMENSIONLESS,
 }
-"""Columns of ``runs.parquet``, in order, and their units: one row per scenario x run.
+"""Columns of ``runs.parquet``, in order, and their units (None: not a number): one row per
+scenario x run.
 
 ``Ixx ... Iyz`` are the run's true inertia (paper eq. 11 layout); the metrics
 are those of :mod:`sdre_cli.core.metrics`.
@@ -59,21 +73,32 @@ are those of :mod:`sdre_cli.core.metrics`.
 
 _RUN_TEXT = ("case", "controller", "level", "status", "reason")
 _RUN_INTEGERS = ("run", "redraws", "n_steps", "n_rejected")
+
+
+def unit_metadata(unit: str | None) -> dict[bytes, bytes] | None:
+    """The Arrow field metadata of a column of ``unit`` (None: a column that is not a number)."""
+    return None if unit is None else {UNIT_KEY: unit.encode()}
+
+
 RUN_SCHEMA = pa.schema(
     [
-        (c, pa.large_string() if c in _RUN_TEXT else pa.int64() if c in _RUN_INTEGERS else pa.float64())
-        for c in RUN_COLUMNS
+        pa.field(
+            c,
+            pa.large_string() if c in _RUN_TEXT else pa.int64() if c in _RUN_INTEGERS else pa.float64(),
+            metadata=unit_metadata(u),
+        )
+        for c, u in RUN_COLUMNS.items()
     ]
 )
 """Arrow types of :data:`RUN_COLUMNS` (the types pandas gives ``runs.parquet``): rows build a
 table in a seventh of the time a DataFrame takes."""
 
 TRAJECTORY_COLUMNS: dict[str, str] = {
-    "run": "-",
+    "run": DIMENSIONLESS,
     "t": "s",
-    "sigma_1": "-",
-    "sigma_2": "-",
-    "sigma_3": "-",
+    "sigma_1": DIMENSIONLESS,
+    "sigma_2": DIMENSIONLESS,
+    "sigma_3": DIMENSIONLESS,
     "omega_1": "rad/s",
     "omega_2": "rad/s",
     "omega_3": "rad/s",
@@ -85,16 +110,46 @@ TRAJECTORY_COLUMNS: dict[str, str] = {
 applied torque (the torque the plant felt). ``case``, ``controller`` and ``level`` come from the
 partition path."""
 
-CHECK_COLUMNS: dict[str, str] = {"p_min_eig": "-", "care_residual": "-", "closed_loop_max_real": "1/s"}
-"""Validation figures of each gain-table point (see :class:`~sdre_cli.core.riccati.CareCheck`)."""
+CHECK_COLUMNS: dict[str, str] = {
+    "p_min_eig": DIMENSIONLESS,
+    "care_residual": DIMENSIONLESS,
+    "closed_loop_max_real": "1/s",
+}
+"""Validation figures of each gain-table point (see :class:`~sdre_cli.core.riccati.CareCheck`):
+``p_min_eig`` is an eigenvalue of the Riccati solution ``P``, whose entries mix units, so it is
+read as a number; ``care_residual`` is relative to ``||Q||``."""
 
 TABLE_COLUMNS: dict[str, str] = {
-    **{a: ("rad/s" if a.startswith("omega") else "-") for a in AXES},
-    **{g: "-" for g in GAIN_COLUMNS},
+    **{a: ("rad/s" if a.startswith("omega") else DIMENSIONLESS) for a in AXES},
+    # u = -K x in N m: the gains on sigma (j = 1..3) are N m, those on omega_e (rad/s) N m s.
+    **{g: ("N m" if int(g[-1]) <= 3 else "N m s") for g in GAIN_COLUMNS},
     **CHECK_COLUMNS,
 }
 """Columns of a gain table: the breakpoint's six coordinates, the 18 gains ``k_ij`` (paper eq. 24;
-units follow from ``u = -K x`` in N m), the validation figures."""
+row ``i`` of the torque, column ``j`` of the state ``[sigma, omega_e]``), the validation figures."""
+
+
+def with_units(table: pa.Table, units: dict[str, str | None]) -> pa.Table:
+    """``table`` with each column's unit of ``units`` in its Arrow field metadata (key
+    :data:`UNIT_KEY`); a column with no unit (None) or not in ``units`` gets none, and any other
+    field metadata is kept. The data is not copied."""
+    fields = []
+    for f in table.schema:
+        meta = dict(f.metadata or {})
+        meta.pop(UNIT_KEY, None)
+        unit = units.get(f.name)
+        if unit is not None:
+            meta[UNIT_KEY] = unit.encode()
+        fields.append(f.with_metadata(meta) if meta else f.remove_metadata())
+    return pa.Table.from_arrays(table.columns, schema=pa.schema(fields, metadata=table.schema.metadata))
+
+
+def field_units(schema: pa.Schema) -> dict[str, str | None]:
+    """Each field's unit as a file stores it (None: no ``unit`` key)."""
+    return {
+        f.name: (f.metadata or {}).get(UNIT_KEY, b"").decode() if UNIT_KEY in (f.metadata or {}) else None
+        for f in schema
+    }
 
 
 def check_version(meta: dict[str, Any], path: object) -> int:

@@ -38,7 +38,7 @@ from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
 from sdre_cli.storage.ownership import STUDY_STAGING
 from sdre_cli.storage.parquet import stage_parquet
-from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA
+from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA, TRAJECTORY_COLUMNS, with_units
 from sdre_cli.study.montecarlo import TaskResult
 
 STAGING_INFO = "study.json"
@@ -166,7 +166,14 @@ class StudyStaging:
                 part_dir = scenario_dir(self.path / TRAJ_DIR, task.case, task.controller, task.level)
                 make_durable_dirs(part_dir)
                 final = part_dir / f"part-{name}"
-                staged.append((stage_parquet(final, pa.table(result.trajectories), self.trajectory_meta), final))
+                staged.append(
+                    (
+                        stage_parquet(
+                            final, with_units(pa.table(result.trajectories), TRAJECTORY_COLUMNS), self.trajectory_meta
+                        ),
+                        final,
+                    )
+                )
             rows_dir = scenario_dir(self.path / BATCH_DIR, task.case, task.controller, task.level)
             make_durable_dirs(rows_dir)
             final = rows_dir / f"rows-{name}"

@@ -22,7 +22,7 @@ import pyarrow as pa
 from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS, GainTable
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import provenance, read_parquet, require_columns, write_parquet
-from sdre_cli.storage.schema import DEFAULT_CONTROLLER, TABLE_COLUMNS
+from sdre_cli.storage.schema import DEFAULT_CONTROLLER, TABLE_COLUMNS, with_units
 from sdre_cli.study.config import Case, ControllerSpec, StudyConfig
 
 
@@ -71,7 +71,7 @@ def write_table(path: Path, table: GainTable, cfg: StudyConfig, case: Case, spec
         content_hash=digest,
         config_hash=cfg.config_hash,
     )
-    write_parquet(path, pa.table(cols), meta)
+    write_parquet(path, with_units(pa.table(cols), TABLE_COLUMNS), meta)
     return digest
 
 

@@ -1,0 +1,90 @@
+"""Schema version 5: units in the files, the README's schema tables, and what v5 changed."""
+
+import re
+
+import pyarrow.parquet as pq
+import pytest
+from conftest import ROOT
+from test_montecarlo import small_config
+
+from sdre_cli.pipeline import run_study
+from sdre_cli.storage.schema import RUN_COLUMNS, TABLE_COLUMNS, TRAJECTORY_COLUMNS
+from sdre_cli.study.config import parse_config
+
+
+def _readme_tables() -> list[dict[str, str]]:
+    """The ``| column | unit | meaning |`` tables of the README's schema section, in order: each as
+    column name -> unit cell (every backticked name of a row's first cell gets its unit)."""
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Output: Parquet schema", 1)[1].split("\n## ", 1)[0]
+    tables, current = [], None
+    for line in section.splitlines():
+        if line.startswith("| column | unit | meaning |"):
+            current = {}
+            tables.append(current)
+        elif current is not None and line.startswith("| ---"):
+            continue
+        elif current is not None and line.startswith("|"):
+            cells = line.split("|")
+            for name in re.findall(r"`([^`]+)`", cells[1]):
+                assert name not in current, f"README lists {name} twice"
+                current[name] = cells[2].strip()
+        else:
+            current = None
+    return tables
+
+
+def test_readme_lists_every_column_with_its_schema_unit():
+    tables = _readme_tables()
+    assert len(tables) == 3, "README's schema section: runs, trajectories, gain tables"
+    for readme, declared in zip(tables, (RUN_COLUMNS, TRAJECTORY_COLUMNS, TABLE_COLUMNS)):
+        assert readme == {name: unit or "" for name, unit in declared.items()}
+
+
+def _stored_units(path) -> dict[str, str | None]:
+    # Read with pyarrow alone: the field metadata as any Parquet reader sees it.
+    out = {}
+    for field in pq.read_schema(path):
+        meta = field.metadata or {}
+        out[field.name] = meta[b"unit"].decode() if b"unit" in meta else None
+    return out
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """A small study: one case, a principal level with an initial-condition dispersion and an
+    elementwise one, every trajectory kept."""
+    d = small_config(
+        runs=3,
+        levels=[
+            {
+                "name": "p",
+                "mode": "principal",
+                "percent": 20,
+                "axis_angle_deg": 10,
+                "initial_angle_deg": 5,
+                "initial_rate_deg_s": 0.01,
+            },
+            {"name": "e", "mode": "elementwise", "percent": 20},
+        ],
+        horizon=200.0,
+    )
+    d["cases"] = d["cases"][:1]
+    cfg = parse_config(d, "s.yaml")
+    out = tmp_path_factory.mktemp("v5") / "s"
+    runs = run_study(cfg, out, jobs=1, say=lambda m: None)
+    return cfg, out, runs
+
+
+def test_every_written_column_carries_its_schema_unit(study):
+    _, out, _ = study
+    assert _stored_units(out / "runs.parquet") == RUN_COLUMNS
+    parts = sorted((out / "trajectories").rglob("part-*.parquet"))
+    tables = sorted((out / "tables").glob("*.parquet"))
+    assert len(parts) >= 2 and tables
+    for part in parts:
+        assert _stored_units(part) == TRAJECTORY_COLUMNS
+    for table in tables:
+        assert _stored_units(table) == TABLE_COLUMNS
+    # The convention itself: dimensionless is "1", text has no unit.
+    assert RUN_COLUMNS["cost_J"] == "1" and RUN_COLUMNS["reason"] is None
