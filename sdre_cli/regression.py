@@ -63,7 +63,7 @@ TOLERANCES: dict[str, Tolerance] = {
     "max_torque_norm_Nm": Tolerance(atol=1e-9),  # N m
     "settling_time_s": Tolerance(atol=0.5),  # s
     "final_angle_deg": Tolerance(atol=1e-4),  # deg
-    "effort_Ns": Tolerance(atol=1e-9, rtol=1e-6),  # N m s
+    "effort_Nms": Tolerance(atol=1e-9, rtol=1e-6),  # N m s
     "cost_J": Tolerance(atol=1e-9, rtol=1e-6),
     "max_command_torque_Nm": Tolerance(atol=1e-9),  # N m
     "saturated_fraction": Tolerance(atol=1e-12),

@@ -161,7 +161,7 @@ def test_rerun_rebuilds_a_stored_run_bit_for_bit(crossed, tmp_path):
         assert np.array_equal(new[c].to_numpy(), stored[c].to_numpy()), c
     runs, _ = read_runs(crossed)
     r = runs[(runs["case"] == "case2") & (runs["controller"] == "lqr") & (runs["run"] == 2)].iloc[0]
-    for m in ("cost_J", "max_torque_Nm", "effort_Ns", "Ixx", "Iyz"):
+    for m in ("cost_J", "max_torque_Nm", "effort_Nms", "Ixx", "Iyz"):
         assert row[m] == r[m]
     with pytest.raises(ConfigError, match="--controller: the study ran sdre-table, lqr; name one"):
         rerun_run(crossed, "case2", "10pct", 2)

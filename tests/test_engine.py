@@ -55,7 +55,7 @@ def test_engine_matches_reference_integration(paper_cfg, paper_tables, case_name
     assert np.abs(res.tau - tau).max() < 1e-8
     assert np.abs(res.omega_e - omega).max() < 1e-8
     # The quadratures ride along without steering the step size: ~1e-5 relative.
-    assert res.metrics["effort_Ns"] == pytest.approx(E, rel=1e-5)
+    assert res.metrics["effort_Nms"] == pytest.approx(E, rel=1e-5)
     assert res.metrics["cost_J"] == pytest.approx(J, rel=1e-5)
 
 
@@ -68,7 +68,7 @@ def test_metrics_against_independent_formulas(paper_cfg, paper_tables):
     assert m["max_torque_Nm"] == np.abs(res.tau).max()
     assert m["max_torque_norm_Nm"] == pytest.approx(max(np.linalg.norm(v) for v in res.tau), rel=1e-15)
     # Effort: trapezoid on the 1 s samples approximates the integrated value.
-    assert m["effort_Ns"] == pytest.approx(np.trapezoid(np.linalg.norm(res.tau, axis=1), res.t), rel=1e-3)
+    assert m["effort_Nms"] == pytest.approx(np.trapezoid(np.linalg.norm(res.tau, axis=1), res.t), rel=1e-3)
     angle = np.degrees(4 * np.arctan(np.linalg.norm(res.sigma, axis=1)))
     k = [i for i in range(len(angle)) if np.all(angle[i:] < 1.0)][0]
     assert m["settling_time_s"] == res.t[k]

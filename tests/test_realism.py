@@ -194,7 +194,7 @@ def test_zero_order_hold_matches_a_piecewise_reference(paper_cfg):
     assert np.abs(res.sigma - sigma).max() < 1e-6
     assert np.abs(res.tau - tau).max() < 1e-8
     # Effort integrates the held torque: exactly sum ||tau_k|| * period.
-    assert res.metrics["effort_Ns"] == pytest.approx(2.0 * np.linalg.norm(tau[:-1], axis=1).sum(), rel=1e-9)
+    assert res.metrics["effort_Nms"] == pytest.approx(2.0 * np.linalg.norm(tau[:-1], axis=1).sum(), rel=1e-9)
 
 
 @pytest.mark.parametrize("controller", ["lqr", "sdre-table"])

@@ -76,7 +76,7 @@ def test_comparison_recomputed_from_runs(multi):
     comp = pd.read_csv(rep / "comparison.csv")
     assert set(comp["reference"]) == {"sdre-table"}  # no sdre-online: the first listed controller
     metrics = {"cost_J": "cost J", "max_torque_Nm": "peak torque", "settling_time_s": "settling time"}
-    metrics["effort_Ns"] = "effort"
+    metrics["effort_Nms"] = "effort"
     assert len(comp) == len(CASES) * len(CONTROLLERS) * 3
     for case in CASES:
         for m, label in metrics.items():

@@ -2,14 +2,21 @@
 
 import re
 
+import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 from conftest import ROOT
 from test_montecarlo import small_config
 
 from sdre_cli.pipeline import run_study
+from sdre_cli.storage.parquet import read_parquet, write_parquet
+from sdre_cli.storage.results import read_runs
 from sdre_cli.storage.schema import RUN_COLUMNS, TABLE_COLUMNS, TRAJECTORY_COLUMNS
 from sdre_cli.study.config import parse_config
+
+ADDED_IN_V5 = ()
+"""Run columns schema version 5 added."""
 
 
 def _readme_tables() -> list[dict[str, str]]:
@@ -88,3 +95,33 @@ def test_every_written_column_carries_its_schema_unit(study):
         assert _stored_units(table) == TABLE_COLUMNS
     # The convention itself: dimensionless is "1", text has no unit.
     assert RUN_COLUMNS["cost_J"] == "1" and RUN_COLUMNS["reason"] is None
+
+
+def _as_version_4(out, into):
+    """``out``'s runs.parquet as sdre wrote it at schema version 4: ``effort_Ns``, ``reason`` "" for
+    an ok run, none of the columns version 5 added."""
+    table, meta = read_parquet(out / "runs.parquet")
+    keep = [c for c in table.column_names if c not in ADDED_IN_V5]
+    table = table.select(keep).rename_columns(["effort_Ns" if c == "effort_Nms" else c for c in keep])
+    reason = pc.fill_null(table.column("reason"), "")
+    table = table.set_column(table.column_names.index("reason"), "reason", reason)
+    into.mkdir()
+    write_parquet(into / "runs.parquet", table, {**meta, "schema_version": 4})
+    return table
+
+
+def test_a_version_4_file_reads_with_the_version_5_names(study, tmp_path):
+    _, out, runs = study
+    old = _as_version_4(out, tmp_path / "v4")
+    assert "effort_Nms" not in old.column_names and "effort_Ns" in old.column_names
+    got, meta = read_runs(tmp_path / "v4")
+    assert list(got.columns) == list(RUN_COLUMNS)
+    np.testing.assert_array_equal(got["effort_Nms"], old.column("effort_Ns").to_numpy())
+    np.testing.assert_array_equal(got["effort_Nms"], runs["effort_Nms"])
+
+
+def test_the_version_3_fixture_reads_with_the_version_5_names():
+    got, _ = read_runs(ROOT / "tests" / "data" / "study-v3")
+    raw = pq.read_table(ROOT / "tests" / "data" / "study-v3" / "runs.parquet")
+    assert "effort_Nms" in got.columns and "effort_Ns" not in got.columns
+    np.testing.assert_array_equal(got["effort_Nms"], raw.column("effort_Ns").to_numpy())

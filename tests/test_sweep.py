@@ -358,7 +358,7 @@ def _runs(case, level, n_fail, n=200, final=0.1):
         )
     df = pd.DataFrame(rows)
     df["final_angle_deg"] = final
-    df["effort_Ns"] = 1.0
+    df["effort_Nms"] = 1.0
     df["reason"] = ""
     return df
 

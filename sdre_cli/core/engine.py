@@ -616,7 +616,7 @@ def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, sa
         Time reached (s).
     cost_J : float
         Cost of paper eq. 18 accumulated to ``t_end``.
-    effort_Ns : float
+    effort_Nms : float
         ``integral ||tau|| dt`` to ``t_end`` (N m s).
     n_steps, n_rejected : int
         Accepted and rejected steps.

@@ -33,7 +33,7 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("cost_J", "cost J", "-"),
     ("max_torque_Nm", "peak torque", "N m"),
     ("settling_time_s", "settling time", "s"),
-    ("effort_Ns", "effort", "N m s"),
+    ("effort_Nms", "effort", "N m s"),
 )
 """``(runs column, label, unit)`` of each compared metric."""
 

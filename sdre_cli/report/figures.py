@@ -289,7 +289,7 @@ def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> F
     spec = [
         ("settling_time_s", "settling time [s]", settle_max_s, "settling requirement (s)"),
         ("max_torque_Nm", "peak torque max|tau_i| [N m]", limit_Nm, "advisory limit (N m)"),
-        ("effort_Ns", "effort integral ||tau|| dt [N m s]", None, None),
+        ("effort_Nms", "effort integral ||tau|| dt [N m s]", None, None),
     ]
     for ax, (col, label, line, line_label) in zip(axes, spec):
         data = [_finite(g[col]) for _, g in groups]

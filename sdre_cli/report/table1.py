@@ -88,7 +88,7 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
     weights = {c["name"]: c for c in config["cases"]}
     if "controller" not in runs.columns:  # a table written before controllers were crossed with cases
         runs = runs.assign(controller=DEFAULT_CONTROLLER)
-    cols = ["case", "controller", "status", "max_torque_Nm", "settling_time_s", "effort_Ns"]
+    cols = ["case", "controller", "status", "max_torque_Nm", "settling_time_s", "effort_Nms"]
     ran = runs[runs["run"] == 0].drop_duplicates(["case", "controller"])[cols]
     notes: dict[tuple[str, str], str] = {}
     for controller, g in ran.groupby("controller", sort=False):
@@ -114,14 +114,14 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
             "nominal settling time [s]": math.inf
             if r.status == "ok" and math.isnan(r.settling_time_s)
             else r.settling_time_s,
-            "nominal effort [N m s]": r.effort_Ns,
+            "nominal effort [N m s]": r.effort_Nms,
         }
         mine = summary[(summary["case"] == r.case) & (summary["controller"] == r.controller)]
         for s in mine.itertuples():
             lv = s.level
             row[f"{lv} peak torque p50/p95 [N m]"] = (s.max_torque_Nm_p50, s.max_torque_Nm_p95)
             row[f"{lv} settling p50/p95 [s]"] = (s.settling_time_s_p50, s.settling_time_s_p95)
-            row[f"{lv} effort p50/p95 [N m s]"] = (s.effort_Ns_p50, s.effort_Ns_p95)
+            row[f"{lv} effort p50/p95 [N m s]"] = (s.effort_Nms_p50, s.effort_Nms_p95)
             row[f"{lv} meeting requirements"] = s.frac_meets_requirements
         failed = r.status not in ("ok", MISSING_NOMINAL)
         row["comment"] = notes[(r.case, r.controller)] + (" (run 0 failed)" if failed else "")

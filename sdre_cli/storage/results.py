@@ -33,6 +33,7 @@ from sdre_cli.storage.parquet import provenance, read_meta, read_parquet
 from sdre_cli.storage.schema import (
     DEFAULT_CONTROLLER,
     FILLED_BEFORE_V3,
+    RENAMED_BEFORE_V5,
     RUN_COLUMNS,
     TRAJECTORY_COLUMNS,
     check_version,
@@ -98,7 +99,8 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
 
     Rows of a file older than schema version 3 get the version-3 metrics filled
     (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V3`; see :mod:`sdre_cli.storage.schema`);
-    the provenance then lists them under ``"filled_columns"``.
+    the provenance then lists them under ``"filled_columns"``. The columns of a file of version 4
+    or older are renamed to their version-5 names (:data:`~sdre_cli.storage.schema.RENAMED_BEFORE_V5`).
 
     Every column and every provenance field is checked (:mod:`sdre_cli.storage.validate`): a
     damaged or edited file gives one line naming the file and the field.
@@ -121,6 +123,10 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     if meta.get("kind") != "runs":
         raise StorageError(f"{path}: not a runs table")
     version = check_version(meta, path)
+    if version < 5:
+        names = table.column_names
+        renamed = [RENAMED_BEFORE_V5.get(c, c) if RENAMED_BEFORE_V5.get(c) not in names else c for c in names]
+        table = table.rename_columns(renamed)
     if version == 1 and "controller" not in table.column_names:
         table = table.add_column(1, "controller", pa.array([DEFAULT_CONTROLLER] * table.num_rows, pa.string()))
     filled = []

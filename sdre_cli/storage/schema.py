@@ -45,6 +45,10 @@ DEFAULT_CONTROLLER = "sdre-table"
 FILLED_BEFORE_V3 = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
 """Run columns added in schema version 3, filled when reading an older file (see the module docstring)."""
 
+RENAMED_BEFORE_V5 = {"effort_Ns": "effort_Nms"}
+"""Run columns of a file of schema version 4 or older that readers rename (old name -> new name):
+``effort_Ns`` was in N m s all along."""
+
 DIMENSIONLESS = "1"
 """The unit of a dimensionless number (the SI and UDUNITS convention)."""
 

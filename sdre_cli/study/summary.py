@@ -26,7 +26,7 @@ import pandas as pd
 
 from sdre_cli.study.config import DEFAULT_CONTROLLER, Requirements
 
-STAT_METRICS = ("max_torque_Nm", "settling_time_s", "effort_Ns")
+STAT_METRICS = ("max_torque_Nm", "settling_time_s", "effort_Nms")
 FAILED_COLUMNS = ("case", "controller", "level", "run", "reason")
 PASS_FRACTION = 0.95
 """A sweep level passes when the 95 % Wilson lower bound of its fraction meeting the requirements is at least this."""
