@@ -371,7 +371,7 @@ def rerun(
     row, path = rerun_run(study_dir, case, level, run, controller, out, say=_say)
     rows = [[m, fmt_value(row[m], ".6g"), u] for m, u in METRIC_UNITS.items()]
     where = f"{row['case']}/{row['controller']}/{row['level']} run {row['run']}"
-    print(f"{where}: {row['status']} {row['reason']}".rstrip())
+    print(f"{where}: {row['status']} {row['reason'] or ''}".rstrip())
     print(text_table(["metric", "value", "unit"], rows))
     if path is not None:
         _say(f"wrote the trajectory to {path}")

@@ -60,6 +60,7 @@ from sdre_cli.storage.results import (
 from sdre_cli.storage.schema import (
     DEFAULT_CONTROLLER,
     RUN_COLUMNS,
+    RUN_SCHEMA,
     TRAJECTORY_COLUMNS,
     version_before_controllers,
     with_units,
@@ -309,7 +310,8 @@ def run_study(
                 runs_df = staging.rows(order)
                 write_parquet(
                     staging.path / RUNS_FILE,
-                    with_units(pa.Table.from_pandas(runs_df, preserve_index=False), RUN_COLUMNS),
+                    # The schema keeps ``reason`` text when every run is ok (all null).
+                    with_units(pa.Table.from_pandas(runs_df, schema=RUN_SCHEMA, preserve_index=False), RUN_COLUMNS),
                     study_provenance(cfg, table_hashes, "runs", document=cfg.document, overrides=overrides),
                     durable=True,
                 )

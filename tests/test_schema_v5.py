@@ -3,6 +3,7 @@
 import re
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
@@ -118,6 +119,22 @@ def test_a_version_4_file_reads_with_the_version_5_names(study, tmp_path):
     assert list(got.columns) == list(RUN_COLUMNS)
     np.testing.assert_array_equal(got["effort_Nms"], old.column("effort_Ns").to_numpy())
     np.testing.assert_array_equal(got["effort_Nms"], runs["effort_Nms"])
+    # "" of an ok run read as null, as version 5 writes it.
+    assert (old.column("reason").to_pylist() == [""] * old.num_rows) and got["reason"].isna().all()
+
+
+def test_an_ok_run_has_a_null_reason_and_a_failed_one_its_reason(study, tmp_path):
+    _, out, runs = study
+    stored = pq.read_table(out / "runs.parquet")
+    assert stored.schema.field("reason").type == pa.large_string()
+    assert set(runs["status"]) == {"ok"} and stored.column("reason").null_count == stored.num_rows
+    d = small_config(runs=1, horizon=200.0, levels=[{"name": "p", "mode": "principal", "percent": 10}])
+    d["cases"] = d["cases"][:1]
+    d["simulation"]["max_steps"] = 5  # every run stops at its step limit
+    failed = run_study(parse_config(d, "f.yaml"), tmp_path / "f", jobs=1, say=lambda m: None)
+    assert set(failed["status"]) == {"failed"}
+    reasons = pq.read_table(tmp_path / "f" / "runs.parquet").column("reason").to_pylist()
+    assert all(r.startswith("maximum number of integration steps reached at t=") for r in reasons)
 
 
 def test_the_version_3_fixture_reads_with_the_version_5_names():

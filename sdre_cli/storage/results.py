@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.consistency import controller_layout, trajectory_files
@@ -94,13 +95,18 @@ def result_state(out_dir: Path) -> str | None:
     return None
 
 
+def _is_text(t: pa.DataType) -> bool:
+    return pa.types.is_string(t) or pa.types.is_large_string(t)
+
+
 def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     """The runs table of a study and its provenance.
 
     Rows of a file older than schema version 3 get the version-3 metrics filled
     (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V3`; see :mod:`sdre_cli.storage.schema`);
     the provenance then lists them under ``"filled_columns"``. The columns of a file of version 4
-    or older are renamed to their version-5 names (:data:`~sdre_cli.storage.schema.RENAMED_BEFORE_V5`).
+    or older are renamed to their version-5 names (:data:`~sdre_cli.storage.schema.RENAMED_BEFORE_V5`),
+    and their ``reason`` of an ok run, ``""``, reads as null, as version 5 stores it.
 
     Every column and every provenance field is checked (:mod:`sdre_cli.storage.validate`): a
     damaged or edited file gives one line naming the file and the field.
@@ -127,6 +133,12 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
         names = table.column_names
         renamed = [RENAMED_BEFORE_V5.get(c, c) if RENAMED_BEFORE_V5.get(c) not in names else c for c in names]
         table = table.rename_columns(renamed)
+        if "reason" in table.column_names and _is_text(table.column("reason").type):
+            # An ok run's reason was "" before version 5: a null, as now.
+            reason = table.column("reason")
+            table = table.set_column(
+                table.column_names.index("reason"), "reason", pc.if_else(pc.equal(reason, ""), None, reason)
+            )
     if version == 1 and "controller" not in table.column_names:
         table = table.add_column(1, "controller", pa.array([DEFAULT_CONTROLLER] * table.num_rows, pa.string()))
     filled = []

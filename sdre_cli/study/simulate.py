@@ -133,8 +133,8 @@ class RunResult:
         Applied torque (N m): after the actuator clip, the torque the plant felt.
     status : str
         ``"ok"`` or ``"failed"``.
-    reason : str
-        Why a run failed ("" when ok).
+    reason : str or None
+        Why a run failed (None when ok: stored as a null).
     metrics : dict
         See :mod:`sdre_cli.core.metrics`.
     n_steps, n_rejected : int
@@ -151,7 +151,7 @@ class RunResult:
     omega_e: np.ndarray | None
     tau: np.ndarray | None
     status: str
-    reason: str
+    reason: str | None
     metrics: dict = field(default_factory=dict)
     n_steps: int = 0
     n_rejected: int = 0
@@ -249,7 +249,7 @@ def simulate_closed_loop(
     if status == STATUS_OK and not ok:
         status = STATUS_NONFINITE
     if ok:
-        reason = ""
+        reason = None
     elif status == STATUS_LAW_FAILED and law.kind == ONLINE_SDRE:
         reason = f"online SDRE: CARE did not converge at t={law_state[ONLINE_FAIL_TIME]:.6g} s"
     else:
