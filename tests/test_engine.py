@@ -69,6 +69,9 @@ def test_metrics_against_independent_formulas(paper_cfg, paper_tables):
     assert m["max_torque_norm_Nm"] == pytest.approx(max(np.linalg.norm(v) for v in res.tau), rel=1e-15)
     # Effort: trapezoid on the 1 s samples approximates the integrated value.
     assert m["effort_Nms"] == pytest.approx(np.trapezoid(np.linalg.norm(res.tau, axis=1), res.t), rel=1e-3)
+    T = res.t[-1] - res.t[0]
+    rms = np.sqrt(np.trapezoid((res.tau**2).sum(axis=1), res.t) / T)
+    assert m["rms_torque_Nm"] == pytest.approx(rms, rel=1e-3)
     angle = np.degrees(4 * np.arctan(np.linalg.norm(res.sigma, axis=1)))
     k = [i for i in range(len(angle)) if np.all(angle[i:] < 1.0)][0]
     assert m["settling_time_s"] == res.t[k]
@@ -88,7 +91,9 @@ def _settling(angles_deg: np.ndarray, threshold_deg: float) -> float:
     sigma[:, 0] = np.tan(np.radians(angles_deg) / 4.0)
     for k, s in enumerate(sigma):
         add_bounded_sample(m, k, (s[0], s[1], s[2]), (0.0, 0.0, 0.0))
-    return run_metrics(m, np.arange(float(len(angles_deg))), sigma, 0.0, 0.0)["settling_time_s"]
+    return run_metrics(m, np.arange(float(len(angles_deg))), sigma, 0.0, 0.0, 0.0, float(len(angles_deg) - 1))[
+        "settling_time_s"
+    ]
 
 
 def test_table1_comments_from_nominal_runs(paper_cfg, paper_tables):

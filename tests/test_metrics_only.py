@@ -64,6 +64,8 @@ def test_metrics_only_runs_have_the_same_metrics(paper_cfg, paper_tables, contro
     assert m["max_torque_Nm"] == np.abs(full.tau).max()
     assert m["max_torque_norm_Nm"] == np.sqrt((full.tau**2).sum(axis=1)).max()
     assert m["max_command_torque_Nm"] == np.abs(full.tau_command).max()
+    # The RMS torque rides with the state, as the effort does: bit for bit above, and the same quadrature.
+    assert 0.0 < m["rms_torque_Nm"] <= m["max_torque_norm_Nm"]
 
 
 def test_a_failed_run_has_the_same_metrics(paper_cfg, paper_tables):

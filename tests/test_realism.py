@@ -16,7 +16,7 @@ from sdre_cli.core.engine import make_plant
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.storage.results import read_runs
-from sdre_cli.storage.schema import FILLED_BEFORE_V3, SCHEMA_VERSION
+from sdre_cli.storage.schema import FILLED_BEFORE_V3, FILLED_BEFORE_V5, SCHEMA_VERSION
 from sdre_cli.study.simulate import GainTableController, LqrController, Scenario
 
 N_ORBIT = 1.0634e-3  # rad/s
@@ -195,6 +195,9 @@ def test_zero_order_hold_matches_a_piecewise_reference(paper_cfg):
     assert np.abs(res.tau - tau).max() < 1e-8
     # Effort integrates the held torque: exactly sum ||tau_k|| * period.
     assert res.metrics["effort_Nms"] == pytest.approx(2.0 * np.linalg.norm(tau[:-1], axis=1).sum(), rel=1e-9)
+    # And the RMS torque the held torque's square: exactly sqrt(sum ||tau_k||^2 * period / T).
+    rms = np.sqrt(2.0 * (np.linalg.norm(tau[:-1], axis=1) ** 2).sum() / 200.0)
+    assert res.metrics["rms_torque_Nm"] == pytest.approx(rms, rel=1e-9)
 
 
 @pytest.mark.parametrize("controller", ["lqr", "sdre-table"])
@@ -275,9 +278,9 @@ def test_older_runs_tables_get_the_new_columns_filled():
 
     stored = pq.read_table(GOLDEN / "runs.parquet").column_names
     runs, meta = read_runs(GOLDEN)
-    missing = [c for c in FILLED_BEFORE_V3 if c not in stored]
+    missing = [c for c in (*FILLED_BEFORE_V5, *FILLED_BEFORE_V3) if c not in stored]
     assert meta.get("filled_columns", []) == missing
-    if missing:
+    if set(FILLED_BEFORE_V3) & set(missing):
         np.testing.assert_array_equal(runs["max_command_torque_Nm"], runs["max_torque_Nm"])
         assert (runs["saturated_fraction"] == 0.0).all()
         assert runs["off_grid_fraction"].isna().all()

@@ -12,11 +12,11 @@ from test_montecarlo import small_config
 
 from sdre_cli.pipeline import run_study
 from sdre_cli.storage.parquet import read_parquet, write_parquet
-from sdre_cli.storage.results import read_runs
+from sdre_cli.storage.results import read_runs, read_trajectories
 from sdre_cli.storage.schema import RUN_COLUMNS, TABLE_COLUMNS, TRAJECTORY_COLUMNS
 from sdre_cli.study.config import parse_config
 
-ADDED_IN_V5 = ()
+ADDED_IN_V5 = ("rms_torque_Nm",)
 """Run columns schema version 5 added."""
 
 
@@ -76,6 +76,7 @@ def study(tmp_path_factory):
             {"name": "e", "mode": "elementwise", "percent": 20},
         ],
         horizon=200.0,
+        step=0.1,
     )
     d["cases"] = d["cases"][:1]
     cfg = parse_config(d, "s.yaml")
@@ -119,6 +120,8 @@ def test_a_version_4_file_reads_with_the_version_5_names(study, tmp_path):
     assert list(got.columns) == list(RUN_COLUMNS)
     np.testing.assert_array_equal(got["effort_Nms"], old.column("effort_Ns").to_numpy())
     np.testing.assert_array_equal(got["effort_Nms"], runs["effort_Nms"])
+    # Unknown before version 5, and said so.
+    assert got["rms_torque_Nm"].isna().all() and set(ADDED_IN_V5) <= set(meta["filled_columns"])
     # "" of an ok run read as null, as version 5 writes it.
     assert (old.column("reason").to_pylist() == [""] * old.num_rows) and got["reason"].isna().all()
 
@@ -142,3 +145,23 @@ def test_the_version_3_fixture_reads_with_the_version_5_names():
     raw = pq.read_table(ROOT / "tests" / "data" / "study-v3" / "runs.parquet")
     assert "effort_Nms" in got.columns and "effort_Ns" not in got.columns
     np.testing.assert_array_equal(got["effort_Nms"], raw.column("effort_Ns").to_numpy())
+
+
+def test_rms_torque_agrees_with_the_stored_trajectory(study):
+    """sqrt(integral ||tau||^2 dt / T) by the trapezoid rule on the stored 0.1 s samples, against the
+    value integrated with the state; and Cauchy-Schwarz: effort = integral ||tau|| <= T rms."""
+    _, out, runs = study
+    checked = 0
+    for level in ("p", "e"):
+        traj = read_trajectories(out, "case1", level)
+        for run, g in traj.groupby("run"):
+            row = runs[(runs["level"] == level) & (runs["run"] == run)].iloc[0]
+            t = g["t"].to_numpy()
+            tau2 = (g[["tau_1", "tau_2", "tau_3"]].to_numpy() ** 2).sum(axis=1)
+            T = t[-1] - t[0]
+            # The trapezoid's error at 0.1 s is ~3e-5 on case 1's sharp initial transient (6e-3 at 1 s,
+            # 4e-7 at 0.01 s: it converges to the integrated value as h^2).
+            assert row["rms_torque_Nm"] == pytest.approx(np.sqrt(np.trapezoid(tau2, t) / T), rel=2e-4)
+            assert row["effort_Nms"] <= T * row["rms_torque_Nm"] * (1 + 1e-12)
+            checked += 1
+    assert checked == 8

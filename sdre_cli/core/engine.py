@@ -1,9 +1,10 @@
 """Compiled closed-loop integrator: one Dormand-Prince 5(4) kernel that a control law
 and the plant's disturbances plug into.
 
-The state integrated is ``y = [sigma (3), omega_e (3, rad/s), J, E]`` where ``J``
-accumulates the quadratic cost of paper eq. 18 and ``E`` the effort
-``integral ||tau|| dt`` (N m s). The method is Dormand-Prince 5(4) with error
+The state integrated is ``y = [sigma (3), omega_e (3, rad/s), J, E, E2]`` where ``J``
+accumulates the quadratic cost of paper eq. 18, ``E`` the effort
+``integral ||tau|| dt`` (N m s) and ``E2`` the torque's square ``integral ||tau||^2 dt``
+(N^2 m^2 s, for ``rms_torque_Nm``). The method is Dormand-Prince 5(4) with error
 control on ``sigma`` and ``omega_e`` (the two quadratures ride along without
 steering the step) and its 4th-order dense output for the output samples.
 
@@ -144,8 +145,8 @@ DENSE_OUTPUT_COEFFS = np.array(
     ]
 )
 
-N_STATE = 8
-"""Length of ``y``: sigma, omega_e, J, E."""
+N_STATE = 9
+"""Length of ``y``: sigma, omega_e, J, E, E2."""
 
 N_CONTROLLED = 6
 """Leading components of ``y`` under error control and dense output: sigma, omega_e."""
@@ -226,11 +227,11 @@ def make_samples(t: np.ndarray, keep_torque: bool = True) -> Samples:
 
 @njit(cache=True, _nrt=False, inline="always")
 def rhs_inline(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
-    """Derivative of ``y = [sigma, omega_e, J, E]`` of the closed loop at time ``t`` (s), into ``dy``.
+    """Derivative of ``y = [sigma, omega_e, J, E, E2]`` of the closed loop at time ``t`` (s), into ``dy``.
 
     The truth plant (docs/model.md §M2) under the law's applied torque
     and the plant's disturbance; ``J`` integrates the law's cost rate (paper
-    eq. 18) and ``E`` the norm of the applied torque.
+    eq. 18), ``E`` the norm of the applied torque and ``E2`` its square.
     """
     sigma = (y[0], y[1], y[2])
     omega_e = (y[3], y[4], y[5])
@@ -241,7 +242,9 @@ def rhs_inline(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.
         dy[i] = sigma_dot[i]
         dy[3 + i] = omegadot_e[i]
     dy[6] = cost_rate
-    dy[7] = math.sqrt(tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2)
+    tau2 = tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2
+    dy[7] = math.sqrt(tau2)
+    dy[8] = tau2
 
 
 @kernel_jit
@@ -582,7 +585,7 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
             h = max(h, h_free)
     if status == STATUS_OK and law_failed(law, law_state):
         status = STATUS_LAW_FAILED  # at the last sample
-    return status, t, y[6], y[7], n_steps, n_rejected
+    return status, t, y[6], y[7], y[8], n_steps, n_rejected
 
 
 @njit(cache=True)
@@ -618,6 +621,8 @@ def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, sa
         Cost of paper eq. 18 accumulated to ``t_end``.
     effort_Nms : float
         ``integral ||tau|| dt`` to ``t_end`` (N m s).
+    torque_square : float
+        ``integral ||tau||^2 dt`` to ``t_end`` (N^2 m^2 s).
     n_steps, n_rejected : int
         Accepted and rejected steps.
     """

@@ -9,6 +9,9 @@ Definitions (all evaluated on the output samples unless noted):
   to the end; 0 if it always is, NaN if the last sample is not below it (s);
 - ``final_angle_deg``: principal angle at the last sample (deg);
 - ``effort_Nms``: ``integral ||tau|| dt`` over the run, integrated with the state (N m s);
+- ``rms_torque_Nm``: ``sqrt(integral ||tau||^2 dt / T)`` over the run's time ``T = t_end - t_0``,
+  the integral taken with the state as the effort's (N m); NaN only in rows read from files
+  older than schema version 5 (unknown);
 - ``cost_J``: ``integral x'Qx + u'Ru dt`` of paper eq. 18 with the case's ``Q`` and
   ``R`` and the virtual input ``u = -K(x) x``, integrated with the state (dimensionless:
   the weights are numbers, not energies, despite the ``J``);
@@ -23,7 +26,7 @@ Definitions (all evaluated on the output samples unless noted):
   without a table (the LQR's gain is the same at every state). NaN only in rows
   read from files older than schema version 3 (unknown).
 
-``max_torque_Nm``, ``max_torque_norm_Nm`` and ``effort_Nms`` are of the applied
+``max_torque_Nm``, ``max_torque_norm_Nm``, ``effort_Nms`` and ``rms_torque_Nm`` are of the applied
 torque, after the clip and, for a sampled law, the held one (§M11). A sample's torque
 (applied and command) is the one the plant feels over the interval the sample opens,
 or, at the last sample, closes: for a sampled law every torque metric counts only
@@ -50,6 +53,7 @@ METRIC_UNITS = {
     "settling_time_s": "s",
     "final_angle_deg": "deg",
     "effort_Nms": "N m s",
+    "rms_torque_Nm": "N m",
     "cost_J": "1",
     "max_command_torque_Nm": "N m",
     "saturated_fraction": "1",
@@ -249,12 +253,21 @@ def add_quiet_sample(m, k: int) -> None:
         acc[ACC_SETTLED_FROM] = k
 
 
-def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Nms: float, cost_J: float) -> dict:
+def run_metrics(
+    m: SampleMetrics,
+    t: np.ndarray,
+    sigma: np.ndarray,
+    effort_Nms: float,
+    cost_J: float,
+    torque_square: float,
+    t_end: float,
+) -> dict:
     """All metrics of :data:`METRIC_UNITS` of a run, from its kernel's :class:`SampleMetrics`.
 
-    ``t`` (s) and ``sigma`` (``|sigma| <= 1``) are the run's output samples; ``effort_Nms`` and
-    ``cost_J`` the quadratures integrated with the state. Every metric is NaN when no sample is
-    good. ``settling_time_s`` is that of the good samples; the caller sets it NaN for a failed run.
+    ``t`` (s) and ``sigma`` (``|sigma| <= 1``) are the run's output samples; ``effort_Nms``,
+    ``cost_J`` and ``torque_square`` (``integral ||tau||^2 dt``, N^2 m^2 s) the quadratures
+    integrated with the state to ``t_end`` (s). Every metric is NaN when no sample is good.
+    ``settling_time_s`` is that of the good samples; the caller sets it NaN for a failed run.
     """
     acc = m.acc
     n_good = acc[ACC_GOOD]
@@ -267,6 +280,7 @@ def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Nms: 
     else:
         settle = float(t[int(acc[ACC_SETTLED_FROM])])
     s = sigma[int(acc[ACC_LAST_GOOD])].tolist()
+    duration = float(t_end) - float(t[0])
     return {
         "max_torque_Nm": float(acc[ACC_PEAK_ABS]),
         "max_torque_norm_Nm": float(acc[ACC_PEAK_NORM]),
@@ -275,6 +289,7 @@ def run_metrics(m: SampleMetrics, t: np.ndarray, sigma: np.ndarray, effort_Nms: 
         # from numpy's in the last bit)
         "final_angle_deg": math.degrees(4.0 * math.atan(math.sqrt(s[0] ** 2 + s[1] ** 2 + s[2] ** 2))),
         "effort_Nms": float(effort_Nms),
+        "rms_torque_Nm": math.sqrt(torque_square / duration) if duration > 0.0 else math.nan,
         "cost_J": float(cost_J),
         "max_command_torque_Nm": float(acc[ACC_PEAK_COMMAND]),
         "saturated_fraction": float(acc[ACC_SATURATED] / n_good),

@@ -34,6 +34,7 @@ from sdre_cli.storage.parquet import provenance, read_meta, read_parquet
 from sdre_cli.storage.schema import (
     DEFAULT_CONTROLLER,
     FILLED_BEFORE_V3,
+    FILLED_BEFORE_V5,
     RENAMED_BEFORE_V5,
     RUN_COLUMNS,
     TRAJECTORY_COLUMNS,
@@ -99,6 +100,40 @@ def _is_text(t: pa.DataType) -> bool:
     return pa.types.is_string(t) or pa.types.is_large_string(t)
 
 
+def _upgrade(table: pa.Table, version: int) -> tuple[pa.Table, list[str]]:
+    """The runs of a file of schema ``version`` as version 5 has them (see
+    :mod:`sdre_cli.storage.schema`), and the columns filled in because the file had none."""
+    n = table.num_rows
+    filled = []
+    if version < 5:
+        names = table.column_names
+        renamed = [RENAMED_BEFORE_V5.get(c, c) if RENAMED_BEFORE_V5.get(c) not in names else c for c in names]
+        table = table.rename_columns(renamed)
+        if "reason" in table.column_names and _is_text(table.column("reason").type):
+            # An ok run's reason was "" before version 5: a null, as now.
+            reason = table.column("reason")
+            table = table.set_column(
+                table.column_names.index("reason"), "reason", pc.if_else(pc.equal(reason, ""), None, reason)
+            )
+        for name in FILLED_BEFORE_V5:  # unknown
+            if name not in table.column_names:
+                table = table.append_column(name, pa.array([float("nan")] * n, pa.float64()))
+                filled.append(name)
+    if version == 1 and "controller" not in table.column_names:
+        table = table.add_column(1, "controller", pa.array([DEFAULT_CONTROLLER] * n, pa.string()))
+    if version < 3 and "max_torque_Nm" in table.column_names:
+        fill = {
+            "max_command_torque_Nm": table.column("max_torque_Nm"),  # no clip before version 3
+            "saturated_fraction": pa.array([0.0] * n, pa.float64()),  # no limit
+            "off_grid_fraction": pa.array([float("nan")] * n, pa.float64()),  # unknown
+        }
+        for name in FILLED_BEFORE_V3:
+            if name not in table.column_names:
+                table = table.append_column(name, fill[name])
+                filled.append(name)
+    return table, filled
+
+
 def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     """The runs table of a study and its provenance.
 
@@ -106,7 +141,9 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V3`; see :mod:`sdre_cli.storage.schema`);
     the provenance then lists them under ``"filled_columns"``. The columns of a file of version 4
     or older are renamed to their version-5 names (:data:`~sdre_cli.storage.schema.RENAMED_BEFORE_V5`),
-    and their ``reason`` of an ok run, ``""``, reads as null, as version 5 stores it.
+    and their ``reason`` of an ok run, ``""``, reads as null, as version 5 stores it; the columns
+    version 5 added read as NaN (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V5`, unknown) and
+    are listed under ``"filled_columns"`` too.
 
     Every column and every provenance field is checked (:mod:`sdre_cli.storage.validate`): a
     damaged or edited file gives one line naming the file and the field.
@@ -129,33 +166,11 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     if meta.get("kind") != "runs":
         raise StorageError(f"{path}: not a runs table")
     version = check_version(meta, path)
-    if version < 5:
-        names = table.column_names
-        renamed = [RENAMED_BEFORE_V5.get(c, c) if RENAMED_BEFORE_V5.get(c) not in names else c for c in names]
-        table = table.rename_columns(renamed)
-        if "reason" in table.column_names and _is_text(table.column("reason").type):
-            # An ok run's reason was "" before version 5: a null, as now.
-            reason = table.column("reason")
-            table = table.set_column(
-                table.column_names.index("reason"), "reason", pc.if_else(pc.equal(reason, ""), None, reason)
-            )
-    if version == 1 and "controller" not in table.column_names:
-        table = table.add_column(1, "controller", pa.array([DEFAULT_CONTROLLER] * table.num_rows, pa.string()))
-    filled = []
-    if version < 3 and "max_torque_Nm" in table.column_names:
-        fill = {
-            "max_command_torque_Nm": table.column("max_torque_Nm"),  # no clip before version 3
-            "saturated_fraction": pa.array([0.0] * table.num_rows, pa.float64()),  # no limit
-            "off_grid_fraction": pa.array([float("nan")] * table.num_rows, pa.float64()),  # unknown
-        }
-        for name in FILLED_BEFORE_V3:
-            if name not in table.column_names:
-                table = table.append_column(name, fill[name])
-                filled.append(name)
+    table, filled = _upgrade(table, version)
     table = check_runs_table(table, path)
     check_runs_meta(meta, path)
     if filled:
-        # In the order of RUN_COLUMNS, as a version-3 file has them.
+        # In the order of RUN_COLUMNS, as a version-5 file has them.
         extra = [c for c in table.column_names if c not in RUN_COLUMNS]
         table = table.select(list(RUN_COLUMNS) + extra)
         meta = {**meta, "filled_columns": filled}

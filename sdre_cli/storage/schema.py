@@ -45,6 +45,9 @@ DEFAULT_CONTROLLER = "sdre-table"
 FILLED_BEFORE_V3 = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
 """Run columns added in schema version 3, filled when reading an older file (see the module docstring)."""
 
+FILLED_BEFORE_V5 = ("rms_torque_Nm",)
+"""Run columns added in schema version 5, read as NaN (unknown) from an older file."""
+
 RENAMED_BEFORE_V5 = {"effort_Ns": "effort_Nms"}
 """Run columns of a file of schema version 4 or older that readers rename (old name -> new name):
 ``effort_Ns`` was in N m s all along."""

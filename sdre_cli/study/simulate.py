@@ -233,7 +233,7 @@ def simulate_closed_loop(
         scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
     )
     law_state = initial_law_state(law)
-    status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
+    status, t_end, cost, effort, torque_square, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
         make_plant(I_t, scenario.mean_motion_rad_s, disturbance),
         law,
@@ -254,7 +254,7 @@ def simulate_closed_loop(
         reason = f"online SDRE: CARE did not converge at t={law_state[ONLINE_FAIL_TIME]:.6g} s"
     else:
         reason = f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-    values = run_metrics(metrics, t, sigma, effort, cost)
+    values = run_metrics(metrics, t, sigma, effort, cost, torque_square, t_end)
     if not ok:
         values["settling_time_s"] = float("nan")
     if not keep_trajectory:
