@@ -15,8 +15,16 @@ from sdre_cli.storage.parquet import read_parquet, write_parquet
 from sdre_cli.storage.results import read_runs, read_trajectories
 from sdre_cli.storage.schema import RUN_COLUMNS, TABLE_COLUMNS, TRAJECTORY_COLUMNS
 from sdre_cli.study.config import parse_config
+from sdre_cli.study.dispersion import (
+    DISPERSION_COLUMNS,
+    INERTIA_ENTRIES,
+    inertia_from_parameters,
+    initial_state_from_parameters,
+    parameter_names,
+    sample_run,
+)
 
-ADDED_IN_V5 = ("rms_torque_Nm",)
+ADDED_IN_V5 = ("rms_torque_Nm", *DISPERSION_COLUMNS)
 """Run columns schema version 5 added."""
 
 
@@ -165,3 +173,69 @@ def test_rms_torque_agrees_with_the_stored_trajectory(study):
             assert row["effort_Nms"] <= T * row["rms_torque_Nm"] * (1 + 1e-12)
             checked += 1
     assert checked == 8
+
+
+def _inertia(row) -> np.ndarray:
+    I = np.empty((3, 3))
+    for name, (i, j) in INERTIA_ENTRIES:
+        I[i, j] = I[j, i] = row[name]
+    return I
+
+
+def test_the_disp_columns_rebuild_each_runs_inertia_and_initial_state(study):
+    cfg, out, runs = study
+    levels = {lv.name: lv for lv in cfg.montecarlo.levels}
+    traj = {lv: read_trajectories(out, "case1", lv) for lv in levels}
+    sc = cfg.montecarlo
+    for _, row in runs.iterrows():
+        lv = levels[row["level"]]
+        used = parameter_names(lv)
+        unused = [c for c in DISPERSION_COLUMNS if c not in used]
+        assert np.isnan(row[unused].to_numpy(dtype=float)).all(), unused
+        values = row[list(used)].to_numpy(dtype=float)
+        if row["run"] == 0:
+            assert (values == 0).all()  # the set's centre
+        I = inertia_from_parameters(cfg.inertia, lv, row)
+        stored = _inertia(row)
+        assert np.abs(I - stored).max() <= 1e-12 * np.abs(stored).max()
+        # The initial state: the stored trajectory's first sample, and the sampler's own draw.
+        sigma, omega = initial_state_from_parameters(cfg.sigma0, cfg.omega0_rad_s, lv, row)
+        first = traj[row["level"]].query(f"run == {row['run']} and t == 0").iloc[0]
+        np.testing.assert_allclose(sigma, first[["sigma_1", "sigma_2", "sigma_3"]].to_numpy(float), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(omega, first[["omega_1", "omega_2", "omega_3"]].to_numpy(float), rtol=0, atol=1e-15)
+        _, _, sigma_ref, omega_ref = sample_run(cfg.inertia, lv, sc.seed, int(row["run"]), cfg.sigma0, cfg.omega0_rad_s)
+        np.testing.assert_allclose(sigma, sigma_ref, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(omega, omega_ref)
+        # Inside the set: the factors within [-p, p], the rotations within their angles.
+        p = lv.percent / 100
+        factors = [c for c in used if c.startswith("disp_factor")]
+        assert (np.abs(row[factors].to_numpy(float)) <= p).all()
+        if lv.mode == "principal":
+            assert np.linalg.norm(row[["disp_rot_1", "disp_rot_2", "disp_rot_3"]].to_numpy(float)) <= np.radians(
+                lv.axis_angle_deg
+            )
+        if lv.initial_angle_deg:
+            rot = row[["disp_ic_rot_1", "disp_ic_rot_2", "disp_ic_rot_3"]].to_numpy(float)
+            assert np.linalg.norm(rot) <= np.radians(lv.initial_angle_deg)
+    assert set(runs["level"]) == {"p", "e"} and len(runs) == 8
+
+
+def test_the_set_centre_is_the_nominal_exactly(paper_cfg):
+    from sdre_cli.study.config import Level
+
+    for lv in (Level("p", "principal", 20.0, 10.0, 5.0, 0.1), Level("e", "elementwise", 20.0, 0.0)):
+        zeros = dict.fromkeys(parameter_names(lv), 0.0)
+        np.testing.assert_array_equal(inertia_from_parameters(paper_cfg.inertia, lv, zeros), paper_cfg.inertia)
+        sigma, omega = initial_state_from_parameters(np.array([0.1, 0.2, 0.3]), np.zeros(3), lv, zeros)
+        np.testing.assert_array_equal(sigma, [0.1, 0.2, 0.3])
+        np.testing.assert_array_equal(omega, np.zeros(3))
+    # A pure turn of the principal axes keeps the moments; a pure scaling keeps the axes.
+    lv = Level("p", "principal", 20.0, 10.0)
+    J, V = np.linalg.eigh(paper_cfg.inertia)
+    turned = dict.fromkeys(parameter_names(lv), 0.0) | {"disp_rot_3": 0.1}
+    np.testing.assert_allclose(
+        np.linalg.eigvalsh(inertia_from_parameters(paper_cfg.inertia, lv, turned)), J, rtol=1e-13
+    )
+    scaled = dict.fromkeys(parameter_names(lv), 0.0) | {"disp_factor_1": 0.1, "disp_factor_2": -0.05}
+    expected = V @ np.diag(J * [1.1, 0.95, 1.0]) @ V.T
+    np.testing.assert_allclose(inertia_from_parameters(paper_cfg.inertia, lv, scaled), expected, rtol=0, atol=1e-13)

@@ -31,7 +31,7 @@ import pyarrow as pa
 from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
-from sdre_cli.study.dispersion import INERTIA_ENTRIES
+from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
 
 SCHEMA_VERSION = 4
 """Schema version of the files this sdre writes."""
@@ -45,7 +45,7 @@ DEFAULT_CONTROLLER = "sdre-table"
 FILLED_BEFORE_V3 = ("max_command_torque_Nm", "saturated_fraction", "off_grid_fraction")
 """Run columns added in schema version 3, filled when reading an older file (see the module docstring)."""
 
-FILLED_BEFORE_V5 = ("rms_torque_Nm",)
+FILLED_BEFORE_V5 = ("rms_torque_Nm", *DISPERSION_COLUMNS)
 """Run columns added in schema version 5, read as NaN (unknown) from an older file."""
 
 RENAMED_BEFORE_V5 = {"effort_Ns": "effort_Nms"}
@@ -70,12 +70,14 @@ RUN_COLUMNS: dict[str, str | None] = {
     **METRIC_UNITS,
     "n_steps": DIMENSIONLESS,
     "n_rejected": DIMENSIONLESS,
+    **DISPERSION_COLUMNS,
 }
 """Columns of ``runs.parquet``, in order, and their units (None: not a number): one row per
 scenario x run.
 
 ``Ixx ... Iyz`` are the run's true inertia (paper eq. 11 layout); the metrics
-are those of :mod:`sdre_cli.core.metrics`.
+are those of :mod:`sdre_cli.core.metrics`; the ``disp_`` columns the run's point of its level's
+uncertainty set (:mod:`sdre_cli.study.dispersion`, NaN where the level has no such parameter).
 """
 
 _RUN_TEXT = ("case", "controller", "level", "status", "reason")

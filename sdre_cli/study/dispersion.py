@@ -28,13 +28,36 @@ of a level without it and the draws stay paired across cases and controllers:
 - ``initial_rate_deg_s = r``: each axis of ``omega_e`` is offset by ``U(-r, r)`` deg/s.
 
 Run 0 keeps the nominal initial state, as it keeps the nominal inertia.
+
+The set's parameters (:data:`DISPERSION_COLUMNS`, the ``disp_`` columns of ``runs.parquet``).
+One naming covers both modes; a column a run's level does not use is NaN:
+
+- ``principal``: ``disp_factor_1..3``, the ``d_k`` in ``[-p, p]`` of the principal moments in
+  ``numpy.linalg.eigh``'s order (ascending nominal moments), and ``disp_rot_1..3`` (rad), the
+  rotation vector ``e angle`` of ``D`` (``|disp_rot| <= a``);
+- ``elementwise``: ``disp_factor_Ixx ... disp_factor_Iyz``, each entry's ``d`` in ``[-p, p]``;
+- ``initial_angle_deg`` set: ``disp_ic_rot_1..3`` (rad), the rotation vector ``e phi`` of the
+  initial attitude's body-frame turn (``|disp_ic_rot| <= b``);
+- ``initial_rate_deg_s`` set: ``disp_ic_rate_1..3`` (rad/s), the offsets of ``omega_e`` in
+  ``[-r, r]`` (``r`` in rad/s).
+
+Run 0 has every parameter its level uses at 0: the set's centre, which
+:func:`inertia_from_parameters` and :func:`initial_state_from_parameters` map to the nominal
+inertia and initial state exactly. A draw that needed redraws records the accepted one. These two
+functions are the set's parameterisation, and the sampler builds every run through the same code
+(:func:`_principal_inertia`, :func:`_entrywise_inertia`, :func:`rotate_attitude`): rebuilt from
+the stored parameters, an inertia and an initial state agree with the stored ones to rounding
+(the rotation vector's norm and direction, about 1e-16 relative), the elementwise inertia and
+the rates exactly.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import threading
 import zlib
+from collections.abc import Mapping
 
 import numpy as np
 from numba import njit
@@ -48,6 +71,116 @@ MAX_REDRAWS = 1000
 
 INERTIA_ENTRIES = (("Ixx", (0, 0)), ("Iyy", (1, 1)), ("Izz", (2, 2)), ("Ixy", (0, 1)), ("Ixz", (0, 2)), ("Iyz", (1, 2)))
 """The six independent inertia entries and their (row, column), paper eq. 11 layout: ``Ixy`` is entry (1,2)."""
+
+MOMENT_FACTORS = ("disp_factor_1", "disp_factor_2", "disp_factor_3")
+AXIS_ROTATION = ("disp_rot_1", "disp_rot_2", "disp_rot_3")
+ENTRY_FACTORS = tuple(f"disp_factor_{name}" for name, _ in INERTIA_ENTRIES)
+INITIAL_ROTATION = ("disp_ic_rot_1", "disp_ic_rot_2", "disp_ic_rot_3")
+INITIAL_RATE = ("disp_ic_rate_1", "disp_ic_rate_2", "disp_ic_rate_3")
+
+DISPERSION_COLUMNS: dict[str, str] = {
+    **{c: "1" for c in MOMENT_FACTORS},
+    **{c: "rad" for c in AXIS_ROTATION},
+    **{c: "1" for c in ENTRY_FACTORS},
+    **{c: "rad" for c in INITIAL_ROTATION},
+    **{c: "rad/s" for c in INITIAL_RATE},
+}
+"""The parameters of a run's draw and their units (see the module docstring)."""
+
+_ANY_AXIS = np.array([1.0, 0.0, 0.0])  # the axis of a zero rotation: any, it turns by 0
+
+
+def parameter_names(level: Level) -> tuple[str, ...]:
+    """The ``disp_`` parameters ``level`` draws (the others of :data:`DISPERSION_COLUMNS` are NaN)."""
+    names = ENTRY_FACTORS if level.mode == "elementwise" else MOMENT_FACTORS + AXIS_ROTATION
+    if level.initial_angle_deg:
+        names += INITIAL_ROTATION
+    if level.initial_rate_deg_s:
+        names += INITIAL_RATE
+    return names
+
+
+def run_parameters(level: Level, drawn: dict[str, float] | None) -> dict[str, float]:
+    """Every :data:`DISPERSION_COLUMNS` entry of a run: its ``drawn`` parameters, 0 for the ones
+    its level uses when nothing was drawn (run 0, the set's centre), NaN for the others."""
+    out = dict.fromkeys(DISPERSION_COLUMNS, math.nan)
+    out.update(dict.fromkeys(parameter_names(level), 0.0) if drawn is None else drawn)
+    return out
+
+
+def _rotation_vector(axis: np.ndarray, angle_rad: float) -> list[float]:
+    # The unit axis as rotated_inertia normalises it, times the angle.
+    norm = math.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2)
+    return [float(a / norm * angle_rad) for a in axis]
+
+
+def _axis_angle(rotation: np.ndarray) -> tuple[np.ndarray, float]:
+    angle = math.sqrt(rotation[0] ** 2 + rotation[1] ** 2 + rotation[2] ** 2)
+    return (rotation / angle if angle > 0.0 else _ANY_AXIS), angle
+
+
+def _entrywise_inertia(nominal: np.ndarray, d: np.ndarray) -> np.ndarray:
+    f = 1.0 + d
+    I = nominal.copy()
+    for k, (_, (i, j)) in enumerate(INERTIA_ENTRIES):
+        I[i, j] = I[j, i] = nominal[i, j] * f[k]
+    return I
+
+
+def _principal_inertia(nominal: np.ndarray, d: np.ndarray, axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    moments, V = _principal_axes(np.ascontiguousarray(nominal, dtype=float).tobytes())
+    return rotated_inertia(V, moments * (1.0 + d), axis, float(angle_rad))
+
+
+def inertia_from_parameters(nominal: np.ndarray, level: Level, params: Mapping[str, float]) -> np.ndarray:
+    """The inertia (kg m^2) of the point ``params`` of ``level``'s uncertainty set.
+
+    Parameters
+    ----------
+    nominal : ndarray, shape (3, 3)
+        Nominal inertia (kg m^2).
+    level : Level
+        Its ``mode`` picks the parameters: ``disp_factor_1..3`` (1) and ``disp_rot_1..3`` (rad) in
+        ``principal`` mode, ``disp_factor_Ixx ... disp_factor_Iyz`` (1) in ``elementwise`` mode
+        (module docstring); others in ``params`` are ignored. The bounds (``|d| <= p``,
+        ``|disp_rot| <= a``) are the caller's to keep; the result may be unphysical outside them
+        (:func:`sdre_cli.core.inertia.is_physical`).
+    params : mapping
+        ``disp_`` name -> value, e.g. a row of ``runs.parquet``.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        The nominal itself when every parameter is 0.
+    """
+    nominal = np.asarray(nominal, dtype=float)
+    if level.mode == "elementwise":
+        return _entrywise_inertia(nominal, np.array([float(params[c]) for c in ENTRY_FACTORS]))
+    d = np.array([float(params[c]) for c in MOMENT_FACTORS])
+    rotation = np.array([float(params[c]) for c in AXIS_ROTATION])
+    if not (d.any() or rotation.any()):
+        return nominal.copy()
+    axis, angle = _axis_angle(rotation)
+    return _principal_inertia(nominal, d, axis, angle)
+
+
+def initial_state_from_parameters(
+    sigma0: np.ndarray, omega0_rad_s: np.ndarray, level: Level, params: Mapping[str, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The initial ``(sigma, omega_e)`` (-, rad/s) of the point ``params`` of ``level``'s
+    initial-condition set: ``sigma0`` turned in the body frame by the rotation vector
+    ``disp_ic_rot_1..3`` (rad; :func:`rotate_attitude`) when the level sets ``initial_angle_deg``,
+    ``omega0_rad_s + disp_ic_rate_1..3`` (rad/s) when it sets ``initial_rate_deg_s``. A zero
+    rotation keeps ``sigma0`` exactly."""
+    sigma = np.array(sigma0, dtype=float)
+    omega = np.array(omega0_rad_s, dtype=float)
+    if level.initial_angle_deg:
+        rotation = np.array([float(params[c]) for c in INITIAL_ROTATION])
+        if rotation.any():
+            sigma = rotate_attitude(sigma, *_axis_angle(rotation))
+    if level.initial_rate_deg_s:
+        omega = omega + np.array([float(params[c]) for c in INITIAL_RATE])
+    return sigma, omega
 
 
 def level_key(level_name: str) -> int:
@@ -138,19 +271,18 @@ def _principal_axes(nominal_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.eigh(np.frombuffer(nominal_bytes).reshape(3, 3))
 
 
-def _draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> np.ndarray:
+def _draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> tuple[np.ndarray, dict[str, float]]:
+    # The inertia and its parameters. Principal: the drawn (unnormalised) axis goes to
+    # rotated_inertia as it always did, so the stream's inertias stay bit for bit.
     p = level.percent / 100.0
     if level.mode == "elementwise":
-        f = 1.0 + rng.uniform(-p, p, size=6)
-        I = nominal.copy()
-        for k, (_, (i, j)) in enumerate(INERTIA_ENTRIES):
-            I[i, j] = I[j, i] = nominal[i, j] * f[k]
-        return I
-    moments, V = _principal_axes(np.ascontiguousarray(nominal, dtype=float).tobytes())
-    scaled = moments * (1.0 + rng.uniform(-p, p, size=3))
+        d = rng.uniform(-p, p, size=6)
+        return _entrywise_inertia(nominal, d), dict(zip(ENTRY_FACTORS, d.tolist()))
+    d = rng.uniform(-p, p, size=3)
     axis = rng.normal(size=3)
-    angle = np.radians(rng.uniform(0.0, level.axis_angle_deg))
-    return rotated_inertia(V, scaled, axis, float(angle))
+    angle = float(np.radians(rng.uniform(0.0, level.axis_angle_deg)))
+    params = dict(zip(MOMENT_FACTORS, d.tolist())) | dict(zip(AXIS_ROTATION, _rotation_vector(axis, angle)))
+    return _principal_inertia(nominal, d, axis, angle), params
 
 
 def sample_inertia(nominal: np.ndarray, level: Level, seed: int, run: int) -> tuple[np.ndarray, int]:
@@ -180,15 +312,17 @@ def sample_inertia_rng(
     if run == 0:
         return nominal.copy(), 0, None
     rng = run_rng(seed, level.name, run)
-    I, redraws = _physical_draw(nominal, level, rng)
+    I, redraws, _ = _physical_draw(nominal, level, rng)
     return I, redraws, rng
 
 
-def _physical_draw(nominal: np.ndarray, level: Level, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+def _physical_draw(
+    nominal: np.ndarray, level: Level, rng: np.random.Generator
+) -> tuple[np.ndarray, int, dict[str, float]]:
     for redraws in range(MAX_REDRAWS + 1):
-        I = _draw(nominal, level, rng)
+        I, params = _draw(nominal, level, rng)
         if is_physical(I):
-            return I, redraws
+            return I, redraws, params
     raise ConfigError(f"montecarlo.levels: level {level.name!r} drew no physical inertia in {MAX_REDRAWS} tries")
 
 
@@ -231,19 +365,31 @@ def sample_initial_state(
 
     Draw order: the axis (3 normals) and angle, then the 3 rates; each only when its bound is set.
     """
+    sigma, omega, _ = _initial_draw(sigma0, omega0_rad_s, level, run, rng)
+    return sigma, omega
+
+
+def _initial_draw(
+    sigma0: np.ndarray, omega0_rad_s: np.ndarray, level: Level, run: int, rng: np.random.Generator | None
+) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    # sample_initial_state and the parameters it drew (none for run 0).
     sigma = np.array(sigma0, dtype=float)
     omega = np.array(omega0_rad_s, dtype=float)
+    params: dict[str, float] = {}
     if run == 0 or rng is None:
-        return sigma, omega
+        return sigma, omega, params
     if level.initial_angle_deg:
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         angle = np.radians(rng.uniform(0.0, level.initial_angle_deg))
         sigma = rotate_attitude(sigma, axis, angle)
+        params.update(zip(INITIAL_ROTATION, (axis * angle).tolist()))
     if level.initial_rate_deg_s:
         r = np.radians(level.initial_rate_deg_s)
-        omega = omega + rng.uniform(-r, r, size=3)
-    return sigma, omega
+        offset = rng.uniform(-r, r, size=3)
+        omega = omega + offset
+        params.update(zip(INITIAL_RATE, offset.tolist()))
+    return sigma, omega, params
 
 
 def sample_run(
@@ -254,12 +400,24 @@ def sample_run(
     The inertia is :func:`sample_inertia`'s, bit for bit; the initial state is
     :func:`sample_initial_state`'s from the same stream after it.
     """
+    I, redraws, sigma, omega, _ = sample_run_parameters(nominal, level, seed, run, sigma0, omega0_rad_s)
+    return I, redraws, sigma, omega
+
+
+def sample_run_parameters(
+    nominal: np.ndarray, level: Level, seed: int, run: int, sigma0: np.ndarray, omega0_rad_s: np.ndarray
+) -> tuple[np.ndarray, int, np.ndarray, np.ndarray, dict[str, float]]:
+    """:func:`sample_run` and the run's point of the set: every :data:`DISPERSION_COLUMNS` entry
+    (:func:`run_parameters`), from which :func:`inertia_from_parameters` and
+    :func:`initial_state_from_parameters` rebuild the inertia and the initial state."""
     if run == 0:
-        I, redraws, rng = np.array(nominal, dtype=float), 0, None
+        I, redraws, rng, drawn = np.array(nominal, dtype=float), 0, None, None
     else:
         if seed < 0:
             raise ValueError(f"seed must be non-negative, got {seed}")  # as SeedSequence says
         rng = _reseeded_rng(seed, level.name, run)
-        I, redraws = _physical_draw(np.asarray(nominal, dtype=float), level, rng)
-    sigma, omega = sample_initial_state(sigma0, omega0_rad_s, level, run, rng)
-    return I, redraws, sigma, omega
+        I, redraws, drawn = _physical_draw(np.asarray(nominal, dtype=float), level, rng)
+    sigma, omega, ic = _initial_draw(sigma0, omega0_rad_s, level, run, rng)
+    if drawn is not None:
+        drawn |= ic
+    return I, redraws, sigma, omega, run_parameters(level, drawn)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from sdre_cli.study.config import Level, StudyConfig
-from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run
+from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run_parameters
 from sdre_cli.study.executors import Executor
 from sdre_cli.study.kernel import ensure_kernel
 from sdre_cli.study.simulate import Controller, RunResult, Scenario
@@ -143,11 +143,12 @@ def plan_tasks(cfg: StudyConfig, done: Container[tuple[str, str, str, int]] = ()
 def run_one(
     context: StudyContext, case: str, controller: str, level: str, run: int, keep: bool | None = None
 ) -> tuple[dict, RunResult]:
-    """One run of a scenario: draw its inertia (and initial state), simulate; its row and result
-    (with the trajectory only when the run keeps it, :meth:`StudyContext.keeps`, or ``keep``)."""
+    """One run of a scenario: draw its inertia (and initial state), simulate; its row (with the
+    draw's ``disp_`` parameters) and result (with the trajectory only when the run keeps it,
+    :meth:`StudyContext.keeps`, or ``keep``)."""
     lv = context.levels[level]
     scenario = context.scenario
-    I_t, redraws, sigma0, omega0 = sample_run(
+    I_t, redraws, sigma0, omega0, params = sample_run_parameters(
         context.nominal_inertia, lv, context.seed, run, scenario.sigma0, scenario.omega0_rad_s
     )
     if lv.has_initial_dispersion and run > 0:
@@ -168,6 +169,7 @@ def run_one(
     row.update({name: entries[i][j] for name, (i, j) in INERTIA_ENTRIES})
     row.update(res.metrics)
     row.update(n_steps=res.n_steps, n_rejected=res.n_rejected)
+    row.update(params)
     return row, res
 
 
