@@ -17,7 +17,6 @@ For a notebook (the README has this example; a test runs it)::
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +67,7 @@ from sdre_cli.storage.schema import (
 from sdre_cli.storage.staging import BatchWriter, StudyStaging
 from sdre_cli.storage.tables import (
     content_hash,
+    copy_table,
     find_table,
     load_matching_table,
     table_path,
@@ -161,7 +161,7 @@ def obtain_tables(
         if reused[key]:
             src = find_table(reuse_from, case.name, spec.name)
             if src.resolve() != dst.resolve():
-                shutil.copyfile(src, dst)  # keeps its provenance
+                copy_table(src, dst)  # keeps its provenance
         else:
             write_table(dst, tables[key], cfg, case, spec)
     return tables

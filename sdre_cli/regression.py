@@ -35,7 +35,7 @@ from sdre_cli.storage.results import (
 from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
 from sdre_cli.storage.tables import find_table, read_table
 from sdre_cli.study.config import StudyConfig
-from sdre_cli.study.dispersion import INERTIA_ENTRIES
+from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
 
 
 @dataclass(frozen=True)
@@ -59,11 +59,13 @@ TOLERANCES: dict[str, Tolerance] = {
     "care_residual": Tolerance(atol=1e-9),
     "closed_loop_max_real": Tolerance(atol=1e-12, rtol=1e-9),
     **{c: Tolerance(atol=1e-12) for c, _ in INERTIA_ENTRIES},  # kg m^2
+    **{c: Tolerance(atol=1e-12) for c in DISPERSION_COLUMNS},  # 1, rad, rad/s: the draw's parameters
     "max_torque_Nm": Tolerance(atol=1e-9),  # N m
     "max_torque_norm_Nm": Tolerance(atol=1e-9),  # N m
     "settling_time_s": Tolerance(atol=0.5),  # s
     "final_angle_deg": Tolerance(atol=1e-4),  # deg
     "effort_Nms": Tolerance(atol=1e-9, rtol=1e-6),  # N m s
+    "rms_torque_Nm": Tolerance(atol=1e-9, rtol=1e-6),  # N m, a quadrature as the effort
     "cost_J": Tolerance(atol=1e-9, rtol=1e-6),
     "max_command_torque_Nm": Tolerance(atol=1e-9),  # N m
     "saturated_fraction": Tolerance(atol=1e-12),
@@ -208,7 +210,8 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
                 )
             )
     # Columns a reader filled into an older golden file were not stored: not compared.
-    metric_cols = [c for c, _ in INERTIA_ENTRIES] + [m for m in METRIC_UNITS if m not in meta.get("filled_columns", ())]
+    filled = meta.get("filled_columns", ())
+    metric_cols = [c for c, _ in INERTIA_ENTRIES] + [m for m in (*METRIC_UNITS, *DISPERSION_COLUMNS) if m not in filled]
     for (c, x, lv), g in old_runs.groupby(["case", "controller", "level"], sort=False):
         where = f"{c}/{x}/{lv}"
         d, n = _compare_columns(where, g, new_runs.loc[g.index], metric_cols, run_col="run")

@@ -18,6 +18,7 @@ from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.pipeline import open_study, rerun_run, run_study
 from sdre_cli.storage.results import read_runs, read_trajectories, trajectory_dataset
+from sdre_cli.storage.schema import SCHEMA_VERSION
 from sdre_cli.storage.staging import KILLED, STUDY_STAGING
 from sdre_cli.study.config import load_config, parse_config
 from sdre_cli.study.resources import ResourceError, check_resources
@@ -106,7 +107,7 @@ def crossed(tmp_path_factory):
 
 def test_every_case_runs_with_every_controller_on_paired_spacecraft(crossed):
     runs, meta = read_runs(crossed)
-    assert meta["schema_version"] == 4
+    assert meta["schema_version"] == SCHEMA_VERSION == 5
     pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
     assert pairs == [("case1", "sdre-table"), ("case1", "lqr"), ("case2", "sdre-table"), ("case2", "lqr")]
     inertia = ["Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz"]

@@ -267,7 +267,7 @@ def test_off_grid_fraction(paper_cfg, paper_tables):
 
 
 def test_new_metrics_are_run_columns():
-    assert SCHEMA_VERSION == 4
+    assert SCHEMA_VERSION == 5
     for name in FILLED_BEFORE_V3:
         assert name in METRIC_UNITS
 

@@ -14,6 +14,7 @@ from sdre_cli.pipeline import run_study
 from sdre_cli.storage.parquet import read_parquet, write_parquet
 from sdre_cli.storage.results import read_runs, read_trajectories
 from sdre_cli.storage.schema import RUN_COLUMNS, TABLE_COLUMNS, TRAJECTORY_COLUMNS
+from sdre_cli.storage.tables import copy_table, read_table
 from sdre_cli.study.config import parse_config
 from sdre_cli.study.dispersion import (
     DISPERSION_COLUMNS,
@@ -239,3 +240,18 @@ def test_the_set_centre_is_the_nominal_exactly(paper_cfg):
     scaled = dict.fromkeys(parameter_names(lv), 0.0) | {"disp_factor_1": 0.1, "disp_factor_2": -0.05}
     expected = V @ np.diag(J * [1.1, 0.95, 1.0]) @ V.T
     np.testing.assert_allclose(inertia_from_parameters(paper_cfg.inertia, lv, scaled), expected, rtol=0, atol=1e-13)
+
+
+def test_a_reused_table_of_an_older_sdre_gets_its_units(study, tmp_path):
+    """A stored table without units (schema version <= 4) copied into a study gains them; its data
+    and content hash are the stored ones."""
+    _, out, _ = study
+    src = next((out / "tables").glob("*.parquet"))
+    table, meta = read_parquet(src)
+    bare = pa.Table.from_arrays(table.columns, schema=pa.schema([f.remove_metadata() for f in table.schema]))
+    write_parquet(tmp_path / "old.parquet", bare, meta)
+    assert all(u is None for u in _stored_units(tmp_path / "old.parquet").values())
+    copy_table(tmp_path / "old.parquet", tmp_path / "new.parquet")
+    assert _stored_units(tmp_path / "new.parquet") == TABLE_COLUMNS
+    (a, meta_a), (b, meta_b) = read_table(tmp_path / "old.parquet"), read_table(tmp_path / "new.parquet")
+    assert meta_a == meta_b and np.array_equal(a.gains, b.gains) and np.array_equal(a.p_min_eig, b.p_min_eig)

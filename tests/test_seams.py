@@ -68,7 +68,7 @@ def test_runs_record_their_controller(tmp_path):
     assert set(runs["status"]) == {"ok"}
     assert nominal.loc["case2", "cost_J"] > 0
     _, meta = read_runs(tmp_path / "s")
-    assert meta["schema_version"] == SCHEMA_VERSION == 4
+    assert meta["schema_version"] == SCHEMA_VERSION == 5
 
 
 def test_version_1_files_read_as_sdre_table(tmp_path):
@@ -90,7 +90,7 @@ def test_unknown_schema_version_is_refused_by_name(tmp_path):
     table, meta = read_parquet(GOLDEN / "runs.parquet")
     write_parquet(tmp_path / "runs.parquet", table, {**meta, "schema_version": 7})
     (tmp_path / "trajectories").mkdir()
-    with pytest.raises(StorageError, match=r"schema version 7 is not one this sdre reads \(1, 2, 3, 4\)"):
+    with pytest.raises(StorageError, match=r"schema version 7 is not one this sdre reads \(1, 2, 3, 4, 5\)"):
         read_runs(tmp_path)
 
 

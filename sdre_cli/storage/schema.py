@@ -9,10 +9,17 @@ Version 4 crosses cases with controllers: trajectories are partitioned
 ``case=/controller=/level=`` (before: ``case=/level=``, all ``sdre-table``), gain
 tables are ``tables/<case>--<controller>.parquet`` (before: ``tables/<case>.parquet``),
 and the provenance records which trajectories were kept (``trajectories``).
+Version 5 puts every column's unit in the files (below), renames ``effort_Ns`` to
+``effort_Nms`` (:data:`RENAMED_BEFORE_V5`; it was in N m s all along), stores ``reason`` as null
+for an ok run (was ``""``), and adds the metric ``rms_torque_Nm`` and the ``disp_`` columns, each
+run's point of its level's uncertainty set (:data:`~sdre_cli.study.dispersion.DISPERSION_COLUMNS`).
 Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the runs
 of a version 1 or 2 file they fill the missing metrics (:data:`FILLED_BEFORE_V3`):
 ``max_command_torque_Nm = max_torque_Nm`` (there was no actuator clip),
-``saturated_fraction = 0.0`` (no limit) and ``off_grid_fraction = NaN`` (unknown).
+``saturated_fraction = 0.0`` (no limit) and ``off_grid_fraction = NaN`` (unknown). In the runs
+of a version 1 to 4 file they rename ``effort_Ns``, read an ok run's ``reason`` ``""`` as null, and
+fill ``rms_torque_Nm`` and the ``disp_`` columns with NaN (unknown, :data:`FILLED_BEFORE_V5`); the
+filled columns are listed under ``filled_columns`` of the provenance the reader returns.
 
 Units. Every column's unit is declared here (:data:`RUN_COLUMNS`, :data:`TRAJECTORY_COLUMNS`,
 :data:`TABLE_COLUMNS`) and nowhere else, and every file sdre writes carries it in its Arrow
@@ -33,10 +40,10 @@ from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Schema version of the files this sdre writes."""
 
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 """Schema versions this sdre reads."""
 
 DEFAULT_CONTROLLER = "sdre-table"

@@ -14,6 +14,7 @@ what the table depends on), a content hash and the package version.
 from __future__ import annotations
 
 import hashlib
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import pyarrow as pa
 from sdre_cli.core.gain_table import AXES, GAIN_COLUMNS, GainTable
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import provenance, read_parquet, require_columns, write_parquet
-from sdre_cli.storage.schema import DEFAULT_CONTROLLER, TABLE_COLUMNS, with_units
+from sdre_cli.storage.schema import DEFAULT_CONTROLLER, TABLE_COLUMNS, UNIT_KEY, with_units
 from sdre_cli.study.config import Case, ControllerSpec, StudyConfig
 
 
@@ -110,6 +111,17 @@ def read_table(path: Path) -> tuple[GainTable, dict]:
     if content_hash(table) != meta.get("content_hash"):
         raise StorageError(f"{path}: content does not match its recorded hash (modified or corrupt)")
     return table, meta
+
+
+def copy_table(src: Path, dst: Path) -> None:
+    """Copy the table file ``src`` (read by :func:`read_table`) to ``dst``, keeping its
+    provenance. A file written before the files carried units (schema version 4 and older) gets
+    them; its data, and so its content hash, stay as they are."""
+    arrow, meta = read_parquet(src)
+    if all(UNIT_KEY in (f.metadata or {}) for f in arrow.schema if TABLE_COLUMNS.get(f.name)):
+        shutil.copyfile(src, dst)
+    else:
+        write_parquet(dst, with_units(arrow, TABLE_COLUMNS), meta)
 
 
 def load_matching_table(
