@@ -203,9 +203,9 @@ def test_advance_runs_once_per_accepted_step_and_sample(paper_cfg, sim, truncate
     runs = _probe_run(paper_cfg, **sim)
     if truncate:
         # One attempt short of the whole run: it fails with the step limit after its rejections.
-        _, _, _, _, n_steps, n_rejected = runs[ADVANCE_PROBE][0]
+        _, _, _, _, _, n_steps, n_rejected = runs[ADVANCE_PROBE][0]
         runs = _probe_run(paper_cfg, **sim, max_steps=n_steps + n_rejected - 1)
-    (status, t_end, J, E, n_steps, n_rejected), state, samples = runs[ADVANCE_PROBE]
+    (status, t_end, J, E, E2, n_steps, n_rejected), state, samples = runs[ADVANCE_PROBE]
     emitted = int(np.isfinite(samples.tau[:, 0]).sum())
     assert n_rejected > 0  # there were rejected steps to leave out
     assert state[0] == n_steps + emitted
@@ -218,6 +218,6 @@ def test_advance_runs_once_per_accepted_step_and_sample(paper_cfg, sim, truncate
     # The probe changes nothing else: bit for bit the constant-gain run.
     ref_result, ref_state, ref_samples = runs[CONSTANT_GAIN]
     assert ref_state.size == 0
-    assert ref_result == (status, t_end, J, E, n_steps, n_rejected)
+    assert ref_result == (status, t_end, J, E, E2, n_steps, n_rejected)
     for a, b in zip(ref_samples, samples):
         np.testing.assert_array_equal(a, b)

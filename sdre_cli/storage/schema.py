@@ -160,14 +160,6 @@ def with_units(table: pa.Table, units: dict[str, str | None]) -> pa.Table:
     return pa.Table.from_arrays(table.columns, schema=pa.schema(fields, metadata=table.schema.metadata))
 
 
-def field_units(schema: pa.Schema) -> dict[str, str | None]:
-    """Each field's unit as a file stores it (None: no ``unit`` key)."""
-    return {
-        f.name: (f.metadata or {}).get(UNIT_KEY, b"").decode() if UNIT_KEY in (f.metadata or {}) else None
-        for f in schema
-    }
-
-
 def check_version(meta: dict[str, Any], path: object) -> int:
     """The schema version of a file's provenance (1 when absent).
 
