@@ -31,8 +31,9 @@ TRAJECTORY_COLUMNS = 11
 TRAJECTORY_BYTES_PER_SAMPLE = TRAJECTORY_COLUMNS * 8
 """Uncompressed bytes of one trajectory row (every column counted as 8 bytes): 88."""
 
-RUN_ROW_DISK_BYTES = 256
-"""Uncompressed bytes of one row of ``runs.parquet``: about 30 columns of 8 bytes."""
+RUN_ROW_DISK_BYTES = 352
+"""Uncompressed bytes of one row of ``runs.parquet``: 43 columns (schema version 5), 38 of them
+numbers of 8 bytes (measured: 348 bytes of Arrow columns per row)."""
 
 TABLE_FILE_BYTES_PER_POINT = 27 * 8
 """Uncompressed bytes of one row of a gain-table file: 6 coordinates, 18 gains, 3 checks (float64)."""
@@ -66,9 +67,9 @@ TABLE_HELD_BYTES_PER_POINT = 320
 """Memory of a built gain table, per grid point: the 3x6 gains (144 B), the interpolation kernel's
 contiguous copy of them (144 B) and three validation figures (24 B)."""
 
-RUN_ROW_MEMORY_BYTES = 2_500
-"""Memory of one run's row in the main process: a dict of about 30 entries (1.2 kB), its float
-objects (0.5 kB) and its share of the final DataFrame."""
+RUN_ROW_MEMORY_BYTES = 3_000
+"""Memory of one run's row in the main process: a dict of 43 entries with its float objects
+(measured 2.25 kB with tracemalloc, schema version 5) and its share of the final DataFrame."""
 
 WORKER_BASE_BYTES = 150 * 2**20
 """Memory of one worker process before any task: Python, numpy, numba, pyarrow and the compiled
