@@ -17,7 +17,6 @@ For a notebook (the README has this example; a test runs it)::
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,10 +56,18 @@ from sdre_cli.storage.results import (
     study_provenance,
     trajectory_dataset,
 )
-from sdre_cli.storage.schema import DEFAULT_CONTROLLER, version_before_controllers
+from sdre_cli.storage.schema import (
+    DEFAULT_CONTROLLER,
+    RUN_COLUMNS,
+    RUN_SCHEMA,
+    TRAJECTORY_COLUMNS,
+    version_before_controllers,
+    with_units,
+)
 from sdre_cli.storage.staging import BatchWriter, StudyStaging
 from sdre_cli.storage.tables import (
     content_hash,
+    copy_table,
     find_table,
     load_matching_table,
     table_path,
@@ -154,7 +161,7 @@ def obtain_tables(
         if reused[key]:
             src = find_table(reuse_from, case.name, spec.name)
             if src.resolve() != dst.resolve():
-                shutil.copyfile(src, dst)  # keeps its provenance
+                copy_table(src, dst)  # keeps its provenance
         else:
             write_table(dst, tables[key], cfg, case, spec)
     return tables
@@ -303,7 +310,8 @@ def run_study(
                 runs_df = staging.rows(order)
                 write_parquet(
                     staging.path / RUNS_FILE,
-                    pa.Table.from_pandas(runs_df, preserve_index=False),
+                    # The schema keeps ``reason`` text when every run is ok (all null).
+                    with_units(pa.Table.from_pandas(runs_df, schema=RUN_SCHEMA, preserve_index=False), RUN_COLUMNS),
                     study_provenance(cfg, table_hashes, "runs", document=cfg.document, overrides=overrides),
                     durable=True,
                 )
@@ -483,7 +491,7 @@ def rerun_run(
             run=run,
         )
         with storage_errors(out), claimed_file(out, "rerun", "--out") as tmp:
-            write_parquet_to(tmp, pa.table(cols), meta)
+            write_parquet_to(tmp, with_units(pa.table(cols), TRAJECTORY_COLUMNS), meta)
     return row, out
 
 

@@ -156,7 +156,7 @@ def _runs(n_slow):
         rows.append(
             dict(case="c", controller="k", level="x", run=r, status="ok", max_torque_Nm=0.01, settling_time_s=slow)
         )
-    return pd.DataFrame(rows).assign(effort_Ns=1.0, reason="")
+    return pd.DataFrame(rows).assign(effort_Nms=1.0, reason=None)
 
 
 def test_console_summary_prints_the_verdict_of_every_requirement():

@@ -66,8 +66,8 @@ def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
         "settling_time_s_p50": "settling p50 [s]",
         "settling_time_s_p95": "settling p95 [s]",
         "settling_time_s_max": "settling max [s]",
-        "effort_Ns_p50": "effort p50 [N m s]",
-        "effort_Ns_p95": "effort p95 [N m s]",
+        "effort_Nms_p50": "effort p50 [N m s]",
+        "effort_Nms_p95": "effort p95 [N m s]",
     }
     if "missing" not in summary.columns:
         del cols["missing"]

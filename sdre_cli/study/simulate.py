@@ -134,8 +134,8 @@ class RunResult:
         Applied torque (N m): after the actuator clip, the torque the plant felt.
     status : str
         ``"ok"`` or ``"failed"``.
-    reason : str
-        Why a run failed ("" when ok).
+    reason : str or None
+        Why a run failed (None when ok: stored as a null).
     metrics : dict
         See :mod:`sdre_cli.core.metrics`.
     n_steps, n_rejected : int
@@ -152,7 +152,7 @@ class RunResult:
     omega_e: np.ndarray | None
     tau: np.ndarray | None
     status: str
-    reason: str
+    reason: str | None
     metrics: dict = field(default_factory=dict)
     n_steps: int = 0
     n_rejected: int = 0
@@ -246,7 +246,7 @@ def simulate_closed_loop(
         scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
     )
     law_state = initial_law_state(law)
-    status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
+    status, t_end, cost, effort, torque_square, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
         plant,
         law,
@@ -262,12 +262,12 @@ def simulate_closed_loop(
     if status == STATUS_OK and not ok:
         status = STATUS_NONFINITE
     if ok:
-        reason = ""
+        reason = None
     elif status == STATUS_LAW_FAILED and law.kind == ONLINE_SDRE:
         reason = f"online SDRE: CARE did not converge at t={law_state[ONLINE_FAIL_TIME]:.6g} s"
     else:
         reason = f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-    values = run_metrics(metrics, t, sigma, effort, cost)
+    values = run_metrics(metrics, t, sigma, effort, cost, torque_square, t_end)
     if not ok:
         values["settling_time_s"] = float("nan")
     if not keep_trajectory:
