@@ -21,14 +21,21 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from collections.abc import Callable, Container, Iterator
+from collections.abc import Callable, Container, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from sdre_cli.study.config import Level, StudyConfig
-from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run_parameters
+from sdre_cli.study.dispersion import (
+    INERTIA_ENTRIES,
+    inertia_from_parameters,
+    initial_state_from_parameters,
+    parameter_names,
+    run_parameters,
+    sample_run_parameters,
+)
 from sdre_cli.study.executors import Executor
 from sdre_cli.study.kernel import ensure_kernel
 from sdre_cli.study.simulate import Controller, RunResult, Scenario
@@ -151,11 +158,44 @@ def run_one(
     I_t, redraws, sigma0, omega0, params = sample_run_parameters(
         context.nominal_inertia, lv, context.seed, run, scenario.sigma0, scenario.omega0_rad_s
     )
-    if lv.has_initial_dispersion and run > 0:
+    keep = context.keeps(run) if keep is None else keep
+    return _simulate_row(context, case, controller, level, run, I_t, redraws, sigma0, omega0, params, keep)
+
+
+def run_point(
+    context: StudyContext, case: str, controller: str, level: str, params: Mapping[str, float], keep: bool = False
+) -> tuple[dict, RunResult]:
+    """One run at the point ``params`` (``disp_`` name -> value) of ``level``'s uncertainty set
+    (:func:`~sdre_cli.study.dispersion.inertia_from_parameters`,
+    :func:`~sdre_cli.study.dispersion.initial_state_from_parameters`), not a drawn one: the row
+    (``run`` -1, ``redraws`` 0) and result of :func:`run_one`. Rebuilt from the same ``params``, a
+    run is the same bit for bit (``sdre worstcase`` and ``sdre rerun``)."""
+    lv = context.levels[level]
+    scenario = context.scenario
+    full = run_parameters(lv, {name: float(params[name]) for name in parameter_names(lv)})
+    I_t = inertia_from_parameters(context.nominal_inertia, lv, full)
+    sigma0, omega0 = initial_state_from_parameters(scenario.sigma0, scenario.omega0_rad_s, lv, full)
+    return _simulate_row(context, case, controller, level, -1, I_t, 0, sigma0, omega0, full, keep, perturbed=True)
+
+
+def _simulate_row(
+    context: StudyContext,
+    case: str,
+    controller: str,
+    level: str,
+    run: int,
+    I_t: np.ndarray,
+    redraws: int,
+    sigma0: np.ndarray,
+    omega0: np.ndarray,
+    params: dict[str, float],
+    keep: bool,
+    perturbed: bool = False,
+) -> tuple[dict, RunResult]:
+    scenario = context.scenario
+    if context.levels[level].has_initial_dispersion and (run > 0 or perturbed):
         scenario = dataclasses.replace(scenario, sigma0=sigma0, omega0_rad_s=omega0)
-    res = context.controllers[(case, controller)].simulate(
-        scenario, I_t, keep_trajectory=context.keeps(run) if keep is None else keep
-    )
+    res = context.controllers[(case, controller)].simulate(scenario, I_t, keep_trajectory=keep)
     row = {
         "case": case,
         "controller": controller,
