@@ -346,13 +346,124 @@ def montecarlo(
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {workers}")
 
 
+@app.command("worstcase", cls=Command)
+@_guarded
+def worstcase(
+    config: Path = typer.Argument(..., metavar="CONFIG", help="Study config (YAML) with a montecarlo section."),
+    metric: str = typer.Option(
+        ...,
+        "--metric",
+        metavar="METRIC",
+        help="What to maximise: settling_time_s, final_angle_deg, cost_J, rms_torque_Nm or requirement_margin.",
+    ),
+    case: Optional[str] = typer.Option(None, "--case", metavar="C", show_default="every case", help="Case name."),
+    controller: Optional[str] = typer.Option(
+        None, "--controller", metavar="X", show_default="every controller", help="Controller name."
+    ),
+    level: Optional[str] = typer.Option(
+        None, "--level", metavar="L", show_default="every level", help="Uncertainty level name."
+    ),
+    budget: int = typer.Option(
+        2000, "--budget", metavar="N", help="Closed-loop runs per search (differential evolution and polish)."
+    ),
+    jobs: Optional[int] = typer.Option(None, "--jobs", metavar="N", show_default="all usable cores", help="Workers."),
+    backend: str = typer.Option(
+        "loky", "--backend", metavar="serial|loky|dask", help="Where the runs go: this process, local processes, Dask."
+    ),
+    scheduler: Optional[str] = typer.Option(
+        None, "--scheduler", metavar="ADDR", show_default="a local cluster", help="Dask scheduler address."
+    ),
+    out: Optional[Path] = typer.Option(
+        None, "--out", metavar="DIR", show_default="results/<study name>/worstcase", help="Worst-case directory."
+    ),
+    study: Optional[Path] = typer.Option(
+        None,
+        "--study",
+        metavar="DIR",
+        show_default="none",
+        help="A study of the config whose Monte Carlo maximum of each level is shown beside the worst case.",
+    ),
+) -> None:
+    """Search each level's uncertainty set for the spacecraft that maximises METRIC; write DIR/worstcase.parquet."""
+    from sdre_cli.study.config import load_config
+    from sdre_cli.study.executors import check_backend, make_executor
+    from sdre_cli.study.montecarlo import warm_up
+    from sdre_cli.study.resources import capped_jobs
+    from sdre_cli.study.worstcase import MIN_BUDGET, check_metric
+
+    t0 = time.perf_counter()
+    check_backend(backend)
+    check_metric(metric)
+    if isinstance(budget, bool) or budget < MIN_BUDGET:
+        raise UsageError(f"--budget: must be at least {MIN_BUDGET}, got {budget}")
+    n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
+    cfg = load_config(config)
+    from sdre_cli.pipeline import check_worstcase_target, open_study, run_worstcase, worstcase_scenarios
+
+    scenarios = worstcase_scenarios(cfg, case, controller, level)
+    out_dir = out if out is not None else Path("results") / cfg.name / "worstcase"
+    runs = None
+    if study is not None:
+        runs = open_study(study).runs
+    check_worstcase_target(out_dir)
+    _check_resources(cfg, None, n_jobs, "simulate")
+    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
+    _say(f"{len(scenarios)} search(es) of {metric}, at most {budget:,} runs each")
+    if warning:
+        _say(f"warning: {warning}")
+    if scheduler is None:
+        _load_kernel()
+    else:
+        _say_cache_warning()
+    with Progress() as progress:
+        progress.start(len(scenarios) * budget, 0)
+        found = run_worstcase(
+            cfg,
+            out_dir,
+            metric,
+            scenarios,
+            budget,
+            executor,
+            reuse_from=study,
+            say=_say,
+            progress=progress.advance,
+        )
+    print(worstcase_text(found, runs, cfg.requirements))
+    used = int(found["runs_used"].sum())
+    _say(f"wrote {len(found)} worst case(s) to {out_dir} ({used:,} runs) in {time.perf_counter() - t0:.2f} s")
+
+
+def worstcase_text(found, runs, requirements) -> str:
+    """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given."""
+    from sdre_cli.study.worstcase import metric_values
+
+    head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
+    if runs is not None:
+        head.insert(5, "Monte Carlo max (runs)")
+    rows = []
+    for r in found.itertuples(index=False):
+        line = [r.case, r.controller, r.level, r.metric, fmt_value(r.value, ".6g"), f"{r.runs_used:,}"]
+        line.append("yes" if r.meets_requirements else "no")
+        if runs is not None:
+            g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
+            mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"
+            line.insert(5, mc if len(g) else "not in the study")
+        rows.append(line)
+    return text_table(head, rows)
+
+
 @app.command("rerun", cls=Command)
 @_guarded
 def rerun(
-    study_dir: Path = typer.Argument(..., metavar="DIR", help="Study directory written by `sdre montecarlo`."),
+    study_dir: Path = typer.Argument(
+        ..., metavar="DIR", help="Study directory (`sdre montecarlo`) or worst-case directory (`sdre worstcase`)."
+    ),
     case: str = typer.Option(..., "--case", metavar="C", help="Case name."),
     level: str = typer.Option(..., "--level", metavar="L", help="Uncertainty level name."),
-    run: int = typer.Option(..., "--run", metavar="K", help="Run number (0: nominal)."),
+    run: Optional[int] = typer.Option(None, "--run", metavar="K", help="Run number of a study (0: nominal)."),
+    metric: Optional[str] = typer.Option(
+        None, "--metric", metavar="M", help="The searched metric of a worst case (a worst-case DIR)."
+    ),
     controller: Optional[str] = typer.Option(
         None, "--controller", metavar="X", show_default="the study's only one", help="Controller name."
     ),
@@ -364,13 +475,17 @@ def rerun(
         help="Write the run's trajectory here (Parquet).",
     ),
 ) -> None:
-    """Rebuild one run of a study from its stored provenance (config, master seed, gain tables); print its metrics."""
+    """Rebuild one run of a study, or one worst case, from its stored provenance (config, master seed or
+    the worst case's point of the set, gain tables); print its metrics."""
     from sdre_cli.core.metrics import METRIC_UNITS
     from sdre_cli.pipeline import rerun_run
 
-    row, path = rerun_run(study_dir, case, level, run, controller, out, say=_say)
+    if (run is None) == (metric is None):
+        raise UsageError("--run or --metric: name one (--run K of a study, --metric M of a worst-case directory)")
+    row, path = rerun_run(study_dir, case, level, run, controller, out, say=_say, metric=metric)
     rows = [[m, fmt_value(row[m], ".6g"), u] for m, u in METRIC_UNITS.items()]
-    where = f"{row['case']}/{row['controller']}/{row['level']} run {row['run']}"
+    which = f"run {row['run']}" if metric is None else f"worst case of {metric}"
+    where = f"{row['case']}/{row['controller']}/{row['level']} {which}"
     print(f"{where}: {row['status']} {row['reason'] or ''}".rstrip())
     print(text_table(["metric", "value", "unit"], rows))
     if path is not None:

@@ -74,6 +74,7 @@ from sdre_cli.storage.tables import (
     write_table,
 )
 from sdre_cli.storage.validate import missing_runs
+from sdre_cli.storage.worstcase import WORSTCASE_FILE, WORSTCASE_KIND, read_worstcase
 from sdre_cli.study.config import StudyConfig, load_config, parse_config, short_repr, with_overrides
 from sdre_cli.study.executors import Executor, make_executor
 from sdre_cli.study.montecarlo import (
@@ -82,6 +83,7 @@ from sdre_cli.study.montecarlo import (
     execute,
     make_context,
     run_one,
+    run_point,
     trajectory_columns,
     warm_up,
 )
@@ -411,50 +413,69 @@ def _stored_table_hashes(out_dir: Path) -> dict | None:
     return hashes
 
 
-def rerun_run(
-    study_dir: Path,
-    case: str,
-    level: str,
-    run: int,
-    controller: str | None = None,
-    out: Path | None = None,
-    say: Callable[[str], None] = _quiet,
-) -> tuple[dict, Path | None]:
-    """Rebuild one run of a study from its stored provenance (``sdre rerun``).
-
-    The config (with the ``--runs``/``--trajectories`` overrides it ran with) and the master
-    seed come from ``runs.parquet``, the gain tables from ``tables/``; both are checked against
-    their recorded hashes. Returns the run's row (metrics) and, when ``out`` is given, writes its
-    trajectory there: the same columns and values, bit for bit, as the study stores (or would
-    store) for it.
-
-    Raises
-    ------
-    StorageError
-        When the study lacks what a rerun needs, or its files do not match their hashes.
-    ConfigError
-        When the case, level, controller or run is not one of the study's.
-    """
-    study_dir = Path(study_dir)
+def _stored_config(study_dir: Path) -> tuple[StudyConfig, dict, Path, pd.DataFrame | None]:
+    """The config a result ran with, rebuilt from its provenance and checked against its hash; its
+    provenance, the file it came from, and, for a worst-case directory, its rows (else None)."""
     if commit_pending(study_dir):
         raise StorageError(f"{study_dir}: {CUT_COMMIT}")
-    _, meta = read_runs(study_dir)
-    runs_file = study_dir / RUNS_FILE
+    worst = None
+    if owner_kind(study_dir) == WORSTCASE_KIND:
+        worst, meta = read_worstcase(study_dir)
+        source = study_dir / WORSTCASE_FILE
+    else:
+        _, meta = read_runs(study_dir)
+        source = study_dir / RUNS_FILE
     if not isinstance(meta.get("document"), dict):
-        raise StorageError(
-            f"{runs_file}: holds no stored config (written by an older sdre); rerun the study to get one"
-        )
-    cfg = parse_config(meta["document"], f"{runs_file} (stored config)")
+        raise StorageError(f"{source}: holds no stored config (written by an older sdre); rerun the study to get one")
+    cfg = parse_config(meta["document"], f"{source} (stored config)")
     overrides = meta.get("overrides") or {}
     if not isinstance(overrides, dict) or set(overrides) - {"runs", "trajectories"}:
-        raise StorageError(f"{runs_file}: sdre metadata: overrides: must map runs and trajectories, got {overrides!r}")
+        raise StorageError(f"{source}: sdre metadata: overrides: must map runs and trajectories, got {overrides!r}")
     cfg = with_overrides(cfg, **overrides)
     if cfg.config_hash != meta.get("config_hash"):
         written = meta.get("package_version")
         why = f" (written by sdre {written}, this is {__version__})" if written != __version__ else ""
         raise StorageError(
-            f"{runs_file}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')}{why}"
+            f"{source}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')}{why}"
         )
+    return cfg, meta, source, worst
+
+
+def rerun_run(
+    study_dir: Path,
+    case: str,
+    level: str,
+    run: int | None,
+    controller: str | None = None,
+    out: Path | None = None,
+    say: Callable[[str], None] = _quiet,
+    metric: str | None = None,
+) -> tuple[dict, Path | None]:
+    """Rebuild one run of a study, or one worst case of a ``sdre worstcase`` directory, from its
+    stored provenance (``sdre rerun``).
+
+    The config (with the ``--runs``/``--trajectories`` overrides it ran with) and the master
+    seed come from ``runs.parquet`` (``worstcase.parquet``), the gain tables from ``tables/``; both
+    are checked against their recorded hashes. A study's run is named by ``run``, a worst case by
+    ``metric`` (its point of the set is the row's ``disp_`` columns). Returns the run's row
+    (metrics) and, when ``out`` is given, writes its trajectory there: the same columns and values,
+    bit for bit, as the study stores (or would store) for it, or as the search ran.
+
+    Raises
+    ------
+    StorageError
+        When the directory lacks what a rerun needs, or its files do not match their hashes.
+    ConfigError
+        When the case, level, controller, run or metric is not one of the directory's.
+    """
+    study_dir = Path(study_dir)
+    cfg, meta, source, worst = _stored_config(study_dir)
+    if worst is None and metric is not None:
+        raise ConfigError(f"--metric: {study_dir} is a study, not a worst-case directory; name a run with --run")
+    if worst is not None and metric is None:
+        raise ConfigError(f"--run: {study_dir} holds worst cases, not a study's runs; name one with --metric")
+    if worst is None and run is None:
+        raise ConfigError("--run: name the run to rebuild (0: nominal)")
     cases = [c.name for c in cfg.cases]
     if case not in cases:
         raise ConfigError(f"--case: {short_repr(case)} is not one of the study's ({', '.join(cases)})")
@@ -469,7 +490,7 @@ def rerun_run(
     levels = [lv.name for lv in cfg.montecarlo.levels]
     if level not in levels:
         raise ConfigError(f"--level: {short_repr(level)} is not one of the study's ({', '.join(levels)})")
-    if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run <= cfg.montecarlo.runs:
+    if worst is None and (isinstance(run, bool) or not isinstance(run, int) or not 0 <= run <= cfg.montecarlo.runs):
         raise ConfigError(f"--run: must be within 0..{cfg.montecarlo.runs}, got {short_repr(run)}")
     spec = specs[controller]
     table = None
@@ -477,22 +498,151 @@ def rerun_run(
         key = f"{case}--{controller}" if not version_before_controllers(meta) else case
         table = study_table(study_dir, key, meta["table_hashes"].get(key))
     context = make_context(cfg, {(case, controller): make_controller(spec.kind, table, cfg.inertia, case_obj)})
-    row, res = run_one(context, case, controller, level, run, keep=out is not None)
+    which: dict = {"run": run}
+    if worst is None:
+        row, res = run_one(context, case, controller, level, run, keep=out is not None)
+    else:
+        hit = worst[(worst["case"] == case) & (worst["controller"] == controller) & (worst["level"] == level)]
+        found = hit[hit["metric"] == metric]
+        if found.empty:
+            have = ", ".join(hit["metric"]) or "none"
+            raise ConfigError(f"--metric: {source} has no worst case of {short_repr(metric)} for it (it has: {have})")
+        stored = found.iloc[0].to_dict()
+        row, res = run_point(context, case, controller, level, stored, keep=out is not None)
+        row["metric"] = which["metric"] = metric
+        which = {"metric": metric}
     if out is not None:
         out = Path(out)
-        cols = trajectory_columns([(run, res)], context.trajectory_stride)
+        cols = trajectory_columns([(row["run"], res)], context.trajectory_stride)
         meta = provenance(
-            kind="rerun",
-            study=cfg.name,
-            config_hash=cfg.config_hash,
-            case=case,
-            controller=controller,
-            level=level,
-            run=run,
+            kind="rerun", study=cfg.name, config_hash=cfg.config_hash, case=case, controller=controller, level=level
         )
+        meta.update(which)
         with storage_errors(out), claimed_file(out, "rerun", "--out") as tmp:
             write_parquet_to(tmp, with_units(pa.table(cols), TRAJECTORY_COLUMNS), meta)
     return row, out
+
+
+Scenario3 = tuple[str, str, str]
+"""(case, controller, level)."""
+
+
+def worstcase_scenarios(
+    cfg: StudyConfig, case: str | None = None, controller: str | None = None, level: str | None = None
+) -> list[Scenario3]:
+    """The (case, controller, level) triples of ``cfg`` that ``sdre worstcase`` searches: every one,
+    or those of the named case, controller and level.
+
+    Raises
+    ------
+    ConfigError
+        One line when the config has no ``montecarlo`` levels, or a name is not one of the config's.
+    """
+    if cfg.montecarlo is None:
+        raise ConfigError(f"{cfg.source}: montecarlo: section is required (its levels are the sets searched)")
+    cases = [c.name for c in cfg.cases]
+    if case is not None and case not in cases:
+        raise ConfigError(f"--case: {short_repr(case)} is not one of the config's ({', '.join(cases)})")
+    names = list(dict.fromkeys(s.name for _, s in cfg.scenario_pairs()))
+    if controller is not None and controller not in names:
+        raise ConfigError(f"--controller: {short_repr(controller)} is not one of the config's ({', '.join(names)})")
+    levels = [lv.name for lv in cfg.montecarlo.levels]
+    if level is not None and level not in levels:
+        raise ConfigError(f"--level: {short_repr(level)} is not one of the config's ({', '.join(levels)})")
+    out = [
+        (c.name, s.name, lv)
+        for c, s in cfg.scenario_pairs()
+        if case in (None, c.name) and controller in (None, s.name)
+        for lv in levels
+        if level in (None, lv)
+    ]
+    if not out:
+        raise ConfigError(f"--controller: case {case} does not run {controller}")
+    return out
+
+
+def check_worstcase_target(out_dir: Path) -> None:
+    """Refuse, before any worker starts, an ``--out`` that ``sdre worstcase`` may not write
+    (not new, not empty and not a worst-case directory of sdre's, or not creatable)."""
+    check_target(Path(out_dir), (WORSTCASE_KIND,), "worst-case result")
+    check_creatable(Path(out_dir))
+
+
+def run_worstcase(
+    cfg: StudyConfig,
+    out_dir: Path,
+    metric: str,
+    scenarios: list[Scenario3],
+    budget: int,
+    executor: Executor,
+    reuse_from: Path | None = None,
+    say: Callable[[str], None] = _quiet,
+    progress: Callable[[int], None] | None = None,
+) -> pd.DataFrame:
+    """Search every scenario's set for its worst case of ``metric`` and commit ``out_dir/worstcase.parquet``
+    with the gain tables (:mod:`sdre_cli.study.worstcase`, :mod:`sdre_cli.storage.worstcase`).
+
+    The study context goes to the workers once per search (every generation's batch carries only
+    its points). Rows of a previous result in ``out_dir`` of the same config and tables for other
+    (case, controller, level, metric) are kept; a result of another config is replaced. Returns the
+    new rows. ``executor`` is closed when the searches end.
+
+    Raises
+    ------
+    StorageError
+        When ``out_dir`` is not new or sdre's own worst-case directory, is in use, or cannot be written.
+    """
+    import pandas as pd
+
+    from sdre_cli.storage.worstcase import KEY, WORSTCASE_COLUMNS, write_worstcase
+    from sdre_cli.study.worstcase import check_metric, search
+
+    check_metric(metric)
+    out_dir = Path(out_dir)
+    try:
+        with claimed(out_dir, (WORSTCASE_KIND,), "worst-case result"), storage_errors(out_dir):
+            staging = staging_dir(out_dir)
+            try:
+                tables = obtain_tables(cfg, reuse_from if reuse_from is not None else out_dir, staging, say)
+                table_hashes = {f"{c}--{x}": content_hash(t) for (c, x), t in tables.items()}
+                context = make_context(cfg, study_controllers(cfg, tables))
+                rows = []
+                with executor:
+                    for case, controller, level in scenarios:
+                        found = search(
+                            context, case, controller, level, metric, cfg.requirements, budget, executor, progress
+                        )
+                        rows.append({**found.row, "metric": metric, "value": found.value, "runs_used": found.runs_used})
+                new = pd.DataFrame(rows, columns=list(WORSTCASE_COLUMNS))
+                table = new
+                if (out_dir / WORSTCASE_FILE).is_file():
+                    old, meta = read_worstcase(out_dir)
+                    if meta.get("config_hash") == cfg.config_hash and meta.get("table_hashes") == table_hashes:
+                        keys = set(new[list(KEY)].itertuples(index=False, name=None))
+                        kept = old[[k not in keys for k in old[list(KEY)].itertuples(index=False, name=None)]]
+                        table = pd.concat([kept, new], ignore_index=True) if len(kept) else new
+                        if len(kept):
+                            say(f"kept {len(kept)} worst case(s) of other searches stored in {out_dir}")
+                    else:
+                        say(f"{out_dir}: its worst cases are of another config or tables: replaced")
+                meta = study_provenance(
+                    cfg, table_hashes, WORSTCASE_KIND, document=cfg.document, overrides={}, budget=budget
+                )
+                write_worstcase(staging / WORSTCASE_FILE, table, meta)
+                commit_entries(
+                    out_dir,
+                    staging,
+                    _staged_files(staging, "tables") + [WORSTCASE_FILE],
+                    last=WORSTCASE_FILE,
+                    replace=owned_entries(out_dir),
+                    marker={"kind": WORSTCASE_KIND, "study": cfg.name, "config_hash": cfg.config_hash},
+                    make=["tables"],
+                )
+            finally:
+                remove(staging)
+    finally:
+        executor.close()
+    return new
 
 
 @dataclass(frozen=True)

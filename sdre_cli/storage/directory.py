@@ -79,7 +79,7 @@ __all__ = [
     "write_marker",
 ]
 
-DATA_ENTRIES = ("runs.parquet", "tables", "trajectories", STUDY_STAGING, MARKER, LOCK, JOURNAL)
+DATA_ENTRIES = ("runs.parquet", "worstcase.parquet", "tables", "trajectories", STUDY_STAGING, MARKER, LOCK, JOURNAL)
 """What of a study (or golden) directory is its data: no other result may be written inside it."""
 
 CUT_COMMIT = (

@@ -25,8 +25,8 @@ JOURNAL = ".sdre-commit.json"
 """The journal of a commit under way (:func:`sdre_cli.storage.directory.commit_entries`)."""
 STUDY_STAGING = ".study-staging"
 """The staging directory of a study being written (:mod:`sdre_cli.storage.staging`)."""
-KINDS = ("study", "report", "golden")
-"""Kinds of directory the tool writes."""
+KINDS = ("study", "report", "golden", "worstcase")
+"""Kinds of directory the tool writes (``worstcase``: the worst cases of ``sdre worstcase``)."""
 
 STAGING_NAME = re.compile(r"^\.(?:[A-Za-z0-9_.-]+[.-])?staging-\d+$")
 """Staging directories of a process (``.staging-<pid>``, ``.tables-staging-<pid>``, ``.report.staging-<pid>``)."""
