@@ -54,6 +54,15 @@ BASE: dict[str, dict[str, object]] = {
     "rerun": {"study_dir": "S", "case": CASE, "level": LEVEL, "run": "1", "out": "new/run.parquet"},
     "report": {"study_dir": "S", "out": "new/report-out"},
     "regress": {"golden": "new/golden-out", "config": "cfg.yaml", "update": True},
+    "worstcase": {
+        "config": "cfg.yaml",
+        "metric": "final_angle_deg",
+        "budget": "10",
+        "jobs": "1",
+        "backend": "serial",
+        "out": "new/worstcase-out",
+        "study": "S",
+    },
 }
 """A complete, valid invocation of every command that takes a path."""
 
@@ -222,12 +231,12 @@ def _changes(before: dict, after: dict) -> list[str]:
 
 def test_every_path_argument_is_in_the_matrix():
     params = path_parameters()
-    assert len(params) >= 12  # build-table, simulate, montecarlo, rerun, report, regress: two each
+    assert len(params) >= 15  # build-table, simulate, montecarlo, rerun, report, regress: two each; worstcase three
     missing = [(c, p) for c, p, _ in params if c not in BASE or p not in BASE[c]]
     assert not missing, f"add these to BASE (a valid invocation) so the matrix covers them: {missing}"
 
 
-@pytest.mark.parametrize("command", ["build-table", "montecarlo", "rerun", "report", "regress"])
+@pytest.mark.parametrize("command", ["build-table", "montecarlo", "rerun", "report", "regress", "worstcase"])
 def test_the_writers_refuse_every_hostile_out(template, tmp_path, command):
     """Where a command writes (its --out, or --golden for regress --update), every target of the
     matrix is refused: none is new, and none is sdre's own for that purpose, except a user

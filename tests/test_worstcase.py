@@ -1,0 +1,244 @@
+"""sdre worstcase: the search stays in the set, is reproducible, and its worst case reruns bit for bit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import reference as ref
+import yaml
+from scipy.integrate import solve_ivp
+from scipy.spatial.transform import Rotation
+from test_montecarlo import small_config
+from typer.testing import CliRunner
+
+from sdre_cli.cli import app
+from sdre_cli.core.inertia import is_physical
+from sdre_cli.pipeline import rerun_run, run_worstcase, study_controllers, study_tables, worstcase_scenarios
+from sdre_cli.storage.worstcase import WORSTCASE_COLUMNS, read_worstcase
+from sdre_cli.study.config import parse_config
+from sdre_cli.study.executors import LokyExecutor, SerialExecutor
+from sdre_cli.study.montecarlo import make_context
+from sdre_cli.study.simulate import Scenario
+from sdre_cli.study.worstcase import METRICS, SearchSpace, requirement_margin, search
+
+CASE, CONTROLLER, LEVEL = "case2", "sdre-table", "20pct"
+BUDGET = 24
+
+
+def _doc() -> dict:
+    d = small_config(runs=4, step=5.0, horizon=150.0)
+    d["name"] = "wc"
+    d["cases"] = [c for c in d["cases"] if c["name"] == CASE]
+    d["requirements"] = {"torque_limit_Nm": 0.1, "settling_time_max_s": 120.0, "final_angle_max_deg": 2.0}
+    return d
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return parse_config(_doc(), "wc.yaml")
+
+
+@pytest.fixture(scope="module")
+def context(cfg):
+    tables, _ = study_tables(cfg, None)
+    return make_context(cfg, study_controllers(cfg, tables))
+
+
+@pytest.fixture(scope="module")
+def stored(cfg, tmp_path_factory):
+    """A worst-case directory holding the final_angle_deg and requirement_margin searches."""
+    out = tmp_path_factory.mktemp("wc") / "worst"
+    scenarios = worstcase_scenarios(cfg, CASE, CONTROLLER, LEVEL)
+    for metric in ("final_angle_deg", "requirement_margin"):
+        run_worstcase(cfg, out, metric, scenarios, BUDGET, SerialExecutor())
+    return out
+
+
+class Counting(SerialExecutor):
+    """Counts the closed-loop runs made through it (rows returned)."""
+
+    def __init__(self):
+        self.runs = 0
+
+    def map_unordered(self, fn, items):
+        for result in super().map_unordered(fn, items):
+            self.runs += len(result[1])
+            yield result
+
+
+def test_same_result_for_one_and_two_jobs(context, cfg):
+    serial = search(context, CASE, CONTROLLER, LEVEL, "final_angle_deg", cfg.requirements, BUDGET, SerialExecutor())
+    with LokyExecutor(2) as loky:
+        parallel = search(context, CASE, CONTROLLER, LEVEL, "final_angle_deg", cfg.requirements, BUDGET, loky)
+    assert parallel.value == serial.value
+    a, b = pd.Series(serial.row), pd.Series(parallel.row)
+    pd.testing.assert_series_equal(a, b)  # every metric, inertia entry and parameter, bit for bit
+    # Another metric is another search, seeded apart: another point.
+    cost = search(context, CASE, CONTROLLER, LEVEL, "cost_J", cfg.requirements, BUDGET, SerialExecutor())
+    assert cost.row["disp_factor_1"] != serial.row["disp_factor_1"]
+
+
+@pytest.mark.parametrize("budget", [10, 17, 31])
+def test_budget_is_never_exceeded(context, cfg, budget):
+    counting = Counting()
+    found = search(context, CASE, CONTROLLER, LEVEL, "cost_J", cfg.requirements, budget, counting)
+    assert counting.runs == found.runs_used <= budget
+    # This set holds only physical inertias (moments within 20 % of nearly equal ones), so every
+    # point is a run, and the polish's step does not shrink to its floor within such a budget.
+    assert found.runs_used == budget
+
+
+def test_the_worst_case_lies_in_the_set_and_is_physical(stored, cfg):
+    rows, _ = read_worstcase(stored)
+    level = next(lv for lv in cfg.montecarlo.levels if lv.name == LEVEL)
+    p, a = level.percent / 100, math.radians(level.axis_angle_deg)
+    J, V = np.linalg.eigh(cfg.inertia)
+    for row in rows.to_dict("records"):
+        d = np.array([row[f"disp_factor_{k}"] for k in (1, 2, 3)])
+        rot = np.array([row[f"disp_rot_{k}"] for k in (1, 2, 3)])
+        assert np.all(np.abs(d) <= p) and np.linalg.norm(rot) <= a * (1 + 1e-15)
+        assert math.isnan(row["disp_factor_Ixx"]) and math.isnan(row["disp_ic_rot_1"])
+        # The stored inertia, rebuilt independently: axes turned by scipy's rotation vector.
+        W = Rotation.from_rotvec(rot).as_matrix() @ V
+        I = W @ np.diag(J * (1 + d)) @ W.T
+        stored_I = np.array(
+            [
+                [row["Ixx"], row["Ixy"], row["Ixz"]],
+                [row["Ixy"], row["Iyy"], row["Iyz"]],
+                [row["Ixz"], row["Iyz"], row["Izz"]],
+            ]
+        )
+        np.testing.assert_allclose(stored_I, I, rtol=0, atol=1e-12)
+        assert is_physical(stored_I)
+        assert row["runs_used"] == BUDGET
+
+
+def test_stored_rows_and_their_values(stored, cfg):
+    rows, meta = read_worstcase(stored)
+    assert list(rows.columns) == list(WORSTCASE_COLUMNS)
+    assert sorted(rows["metric"]) == ["final_angle_deg", "requirement_margin"]  # the second search kept the first
+    assert meta["kind"] == "worstcase" and meta["seed"] == cfg.montecarlo.seed
+    units = {f.name: (f.metadata or {}).get(b"unit") for f in pq.read_schema(stored / "worstcase.parquet")}
+    assert units["final_angle_deg"] == b"deg" and units["disp_rot_1"] == b"rad" and units["Ixx"] == b"kg m^2"
+    req = cfg.requirements
+    for row in rows.to_dict("records"):
+        # requirement_margin by hand: the largest violation over its limit.
+        settle = row["settling_time_s"] if not math.isnan(row["settling_time_s"]) else math.inf
+        margin = max(
+            (row["max_torque_Nm"] - req.torque_limit_Nm) / req.torque_limit_Nm,
+            (settle - req.settling_time_max_s) / req.settling_time_max_s,
+            (row["final_angle_deg"] - req.final_angle_max_deg) / req.final_angle_max_deg,
+        )
+        assert row["requirement_margin"] == pytest.approx(margin, rel=1e-15)
+        assert row["meets_requirements"] == (margin <= 0)
+        assert row["value"] == row[row["metric"]]
+
+
+def test_requirement_margin_counts_never_settling_and_failed_runs_as_inf(cfg):
+    runs = pd.DataFrame(
+        {
+            "status": ["ok", "ok", "failed"],
+            "max_torque_Nm": [0.05, 0.05, 0.05],
+            "settling_time_s": [60.0, math.nan, 60.0],
+            "final_angle_deg": [3.0, 0.1, 0.1],
+        }
+    )
+    np.testing.assert_array_equal(requirement_margin(runs, cfg.requirements), [0.5, math.inf, math.inf])
+
+
+def test_ball_parameterisation_covers_the_ball(cfg):
+    level = next(lv for lv in cfg.montecarlo.levels if lv.name == LEVEL)
+    space = SearchSpace.of(level)
+    a = math.radians(level.axis_angle_deg)
+    corner = space.parameters(np.concatenate([[0.2, -0.2, 0.0], [1.0, 1.0, 1.0]]))
+    assert math.hypot(*(corner[f"disp_rot_{k}"] for k in (1, 2, 3))) == pytest.approx(a, rel=1e-15)
+    face = space.parameters([0, 0, 0, 0.0, -0.5, 0.0])
+    assert [face[f"disp_rot_{k}"] for k in (1, 2, 3)] == pytest.approx([0.0, -0.5 * a, 0.0], rel=1e-15)
+    assert space.parameters(np.zeros(6))["disp_rot_1"] == 0.0
+
+
+def test_rerun_rebuilds_the_worst_case_bit_for_bit(stored, cfg, context, tmp_path):
+    rows, _ = read_worstcase(stored)
+    want = rows[rows["metric"] == "final_angle_deg"].iloc[0]
+    row, path = rerun_run(stored, CASE, LEVEL, None, CONTROLLER, tmp_path / "t.parquet", metric="final_angle_deg")
+    for m in METRICS:
+        if m != "requirement_margin":
+            assert row[m] == want[m] or (math.isnan(row[m]) and math.isnan(want[m])), m
+    traj = pq.read_table(path).to_pandas()
+    # The same run, bit for bit: the controller on the stored inertia, straight from the file's numbers.
+    I = np.array(
+        [
+            [want["Ixx"], want["Ixy"], want["Ixz"]],
+            [want["Ixy"], want["Iyy"], want["Iyz"]],
+            [want["Ixz"], want["Iyz"], want["Izz"]],
+        ]
+    )
+    res = context.controllers[(CASE, CONTROLLER)].simulate(Scenario.from_config(cfg), I, keep_trajectory=True)
+    np.testing.assert_array_equal(traj[["sigma_1", "sigma_2", "sigma_3"]].to_numpy(), res.sigma)
+    np.testing.assert_array_equal(traj[["tau_1", "tau_2", "tau_3"]].to_numpy(), res.tau)
+    assert res.metrics["final_angle_deg"] == want["final_angle_deg"]
+    # An independent integration: scipy DOP853 on the readable reference equations, the table's gain.
+    scenario = Scenario.from_config(cfg)
+    case = cfg.case(CASE)
+    table = context.controllers[(CASE, CONTROLLER)].table
+    n = scenario.mean_motion_rad_s
+    t = traj["t"].to_numpy()
+    sol = solve_ivp(
+        lambda tt, y: ref.closed_loop(y, table, cfg.inertia, I, n, case.q1, case.q2, case.r)[0],
+        (0, t[-1]),
+        np.concatenate([scenario.sigma0, scenario.omega0_rad_s, [0.0, 0.0]]),
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-14,
+        t_eval=t,
+    )
+    assert np.abs(traj[["sigma_1", "sigma_2", "sigma_3"]].to_numpy() - sol.y[:3].T).max() < 1e-6
+
+
+def _cli(args, cwd):
+    import os
+
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        return CliRunner().invoke(app, args, catch_exceptions=False)
+    finally:
+        os.chdir(old)
+
+
+@pytest.mark.parametrize(
+    "args, line",
+    [
+        (
+            ["--metric", "max_torque_Nm"],
+            "error: --metric: 'max_torque_Nm' is not one of settling_time_s, final_angle_deg, cost_J",
+        ),
+        (["--metric", "cost_J", "--budget", "3"], "error: --budget: must be at least 10, got 3"),
+        (
+            ["--metric", "cost_J", "--level", "99pct"],
+            "error: --level: '99pct' is not one of the config's (10pct, 20pct)",
+        ),
+        (["--metric", "cost_J", "--case", "case9"], "error: --case: 'case9' is not one of the config's (case2)"),
+    ],
+)
+def test_bad_input_is_one_line(tmp_path, args, line):
+    (tmp_path / "wc.yaml").write_text(yaml.safe_dump(_doc()))
+    result = _cli(["worstcase", "wc.yaml", *args, "--backend", "serial"], tmp_path)
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()]
+    assert result.stderr.startswith(line), result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wc.yaml"]  # nothing written
+
+
+def test_rerun_names_the_worst_case_by_metric(stored, tmp_path):
+    result = _cli(["rerun", str(stored), "--case", CASE, "--level", LEVEL, "--run", "1"], tmp_path)
+    assert result.exit_code == 2 and "error: --run: " in result.stderr and "--metric" in result.stderr
+    result = _cli(["rerun", str(stored), "--case", CASE, "--level", LEVEL, "--metric", "cost_J"], tmp_path)
+    assert result.exit_code == 2
+    assert "no worst case of 'cost_J'" in result.stderr and "final_angle_deg, requirement_margin" in result.stderr
+    result = _cli(["rerun", str(stored), "--case", CASE, "--level", LEVEL, "--metric", "final_angle_deg"], tmp_path)
+    assert result.exit_code == 0 and "worst case of final_angle_deg: ok" in result.stdout
