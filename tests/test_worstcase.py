@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
@@ -20,7 +21,7 @@ from sdre_cli.core.inertia import is_physical
 from sdre_cli.pipeline import rerun_run, run_worstcase, study_controllers, study_tables, worstcase_scenarios
 from sdre_cli.storage.worstcase import WORSTCASE_COLUMNS, read_worstcase
 from sdre_cli.study.config import parse_config
-from sdre_cli.study.executors import LokyExecutor, SerialExecutor
+from sdre_cli.study.executors import DaskExecutor, LokyExecutor, SerialExecutor
 from sdre_cli.study.montecarlo import make_context
 from sdre_cli.study.simulate import Scenario
 from sdre_cli.study.worstcase import METRICS, SearchSpace, requirement_margin, search
@@ -242,3 +243,24 @@ def test_rerun_names_the_worst_case_by_metric(stored, tmp_path):
     assert "no worst case of 'cost_J'" in result.stderr and "final_angle_deg, requirement_margin" in result.stderr
     result = _cli(["rerun", str(stored), "--case", CASE, "--level", LEVEL, "--metric", "final_angle_deg"], tmp_path)
     assert result.exit_code == 0 and "worst case of final_angle_deg: ok" in result.stdout
+
+
+needs_dask = pytest.mark.skipif(
+    importlib.util.find_spec("distributed") is None, reason="dask.distributed is not installed (sdre-cli[dask])"
+)
+
+
+@needs_dask
+def test_dask_gets_the_same_worst_case_and_the_context_once(context, cfg, monkeypatch):
+    """Two Dask workers find what one process finds, and the search ships its context (the worker
+    plugin holding the controllers) once, not once per generation."""
+    serial = search(context, CASE, CONTROLLER, LEVEL, "final_angle_deg", cfg.requirements, BUDGET, SerialExecutor())
+    with DaskExecutor(2) as dask:
+        registered = []
+        register = dask.client.register_plugin
+        monkeypatch.setattr(
+            dask.client, "register_plugin", lambda plugin, name: registered.append(name) or register(plugin, name=name)
+        )
+        found = search(context, CASE, CONTROLLER, LEVEL, "final_angle_deg", cfg.requirements, BUDGET, dask)
+    pd.testing.assert_series_equal(pd.Series(found.row), pd.Series(serial.row))
+    assert len(registered) == 1

@@ -24,7 +24,8 @@ and the same wheels (numpy, scipy, numba, llvmlite) wherever a task runs: a
 worker on another CPU architecture or with other library builds may round
 differently.
 
-A new executor is one more class with the same three methods.
+A new executor is one more class with the same four methods (:meth:`Executor.session` ships ``fn``
+once for many maps: the generations of a worst-case search).
 """
 
 from __future__ import annotations
@@ -75,6 +76,10 @@ class BackendError(SdreError):
     """An executor cannot be made: an unknown backend, Dask not installed, or a scheduler out of reach."""
 
 
+Mapper = Callable[[Iterable[Any]], Iterator[Any]]
+"""What an executor's :meth:`Executor.session` yields: ``run(items)``, the results in completion order."""
+
+
 class Executor(Protocol):
     """Runs ``fn`` over items; the seam behind which serial, loky or cluster execution sits."""
 
@@ -90,6 +95,12 @@ class Executor(Protocol):
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         """Yield ``fn(item)`` for each item, in completion order."""
+        ...
+
+    def session(self, fn: Callable[[Any], Any]) -> contextlib.AbstractContextManager[Mapper]:
+        """``fn`` shipped to the workers once, for many maps: the context yields ``run(items)``,
+        which is ``map_unordered(fn, items)`` without shipping ``fn`` again (a search's
+        generations, :mod:`sdre_cli.study.worstcase`)."""
         ...
 
 
@@ -118,6 +129,10 @@ class SerialExecutor:
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         for item in items:
             yield fn(item)
+
+    @contextlib.contextmanager
+    def session(self, fn: Callable[[Any], Any]) -> Iterator[Mapper]:
+        yield functools.partial(self.map_unordered, fn)
 
 
 LOKY_TRACKER_QUIET = "ignore:resource_tracker:UserWarning:joblib.externals.loky.backend.resource_tracker"
@@ -211,10 +226,17 @@ class LokyExecutor:
         self._pool.shutdown(wait=True, kill_workers=True)
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        with self.session(fn) as run:
+            yield from run(items)
+
+    @contextlib.contextmanager
+    def session(self, fn: Callable[[Any], Any]) -> Iterator[Mapper]:
         # fn carries the study's shared context (gain tables: up to tens of MB): pickled once
         # here, and unpickled once per worker (_call_cached), not once per task.
         payload = pickle.dumps(fn, protocol=pickle.HIGHEST_PROTOCOL)
-        digest = hashlib.sha256(payload).hexdigest()
+        yield functools.partial(self._map, hashlib.sha256(payload).hexdigest(), payload)
+
+    def _map(self, digest: str, payload: bytes, items: Iterable[Any]) -> Iterator[Any]:
         it = iter(items)
         # The tasks queue behind the warm-ups at once (the pool hands out calls in order), so that
         # a worker that is warm starts its first task while another still loads the kernel; a
@@ -522,6 +544,13 @@ class DaskExecutor:
         Exception
             The first exception ``fn`` raised on a worker (the rest of the map is cancelled).
         """
+        with self.session(fn) as run:
+            yield from run(items)
+
+    @contextlib.contextmanager
+    def session(self, fn: Callable[[Any], Any]) -> Iterator[Mapper]:
+        """``fn`` installed on every worker once (a worker plugin), for every map of the block;
+        each task of them carries only its item. Raises as :meth:`map_unordered`."""
         distributed = _import_distributed()
         from distributed.protocol.pickle import dumps
 
@@ -533,32 +562,47 @@ class DaskExecutor:
         # Watches the warm-up too: a worker that leaves before its warm-up ends leaves it waiting.
         # mine.copy() is one C call: safe beside the map's own changes to the set.
         watch = WorkerWatch(client, self._wait_s, lambda: client.cancel([*warming, *mine.copy()]))
+        name = f"sdre-fn-{uuid.uuid4().hex}"
+        registered = False
         try:
-            yield from self._map(distributed, client, dumps(fn), items, warming, mine, watch)
+            self._finish_warm_up(warming, watch)
+            try:
+                warm = dumps(self._warm_up) if self._warm_up is not None else None
+                client.register_plugin(_shipped_fn_plugin()(dumps(fn), warm), name=name)
+                registered = True
+            except ImportError as exc:
+                raise _worker_import_error(exc) from None
+            yield functools.partial(self._map, distributed, client, name, itertools.count(), mine, watch)
         finally:
+            # Whether the maps ended, failed, or their caller stopped (Ctrl-C): nothing of them may keep running.
+            with contextlib.suppress(Exception):
+                if mine:
+                    client.cancel(list(mine))
+                if registered:
+                    client.unregister_worker_plugin(name)
+            self._outstanding -= mine
             watch.stop()
 
     def _map(
-        self, distributed: Any, client: Any, payload: bytes, items: Iterable[Any], warming: list, mine: set, watch: Any
+        self,
+        distributed: Any,
+        client: Any,
+        name: str,
+        counter: Iterator[int],
+        mine: set,
+        watch: Any,
+        items: Iterable[Any],
     ) -> Iterator[Any]:
-        """:meth:`map_unordered` under ``watch``; ``mine`` holds this map's futures not yet handed back."""
-        from distributed.protocol.pickle import dumps
-
-        self._finish_warm_up(warming, watch)
-        name = f"sdre-fn-{uuid.uuid4().hex}"
-        try:
-            warm = dumps(self._warm_up) if self._warm_up is not None else None
-            client.register_plugin(_shipped_fn_plugin()(payload, warm), name=name)
-        except ImportError as exc:
-            raise _worker_import_error(exc) from None
+        """One map of a :meth:`session` under ``watch``; ``mine`` holds the session's futures not yet handed back."""
         it = iter(items)
-        counter = itertools.count()
         finished = distributed.as_completed(loop=client.loop, with_results=True, raise_errors=True)
+        ours: set = set()
 
         def submit(n: int) -> None:
             for item in itertools.islice(it, n):
                 f = client.submit(_call_shipped, name, item, key=f"{name}-{next(counter)}")
                 mine.add(f)
+                ours.add(f)
                 self._outstanding.add(f)
                 finished.add(f)
 
@@ -576,19 +620,20 @@ class DaskExecutor:
                 if future.status == "cancelled":  # not by this map: by the watch, or by the cluster
                     raise self._cancelled_error(watch.starved)
                 mine.discard(future)
+                ours.discard(future)
                 self._outstanding.discard(future)
                 del future  # the result is here: let the worker forget it
                 if time.monotonic() - self._limit_at > DASK_LIMIT_REFRESH_S:
                     self._limit, self._limit_at = self._in_flight_limit(), time.monotonic()
-                submit(max(0, self._limit - len(mine)))  # keep the workers busy while the caller takes the result
+                submit(max(0, self._limit - len(ours)))  # keep the workers busy while the caller takes the result
                 yield result
         finally:
-            # Whether the map ended, failed, or its caller stopped (Ctrl-C): nothing of it may keep running.
+            # A map its caller left early (an error, Ctrl-C) leaves nothing running.
             with contextlib.suppress(Exception):
-                if mine:
-                    client.cancel(list(mine))
-                client.unregister_worker_plugin(name)
-            self._outstanding -= mine
+                if ours:
+                    client.cancel(list(ours))
+            mine.difference_update(ours)
+            self._outstanding -= ours
 
 
 def make_executor(
@@ -652,8 +697,22 @@ def map_ordered(
     on_done: Callable[[Any], None] | None = None,
 ) -> list[Any]:
     """``[fn(item) for item in items]``, run on ``executor``; ``on_done(result)`` as each one finishes."""
+    return ordered(functools.partial(executor.map_unordered, functools.partial(_indexed, fn)), items, on_done)
+
+
+@contextlib.contextmanager
+def ordered_session(executor: Executor, fn: Callable[[Any], Any]) -> Iterator[Callable[[Iterable[Any]], list[Any]]]:
+    """An :meth:`Executor.session` of ``fn`` whose maps return ``[fn(item) for item in items]`` in order."""
+    with executor.session(functools.partial(_indexed, fn)) as run:
+        yield functools.partial(ordered, run)
+
+
+def ordered(
+    run: Callable[[Iterable[Any]], Iterator[Any]], items: Iterable[Any], on_done: Callable[[Any], None] | None = None
+) -> list[Any]:
+    """The results of ``run(enumerate(items))`` (pairs ``(i, result)``, any order) in item order."""
     done = {}
-    for i, result in executor.map_unordered(functools.partial(_indexed, fn), enumerate(items)):
+    for i, result in run(enumerate(items)):
         done[i] = result
         if on_done is not None:
             on_done(result)

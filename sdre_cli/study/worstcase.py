@@ -66,7 +66,7 @@ from sdre_cli.study.dispersion import (
     inertia_from_parameters,
     parameter_names,
 )
-from sdre_cli.study.executors import Executor, map_ordered
+from sdre_cli.study.executors import Executor, ordered_session
 from sdre_cli.study.montecarlo import StudyContext, run_point
 from sdre_cli.study.summary import requirement_flags
 
@@ -266,7 +266,6 @@ def search(
     lv = context.levels[level]
     space = SearchSpace.of(lv)
     nominal = context.nominal_inertia
-    fn = functools.partial(run_points, context=context)
     seen: list[tuple[float, dict]] = []  # (value, row) of every run, in evaluation order
     spent = {"points": 0, "runs": 0}
     chunks = max(1, executor.jobs)
@@ -284,7 +283,7 @@ def search(
                 PointBatch(case, controller, level, tuple(todo[i : i + size]), space.names)
                 for i in range(0, len(todo), size)
             ]
-            rows = [r for batch_rows in map_ordered(executor, fn, batches) for r in batch_rows]
+            rows = [r for batch_rows in run_batches(batches) for r in batch_rows]
         spent["points"] += len(xs)
         spent["runs"] += len(rows)
         values = metric_values(pd.DataFrame(rows), metric, requirements) if rows else np.array([])
@@ -299,13 +298,15 @@ def search(
             progress(len(xs))
         return out
 
-    if space.dim == 0:  # a 0 % level: its set is the nominal spacecraft
-        evaluate(np.zeros((1, 0)))
-    else:
-        if budget < MIN_BUDGET:
-            raise ConfigError(f"--budget: must be at least {MIN_BUDGET}, got {budget}")
-        _differential_evolution(space, evaluate, budget, search_rng(context.seed, case, controller, level, metric))
-        _polish(space, evaluate, seen, budget, spent)
+    if space.dim and budget < MIN_BUDGET:
+        raise ConfigError(f"--budget: must be at least {MIN_BUDGET}, got {budget}")
+    # The context goes to the workers once for the whole search; each batch carries only its points.
+    with ordered_session(executor, functools.partial(run_points, context=context)) as run_batches:
+        if space.dim == 0:  # a 0 % level: its set is the nominal spacecraft
+            evaluate(np.zeros((1, 0)))
+        else:
+            _differential_evolution(space, evaluate, budget, search_rng(context.seed, case, controller, level, metric))
+            _polish(space, evaluate, seen, budget, spent)
     if not seen:
         raise ConfigError(f"montecarlo.levels: level {level!r}: no point of its set tried has a physical inertia")
     value, row = max(seen, key=lambda vr: vr[0])  # the first of equal values: evaluation order decides
