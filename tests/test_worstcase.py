@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 
@@ -20,9 +21,10 @@ from sdre_cli.cli import app
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.pipeline import rerun_run, run_worstcase, study_controllers, study_tables, worstcase_scenarios
 from sdre_cli.storage.worstcase import WORSTCASE_COLUMNS, read_worstcase
-from sdre_cli.study.config import parse_config
+from sdre_cli.study.config import Level, parse_config
+from sdre_cli.study.dispersion import INITIAL_RATE, INITIAL_ROTATION, parameter_names
 from sdre_cli.study.executors import DaskExecutor, LokyExecutor, SerialExecutor
-from sdre_cli.study.montecarlo import make_context
+from sdre_cli.study.montecarlo import make_context, run_point
 from sdre_cli.study.simulate import Scenario
 from sdre_cli.study.worstcase import METRICS, SearchSpace, requirement_margin, search
 
@@ -264,3 +266,52 @@ def test_dask_gets_the_same_worst_case_and_the_context_once(context, cfg, monkey
         found = search(context, CASE, CONTROLLER, LEVEL, "final_angle_deg", cfg.requirements, BUDGET, dask)
     pd.testing.assert_series_equal(pd.Series(found.row), pd.Series(serial.row))
     assert len(registered) == 1
+
+
+@pytest.mark.parametrize(
+    "level",
+    [
+        Level("e", "elementwise", 30.0, 0.0, initial_angle_deg=20.0, initial_rate_deg_s=0.5),
+        Level("p", "principal", 10.0, 5.0, initial_rate_deg_s=0.2),
+        Level("z", "principal", 0.0, 0.0),
+    ],
+    ids=["elementwise-with-initial-state", "principal-with-rates", "zero"],
+)
+def test_every_point_of_the_box_lies_in_the_set(level):
+    space = SearchSpace.of(level)
+    p, b, r = (
+        level.percent / 100,
+        math.radians(level.initial_angle_deg or 0),
+        math.radians(level.initial_rate_deg_s or 0),
+    )
+    assert space.names == parameter_names(level)
+    assert space.dim == (0 if level.name == "z" else len(space.names))
+    rng = np.random.default_rng(3)
+    for u in rng.uniform(size=(200, space.dim)):
+        params = space.parameters(space.lower + u * (space.upper - space.lower))
+        assert set(params) == set(space.names)
+        for name, v in params.items():
+            if "factor" in name:
+                assert abs(v) <= p
+            elif name in INITIAL_RATE:
+                assert abs(v) <= r
+        if level.initial_angle_deg:
+            assert np.linalg.norm([params[c] for c in INITIAL_ROTATION]) <= b * (1 + 1e-15)
+
+
+def test_a_level_with_an_initial_dispersion_searches_it(context, cfg):
+    level = Level("ic", "principal", 10.0, 5.0, initial_angle_deg=30.0)
+    ctx = dataclasses.replace(context, levels={**context.levels, "ic": level})
+    found = search(ctx, CASE, CONTROLLER, "ic", "settling_time_s", cfg.requirements, 20, SerialExecutor())
+    assert found.runs_used == 20
+    rot = [found.row[c] for c in INITIAL_ROTATION]
+    assert 0 < np.linalg.norm(rot) <= math.radians(30.0) * (1 + 1e-15)
+    # The found run is the one at that point: run again through the public seam, same metrics.
+    row, _ = run_point(ctx, CASE, CONTROLLER, "ic", found.row)
+    np.testing.assert_equal([row[m] for m in METRICS if m in row], [found.row[m] for m in METRICS if m in row])
+    assert math.isnan(found.row["settling_time_s"]) and found.value == math.inf  # never settles: the worst
+    # A 0 % level is the nominal spacecraft: one run, the nominal run's value.
+    zero = Level("z", "principal", 0.0, 0.0)
+    ctx0 = dataclasses.replace(context, levels={**context.levels, "z": zero})
+    nominal = search(ctx0, CASE, CONTROLLER, "z", "cost_J", cfg.requirements, 20, SerialExecutor())
+    assert nominal.runs_used == 1 and nominal.row["Ixx"] == cfg.inertia[0, 0]
