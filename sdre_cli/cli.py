@@ -398,7 +398,8 @@ def worstcase(
         raise UsageError(f"--budget: must be at least {MIN_BUDGET}, got {budget}")
     n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     cfg = load_config(config)
-    from sdre_cli.pipeline import check_worstcase_target, open_study, run_worstcase, worstcase_scenarios
+    from sdre_cli.pipeline import open_study
+    from sdre_cli.pipeline_worstcase import check_worstcase_target, run_worstcase, worstcase_scenarios
 
     scenarios = worstcase_scenarios(cfg, case, controller, level)
     out_dir = out if out is not None else Path("results") / cfg.name / "worstcase"

@@ -9,7 +9,8 @@ ORDER = ["errors", "core", "study", "storage", "pipeline", "report", "regression
 
 def _layer(path: Path) -> str:
     rel = path.relative_to(PKG).parts
-    return rel[0].removesuffix(".py")
+    # A top-level module pipeline_<x>.py is part of the pipeline layer (pipeline_worstcase.py).
+    return rel[0].removesuffix(".py").split("_")[0]
 
 
 def test_imports_respect_layers():
@@ -20,7 +21,7 @@ def test_imports_respect_layers():
         mine = ORDER.index(_layer(path))
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sdre_cli."):
-                other = node.module.split(".")[1]
+                other = node.module.split(".")[1].split("_")[0]
                 if other in ORDER and ORDER.index(other) > mine:
                     bad.append(f"{path.relative_to(PKG)} imports {node.module}")
     assert not bad, bad

@@ -19,7 +19,8 @@ from typer.testing import CliRunner
 
 from sdre_cli.cli import app
 from sdre_cli.core.inertia import is_physical
-from sdre_cli.pipeline import rerun_run, run_worstcase, study_controllers, study_tables, worstcase_scenarios
+from sdre_cli.pipeline import rerun_run, study_controllers, study_tables
+from sdre_cli.pipeline_worstcase import run_worstcase, worstcase_scenarios
 from sdre_cli.storage.worstcase import WORSTCASE_COLUMNS, read_worstcase
 from sdre_cli.study.config import Level, parse_config
 from sdre_cli.study.dispersion import INITIAL_RATE, INITIAL_ROTATION, parameter_names
