@@ -399,13 +399,14 @@ def worstcase(
     n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     cfg = load_config(config)
     from sdre_cli.pipeline import open_study
-    from sdre_cli.pipeline_worstcase import check_worstcase_target, run_worstcase, worstcase_scenarios
+    from sdre_cli.pipeline_worstcase import check_worstcase_target, run_worstcase, stored_levels, worstcase_scenarios
 
     scenarios = worstcase_scenarios(cfg, case, controller, level)
     out_dir = out if out is not None else Path("results") / cfg.name / "worstcase"
-    runs = None
+    runs, study_levels = None, {}
     if study is not None:
-        runs = open_study(study).runs
+        opened = open_study(study)
+        runs, study_levels = opened.runs, stored_levels(opened.meta)
     check_worstcase_target(out_dir)
     _check_resources(cfg, None, n_jobs, "simulate")
     executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
@@ -429,13 +430,15 @@ def worstcase(
             say=_say,
             progress=progress.advance,
         )
-    print(worstcase_text(found, runs, cfg.requirements))
+    levels = {lv.name: lv for lv in cfg.montecarlo.levels}
+    print(worstcase_text(found, runs, cfg.requirements, {k: v == levels.get(k) for k, v in study_levels.items()}))
     used = int(found["runs_used"].sum())
     _say(f"wrote {len(found)} worst case(s) to {out_dir} ({used:,} runs) in {time.perf_counter() - t0:.2f} s")
 
 
-def worstcase_text(found, runs, requirements) -> str:
-    """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given."""
+def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
+    """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given
+    (only where ``same_set`` does not say the study's level of that name is another set)."""
     from sdre_cli.study.worstcase import metric_values
 
     head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
@@ -448,6 +451,8 @@ def worstcase_text(found, runs, requirements) -> str:
         if runs is not None:
             g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
             mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"
+            if not same_set.get(r.level, True):
+                mc = "another set of that name"
             line.insert(5, mc if len(g) else "not in the study")
         rows.append(line)
     return text_table(head, rows)

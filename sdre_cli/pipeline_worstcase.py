@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sdre_cli.errors import ConfigError
+from sdre_cli.errors import ConfigError, SdreError
 from sdre_cli.pipeline import _quiet, _staged_files, obtain_tables, study_controllers
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.directory import (
@@ -24,7 +24,7 @@ from sdre_cli.storage.directory import (
 from sdre_cli.storage.results import study_provenance
 from sdre_cli.storage.tables import content_hash
 from sdre_cli.storage.worstcase import WORSTCASE_FILE, WORSTCASE_KIND, read_worstcase
-from sdre_cli.study.config import StudyConfig, short_repr
+from sdre_cli.study.config import Level, StudyConfig, parse_config, short_repr
 from sdre_cli.study.executors import Executor
 from sdre_cli.study.montecarlo import make_context
 
@@ -68,6 +68,16 @@ def worstcase_scenarios(
     if not out:  # both named, and that case does not run that controller
         raise ConfigError(f"--controller: case {case} does not run {short_repr(controller)}")
     return out
+
+
+def stored_levels(meta: dict) -> dict[str, Level]:
+    """The levels of the config a study stored in its provenance (``meta``), by name; empty when it
+    stored none that this sdre parses (an older study): then nothing says they differ."""
+    try:
+        cfg = parse_config(meta["document"], "the study's stored config")
+    except (KeyError, TypeError, SdreError):
+        return {}
+    return {lv.name: lv for lv in cfg.montecarlo.levels} if cfg.montecarlo is not None else {}
 
 
 def check_worstcase_target(out_dir: Path) -> None:

@@ -316,3 +316,42 @@ def test_a_level_with_an_initial_dispersion_searches_it(context, cfg):
     ctx0 = dataclasses.replace(context, levels={**context.levels, "z": zero})
     nominal = search(ctx0, CASE, CONTROLLER, "z", "cost_J", cfg.requirements, 20, SerialExecutor())
     assert nominal.runs_used == 1 and nominal.row["Ixx"] == cfg.inertia[0, 0]
+
+
+def test_ctrl_c_during_a_search_leaves_the_old_result(stored, cfg, monkeypatch, tmp_path):
+    import sdre_cli.study.worstcase as wc
+
+    before = {p.name: p.read_bytes() for p in stored.iterdir() if p.is_file()}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(wc, "search", interrupted)
+    scenarios = worstcase_scenarios(cfg, CASE, CONTROLLER, LEVEL)
+    for out in (stored, tmp_path / "new"):
+        with pytest.raises(KeyboardInterrupt):
+            run_worstcase(cfg, out, "cost_J", scenarios, BUDGET, SerialExecutor())
+    assert not (tmp_path / "new").exists()
+    after = {p.name: p.read_bytes() for p in stored.iterdir() if p.is_file()}
+    assert after == before and not [p for p in stored.iterdir() if "staging" in p.name]
+
+
+def test_console_shows_the_study_maximum_of_the_same_set(cfg, tmp_path):
+    from sdre_cli.pipeline import run_study
+
+    doc = _doc()
+    (tmp_path / "wc.yaml").write_text(yaml.safe_dump(doc))
+    runs = run_study(parse_config(doc, "wc.yaml"), tmp_path / "S", jobs=1)
+    other = _doc()
+    other["montecarlo"]["levels"][0]["percent"] = 15  # 10pct is now another set of that name
+    run_study(parse_config(other, "other.yaml"), tmp_path / "T", jobs=1)
+    args = ["worstcase", "wc.yaml", "--metric", "final_angle_deg", "--budget", "12", "--backend", "serial"]
+    result = _cli([*args, "--study", "S", "--out", "W"], tmp_path)
+    assert result.exit_code == 0, result.output
+    g = runs[(runs["case"] == CASE) & (runs["level"] == LEVEL)]
+    line = next(x for x in result.stdout.splitlines() if f" {LEVEL} " in x)
+    assert f"{g['final_angle_deg'].max():.6g} ({len(g)})" in line  # the study's own maximum, its 5 runs
+    result = _cli([*args, "--study", "T", "--out", "W"], tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "another set of that name" in next(x for x in result.stdout.splitlines() if " 10pct " in x)
+    assert "another set" not in next(x for x in result.stdout.splitlines() if f" {LEVEL} " in x)
