@@ -355,3 +355,15 @@ def test_console_shows_the_study_maximum_of_the_same_set(cfg, tmp_path):
     assert result.exit_code == 0, result.output
     assert "another set of that name" in next(x for x in result.stdout.splitlines() if " 10pct " in x)
     assert "another set" not in next(x for x in result.stdout.splitlines() if f" {LEVEL} " in x)
+
+
+def test_non_physical_points_are_not_run(context, cfg):
+    """At +-90 % per entry, many points of the box break the triangle inequality: they take points
+    of the budget but no run, and the worst case returned is physical."""
+    level = Level("wide", "elementwise", 90.0, 0.0)
+    ctx = dataclasses.replace(context, levels={**context.levels, "wide": level})
+    counting = Counting()
+    found = search(ctx, CASE, CONTROLLER, "wide", "cost_J", cfg.requirements, 40, counting)
+    assert found.points == 40 and counting.runs == found.runs_used < 40
+    I = np.array([[found.row[f"I{a}{b}" if a <= b else f"I{b}{a}"] for b in "xyz"] for a in "xyz"])
+    assert is_physical(I)
