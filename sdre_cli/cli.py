@@ -364,7 +364,7 @@ def worstcase(
         None, "--level", metavar="L", show_default="every level", help="Uncertainty level name."
     ),
     budget: int = typer.Option(
-        2000, "--budget", metavar="N", help="Closed-loop runs per search (differential evolution and polish)."
+        2000, "--budget", metavar="N", help="Most closed-loop runs of one search (differential evolution and polish)."
     ),
     jobs: Optional[int] = typer.Option(None, "--jobs", metavar="N", show_default="all usable cores", help="Workers."),
     backend: str = typer.Option(
