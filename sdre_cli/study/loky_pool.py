@@ -8,6 +8,8 @@ a killed sdre's semaphores (:func:`_quiet_resource_tracker`). The interface is
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import os
 import pickle
@@ -117,10 +119,17 @@ class LokyExecutor:
         self._pool.shutdown(wait=True, kill_workers=True)
 
     def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        with self.session(fn) as run:
+            yield from run(items)
+
+    @contextlib.contextmanager
+    def session(self, fn: Callable[[Any], Any]) -> Iterator[Callable[[Iterable[Any]], Iterator[Any]]]:
         # fn carries the study's shared context (gain tables: up to tens of MB): pickled once
         # here, and unpickled once per worker (_call_cached), not once per task.
         payload = pickle.dumps(fn, protocol=pickle.HIGHEST_PROTOCOL)
-        digest = hashlib.sha256(payload).hexdigest()
+        yield functools.partial(self._map, hashlib.sha256(payload).hexdigest(), payload)
+
+    def _map(self, digest: str, payload: bytes, items: Iterable[Any]) -> Iterator[Any]:
         it = iter(items)
         # The tasks queue behind the warm-ups at once (the pool hands out calls in order), so that
         # a worker that is warm starts its first task while another still loads the kernel; a
