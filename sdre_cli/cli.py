@@ -34,6 +34,7 @@ from sdre_cli.console import (
     preflight_text,
     say,
     summary_text,
+    worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
 from sdre_cli.report.text import fmt_value, text_table
@@ -436,28 +437,6 @@ def worstcase(
     print(worstcase_text(found, runs, cfg.requirements, {k: v == levels.get(k) for k, v in study_levels.items()}))
     used = int(found["runs_used"].sum())
     _say(f"wrote {len(found)} worst case(s) to {out_dir} ({used:,} runs) in {time.perf_counter() - t0:.2f} s")
-
-
-def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
-    """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given
-    (only where ``same_set`` does not say the study's level of that name is another set)."""
-    from sdre_cli.study.worstcase import metric_values
-
-    head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
-    if runs is not None:
-        head.insert(5, "Monte Carlo max (runs)")
-    rows = []
-    for r in found.itertuples(index=False):
-        line = [r.case, r.controller, r.level, r.metric, fmt_value(r.value, ".6g"), f"{r.runs_used:,}"]
-        line.append("yes" if r.meets_requirements else "no")
-        if runs is not None:
-            g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
-            mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"
-            if not same_set.get(r.level, True):
-                mc = "another set of that name"
-            line.insert(5, mc if len(g) else "not in the study")
-        rows.append(line)
-    return text_table(head, rows)
 
 
 @app.command("rerun", cls=Command)

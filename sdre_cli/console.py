@@ -518,3 +518,25 @@ def arrow_allocator_for_rlimit_as() -> None:
 
     if resource.getrlimit(resource.RLIMIT_AS)[0] != resource.RLIM_INFINITY:
         os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+
+
+def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
+    """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given
+    (only where ``same_set`` does not say the study's level of that name is another set)."""
+    from sdre_cli.study.worstcase import metric_values
+
+    head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
+    if runs is not None:
+        head.insert(5, "Monte Carlo max (runs)")
+    rows = []
+    for r in found.itertuples(index=False):
+        line = [r.case, r.controller, r.level, r.metric, fmt_value(r.value, ".6g"), f"{r.runs_used:,}"]
+        line.append("yes" if r.meets_requirements else "no")
+        if runs is not None:
+            g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
+            mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"
+            if not same_set.get(r.level, True):
+                mc = "another set of that name"
+            line.insert(5, mc if len(g) else "not in the study")
+        rows.append(line)
+    return text_table(head, rows)
