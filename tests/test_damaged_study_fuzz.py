@@ -221,8 +221,8 @@ def _apply(study: Path, ds: list) -> None:
                 continue
             try:
                 table, meta = read_with_meta(path)
-            except (KeyError, json.JSONDecodeError, UnicodeDecodeError, pa.ArrowException):
-                continue  # garbled by an earlier damage
+            except (KeyError, json.JSONDecodeError, UnicodeDecodeError, RecursionError, pa.ArrowException):
+                continue  # garbled by an earlier damage (a nesting too deep for json is one)
             if not isinstance(meta, dict):
                 continue
             table, meta = d(table, meta)

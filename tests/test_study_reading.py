@@ -31,6 +31,7 @@ from sdre_cli.errors import StorageError
 from sdre_cli.pipeline import open_study, rerun_run
 from sdre_cli.report.build import build_report, check_study
 from sdre_cli.report.table1 import MISSING_NOMINAL
+from sdre_cli.storage.ownership import MARKER, read_marker
 from sdre_cli.storage.tables import read_table, write_table
 
 
@@ -288,3 +289,11 @@ def test_study_without_its_tables_is_refused_by_report_and_rerun(study, tmp_path
         rerun_run(study, CASE, LEVEL, 1)
     assert str(err.value) == expected
     assert tree(study) == before and not (tmp_path / "rep").exists()
+
+
+def test_marker_nested_past_json_s_limit_is_no_marker(study):
+    # json raises RecursionError, not ValueError, for nesting this deep: the marker reads as unreadable
+    # (no marker), and the study still opens by its runs file, exactly as without the marker.
+    (study / MARKER).write_bytes(b"[" * 10**5 + b"]" * 10**5)
+    assert read_marker(study) is None
+    assert len(open_study(study).runs) == len(pd.read_parquet(study / "runs.parquet"))

@@ -44,7 +44,7 @@ def read_json_nofollow(file: Path) -> Any:
         with os.fdopen(fd, "rb", closefd=False) as fh:
             data = fh.read(16 * 1024 * 1024)
         return json.loads(data.decode("utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: nested past json's limit
         return None
     finally:
         os.close(fd)
@@ -65,7 +65,7 @@ def sdre_meta(file: Path) -> dict[str, Any] | None:
         with pa.OSFile(os.fspath(file)) as source:
             raw = (pq.read_schema(source).metadata or {}).get(META_KEY)
         meta = json.loads(raw) if raw is not None else None
-    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError):
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError, RecursionError):
         return None
     return meta if isinstance(meta, dict) else None
 

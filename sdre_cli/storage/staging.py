@@ -250,6 +250,6 @@ class BatchWriter:
 def _read_info(path: Path) -> dict | None:
     try:
         data = json.loads((path / STAGING_INFO).read_text())
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: nested past json's limit
         return None
     return data if isinstance(data, dict) else None

@@ -10,8 +10,8 @@ config, gain-table hashes, master seed) with ``kind: worstcase``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
 import pyarrow as pa
 
 from sdre_cli.core.metrics import METRIC_UNITS
@@ -19,6 +19,9 @@ from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import read_parquet, require_columns, write_parquet
 from sdre_cli.storage.schema import DIMENSIONLESS, with_units
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
+
+if TYPE_CHECKING:  # pandas costs 0.2 s to import; a study that never searches does not pay it
+    import pandas as pd
 
 WORSTCASE_FILE = "worstcase.parquet"
 WORSTCASE_KIND = "worstcase"
