@@ -32,6 +32,7 @@ from sdre_cli.core.attitude import principal_angle
 from sdre_cli.errors import StorageError
 from sdre_cli.report import compare as C
 from sdre_cli.report import figures as F
+from sdre_cli.report.envelopes import Envelope, scenario_envelope
 from sdre_cli.report.table1 import RULE, table1
 from sdre_cli.report.text import fmt_value
 from sdre_cli.storage.atomic import remove
@@ -291,6 +292,7 @@ def _render(
                 "k": case_no[case],
                 "level": sources[(case, ctrl)][0],
                 "note": sources[(case, ctrl)][1],
+                "settle_s": F.settling_s(runs, case, ctrl, sources[(case, ctrl)][0], run=0),
                 "files": (f"fig_attitude_{tag}.png", f"fig_torque_{tag}.png"),
             }
         )
@@ -304,6 +306,7 @@ def _render(
                 "label": names.label(case, ctrl),
                 "level": level,
                 "note": _scenario_note(runs, gaps, case, ctrl, level, kept),
+                "settle_s": F.settling_s(runs, case, ctrl, level),
                 "files": (f"fig_mc_attitude_{tag}_{level}.png", f"fig_mc_torque_{tag}_{level}.png"),
             }
         )
@@ -321,7 +324,7 @@ def _render(
     figures.plan(sweep + sum(_png_count(j) for j in jobs) + comparison.n_refinement_figures + 1)
     if sweep:
         figures.stage("sweep figure")
-        F.save(F.sweep(extra.sweep, PASS_FRACTION), out / "fig_sweep.png", svg=True)
+        F.save(F.sweep(extra.sweep, PASS_FRACTION, F.failing_requirement(runs, req)), out / "fig_sweep.png", svg=True)
         figures.wrote("sweep figure", 1)
     # The jobs finish out of order: the stage is the latest group any finished job belongs to.
     group = [0]
@@ -332,7 +335,8 @@ def _render(
 
     if jobs:
         figures.stage(_GROUP[jobs[0]["kind"]])
-    done = _parallel_map(_render_job, [(study_dir, out, req, {**j, "kept": kept}) for j in jobs], on_done=job_done)
+    limits = F.Limits.of(req, config)
+    done = _parallel_map(_render_job, [(study_dir, out, limits, {**j, "kept": kept}) for j in jobs], on_done=job_done)
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     extra.set_steady(runs, {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}, config)
     mc_figs = [(d["label"], d["level"], *d["files"]) for d in done if d["kind"] == "montecarlo"]
@@ -345,7 +349,7 @@ def _render(
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
         say(f"{len(failed)} failed run(s), listed in the report")
-    F.save(F.distributions(runs, req.torque_limit_Nm, req.settling_time_max_s), out / "fig_distributions.png", svg=True)
+    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
     figures.wrote("tables and pages", 1)
 
     # Tables for other tools.
@@ -712,7 +716,7 @@ def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | N
     return read_trajectories(study_dir, case, level, runs=runs, controller=ctrl)
 
 
-def _render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dict:
+def _render_job(study_dir: Path, out: Path, limits: F.Limits, job: dict) -> dict:
     """Render the figures of one (case, controller)'s nominal run, of one scenario's Monte Carlo runs,
     or the overlay of one case's nominal runs under every controller.
 
@@ -720,14 +724,14 @@ def _render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dic
     ``job["note"]`` (failed, missing or not-kept runs) is shown on the figures.
     Returns ``job`` with what was drawn (and, for a nominal run, its steady-state angle).
     """
-    kind, case, files = job["kind"], job["case"], job["files"]
+    kind, case, files, kept = job["kind"], job["case"], job["files"], job.get("kept")
     if kind == "overlay":
         traj, notes = {}, {}
         for ctrl, level, note in job["sources"]:
             traj[ctrl] = _read(study_dir, job, case, level, [0], ctrl)
             if note:
                 notes[ctrl] = note
-        fig = F.controller_overlay(traj, case, req.settle_threshold_deg, req.torque_limit_Nm, notes)
+        fig = F.controller_overlay(traj, case, limits.threshold_deg, limits.torque_Nm, notes, limits)
         F.save(fig, out / files[0], svg=True)
         return job
     ctrl, label, level, note = job["controller"], job["label"], job["level"], job["note"]
@@ -735,12 +739,15 @@ def _render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dic
     if kind == "nominal":
         run0 = _read(study_dir, job, case, level, [0], ctrl)
         k = job["k"]
-        F.save(F.nominal_attitude(run0, label, req.settle_threshold_deg, 2 * k + 1, note), out / a, svg=True)
-        F.save(F.nominal_torque(run0, label, req.torque_limit_Nm, 2 * k + 2, note), out / b, svg=True)
+        settle = job["settle_s"]
+        F.save(F.nominal_attitude(run0, label, limits, settle, 2 * k + 1, note), out / a, svg=True)
+        F.save(F.nominal_torque(run0, label, limits, settle, 2 * k + 2, note), out / b, svg=True)
         return {**job, "steady": _steady_angle_deg(run0)}
-    traj = _read(study_dir, job, case, level, None, ctrl)
-    F.save(F.montecarlo_attitude(traj, label, level, 9, note), out / a)
-    F.save(F.montecarlo_torque(traj, label, level, req.torque_limit_Nm, 10, note), out / b)
+    settle = job["settle_s"]
+    zoom = None if settle is None else F.ZOOM_SETTLING_TIMES * settle
+    env = Envelope(t=np.zeros(0)) if kept == 0 else scenario_envelope(study_dir, case, level, ctrl, zoom)
+    F.save(F.montecarlo_attitude(env, label, level, limits, settle, 9, note), out / a)
+    F.save(F.montecarlo_torque(env, label, level, limits, settle, 10, note), out / b)
     return job
 
 

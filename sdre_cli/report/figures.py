@@ -1,11 +1,12 @@
-"""Figures of a study: the paper's Figs. 1-10, metric distributions, the robustness sweep, and, for a
-study with several controllers, the nominal runs of every controller overlaid and the table
-refinement (cost and peak torque against the breakpoints per axis).
+"""Figures of a study: the paper's Figs. 1-8 (the nominal runs), and, for a study with several
+controllers, the nominal runs of every controller overlaid and the table refinement (cost and
+peak torque against the breakpoints per axis). The Monte Carlo figures (Figs. 9, 10) are in
+:mod:`~sdre_cli.report.mc_figures`, the metric distributions and the sweep in
+:mod:`~sdre_cli.report.metric_figures`; they are re-exported here.
 
-Every function returns a matplotlib ``Figure`` (Agg backend, no display needed)
-with a title, axis labels with units and a legend wherever more than one line
-is drawn. Lines with more points than a figure has pixels are decimated for
-drawing only; percentile bands are computed from every sample.
+Every function returns a matplotlib ``Figure`` (see :mod:`~sdre_cli.report.figstyle`). Lines with
+more points than a figure has pixels are decimated for drawing only. The time histories have a
+second column zoomed to the transient (a few settling times) when the run settles early.
 
 Failed runs have NaN samples after their failure time: they are drawn up to it,
 and ``note`` (e.g. the failure's reason, or the runs whose trajectories are
@@ -15,41 +16,70 @@ is replaced by :func:`placeholder`, which says why.
 
 from __future__ import annotations
 
-import warnings
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-import matplotlib
+from sdre_cli.core.attitude import principal_angle
+from sdre_cli.report.figstyle import (
+    COMPONENT_COLORS,
+    LINE_STYLES,
+    MARKERS,
+    ZOOM_SETTLING_TIMES,
+    Limits,
+    angle_lines,
+    mark_failure,
+    mark_peak,
+    placeholder,
+    save,
+    torque_scale,
+    zoom_end,
+    zoom_title,
+)
+from sdre_cli.report.figstyle import note as _note
+from sdre_cli.report.figstyle import peak as _peak
+from sdre_cli.report.figstyle import stride as _stride
+from sdre_cli.report.figstyle import title as _title
+from sdre_cli.report.mc_figures import montecarlo_attitude, montecarlo_torque
+from sdre_cli.report.metric_figures import distributions, failing_requirement, settling_histograms, sweep
 
-matplotlib.use("Agg")
+__all__ = [
+    "Limits",
+    "controller_overlay",
+    "ZOOM_SETTLING_TIMES",
+    "distributions",
+    "failing_requirement",
+    "montecarlo_attitude",
+    "montecarlo_torque",
+    "nominal_attitude",
+    "nominal_torque",
+    "placeholder",
+    "refinement",
+    "save",
+    "settling_histograms",
+    "settling_s",
+    "sweep",
+]
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from sdre_cli.core.attitude import principal_angle  # noqa: E402
-
-MAX_POINTS = 1000
-"""Most points drawn per line; more than the figure's width in pixels (880 px)."""
-
-NOMINAL_COLOR = "#d62728"
-NOTE_COLOR = "#a00000"
-COMPONENT_COLORS = ("#1f77b4", "#2ca02c", "#9467bd")
-LINE_STYLES = ("-", "--", ":")  # components often coincide: keep each visible
-plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 10})
+SIGMA_COLUMNS = ["sigma_1", "sigma_2", "sigma_3"]
+TAU_COLUMNS = ["tau_1", "tau_2", "tau_3"]
+COINCIDE = 0.02
+"""Two components whose largest difference is below this fraction of the largest |component| are
+named as coinciding in the legend (their lines lie on each other)."""
 
 
-def _stride(n: int) -> int:
-    return max(1, int(np.ceil(n / MAX_POINTS)))
-
-
-def placeholder(title: str, message: str, figsize: tuple[float, float] = (8, 4.5)) -> Figure:
-    """A figure that says, in place of a plot, why there is nothing to draw."""
-    fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
-    ax.set_axis_off()
-    ax.text(0.5, 0.5, message, ha="center", va="center", wrap=True, fontsize=12, color=NOTE_COLOR)
-    fig.suptitle(title)
-    return fig
+def settling_s(runs: pd.DataFrame, case: str, controller: str, level: str, run: int | None = None) -> float | None:
+    """A scenario's settling time (s) from ``runs.parquet``: of one run, or the median over its ok runs;
+    None when it has none (no run settles)."""
+    g = runs[(runs["case"] == case) & (runs["level"] == level) & (runs["status"] == "ok")]
+    if "controller" in runs.columns:
+        g = g[g["controller"] == controller]
+    if run is not None:
+        g = g[g["run"] == run]
+    v = g["settling_time_s"].to_numpy(dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else None
 
 
 def _has_data(run: pd.DataFrame, columns: list[str]) -> bool:
@@ -64,58 +94,113 @@ def _last_finite_time(t: np.ndarray, values: np.ndarray) -> float | None:
     return float(t[np.nonzero(good)[0][-1]])
 
 
-def _note(ax, note: str | None) -> None:
-    if note:
-        ax.set_title(note, color=NOTE_COLOR, fontsize=9, loc="left")
+def _columns(t: np.ndarray, settle_s: float | None, width: float, height: float, nrows: int):
+    """``(fig, axes[nrows, ncols], ends)``: the whole run, and the transient when it is short."""
+    end = zoom_end(settle_s, float(t[-1]))
+    ends = [None] if end is None else [None, end]
+    fig, axes = plt.subplots(
+        nrows, len(ends), figsize=(width * (1.6 if end else 1), height), squeeze=False, constrained_layout=True
+    )
+    for j, e in enumerate(ends):
+        axes[0, j].set_title("whole run" if e is None else zoom_title(e), fontsize=9)
+        axes[-1, j].set_xlabel("time [s]")
+        for i in range(1, nrows):
+            axes[i, j].sharex(axes[0, j])
+    return fig, axes, ends
 
 
-def _mark_failure(ax, t_fail: float | None) -> None:
-    if t_fail is not None:
-        ax.axvline(t_fail, color=NOTE_COLOR, ls=":", lw=1.2, label=f"last finite sample t = {t_fail:g} s")
+def _window(t: np.ndarray, end: float | None) -> np.ndarray:
+    """Sample indices drawn over ``t <= end`` (all when None), decimated to the figure's pixels."""
+    n = len(t) if end is None else int(np.searchsorted(t, end, side="right"))
+    return np.arange(0, n, _stride(n))
 
 
-SIGMA_COLUMNS = ["sigma_1", "sigma_2", "sigma_3"]
-TAU_COLUMNS = ["tau_1", "tau_2", "tau_3"]
+def _coinciding(values: np.ndarray, symbol: str) -> str | None:
+    """Legend text naming the components of ``values`` (columns) whose lines lie on each other."""
+    scale = _peak(values)
+    pairs = []
+    for i in range(values.shape[1]):
+        for j in range(i + 1, values.shape[1]):
+            d = _peak(values[:, i] - values[:, j])
+            if scale > 0 and d < COINCIDE * scale:
+                pairs.append(f"${symbol}_{i + 1}$ and ${symbol}_{j + 1}$ coincide (|diff| <= {d:.2g})")
+    return "; ".join(pairs) or None
+
+
+def _components(ax, t, values, idx, symbol, note_text=None):
+    """The three components, each with its own colour, line style and markers (offset so that
+    coinciding lines still show each marker)."""
+    n = len(idx)
+    for i in range(values.shape[1]):
+        ax.plot(
+            t[idx],
+            values[idx, i],
+            color=COMPONENT_COLORS[i],
+            ls=LINE_STYLES[i],
+            marker=MARKERS[i],
+            ms=4,
+            mfc="none",
+            markevery=(i * max(1, n // 36), max(1, n // 12)),
+            label=f"${symbol}_{i + 1}$",
+        )
+    if note_text:
+        ax.plot([], [], " ", label=note_text)
 
 
 def nominal_attitude(
-    run: pd.DataFrame, case: str, threshold_deg: float, fig_no: int | None = None, note: str | None = None
+    run: pd.DataFrame,
+    case: str,
+    limits: Limits,
+    settle_s: float | None = None,
+    fig_no: int | None = None,
+    note: str | None = None,
 ) -> Figure:
     """Attitude error of the nominal run: MRP components and principal angle (paper Figs. 1, 3, 5, 7).
 
-    ``note`` (e.g. why the run failed) is shown above the plot; without any
-    finite sample the figure is a :func:`placeholder`.
+    ``settle_s`` is the run's settling time (s, ``runs.parquet``): marked on the angle, and the unit of
+    the zoomed transient column. Every attitude requirement of ``limits`` is marked. ``note`` (e.g. why
+    the run failed) is shown above the plot; without any finite sample the figure is a
+    :func:`placeholder`.
     """
     title = _title(f"Attitude error, {case}, nominal inertia", fig_no)
     if not _has_data(run, SIGMA_COLUMNS):
         return placeholder(title, note or "no trajectory samples for the nominal run", figsize=(8, 6))
     t = run["t"].to_numpy()
-    k = _stride(len(t))
     sigma = run[SIGMA_COLUMNS].to_numpy()
+    angle = np.degrees(principal_angle(sigma))
     t_fail = _last_finite_time(t, sigma)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    for i in range(3):
-        a1.plot(t[::k], sigma[::k, i], color=COMPONENT_COLORS[i], ls=LINE_STYLES[i], label=f"$\\sigma_{i + 1}$")
-    _mark_failure(a1, t_fail)
-    a1.set_ylabel("MRP $\\sigma$ [-]")
-    a1.legend(loc="upper right")
-    _note(a1, note)
-    a2.plot(t[::k], np.degrees(principal_angle(sigma))[::k], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
-    a2.axhline(threshold_deg, color="grey", ls="--", label=f"settling threshold {threshold_deg:g} deg")
-    _mark_failure(a2, t_fail)
-    a2.set_yscale("log")
-    a2.set_xlim(t[0], t[-1])  # the whole run, also after a failure
-    a2.set_ylabel("principal angle [deg]")
-    a2.set_xlabel("time [s]")
-    a2.legend(loc="upper right")
+    fig, axes, ends = _columns(t, settle_s, 8, 6.5, 2)
+    same = _coinciding(sigma, "\\sigma")
+    for j, end in enumerate(ends):
+        idx = _window(t, end)
+        a1, a2 = axes[0, j], axes[1, j]
+        _components(a1, t, sigma, idx, "\\sigma", same if j == 0 else None)
+        mark_failure(a1, t_fail)
+        a1.set_ylabel("MRP $\\sigma$ [-]")
+        a2.plot(t[idx], angle[idx], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
+        angle_lines(a2, limits, settle_s)
+        mark_failure(a2, t_fail)
+        a2.set_yscale("log")
+        a2.set_xlim(t[0], t[-1] if end is None else end)  # the whole run, also after a failure
+        a2.set_ylabel("principal angle [deg]")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[1, 0].legend(loc="upper right", fontsize=7)
+    if note:
+        _note(axes[0, 0], note)
     fig.suptitle(title)
     return fig
 
 
 def nominal_torque(
-    run: pd.DataFrame, case: str, limit_Nm: float, fig_no: int | None = None, note: str | None = None
+    run: pd.DataFrame,
+    case: str,
+    limits: Limits,
+    settle_s: float | None = None,
+    fig_no: int | None = None,
+    note: str | None = None,
 ) -> Figure:
-    """Torque components of the nominal run with the advisory limit (paper Figs. 2, 4, 6, 8).
+    """Torque components of the nominal run with the torque limit (paper Figs. 2, 4, 6, 8); the peak
+    is marked, and the transient has a zoomed column when the run settles early (``settle_s``, s).
 
     ``note`` (e.g. why the run failed) is shown above the plot; without any
     finite sample the figure is a :func:`placeholder`.
@@ -124,225 +209,26 @@ def nominal_torque(
         title = _title(f"Torque, {case}, nominal inertia", fig_no)
         return placeholder(title, note or "no trajectory samples for the nominal run")
     t = run["t"].to_numpy()
-    k = _stride(len(t))
     tau = run[TAU_COLUMNS].to_numpy()
     t_fail = _last_finite_time(t, tau)
-    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
-    for i in range(3):
-        ax.plot(
-            t[::k],
-            run[f"tau_{i + 1}"].to_numpy()[::k],
-            color=COMPONENT_COLORS[i],
-            ls=LINE_STYLES[i],
-            label=f"$\\tau_{i + 1}$",
-        )
-    peak = _peak(tau)
-    _limit_lines(ax, limit_Nm, peak)
-    _mark_failure(ax, t_fail)
-    ax.set_xlim(t[0], t[-1])  # the whole run, also after a failure
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("torque [N m]")
-    ax.legend(loc="upper right")
-    _note(ax, note)
-    fig.suptitle(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {peak:.3g} N m)", fig_no))
-    return fig
-
-
-def _peak(values: np.ndarray) -> float:
-    """Largest finite ``|value|`` (0 when there is none)."""
-    finite = np.abs(values[np.isfinite(values)])
-    return float(finite.max()) if finite.size else 0.0
-
-
-def _off_scale_note(ax, text: str) -> None:
-    """A small grey note in the lower right corner of ``ax`` (a limit that is off the axis' scale)."""
-    ax.text(0.99, 0.04, text, transform=ax.transAxes, ha="right", va="bottom", fontsize=8, color="0.3")
-
-
-def _limit_lines(ax, limit_Nm: float, peak_Nm: float) -> None:
-    """Draw the +/- torque limit; when the torques are far below it, scale to them and say so."""
-    ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit $\\pm${limit_Nm:g} N m")
-    ax.axhline(-limit_Nm, color="k", ls="--", lw=1)
-    if 0 < peak_Nm < limit_Nm / 3:  # keep small torques readable: the limit is far off scale
-        ax.set_ylim(-1.2 * peak_Nm, 1.2 * peak_Nm)
-        _off_scale_note(ax, f"limit $\\pm${limit_Nm:g} N m is off scale")
-    else:
-        top = 1.15 * max(peak_Nm, limit_Nm)
-        ax.set_ylim(-top, top)
-
-
-def _overlay(ax, t: np.ndarray, values: np.ndarray, nominal: np.ndarray | None, ylabel: str) -> None:
-    """All runs (rows of ``values``) in grey, the 5-95 % band, and the nominal run (when given).
-
-    NaN samples (after a run's failure) are left out of lines, band and axis limits.
-    """
-    k = _stride(len(t))
-    ts = t[::k]
-    segs = np.stack([np.broadcast_to(ts, (len(values), len(ts))), values[:, ::k]], axis=-1)
-    ax.add_collection(
-        LineCollection(segs, colors="0.55", linewidths=0.5, alpha=0.35, label="Monte Carlo runs"), autolim=False
-    )
-    if np.isfinite(values).all():
-        lo, hi = np.percentile(values, [5, 95], axis=0)
-    else:  # nan-aware only when needed: 10x slower
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN time steps: no band there
-            lo, hi = np.nanpercentile(values, [5, 95], axis=0)
-    ax.fill_between(ts, lo[::k], hi[::k], color="#1f77b4", alpha=0.25, label="5-95 % band")
-    if nominal is not None:
-        ax.plot(ts, nominal[::k], color=NOMINAL_COLOR, lw=1.4, label="nominal (run 0)")
-    finite = values[:, ::k][np.isfinite(values[:, ::k])]
-    if finite.size:  # data limits from the finite samples of every run, not only the band
-        ax.update_datalim(np.column_stack([[ts[0], ts[-1]], [finite.min(), finite.max()]]))
-    ax.set_ylabel(ylabel)
-    ax.autoscale_view()
-
-
-def _pivot(traj: pd.DataFrame, column: str, runs: np.ndarray, n_t: int) -> np.ndarray:
-    return traj[column].to_numpy().reshape(len(runs), n_t)
-
-
-def _runs_and_times(traj: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, int | None]:
-    """Run numbers, the time grid, and the row of run 0 (None when its trajectory is absent)."""
-    runs = traj["run"].unique()
-    t = traj.loc[traj["run"] == runs[0], "t"].to_numpy()
-    i0 = int(np.nonzero(runs == 0)[0][0]) if 0 in runs else None
-    return runs, t, i0
-
-
-def _montecarlo_figure(traj, columns, what, case, level, fig_no, note, nrows, figsize):
-    """The frame of a Monte Carlo figure: ``(fig, axes, runs, t, i0)``, or ``(placeholder, None, ...)``
-    when the scenario has no finite sample of ``columns``."""
-    if not _has_data(traj, columns):
-        title = _title(f"{what}, {case}, {level} inertia uncertainty", fig_no)
-        frame = placeholder(title, note or f"no trajectory samples for {case}/{level}", figsize=figsize)
-        return frame, None, None, None, None
-    runs, t, i0 = _runs_and_times(traj)
-    fig, axes = plt.subplots(nrows, 1, figsize=figsize, sharex=True, constrained_layout=True)
-    fig.suptitle(_title(f"{what}, {case}, {level} inertia uncertainty, {len(runs)} runs", fig_no))
-    return fig, axes, runs, t, i0
-
-
-def montecarlo_attitude(
-    traj: pd.DataFrame, case: str, level: str, fig_no: int | None = None, note: str | None = None
-) -> Figure:
-    """All Monte Carlo runs of a scenario: MRP components and principal angle (paper Fig. 9).
-
-    ``note`` (e.g. failed or missing runs) is shown above the plot; without any
-    finite sample the figure is a :func:`placeholder`.
-    """
-    fig, axes, runs, t, i0 = _montecarlo_figure(
-        traj, SIGMA_COLUMNS, "Attitude error", case, level, fig_no, note, 4, (8, 9)
-    )
-    if axes is None:
-        return fig
-    sig = np.stack([_pivot(traj, f"sigma_{i + 1}", runs, len(t)) for i in range(3)], axis=-1)
-    for i in range(3):
-        _overlay(axes[i], t, sig[:, :, i], None if i0 is None else sig[i0, :, i], f"$\\sigma_{i + 1}$ [-]")
-    ang = np.degrees(principal_angle(sig))
-    _overlay(axes[3], t, ang, None if i0 is None else ang[i0], "principal angle [deg]")
-    axes[3].set_yscale("log")
-    axes[3].set_xlabel("time [s]")
-    axes[0].legend(loc="upper right", fontsize=8)
-    _note(axes[0], note)
-    return fig
-
-
-def montecarlo_torque(
-    traj: pd.DataFrame, case: str, level: str, limit_Nm: float, fig_no: int | None = None, note: str | None = None
-) -> Figure:
-    """All Monte Carlo runs of a scenario: torque components with the limit (paper Fig. 10).
-
-    ``note`` (e.g. failed or missing runs) is shown above the plot; without any
-    finite sample the figure is a :func:`placeholder`.
-    """
-    fig, axes, runs, t, i0 = _montecarlo_figure(traj, TAU_COLUMNS, "Torque", case, level, fig_no, note, 3, (8, 8))
-    if axes is None:
-        return fig
-    for i in range(3):
-        tau = _pivot(traj, f"tau_{i + 1}", runs, len(t))
-        _overlay(axes[i], t, tau, None if i0 is None else tau[i0], f"$\\tau_{i + 1}$ [N m]")
-        _limit_lines(axes[i], limit_Nm, _peak(tau))
-    axes[-1].set_xlabel("time [s]")
-    axes[0].legend(loc="upper right", fontsize=8)
-    _note(axes[0], note)
-    return fig
-
-
-def distributions(runs: pd.DataFrame, limit_Nm: float, settle_max_s: float) -> Figure:
-    """Box plots of settling time, peak torque and effort per scenario, side by side.
-
-    Over the ok runs of each scenario; every scenario gets a box, labelled with
-    its count of failed runs when it has any (no box when none is ok).
-    """
-    groups = []
-    labels = []
-    several = runs["controller"].nunique() > 1 if "controller" in runs.columns else False
-    keys = ["case", "controller", "level"] if several else ["case", "level"]
-    for key, g in runs.groupby(keys, sort=False, observed=True):
-        ok = g[g["status"] == "ok"]
-        groups.append((key, ok))
-        n_failed = len(g) - len(ok)
-        labels.append("\n".join(map(str, key)) + (f"\n{n_failed} of {len(g)} failed" if n_failed else ""))
-    width = max(14, 0.55 * 3 * len(groups))
-    fig, axes = plt.subplots(1, 3, figsize=(min(width, 30), 5.5 if several else 5), constrained_layout=True)
-    spec = [
-        ("settling_time_s", "settling time [s]", settle_max_s, "settling requirement (s)"),
-        ("max_torque_Nm", "peak torque max|tau_i| [N m]", limit_Nm, "advisory limit (N m)"),
-        ("effort_Ns", "effort integral ||tau|| dt [N m s]", None, None),
-    ]
-    for ax, (col, label, line, line_label) in zip(axes, spec):
-        data = [_finite(g[col]) for _, g in groups]
-        ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
-        if any((d > 0).any() for d in data):
-            ax.set_yscale("log")
-        else:  # nothing a log axis can show (e.g. every run failed)
-            ax.text(0.5, 0.7, "no ok run with a value", transform=ax.transAxes, ha="center", color=NOTE_COLOR)
-        ax.set_ylabel(label)
-        ax.set_xlabel("scenario (case, controller, level)" if several else "scenario (case, level)")
-        if several:
-            ax.tick_params(axis="x", labelsize=7)
-        ax.set_title(label.split(" [")[0])
-        if line is not None:
-            ax.axhline(line, color=NOMINAL_COLOR, ls="--", lw=1, label=f"{line_label} {line:g}")
-            ax.legend(loc="best", fontsize=8)
-    fig.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
-    return fig
-
-
-def sweep(table: pd.DataFrame, pass_fraction: float) -> Figure:
-    """Fraction of runs meeting the requirements against the sweep level's percent, per case (and
-    controller, when the study has several).
-
-    ``table`` is :func:`sdre_cli.study.summary.sweep_table`; error bars are its 95 % Wilson
-    intervals, and the dashed line is ``pass_fraction`` (a level passes when the lower bound
-    reaches it). Cases are offset slightly along x so their bars do not hide each other.
-    """
-    if table.empty:
-        return placeholder("Robustness sweep", "no sweep level has runs")
-    fig, ax = plt.subplots(figsize=(9, 4.8), constrained_layout=True)
-    ctrl = table["controller"] if "controller" in table.columns else pd.Series(["-"] * len(table), index=table.index)
-    cases = list(dict.fromkeys(zip(table["case"], ctrl)))
-    several = len(set(ctrl)) > 1
-    pct = np.sort(table["percent"].unique())
-    step = float(np.min(np.diff(pct))) if len(pct) > 1 else 1.0
-    markers = ("o", "s", "^", "D", "v", "P", "X", "*")
-    for i, (case, controller) in enumerate(cases):
-        g = table[(table["case"] == case) & (ctrl == controller)]
-        label = f"{case}, {controller}" if several else case
-        x = g["percent"].to_numpy(dtype=float) + (i - (len(cases) - 1) / 2) * 0.08 * step
-        y = g["fraction"].to_numpy(dtype=float)
-        err = np.vstack([y - g["wilson_low"].to_numpy(dtype=float), g["wilson_high"].to_numpy(dtype=float) - y])
-        err = np.clip(err, 0.0, None)  # rounding may put a bound 1 ulp on the wrong side
-        ax.errorbar(x, y, yerr=err, marker=markers[i % len(markers)], ms=4, capsize=3, lw=1, label=label)
-    ax.axhline(
-        pass_fraction, color=NOMINAL_COLOR, ls="--", lw=1, label=f"pass: Wilson lower bound >= {pass_fraction:g}"
-    )
-    ax.set_xlabel("inertia uncertainty of the level [%]")
-    ax.set_ylabel("fraction of runs meeting the requirements [-]")
-    ax.set_ylim(-0.02, 1.02)
-    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
-    ax.set_title("Robustness sweep: fraction meeting the requirements, 95 % Wilson intervals")
+    fig, axes, ends = _columns(t, settle_s, 8, 4.8, 1)
+    top = _peak(tau)
+    j_peak = int(np.argmax(np.where(np.isfinite(tau), np.abs(tau), -1).max(axis=1)))
+    i_peak = int(np.argmax(np.abs(np.nan_to_num(tau[j_peak]))))
+    for j, end in enumerate(ends):
+        ax = axes[0, j]
+        idx = _window(t, end)
+        idx = np.union1d(idx, [j_peak]) if j_peak <= idx[-1] else idx  # the peak sample is always drawn
+        _components(ax, t, tau, idx, "\\tau", _coinciding(tau, "\\tau") if j == 0 else None)
+        torque_scale(ax, limits, top)
+        mark_peak(ax, t, tau[:, i_peak])
+        mark_failure(ax, t_fail)
+        ax.set_xlim(t[0], t[-1] if end is None else end)  # the whole run, also after a failure
+        ax.set_ylabel("torque [N m]")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    if note:
+        _note(axes[0, 0], note)
+    fig.suptitle(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {top:.3g} N m)", fig_no))
     return fig
 
 
@@ -356,12 +242,14 @@ def controller_overlay(
     threshold_deg: float,
     limit_Nm: float,
     notes: dict[str, str] | None = None,
+    limits: Limits | None = None,
 ) -> Figure:
     """The nominal runs (run 0) of every controller of a case, overlaid: principal angle and peak torque.
 
-    Top: principal angle ``4 arctan|sigma|`` [deg] (log scale) with the settling threshold;
-    middle: ``max_i |tau_i|`` [N m] (the peak-torque metric's integrand) with the advisory
-    limit; bottom: the same over the first 1.5x the slowest controller's settling time, where
+    Top: principal angle ``4 arctan|sigma|`` [deg] (log scale) with the settling threshold and
+    limit; middle: ``max_i |tau_i|(t)`` [N m] (the time history whose largest value is the
+    peak-torque metric) with the torque limit (and the actuator clip); bottom: the same over the
+    first 1.5x the slowest controller's settling time, where
     the torques differ. One line per controller on each axis, labelled with its name; a
     controller whose nominal trajectory is absent is named in the note above the plot.
 
@@ -371,7 +259,11 @@ def controller_overlay(
         Controller name -> its run-0 trajectory (``t``, ``sigma_*``, ``tau_*``), in legend order.
     notes : dict, optional
         Controller name -> a note (e.g. run 0 failed, trajectory missing).
+    limits : Limits, optional
+        Every limit to mark; by default the threshold (deg) and torque limit (N m) given.
     """
+    if limits is None:
+        limits = Limits(limit_Nm, threshold_deg, float("inf"))
     title = f"Nominal runs of every controller, {case}"
     drawn = {c: r for c, r in runs.items() if _has_data(r, SIGMA_COLUMNS)}
     notes = dict(notes or {})
@@ -394,11 +286,11 @@ def controller_overlay(
         tau = np.abs(r[TAU_COLUMNS].to_numpy()).max(axis=1)
         a2.plot(t[::k], tau[::k], label=c, **style)
         a3.plot(t, tau, label=c, **style)  # every sample: the zoomed panel shows few of them
-        above = np.nonzero(~(ang < threshold_deg))[0]  # NaN (after a failure) counts as not settled
+        above = np.nonzero(~(ang < limits.threshold_deg))[0]  # NaN (after a failure) counts as not settled
         settle = max(settle, float(t[min(above[-1] + 1, len(t) - 1)]) if len(above) else 0.0)
         peak = max(peak, _peak(tau))
         t_end = max(t_end, float(t[-1]))
-    a1.axhline(threshold_deg, color="grey", ls="--", lw=1, label=f"settling threshold {threshold_deg:g} deg")
+    angle_lines(a1, limits)
     a1.set_yscale("log")
     a1.set_ylabel("principal angle $4\\,\\arctan|\\sigma|$ [deg]")
     a1.set_xlim(0, t_end)
@@ -407,15 +299,12 @@ def controller_overlay(
     _note(a1, note)
     t_zoom = min(t_end, max(1.5 * settle, t_end / 50))
     for ax, end in ((a2, t_end), (a3, t_zoom)):
-        ax.axhline(limit_Nm, color="k", ls="--", lw=1, label=f"advisory limit {limit_Nm:g} N m")
-        ax.set_ylim(0, 1.1 * max(peak, limit_Nm) if peak > limit_Nm / 3 else 1.2 * peak or 1.0)
-        if 0 < peak < limit_Nm / 3:
-            _off_scale_note(ax, f"limit {limit_Nm:g} N m is off scale")
+        torque_scale(ax, limits, peak, symmetric=False)
         ax.set_ylabel("$\\max_i|\\tau_i|$ [N m]")
         ax.set_xlabel("time [s]")
         ax.set_xlim(0, end)
         ax.legend(loc="upper right", fontsize=8)
-    a2.set_title("peak torque component over the whole run", fontsize=9)
+    a2.set_title("largest torque component $\\max_i|\\tau_i(t)|$ over the whole run", fontsize=9)
     a3.set_title(f"the same, first {t_zoom:.4g} s (1.5x the slowest settling time)", fontsize=9)
     fig.suptitle(title)
     return fig
@@ -455,25 +344,3 @@ def refinement(rows: pd.DataFrame, exact: pd.DataFrame | None, case: str, exact_
     missing = "" if exact is not None and len(exact) else " (no exact SDRE, sdre-online, in this study)"
     fig.suptitle(f"Table refinement, {case}: cost and peak torque against the grid{missing}")
     return fig
-
-
-def _finite(values: pd.Series) -> np.ndarray:
-    """The finite values (a run that never settles has no settling time to box)."""
-    v = values.to_numpy(dtype=float)
-    return v[np.isfinite(v)]
-
-
-def _title(text: str, fig_no: int | None) -> str:
-    return f"{text}  (cf. paper Fig. {fig_no})" if fig_no else text
-
-
-def save(fig: Figure, path_png, svg: bool = False) -> list:
-    """Save ``fig`` as PNG (and SVG when asked); close it; return the paths written."""
-    paths = [path_png]
-    fig.savefig(path_png)
-    if svg:
-        svg_path = path_png.with_suffix(".svg")
-        fig.savefig(svg_path)
-        paths.append(svg_path)
-    plt.close(fig)
-    return paths

@@ -183,6 +183,18 @@ def trajectory_dataset(study_dir: Path) -> ds.Dataset:
     return dataset
 
 
+def scenario_filter(dataset: ds.Dataset, case: str, level: str, controller: str = DEFAULT_CONTROLLER):
+    """The ``pyarrow.dataset`` filter expression of one scenario's rows of :func:`trajectory_dataset`."""
+    import pyarrow.dataset as ds
+
+    flt = (ds.field("case") == case) & (ds.field("level") == level)
+    if "controller" in dataset.schema.names:
+        return flt & (ds.field("controller") == controller)
+    if controller != DEFAULT_CONTROLLER:
+        return flt & (ds.field("case") != case)  # a version-3 study ran sdre-table only: nothing
+    return flt
+
+
 def read_trajectories(
     study_dir: Path, case: str, level: str, runs: list[int] | None = None, controller: str = DEFAULT_CONTROLLER
 ) -> pd.DataFrame:
@@ -196,11 +208,7 @@ def read_trajectories(
     import pyarrow.dataset as ds
 
     dataset = trajectory_dataset(study_dir)
-    flt = (ds.field("case") == case) & (ds.field("level") == level)
-    if "controller" in dataset.schema.names:
-        flt = flt & (ds.field("controller") == controller)
-    elif controller != DEFAULT_CONTROLLER:
-        flt = flt & (ds.field("case") != case)  # a version-3 study ran sdre-table only: nothing
+    flt = scenario_filter(dataset, case, level, controller)
     if runs is not None:
         flt = flt & ds.field("run").isin(runs)
     try:

@@ -1,0 +1,201 @@
+"""What every figure of the report shares: the limits it marks, styles, the transient's zoom,
+titles, notes, placeholders and saving.
+
+Every figure is a matplotlib ``Figure`` (Agg backend, no display needed) with a title, axis labels
+with units, and a legend wherever more than one line is drawn. Requirement lines are labelled
+"<requirement> <value> <unit>", e.g. "settling limit 1000 s", "torque limit 0.02 N m".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from sdre_cli.study.config import Requirements  # noqa: E402
+
+MAX_POINTS = 1000
+"""Most points drawn per line; more than the figure's width in pixels (880 px)."""
+
+NOMINAL_COLOR = "#d62728"
+NOTE_COLOR = "#a00000"
+LIMIT_COLOR = "k"
+COMPONENT_COLORS = ("#1f77b4", "#2ca02c", "#9467bd")
+LINE_STYLES = ("-", "--", ":")
+MARKERS = ("o", "s", "^")  # components often coincide: style, marker and colour each tell them apart
+ZOOM_SETTLING_TIMES = 3.0
+"""The zoomed panel spans this many settling times from t = 0."""
+ZOOM_MAX_FRACTION = 0.6
+"""No zoomed panel when it would span more than this fraction of the run (it would show little more)."""
+
+plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 10})
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The requirements a figure marks, and the actuator's hard clip.
+
+    Attributes
+    ----------
+    torque_Nm : float
+        Peak-torque requirement, ``max_i |tau_i| <=`` it (N m).
+    threshold_deg : float
+        Settling threshold of the principal angle (deg).
+    settle_max_s : float
+        Settling-time requirement (s).
+    final_angle_max_deg : float or None
+        Final-pointing requirement at the end of the run (deg); None: none.
+    clip_Nm : float or None
+        The actuator's hard limit (largest axis, N m): the applied torque is clipped there; None: none.
+    """
+
+    torque_Nm: float
+    threshold_deg: float
+    settle_max_s: float
+    final_angle_max_deg: float | None = None
+    clip_Nm: float | None = None
+
+    @classmethod
+    def of(cls, req: Requirements, config: dict | None = None) -> Limits:
+        """The limits of a study's requirements and (normalized) config document."""
+        clip = ((config or {}).get("actuator") or {}).get("torque_limit_Nm")
+        clip = None if clip is None else float(np.max(clip))
+        return cls(
+            req.torque_limit_Nm, req.settle_threshold_deg, req.settling_time_max_s, req.final_angle_max_deg, clip
+        )
+
+
+def torque_lines(ax, limits: Limits, symmetric: bool = True) -> None:
+    """The torque requirement (and the actuator clip when it differs) as horizontal lines."""
+    clip = limits.clip_Nm
+    same = clip is not None and math.isclose(clip, limits.torque_Nm, rel_tol=1e-12)
+    label = f"torque limit {limits.torque_Nm:g} N m" + (" (= actuator clip)" if same else "")
+    for sign in (1, -1) if symmetric else (1,):
+        ax.axhline(sign * limits.torque_Nm, color=LIMIT_COLOR, ls="--", lw=1, label=label if sign > 0 else None)
+    if clip is not None and not same:
+        for sign in (1, -1) if symmetric else (1,):
+            ax.axhline(
+                sign * clip, color="#8c564b", ls="-.", lw=1, label=f"actuator clip {clip:g} N m" if sign > 0 else None
+            )
+
+
+def angle_lines(ax, limits: Limits, settle_s: float | None = None, settle_label: str = "settling time") -> None:
+    """On a principal-angle axis: the settling threshold, the settling limit, the settling time
+    (when given) and the final-pointing limit (when set)."""
+    ax.axhline(
+        limits.threshold_deg, color="grey", ls="--", lw=1, label=f"settling threshold {limits.threshold_deg:g} deg"
+    )
+    if np.isfinite(limits.settle_max_s):
+        ax.axvline(
+            limits.settle_max_s, color=LIMIT_COLOR, ls="--", lw=1, label=f"settling limit {limits.settle_max_s:g} s"
+        )
+    if settle_s is not None and np.isfinite(settle_s):
+        ax.axvline(settle_s, color="#ff7f0e", ls="-", lw=1.2, label=f"{settle_label} {settle_s:.4g} s")
+    if limits.final_angle_max_deg is not None:
+        ax.axhline(
+            limits.final_angle_max_deg,
+            color="#8c564b",
+            ls=":",
+            lw=1.4,
+            label=f"final pointing limit {limits.final_angle_max_deg:g} deg (at the end)",
+        )
+
+
+def zoom_end(settle_s: float | None, t_end: float) -> float | None:
+    """End of the zoomed transient panel (s): :data:`ZOOM_SETTLING_TIMES` settling times, or None when
+    there is no settling time or the zoom would span most of the run anyway."""
+    if settle_s is None or not np.isfinite(settle_s) or settle_s <= 0:
+        return None
+    end = ZOOM_SETTLING_TIMES * settle_s
+    return end if end <= ZOOM_MAX_FRACTION * t_end else None
+
+
+def zoom_title(end: float) -> str:
+    return f"first {end:.4g} s ({ZOOM_SETTLING_TIMES:g} settling times)"
+
+
+def stride(n: int) -> int:
+    return max(1, int(np.ceil(n / MAX_POINTS)))
+
+
+def peak(values: np.ndarray) -> float:
+    """Largest finite ``|value|`` (0 when there is none)."""
+    finite = np.abs(values[np.isfinite(values)])
+    return float(finite.max()) if finite.size else 0.0
+
+
+def off_scale_note(ax, text: str) -> None:
+    """A small grey note in the lower right corner of ``ax`` (a limit that is off the axis' scale)."""
+    ax.text(0.99, 0.04, text, transform=ax.transAxes, ha="right", va="bottom", fontsize=8, color="0.3")
+
+
+def torque_scale(ax, limits: Limits, peak_Nm: float, symmetric: bool = True) -> None:
+    """Draw the torque limits; when the torques are far below them, scale to the torques and say so."""
+    torque_lines(ax, limits, symmetric)
+    bottom = -1 if symmetric else 0
+    if 0 < peak_Nm < limits.torque_Nm / 3:  # keep small torques readable: the limit is far off scale
+        ax.set_ylim(1.2 * bottom * peak_Nm, 1.2 * peak_Nm)
+        off_scale_note(ax, f"torque limit {limits.torque_Nm:g} N m is off scale")
+    else:
+        top = 1.15 * max(peak_Nm, limits.torque_Nm)
+        ax.set_ylim(bottom * top, top)
+
+
+def mark_peak(ax, t: np.ndarray, values: np.ndarray) -> None:
+    """A marker and a label at the largest ``|value|`` of one line."""
+    v = np.where(np.isfinite(values), np.abs(values), -1.0)
+    if not len(v) or v.max() < 0:
+        return
+    j = int(np.argmax(v))
+    ax.plot([t[j]], [values[j]], "o", ms=6, mfc="none", mec=NOMINAL_COLOR, mew=1.5, zorder=6)
+    ax.annotate(
+        f"peak {abs(values[j]):.3g} N m at t = {t[j]:.4g} s",
+        (t[j], values[j]),
+        xytext=(12, -4 if values[j] > 0 else 4),
+        textcoords="offset points",
+        fontsize=8,
+        color=NOMINAL_COLOR,
+        va="top" if values[j] > 0 else "bottom",
+    )
+
+
+def placeholder(title: str, message: str, figsize: tuple[float, float] = (8, 4.5)) -> Figure:
+    """A figure that says, in place of a plot, why there is nothing to draw."""
+    fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
+    ax.set_axis_off()
+    ax.text(0.5, 0.5, message, ha="center", va="center", wrap=True, fontsize=12, color=NOTE_COLOR)
+    fig.suptitle(title)
+    return fig
+
+
+def note(ax, text: str | None) -> None:
+    if text:
+        ax.set_title(text, color=NOTE_COLOR, fontsize=9, loc="left")
+
+
+def mark_failure(ax, t_fail: float | None) -> None:
+    if t_fail is not None:
+        ax.axvline(t_fail, color=NOTE_COLOR, ls=":", lw=1.2, label=f"last finite sample t = {t_fail:g} s")
+
+
+def title(text: str, fig_no: int | None) -> str:
+    return f"{text}  (cf. paper Fig. {fig_no})" if fig_no else text
+
+
+def save(fig: Figure, path_png, svg: bool = False) -> list:
+    """Save ``fig`` as PNG (and SVG when asked); close it; return the paths written."""
+    paths = [path_png]
+    fig.savefig(path_png)
+    if svg:
+        svg_path = path_png.with_suffix(".svg")
+        fig.savefig(svg_path)
+        paths.append(svg_path)
+    plt.close(fig)
+    return paths
