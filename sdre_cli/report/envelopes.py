@@ -4,8 +4,10 @@ The trajectory dataset is read in record batches (``pyarrow.dataset``), never as
 Every sample lands in a per-time-column histogram as it arrives; the first :data:`EXACT_RUNS`
 runs are also kept as values, so that up to that many runs the 5-95 % band is numpy's own
 percentile of every run and up to :data:`LINE_RUNS` runs each run can be drawn as a line.
-Beyond :data:`EXACT_RUNS` the band comes from the histograms (within one bin of the exact value)
-and the figure shows the histograms as a density image. Memory is bounded by the two constants
+Beyond :data:`EXACT_RUNS` the band comes from the histograms (within one bin of the samples next to
+the exact value) and the figure shows the histograms as a density image. A histogram's range starts
+at the buffered runs' and doubles whenever a sample falls outside it, merging bins in pairs, so that
+no sample is clipped. Memory is bounded by the two constants
 and the drawn time columns (about 60 MB at most), whatever the number of kept trajectories.
 """
 
@@ -32,7 +34,7 @@ MAX_COLUMNS = 1000
 """Most time columns of the whole run (and, apart, of the zoomed transient) a figure draws."""
 
 BINS = 128
-"""Histogram bins per time column, between the under- and overflow bins."""
+"""Histogram bins per time column (even: a doubling of the range merges them in pairs)."""
 
 CHANNELS = ("sigma_1", "sigma_2", "sigma_3", "angle_deg", "tau_1", "tau_2", "tau_3")
 """What is enveloped: the MRP components, the principal angle ``4 atan|sigma|`` (deg, binned on a log
@@ -62,8 +64,8 @@ class Envelope:
     run0 : dict of str to ndarray, shape (m,), or None
         The nominal run's values, when its trajectory is among the runs.
     edges, counts : dict
-        Per channel, the histogram bin edges (``(m, BINS + 1)``) and counts (``(m, BINS)``), for the
-        density image; empty while ``n_runs <= EXACT_RUNS`` (no image is drawn then).
+        Per channel, the histogram bin edges (``(m, BINS + 1)``, deg for the angle) and counts
+        (``(m, BINS)``), for the density image; empty while ``n_runs <= EXACT_RUNS``.
     """
 
     t: np.ndarray
@@ -102,7 +104,8 @@ class _Accumulator:
         self.slot_of = np.full(0, -1, dtype=np.int64)  # run number -> slot, in order of appearance
         self.n = 0
         self.buf = {c: np.full((exact_runs, self.m), np.nan) for c in CHANNELS}
-        self.edges: dict[str, np.ndarray] = {}
+        self.lo: dict[str, np.ndarray] = {}  # per channel and column, the histogram's range (scaled)
+        self.hi: dict[str, np.ndarray] = {}
         self.counts: dict[str, np.ndarray] = {}
 
     def add(self, run: np.ndarray, col: np.ndarray, values: dict[str, np.ndarray]) -> None:
@@ -125,17 +128,16 @@ class _Accumulator:
             self._histogram(c, col, values[c])
 
     def _start_histograms(self) -> None:
-        """Fix each column's bin range from the buffered runs (widened by half of it on each side,
-        for the runs still to come) and histogram the buffer."""
+        """Start each column's histogram on the buffered runs' range, and histogram the buffer."""
         for c in CHANNELS:
             v = self._scale(c, self.buf[c])
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: a unit range
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: any range
                 lo, hi = np.nanmin(v, axis=0), np.nanmax(v, axis=0)
-            lo, hi = np.where(np.isfinite(lo), lo, 0.0), np.where(np.isfinite(hi), hi, 1.0)
-            pad = np.maximum(0.5 * (hi - lo), 1e-12 + 1e-9 * np.abs(hi))
-            self.edges[c] = np.linspace(lo - pad, hi + pad, BINS + 1, axis=1)
-            self.counts[c] = np.zeros((self.m, BINS + 2), dtype=np.int64)  # under- and overflow apart
+            lo, hi = np.where(np.isfinite(lo), lo, 0.0), np.where(np.isfinite(hi), hi, 0.0)
+            pad = np.maximum(0.01 * (hi - lo), 1e-12 * (1.0 + np.abs(hi)))  # a positive width, also when lo = hi
+            self.lo[c], self.hi[c] = lo - pad, hi + pad
+            self.counts[c] = np.zeros((self.m, BINS), dtype=np.int64)
             rows, cols = np.nonzero(np.isfinite(self.buf[c]))
             self._histogram(c, cols, self.buf[c][rows, cols])
 
@@ -145,12 +147,35 @@ class _Accumulator:
     def _histogram(self, c: str, col: np.ndarray, v: np.ndarray) -> None:
         ok = np.isfinite(v)
         col, x = col[ok], self._scale(c, v[ok])
-        e = self.edges[c]
-        lo, hi = e[col, 0], e[col, -1]
-        b = np.floor((x - lo) / (hi - lo) * BINS).astype(np.int64) + 1
-        b = np.clip(b, 0, BINS + 1)
-        flat = np.bincount(col * (BINS + 2) + b, minlength=self.counts[c].size)
+        if not len(x):
+            return
+        self._widen(c, col, x)
+        lo, hi = self.lo[c][col], self.hi[c][col]
+        b = np.clip(np.floor((x - lo) / (hi - lo) * BINS).astype(np.int64), 0, BINS - 1)
+        flat = np.bincount(col * BINS + b, minlength=self.counts[c].size)
         self.counts[c] += flat.reshape(self.counts[c].shape)
+
+    def _widen(self, c: str, col: np.ndarray, x: np.ndarray) -> None:
+        """Double the range of every column that a sample falls outside, until it holds them all: the
+        counts of each pair of bins merge into one, so the histogram stays exact at the coarser bins."""
+        xmin = np.full(self.m, np.inf)
+        xmax = np.full(self.m, -np.inf)
+        np.minimum.at(xmin, col, x)
+        np.maximum.at(xmax, col, x)
+        lo, hi, counts = self.lo[c], self.hi[c], self.counts[c]
+        while True:
+            down = xmin < lo
+            up = (xmax > hi) & ~down
+            if not (down.any() or up.any()):
+                return
+            merged = counts[:, 0::2] + counts[:, 1::2]
+            half = BINS // 2
+            for rows, keep in ((down, slice(half, None)), (up, slice(0, half))):
+                counts[rows] = 0
+                counts[rows, keep] = merged[rows]
+            width = hi - lo
+            lo[down] -= width[down]
+            hi[up] += width[up]
 
     def result(self, lines: int) -> Envelope:
         n = self.n
@@ -164,28 +189,27 @@ class _Accumulator:
             if env.exact:
                 env.low[c], env.high[c] = _percentiles(self.buf[c][:n])
             else:
-                env.low[c], env.high[c] = (self._quantile(c, q) for q in (0.05, 0.95))
-                env.edges[c] = 10.0 ** self.edges[c] if c in _LOG else self.edges[c]
-                env.counts[c] = self.counts[c][:, 1:-1]
+                edges = np.linspace(self.lo[c], self.hi[c], BINS + 1, axis=1)
+                env.low[c], env.high[c] = (self._quantile(c, edges, q) for q in (0.05, 0.95))
+                env.edges[c] = 10.0**edges if c in _LOG else edges
+                env.counts[c] = self.counts[c]
         return env
 
-    def _quantile(self, c: str, q: float) -> np.ndarray:
-        """Per column, the ``q`` quantile read off the histogram: numpy's linear rank ``q (n - 1)`` on
-        the sorted samples, placed linearly inside its bin (under- and overflow at the range's ends)."""
-        counts, e = self.counts[c], self.edges[c]
+    def _quantile(self, c: str, e: np.ndarray, q: float) -> np.ndarray:
+        """Per column, the ``q`` quantile read off the histogram: the sample of numpy's linear rank
+        ``q (n - 1)`` (rounded), placed linearly inside its bin; within a bin of the exact value's
+        neighbouring samples."""
+        counts = self.counts[c]
         n = counts.sum(axis=1)
         cum = np.cumsum(counts, axis=1)
         rank = q * (n - 1) + 0.5  # the sample of that rank is the one whose bin's cumulation passes it
-        b = np.array([np.searchsorted(cum[j], rank[j]) for j in range(self.m)])
-        b = np.minimum(b, BINS + 1)
+        b = np.minimum((cum < rank[:, None]).sum(axis=1), BINS - 1)
         before = np.where(b > 0, np.take_along_axis(cum, np.maximum(b - 1, 0)[:, None], 1)[:, 0], 0)
         inside = np.take_along_axis(counts, b[:, None], 1)[:, 0]
         frac = np.clip((rank - before) / np.maximum(inside, 1), 0.0, 1.0)
-        k = np.clip(b - 1, 0, BINS - 1)
-        left = np.take_along_axis(e, k[:, None], 1)[:, 0]
-        right = np.take_along_axis(e, k[:, None] + 1, 1)[:, 0]
-        x = np.where(b == 0, e[:, 0], np.where(b == BINS + 1, e[:, -1], left + frac * (right - left)))
-        x = np.where(n > 0, x, np.nan)
+        left = np.take_along_axis(e, b[:, None], 1)[:, 0]
+        right = np.take_along_axis(e, b[:, None] + 1, 1)[:, 0]
+        x = np.where(n > 0, left + frac * (right - left), np.nan)
         return 10.0**x if c in _LOG else x
 
 

@@ -13,19 +13,30 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import LineCollection
-from matplotlib.colors import LogNorm
+from matplotlib.colors import ListedColormap, LogNorm
 from matplotlib.figure import Figure
 
 from sdre_cli.report import figstyle as S
 from sdre_cli.report.envelopes import Envelope
 
 BAND_COLOR = "#1f77b4"
+SHOWN_MERGE = 4
+"""Histogram bins merged into one cell of the density image (128 / 4 = 32 cells per column)."""
+DENSITY_CMAP = ListedColormap(plt.get_cmap("Greys")(np.linspace(0.25, 1.0, 256)))
+"""Greys without the white end: a cell with one run still shows."""
+PANEL_POINTS = 600
+"""Most time columns drawn per panel: about its width in pixels (two panels side by side)."""
 
 
-def _panel(ax, env: Envelope, channel: str, end: float | None, ylabel: str) -> None:
+def _panel(ax, env: Envelope, channel: str, end: float | None, ylabel: str, colorbar: bool = True) -> None:
     """Runs (lines or density), band and nominal run of one channel, over ``t <= end`` (all when None)."""
     t = env.t
     sel = np.ones(len(t), bool) if end is None else t <= end
+    idx = np.nonzero(sel)[0]
+    keep = idx[:: max(1, int(np.ceil(len(idx) / PANEL_POINTS)))]
+    sel = np.zeros(len(t), bool)
+    sel[keep] = True
+    sel[idx[-1]] = True
     ts = t[sel]
     if env.lines is not None:
         v = env.lines[channel][:, sel]
@@ -36,18 +47,22 @@ def _panel(ax, env: Envelope, channel: str, end: float | None, ylabel: str) -> N
         )
         finite = v[np.isfinite(v)]
     else:
-        edges, counts = env.edges[channel][sel], env.counts[channel][sel]
+        edges, counts = env.edges[channel][sel][:, ::SHOWN_MERGE], env.counts[channel][sel]
+        counts = counts.reshape(len(counts), -1, SHOWN_MERGE).sum(axis=2)  # coarser bins: fuller cells
         tx = np.concatenate([ts, [ts[-1] + (ts[-1] - ts[-2] if len(ts) > 1 else 1.0)]])
         x = np.broadcast_to(tx[:, None], (len(tx), edges.shape[1]))
         y = np.vstack([edges, edges[-1:]])
         c = np.where(counts > 0, counts, np.nan)
-        image = ax.pcolormesh(x, y, c, cmap="Greys", norm=LogNorm(vmin=1, vmax=max(2, np.nanmax(c))), zorder=1)
-        plt.colorbar(image, ax=ax, pad=0.01, label="runs per bin")
+        top = max(2.0, float(np.nanpercentile(c, 99)))
+        image = ax.pcolormesh(x, y, c, cmap=DENSITY_CMAP, norm=LogNorm(vmin=1, vmax=top), zorder=1)
+        if colorbar:
+            plt.colorbar(image, ax=ax, pad=0.01, label="runs per cell")
         finite = np.concatenate([env.low[channel][sel], env.high[channel][sel]])
         finite = finite[np.isfinite(finite)]
     lo, hi = env.low[channel][sel], env.high[channel][sel]
     band = "5-95 % band" + ("" if env.exact else " (from the density, within a bin)")
-    ax.fill_between(ts, lo, hi, color=BAND_COLOR, alpha=0.35, lw=0, label=band, zorder=3)
+    alpha = 0.35 if env.lines is not None else 0.2  # lighter over a density image, which it would hide
+    ax.fill_between(ts, lo, hi, color=BAND_COLOR, alpha=alpha, lw=0, label=band, zorder=3)
     ax.plot(ts, lo, color=BAND_COLOR, lw=0.8, zorder=3)
     ax.plot(ts, hi, color=BAND_COLOR, lw=0.8, zorder=3)
     if env.run0 is not None:
@@ -67,7 +82,12 @@ def _frame(env: Envelope, columns, what, case, level, fig_no, note, nrows, zoom_
     end = S.zoom_end(zoom_s / S.ZOOM_SETTLING_TIMES if zoom_s else None, float(env.t[-1]))
     ends = [None] if end is None else [None, end]
     width = 8 if end is None else 13
-    fig, axes = plt.subplots(nrows, len(ends), figsize=(width, height), squeeze=False, constrained_layout=True)
+    # A fixed layout: the constrained one's solver takes half of the save time of these many panels.
+    fig, axes = plt.subplots(nrows, len(ends), figsize=(width, height), squeeze=False)
+    top = 1.0 - (1.0 if note else 0.7) / height
+    fig.subplots_adjust(
+        left=0.8 / width, right=1.0 - 0.2 / width, top=top, bottom=0.5 / height, hspace=0.22, wspace=0.16
+    )
     for j in range(len(ends)):
         for i in range(1, nrows):
             axes[i, j].sharex(axes[0, j])
@@ -76,9 +96,8 @@ def _frame(env: Envelope, columns, what, case, level, fig_no, note, nrows, zoom_
     for j, e in enumerate(ends):
         axes[0, j].set_title("whole run" if e is None else S.zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")
-    S.note(axes[0, 0], note)
-    if note:  # the note takes the first panel's title: the column's title moves to the figure's side
-        axes[0, 0].text(1.0, 1.01, "whole run", transform=axes[0, 0].transAxes, ha="right", va="bottom", fontsize=9)
+    if note:  # under the figure's title: the panels' titles name the columns
+        fig.text(0.8 / width, top + 0.5 / height, note, color=S.NOTE_COLOR, fontsize=9, va="center", wrap=True)
     return fig, axes, ends
 
 
@@ -102,9 +121,9 @@ def montecarlo_attitude(
         return fig
     for j, end in enumerate(ends):
         for i in range(3):
-            _panel(axes[i, j], env, f"sigma_{i + 1}", end, f"$\\sigma_{i + 1}$ [-]")
+            _panel(axes[i, j], env, f"sigma_{i + 1}", end, f"$\\sigma_{i + 1}$ [-]", j == len(ends) - 1)
         a = axes[3, j]
-        _panel(a, env, "angle_deg", end, "principal angle [deg]")
+        _panel(a, env, "angle_deg", end, "principal angle [deg]", j == len(ends) - 1)
         a.set_yscale("log")
         S.angle_lines(a, limits, settle_s, "median settling time")
         a.set_xlim(env.t[0], env.t[-1] if end is None else end)
@@ -131,7 +150,7 @@ def montecarlo_torque(
     for j, end in enumerate(ends):
         for i in range(3):
             c = f"tau_{i + 1}"
-            _panel(axes[i, j], env, c, end, f"$\\tau_{i + 1}$ [N m]")
+            _panel(axes[i, j], env, c, end, f"$\\tau_{i + 1}$ [N m]", j == len(ends) - 1)
             top = max(S.peak(env.low[c]), S.peak(env.high[c]))
             if env.lines is not None:
                 top = max(top, S.peak(env.lines[c]))

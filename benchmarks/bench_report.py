@@ -1,0 +1,114 @@
+"""Report cost: wall time and peak memory of ``sdre report`` on one study, against another git revision.
+
+Each render is ``sdre report STUDY --out TMP`` in a fresh subprocess that runs the command in-process
+and then reads ``resource.getrusage``: the peak RSS of that process (``RUSAGE_SELF``) and of its
+largest finished child (``RUSAGE_CHILDREN``: the render workers). The larger of the two is the peak
+RSS of the largest process, the issue's memory figure (issue #21 point 4: a 10^6-run metrics-only
+study, ``benchmarks/million.yaml``, must report in at most 30 s and 1 GB).
+
+``--against REV`` extracts that revision of this repository (``git archive``) into a temporary
+directory and renders the same study with it too; the two trees alternate, ``--rounds`` times each, so
+that a change of the machine's load hits both alike. The figure is the median wall time of the rounds
+and the largest peak RSS. The study is read only (the report locks it while it renders, so the
+renders run one at a time); every render writes into a fresh temporary directory, removed after.
+
+Run: ``python benchmarks/bench_report.py STUDY [--against main] [--rounds 3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Runs one report in this interpreter, then prints its wall time and peak RSS (kB on Linux) as JSON.
+_CHILD = r"""
+import json, resource, sys, time
+tree, study, out = sys.argv[1:4]
+sys.path.insert(0, tree)
+sys.argv = ["sdre", "report", study, "--out", out]
+from sdre_cli.cli import app
+t0 = time.perf_counter()
+try:
+    app()
+except SystemExit as exc:
+    if exc.code not in (0, None):
+        raise
+wall = time.perf_counter() - t0
+me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(json.dumps({"wall_s": wall, "self_kB": me, "children_kB": kids}))
+"""
+
+
+def render(tree: Path, study: Path) -> dict:
+    """One report of ``study`` by the package in ``tree``: ``wall_s``, ``self_kB``, ``children_kB``."""
+    with tempfile.TemporaryDirectory(prefix="bench-report-") as tmp:
+        env = {**os.environ, "PYTHONPATH": str(tree)}
+        proc = subprocess.run(
+            [sys.executable, "-c", _CHILD, str(tree), str(study), str(Path(tmp) / "report")],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0:
+            sys.exit(f"error: {tree}: sdre report failed:\n{proc.stderr.strip()[-2000:]}")
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def extract(rev: str, into: Path) -> Path:
+    """The tree of ``rev`` of this repository, written under ``into`` (the repository is left alone)."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], capture_output=True)
+    if archive.returncode != 0:
+        sys.exit(f"error: --against: {rev}: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
+
+
+def summary(name: str, rows: list[dict]) -> str:
+    walls = [r["wall_s"] for r in rows]
+    wall = statistics.median(walls)
+    each = " ".join(f"{w:.1f}" for w in walls)
+    me = max(r["self_kB"] for r in rows) / 1024
+    kids = max(r["children_kB"] for r in rows) / 1024
+    return (
+        f"{name:>8}: {wall:7.1f} s median of {len(rows)} (each: {each}), "
+        f"peak RSS {max(me, kids):6.0f} MB (main {me:.0f} MB, largest worker {kids:.0f} MB)"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("study", type=Path, help="the study directory to report")
+    ap.add_argument("--against", help="a git revision of this repository to render side by side (e.g. main)")
+    ap.add_argument("--rounds", type=int, default=3, help="renders per tree (the median is reported)")
+    args = ap.parse_args()
+    if not (args.study / "runs.parquet").is_file():
+        sys.exit(f"error: {args.study}: not a study (no runs.parquet)")
+    trees = {"this": ROOT}
+    tmp = Path(tempfile.mkdtemp(prefix="bench-report-tree-"))
+    try:
+        if args.against:
+            trees[args.against] = extract(args.against, tmp)
+        rows: dict[str, list[dict]] = {name: [] for name in trees}
+        for k in range(args.rounds):
+            for name, tree in trees.items():
+                rows[name].append(render(tree, args.study.resolve()))
+                print(f"round {k + 1}/{args.rounds}, {name}: {rows[name][-1]['wall_s']:.1f} s", flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"study {args.study}")
+    for name, r in rows.items():
+        print(summary(name, r))
+
+
+if __name__ == "__main__":
+    main()
