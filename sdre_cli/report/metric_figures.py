@@ -93,7 +93,9 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
             ax.text(0.5, 0.7, "no ok run with a value", transform=ax.transAxes, ha="center", color=S.NOTE_COLOR)
         ax.set_ylabel(label)
         ax.set_xlabel("scenario (case, controller, level)" if several else "scenario (case, level)")
-        if several:
+        if len(groups) > 16:  # a sweep: one tick label per level would overlap
+            ax.tick_params(axis="x", labelsize=6, labelrotation=90)
+        elif several:
             ax.tick_params(axis="x", labelsize=7)
         ax.set_title(label.split(" [")[0])
         if line is not None:
@@ -118,13 +120,16 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
 
 def _flat_peak_text(data: list[np.ndarray], limits: S.Limits, rms: bool) -> str:
     clip = limits.clip_Nm
-    if clip is not None and all(np.allclose(d, clip, rtol=1e-9) for d in data if d.size):
+    at_clip = [clip is not None and d.size and np.allclose(d, clip, rtol=1e-9) for d in data]
+    if all(at_clip):
         why = f"every run saturates at the\nactuator clip {clip:g} N m"
     else:
         why = (
             "the peak is the command at t = 0:\nthe initial state is the same in every run\n"
             "and the controller uses the nominal inertia,\nso the inertia sample cannot change it"
         )
+        if any(at_clip):
+            why += f"\n(or, where it is {clip:g} N m, the actuator clip)"
     after = "\nthe RMS torque (next panel) does move" if rms else ""
     return f"no spread (flat boxes): {why}{after}"
 
