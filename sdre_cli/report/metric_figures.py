@@ -158,7 +158,7 @@ def clusters(times: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 CLUSTER_TEXT = (
     "Two clusters: the principal angle decays in a damped oscillation, and the settling time is when it falls "
     "below the threshold for good. In the early cluster its first dip under the threshold is final; in the late "
-    "one the angle dips under it, rises above it again, and settles one oscillation later."
+    "one the angle dips under it, rebounds above it, and settles only when that rebound falls back below it."
 )
 
 
