@@ -26,6 +26,7 @@ from sdre_cli.report.figstyle import (
     COMPONENT_COLORS,
     LINE_STYLES,
     MARKERS,
+    NOTE_COLOR,
     ZOOM_SETTLING_TIMES,
     Limits,
     angle_lines,
@@ -94,13 +95,18 @@ def _last_finite_time(t: np.ndarray, values: np.ndarray) -> float | None:
     return float(t[np.nonzero(good)[0][-1]])
 
 
-def _columns(t: np.ndarray, settle_s: float | None, width: float, height: float, nrows: int):
-    """``(fig, axes[nrows, ncols], ends)``: the whole run, and the transient when it is short."""
+def _columns(t: np.ndarray, settle_s: float | None, width: float, height: float, nrows: int, note: str | None):
+    """``(fig, axes[nrows, ncols], ends)``: the whole run, and the transient when it is short; ``note``
+    in red under the figure's title."""
     end = zoom_end(settle_s, float(t[-1]))
     ends = [None] if end is None else [None, end]
-    fig, axes = plt.subplots(
-        nrows, len(ends), figsize=(width * (1.6 if end else 1), height), squeeze=False, constrained_layout=True
-    )
+    w = width * (1.6 if end else 1)
+    # A fixed layout: the constrained one's solver takes about half of the save time.
+    fig, axes = plt.subplots(nrows, len(ends), figsize=(w, height), squeeze=False)
+    top = 1.0 - (1.05 if note else 0.75) / height
+    fig.subplots_adjust(left=0.8 / w, right=1.0 - 0.2 / w, top=top, bottom=0.5 / height, hspace=0.2, wspace=0.14)
+    if note:
+        fig.text(0.8 / w, top + 0.5 / height, note, color=NOTE_COLOR, fontsize=9, va="center", wrap=True)
     for j, e in enumerate(ends):
         axes[0, j].set_title("whole run" if e is None else zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")
@@ -169,7 +175,7 @@ def nominal_attitude(
     sigma = run[SIGMA_COLUMNS].to_numpy()
     angle = np.degrees(principal_angle(sigma))
     t_fail = _last_finite_time(t, sigma)
-    fig, axes, ends = _columns(t, settle_s, 8, 6.5, 2)
+    fig, axes, ends = _columns(t, settle_s, 8, 6.5, 2, note)
     same = _coinciding(sigma, "\\sigma")
     for j, end in enumerate(ends):
         idx = _window(t, end)
@@ -185,8 +191,6 @@ def nominal_attitude(
         a2.set_ylabel("principal angle [deg]")
     axes[0, 0].legend(loc="upper right", fontsize=8)
     axes[1, 0].legend(loc="upper right", fontsize=7)
-    if note:
-        _note(axes[0, 0], note)
     fig.suptitle(title)
     return fig
 
@@ -211,7 +215,7 @@ def nominal_torque(
     t = run["t"].to_numpy()
     tau = run[TAU_COLUMNS].to_numpy()
     t_fail = _last_finite_time(t, tau)
-    fig, axes, ends = _columns(t, settle_s, 8, 4.8, 1)
+    fig, axes, ends = _columns(t, settle_s, 8, 4.8, 1, note)
     top = _peak(tau)
     j_peak = int(np.argmax(np.where(np.isfinite(tau), np.abs(tau), -1).max(axis=1)))
     i_peak = int(np.argmax(np.abs(np.nan_to_num(tau[j_peak]))))
@@ -226,8 +230,6 @@ def nominal_torque(
         ax.set_xlim(t[0], t[-1] if end is None else end)  # the whole run, also after a failure
         ax.set_ylabel("torque [N m]")
     axes[0, 0].legend(loc="upper right", fontsize=8)
-    if note:
-        _note(axes[0, 0], note)
     fig.suptitle(_title(f"Torque, {case}, nominal inertia (peak |tau_i| = {top:.3g} N m)", fig_no))
     return fig
 
