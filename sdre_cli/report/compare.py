@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from sdre_cli.core.gain_table import AXES
+from sdre_cli.report.page import cell
 
 EXACT = "sdre-online"
 """The kind (and default name) of the exact pointwise SDRE: the comparison's reference when present."""
@@ -33,7 +34,7 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("cost_J", "cost J", "-"),
     ("max_torque_Nm", "peak torque", "N m"),
     ("settling_time_s", "settling time", "s"),
-    ("effort_Ns", "effort", "N m s"),
+    ("effort_Nms", "effort", "N m s"),
 )
 """``(runs column, label, unit)`` of each compared metric."""
 
@@ -168,13 +169,42 @@ def comparison_table(runs: pd.DataFrame, order: list[str], kinds: dict[str, str]
     return table.iloc[sorted(range(len(table)), key=key.__getitem__)].reset_index(drop=True)
 
 
+ROUND_OFF_PCT = 1e-9
+"""A relative difference below this (%) is round-off (1e-11 of the value): shown as ``0 %``."""
+
+
 def fmt_pct(v: float) -> str:
-    """A relative difference as text: ``+1.23 %``, ``n/a`` for NaN."""
+    """A relative difference as text: ``+1.23 %``, ``+1.5×10⁻⁵ %``, ``0 %`` below round-off
+    (:data:`ROUND_OFF_PCT`), ``n/a`` for NaN."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
     if math.isinf(v):
         return "+inf %" if v > 0 else "-inf %"
-    return f"{v:+.3g} %"
+    if abs(v) < ROUND_OFF_PCT:
+        return "0 %"
+    return f"{'+' if v > 0 else ''}{cell(float(v), 3)} %"
+
+
+SAME_PCT = 5e-4
+"""Two values whose relative difference is below this (%) are "the same" in the paragraph."""
+
+
+def fmt_pair(a: float, b: float, digits: int) -> tuple[str, str]:
+    """``a`` and ``b`` to ``digits`` significant digits, or to as many more (up to 12) as it takes
+    for two values the paragraph calls different (by more than :data:`SAME_PCT`) not to read the
+    same (``2.7 against 2.7``)."""
+    same = not math.isfinite(relative_diff(a, b)) or abs(relative_diff(a, b)) < SAME_PCT
+    x, y = cell(float(a), digits), cell(float(b), digits)
+    if same or x != y:
+        return x, y
+    for d in range(digits + 1, 13):  # trailing zeros kept: 2.7000 against 2.6997
+        x, y = (
+            format(float(v), f"#.{d}g").rstrip(".") if "e" not in format(float(v), f".{d}g") else cell(v, d)
+            for v in (a, b)
+        )
+        if x != y:
+            break
+    return x, y
 
 
 def _more(v: float, what: str) -> str:
@@ -183,7 +213,7 @@ def _more(v: float, what: str) -> str:
         return f"an undefined difference in {what}"
     if math.isinf(v):
         return f"infinitely more {what}"
-    if abs(v) < 5e-4:
+    if abs(v) < SAME_PCT:
         return f"the same {what}"
     return f"{abs(v):.3g} % {'more' if v > 0 else 'less'} {what}"
 
@@ -207,11 +237,12 @@ def paragraph(table: pd.DataFrame, kinds: dict[str, str]) -> list[str]:
         parts = []
         for c in others:
             r = nominal.loc[c]
+            j_own, j_ref = fmt_pair(r[j], nominal.loc[ref, j], 4)
+            tq_own, tq_ref = fmt_pair(r[tq], nominal.loc[ref, tq], 3)
             parts.append(
                 f"{_controller_phrase(c, kinds)} costs {_more(r[diff_header('cost J')], 'J')} than {ref_text} "
-                f"(J = {r[j]:.4g} against {nominal.loc[ref, j]:.4g}) with "
-                f"{_more(r[diff_header('peak torque')], 'peak torque')} ({r[tq]:.3g} N m against "
-                f"{nominal.loc[ref, tq]:.3g} N m)"
+                f"(J = {j_own} against {j_ref}) with "
+                f"{_more(r[diff_header('peak torque')], 'peak torque')} ({tq_own} N m against {tq_ref} N m)"
             )
         text = f"{case}, nominal run: " + "; ".join(parts) + "."
         p50 = g[g["statistic"] == "p50"]

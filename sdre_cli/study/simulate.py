@@ -45,6 +45,7 @@ from sdre_cli.core.engine import (
     STATUS_NONFINITE,
     STATUS_OK,
     STATUS_REASONS,
+    Plant,
     Samples,
     make_plant,
     make_samples,
@@ -133,8 +134,8 @@ class RunResult:
         Applied torque (N m): after the actuator clip, the torque the plant felt.
     status : str
         ``"ok"`` or ``"failed"``.
-    reason : str
-        Why a run failed ("" when ok).
+    reason : str or None
+        Why a run failed (None when ok: stored as a null).
     metrics : dict
         See :mod:`sdre_cli.core.metrics`.
     n_steps, n_rejected : int
@@ -151,7 +152,7 @@ class RunResult:
     omega_e: np.ndarray | None
     tau: np.ndarray | None
     status: str
-    reason: str
+    reason: str | None
     metrics: dict = field(default_factory=dict)
     n_steps: int = 0
     n_rejected: int = 0
@@ -202,6 +203,24 @@ def _scratch_samples(t: np.ndarray) -> Samples:
     return samples
 
 
+def closed_loop_packs(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> tuple[ControlLaw, Plant]:
+    """The kernel's law and plant packs of ``controller``'s run on a plant with ``true_inertia`` (kg m^2).
+
+    Raises
+    ------
+    InertiaError
+        When ``true_inertia`` is not physical.
+    """
+    I_t = check_inertia(true_inertia, "true inertia")
+    # The actuator (limit, zero-order hold) wraps whatever law the controller
+    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
+    law = with_actuator(
+        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
+    )
+    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
+    return law, make_plant(I_t, scenario.mean_motion_rad_s, disturbance)
+
+
 def simulate_closed_loop(
     controller: Controller, scenario: Scenario, true_inertia: np.ndarray, keep_trajectory: bool = True
 ) -> RunResult:
@@ -219,23 +238,17 @@ def simulate_closed_loop(
     InertiaError
         When ``true_inertia`` is not physical (checked before integrating).
     """
-    I_t = check_inertia(true_inertia, "true inertia")
     sim = scenario.simulation
-    # The actuator (limit, zero-order hold) wraps whatever law the controller
-    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
-    law = with_actuator(
-        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
-    )
-    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
+    law, plant = closed_loop_packs(controller, scenario, true_inertia)
     t = sim.output_times()
     samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
     metrics = sample_metrics(
         scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
     )
     law_state = initial_law_state(law)
-    status, t_end, cost, effort, n_steps, n_rej = simulate_kernel(
+    status, t_end, cost, effort, torque_square, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
-        make_plant(I_t, scenario.mean_motion_rad_s, disturbance),
+        plant,
         law,
         law_state,
         make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
@@ -249,12 +262,12 @@ def simulate_closed_loop(
     if status == STATUS_OK and not ok:
         status = STATUS_NONFINITE
     if ok:
-        reason = ""
+        reason = None
     elif status == STATUS_LAW_FAILED and law.kind == ONLINE_SDRE:
         reason = f"online SDRE: CARE did not converge at t={law_state[ONLINE_FAIL_TIME]:.6g} s"
     else:
         reason = f"{STATUS_REASONS.get(status, 'unknown failure')} at t={t_end:.6g} s"
-    values = run_metrics(metrics, t, sigma, effort, cost)
+    values = run_metrics(metrics, t, sigma, effort, cost, torque_square, t_end)
     if not ok:
         values["settling_time_s"] = float("nan")
     if not keep_trajectory:
