@@ -104,9 +104,9 @@ def _columns(t: np.ndarray, settle_s: float | None, width: float, height: float,
     # A fixed layout: the constrained one's solver takes about half of the save time.
     fig, axes = plt.subplots(nrows, len(ends), figsize=(w, height), squeeze=False)
     top = 1.0 - (1.05 if note else 0.75) / height
-    fig.subplots_adjust(left=0.8 / w, right=1.0 - 0.2 / w, top=top, bottom=0.5 / height, hspace=0.2, wspace=0.14)
+    fig.subplots_adjust(left=1.05 / w, right=1.0 - 0.2 / w, top=top, bottom=0.5 / height, hspace=0.2, wspace=0.2)
     if note:
-        fig.text(0.8 / w, top + 0.5 / height, note, color=NOTE_COLOR, fontsize=9, va="center", wrap=True)
+        fig.text(1.05 / w, top + 0.5 / height, note, color=NOTE_COLOR, fontsize=9, va="center", wrap=True)
     for j, e in enumerate(ends):
         axes[0, j].set_title("whole run" if e is None else zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")

@@ -86,7 +86,7 @@ def _frame(env: Envelope, columns, what, case, level, fig_no, note, nrows, zoom_
     fig, axes = plt.subplots(nrows, len(ends), figsize=(width, height), squeeze=False)
     top = 1.0 - (1.0 if note else 0.7) / height
     fig.subplots_adjust(
-        left=0.8 / width, right=1.0 - 0.2 / width, top=top, bottom=0.5 / height, hspace=0.22, wspace=0.16
+        left=1.05 / width, right=1.0 - 0.2 / width, top=top, bottom=0.5 / height, hspace=0.22, wspace=0.2
     )
     for j in range(len(ends)):
         for i in range(1, nrows):
@@ -97,7 +97,7 @@ def _frame(env: Envelope, columns, what, case, level, fig_no, note, nrows, zoom_
         axes[0, j].set_title("whole run" if e is None else S.zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")
     if note:  # under the figure's title: the panels' titles name the columns
-        fig.text(0.8 / width, top + 0.5 / height, note, color=S.NOTE_COLOR, fontsize=9, va="center", wrap=True)
+        fig.text(1.05 / width, top + 0.5 / height, note, color=S.NOTE_COLOR, fontsize=9, va="center", wrap=True)
     return fig, axes, ends
 
 
