@@ -164,9 +164,10 @@ def render(
     counter.plan((sweep is not None) + sum(png_count(j) for j in jobs) + comparison.n_refinement_figures + 1)
     if sweep is not None:
         counter.stage("sweep figure")
-        F.save(F.sweep(sweep.table, PASS_FRACTION), out / "fig_sweep.png", svg=True)
+        F.save(F.sweep(sweep.table, PASS_FRACTION, F.failing_requirement(runs, req)), out / "fig_sweep.png", svg=True)
         counter.wrote("sweep figure", 1)
-    done = draw(study_dir, out, req, jobs, counter)
+    limits = F.Limits.of(req, config)
+    done = draw(study_dir, out, limits, jobs, counter)
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     steady = {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}
     mc_figs = [
@@ -181,7 +182,7 @@ def render(
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
         say(f"{len(failed)} failed run(s), listed in the report")
-    F.save(F.distributions(runs, req.torque_limit_Nm, req.settling_time_max_s), out / "fig_distributions.png", svg=True)
+    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
     counter.wrote("tables and pages", 1)
 
     # Tables for other tools.

@@ -8,16 +8,17 @@ import functools
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from sdre_cli.report import figures as F
+from sdre_cli.report.envelopes import Envelope, scenario_envelope
 from sdre_cli.report.montecarlo import scenario_note
 from sdre_cli.report.names import Names
 from sdre_cli.report.nominal import nominal_source, steady_angle_deg
 from sdre_cli.storage.consistency import TrajectoryIndex
 from sdre_cli.storage.results import read_trajectories
 from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
-from sdre_cli.study.config import Requirements
 from sdre_cli.study.executors import make_executor, map_ordered, usable_cores
 
 Stage = Callable[[str, int, int], None]
@@ -85,6 +86,7 @@ def plan(
                 "k": case_no[case],
                 "level": level,
                 "note": note,
+                "settle_s": F.settling_s(runs, case, ctrl, level, run=0),
                 "files": (f"fig_attitude_{tag}.png", f"fig_torque_{tag}.png"),
             }
         )
@@ -98,6 +100,7 @@ def plan(
                 "label": names.label(case, ctrl),
                 "level": level,
                 "note": scenario_note(runs, gaps, case, ctrl, level, kept),
+                "settle_s": F.settling_s(runs, case, ctrl, level),
                 "files": (f"fig_mc_attitude_{tag}_{level}.png", f"fig_mc_torque_{tag}_{level}.png"),
             }
         )
@@ -113,7 +116,7 @@ def plan(
     return [{**j, "kept": kept} for j in jobs]
 
 
-def draw(study_dir: Path, out: Path, req: Requirements, jobs: list[dict], counter: Counter) -> list[dict]:
+def draw(study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter) -> list[dict]:
     """Run the render jobs on all cores; tell ``counter`` as each group of figures is written."""
     group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
 
@@ -123,7 +126,7 @@ def draw(study_dir: Path, out: Path, req: Requirements, jobs: list[dict], counte
 
     if jobs:
         counter.stage(GROUP[jobs[0]["kind"]])
-    return parallel_map(render_job, [(study_dir, out, req, j) for j in jobs], on_done=job_done)
+    return parallel_map(render_job, [(study_dir, out, limits, j) for j in jobs], on_done=job_done)
 
 
 def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
@@ -133,21 +136,21 @@ def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | N
     return read_trajectories(study_dir, case, level, runs=runs, controller=ctrl)
 
 
-def render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dict:
+def render_job(study_dir: Path, out: Path, limits: F.Limits, job: dict) -> dict:
     """Render the figures of one (case, controller)'s nominal run, of one scenario's Monte Carlo runs,
     or the overlay of one case's nominal runs under every controller.
 
     ``job["note"]`` (failed, missing or not-kept runs) is shown on the figures.
     Returns ``job`` with what was drawn (and, for a nominal run, its steady-state angle).
     """
-    kind, case, files = job["kind"], job["case"], job["files"]
+    kind, case, files, kept = job["kind"], job["case"], job["files"], job.get("kept")
     if kind == "overlay":
         traj, notes = {}, {}
         for ctrl, level, note in job["sources"]:
             traj[ctrl] = _read(study_dir, job, case, level, [0], ctrl)
             if note:
                 notes[ctrl] = note
-        fig = F.controller_overlay(traj, case, req.settle_threshold_deg, req.torque_limit_Nm, notes)
+        fig = F.controller_overlay(traj, case, limits.threshold_deg, limits.torque_Nm, notes, limits)
         F.save(fig, out / files[0], svg=True)
         return job
     ctrl, label, level, note = job["controller"], job["label"], job["level"], job["note"]
@@ -155,12 +158,16 @@ def render_job(study_dir: Path, out: Path, req: Requirements, job: dict) -> dict
     if kind == "nominal":
         run0 = _read(study_dir, job, case, level, [0], ctrl)
         k = job["k"]
-        F.save(F.nominal_attitude(run0, label, req.settle_threshold_deg, 2 * k + 1, note), out / a, svg=True)
-        F.save(F.nominal_torque(run0, label, req.torque_limit_Nm, 2 * k + 2, note), out / b, svg=True)
+        settle = job["settle_s"]
+        F.save(F.nominal_attitude(run0, label, limits, settle, 2 * k + 1, note), out / a, svg=True)
+        F.save(F.nominal_torque(run0, label, limits, settle, 2 * k + 2, note), out / b, svg=True)
         return {**job, "steady": steady_angle_deg(run0)}
-    traj = _read(study_dir, job, case, level, None, ctrl)
-    F.save(F.montecarlo_attitude(traj, label, level, 9, note), out / a)
-    F.save(F.montecarlo_torque(traj, label, level, req.torque_limit_Nm, 10, note), out / b)
+    # One streaming pass over the scenario's trajectories: memory bounded whatever the runs kept.
+    settle = job["settle_s"]
+    zoom = None if settle is None else F.ZOOM_SETTLING_TIMES * settle
+    env = Envelope(t=np.zeros(0)) if kept == 0 else scenario_envelope(study_dir, case, level, ctrl, zoom)
+    F.save(F.montecarlo_attitude(env, label, level, limits, settle, 9, note), out / a)
+    F.save(F.montecarlo_torque(env, label, level, limits, settle, 10, note), out / b)
     return job
 
 
