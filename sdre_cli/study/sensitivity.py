@@ -1,0 +1,224 @@
+"""What drives a scenario's metrics: rank correlations and first-order variance indices of the
+Monte Carlo sample against the runs' dispersion parameters (the ``disp_`` columns, #22 point 2).
+
+For each scenario (case, controller, level), metric of :data:`METRICS` and ``disp_`` parameter the
+level draws (a column that is not all NaN in the scenario):
+
+- **The sample.** The ok perturbed runs (``run >= 1``, ``status == "ok"``); above
+  :data:`MAX_RUNS` of them, the first :data:`MAX_RUNS` by run number (the runs are independent
+  draws, so this is a plain random sample of the scenario and it is deterministic). Then, per
+  metric, the runs whose metric is not finite are dropped (NaN, or inf for a run that never
+  settles): both figures below are computed on the same pairs.
+- **Spearman's rank correlation** ``rho`` (:func:`scipy.stats.spearmanr`), in [-1, 1]: the sign
+  says whether the metric grows with the parameter.
+- **A first-order variance index** ``S1 = Var(E[Y | X]) / Var(Y)``, the share of the metric's
+  variance that the parameter alone explains (given-data estimate, no extra runs). The estimator
+  (:func:`first_order`) is the correlation ratio over ``B = floor(sqrt(n))`` equal-count bins of the
+  parameter, bias-corrected as Kelley's epsilon squared,
+  ``(SS_between - (B - 1) SS_within / (n - B)) / SS_total``: with no dependence at all,
+  ``SS_between`` has expectation ``(B - 1) sigma^2`` and ``SS_within / (n - B)`` estimates
+  ``sigma^2``, so the estimate is then about 0 rather than the plain ratio's ``(B - 1)/(n - 1)``
+  (0.07 at n = 200). It may come out slightly negative. The bins lose the variance of
+  ``E[Y | X]`` within a bin, a relative ``1 / B^2`` for a linear dependence.
+- **Its 95 % interval**: the 2.5 and 97.5 percentiles of :data:`RESAMPLES` bootstrap resamples
+  of the pairs, drawn from ``numpy.random.SeedSequence(seed, spawn_key=(k,))`` with the study's
+  master seed and ``k`` a CRC-32 of the scenario and metric, so the same study gives the same
+  intervals. A resample repeats pairs, which puts some of the noise back into the bin means, so the
+  resampled estimates sit a little above the estimate for a parameter without effect (measured
+  coverage of the 95 % interval, 100 samples of 200 pairs of ``Y = 2 X1 + X2``: 97 % for ``S1 =
+  0.8``, 94 % for 0.2, 81 % for an independent ``X3``'s 0, whose interval starts at its estimate).
+
+SALib (not a dependency) has given-data estimators too, but its ``delta`` and ``rbd_fast`` need a
+design of their own (RBD-FAST a periodic sampling) or estimate another index; the binning estimator
+needs nothing but the stored sample.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from sdre_cli.study.dispersion import DISPERSION_COLUMNS
+
+METRICS = ("settling_time_s", "final_angle_deg", "cost_J", "rms_torque_Nm", "effort_Nms", "max_torque_Nm")
+"""The metrics analysed (``runs.parquet`` names)."""
+
+MAX_RUNS = 20_000
+"""At most so many ok perturbed runs of a scenario are analysed: the first by run number."""
+
+RESAMPLES = 200
+"""Bootstrap resamples of a first-order index's interval."""
+
+CONFIDENCE = 0.95
+"""Level of the bootstrap interval."""
+
+COLUMNS = (
+    "case",
+    "controller",
+    "level",
+    "metric",
+    "parameter",
+    "spearman",
+    "first_order",
+    "first_order_low",
+    "first_order_high",
+)
+"""The columns of :func:`sensitivity_table` (and of the report's ``sensitivity.csv``)."""
+
+_CHUNK = 2_000_000  # resampled pairs held at once (16 MB a float array): memory stays bounded
+
+
+def bins(n: int) -> int:
+    """The number of equal-count bins of a sample of ``n`` pairs: ``floor(sqrt(n))``, at least 2."""
+    return max(2, math.isqrt(n))
+
+
+def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Kelley's epsilon squared of ``y`` over ``B`` equal-count bins of ``x``, row by row.
+
+    ``x`` and ``y`` have shape ``(m, n)``; returns shape ``(m,)`` (NaN where ``y`` is constant).
+    """
+    m, n = x.shape
+    b = bins(n)
+    order = np.argsort(x, axis=1, kind="stable")
+    ys = np.take_along_axis(y, order, axis=1)
+    starts = (np.arange(b) * n) // b  # bin k holds sorted positions starts[k] .. starts[k + 1] - 1
+    counts = np.diff(np.append(starts, n))
+    mean = ys.mean(axis=1, keepdims=True)
+    dev = ys - mean
+    total = np.einsum("ij,ij->i", dev, dev)
+    bin_means = np.add.reduceat(dev, starts, axis=1) / counts
+    between = (bin_means**2 * counts).sum(axis=1)
+    within = total - between
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = (between - (b - 1) * within / (n - b)) / total
+    out[total <= 0.0] = np.nan
+    return out
+
+
+def first_order(x: np.ndarray, y: np.ndarray) -> float:
+    """The first-order index of ``y`` on ``x`` (module docstring): bias-corrected correlation ratio.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (n,)
+        The parameter and the metric of ``n`` runs, finite; ``n >= 3``.
+
+    Returns
+    -------
+    float
+        The estimate of ``Var(E[y | x]) / Var(y)`` (-); NaN when ``y`` is constant.
+    """
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    return float(_epsilon_squared(x[None, :], y[None, :])[0])
+
+
+def bootstrap_interval(
+    x: np.ndarray, y: np.ndarray, rng: np.random.Generator, resamples: int = RESAMPLES
+) -> tuple[float, float]:
+    """The :data:`CONFIDENCE` percentile interval of :func:`first_order` over ``resamples``
+    bootstrap resamples of the pairs ``(x, y)`` drawn with ``rng``."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    n = x.size
+    per = max(1, _CHUNK // max(n, 1))
+    est = []
+    for start in range(0, resamples, per):
+        idx = rng.integers(0, n, size=(min(per, resamples - start), n))
+        est.append(_epsilon_squared(x[idx], y[idx]))
+    values = np.concatenate(est)
+    if np.isnan(values).all():
+        return math.nan, math.nan
+    tail = 100.0 * (1.0 - CONFIDENCE) / 2.0
+    lo, hi = np.nanpercentile(values, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation of the pairs (:func:`scipy.stats.spearmanr`); NaN when either is constant."""
+    from scipy.stats import spearmanr
+
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if x.size < 2 or np.ptp(x) == 0.0 or np.ptp(y) == 0.0:
+        return math.nan
+    return float(spearmanr(x, y).statistic)
+
+
+def sample(runs: pd.DataFrame) -> pd.DataFrame:
+    """A scenario's runs that the analysis uses: the ok perturbed runs, the first :data:`MAX_RUNS`
+    by run number."""
+    ok = runs[(runs["run"] >= 1) & (runs["status"] == "ok")].sort_values("run", kind="stable")
+    return ok.iloc[:MAX_RUNS]
+
+
+def parameters(runs: pd.DataFrame) -> list[str]:
+    """The ``disp_`` columns of ``runs`` that are not all NaN (the parameters its level draws)."""
+    return [c for c in DISPERSION_COLUMNS if c in runs.columns and runs[c].notna().any()]
+
+
+def stream_key(case: str, controller: str, level: str, metric: str) -> int:
+    """The bootstrap stream's spawn key of one scenario and metric (CRC-32 of their names)."""
+    return zlib.crc32("\x1f".join((case, controller, level, metric)).encode())
+
+
+def scenario_rows(
+    runs: pd.DataFrame, case: str, controller: str, level: str, seed: int, metrics: Sequence[str] = METRICS
+) -> list[dict]:
+    """The rows (:data:`COLUMNS`) of one scenario, given its rows of ``runs.parquet``."""
+    data = sample(runs)
+    params = parameters(data)
+    rows = []
+    for metric in metrics:
+        if metric not in data.columns:
+            continue
+        y_all = data[metric].to_numpy(dtype=float)
+        keep = np.isfinite(y_all)
+        y = y_all[keep]
+        rng = np.random.default_rng(
+            np.random.SeedSequence(seed, spawn_key=(stream_key(case, controller, level, metric),))
+        )
+        for p in params:
+            x_all = data[p].to_numpy(dtype=float)
+            ok = np.isfinite(x_all[keep])
+            x, yy = x_all[keep][ok], y[ok]
+            if x.size >= 3:
+                rho, s1 = spearman(x, yy), first_order(x, yy)
+                lo, hi = bootstrap_interval(x, yy, rng) if math.isfinite(s1) else (math.nan, math.nan)
+            else:
+                rho = s1 = lo = hi = math.nan
+            rows.append(
+                {
+                    "case": case,
+                    "controller": controller,
+                    "level": level,
+                    "metric": metric,
+                    "parameter": p,
+                    "spearman": rho,
+                    "first_order": s1,
+                    "first_order_low": lo,
+                    "first_order_high": hi,
+                }
+            )
+    return rows
+
+
+def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = METRICS) -> pd.DataFrame:
+    """Every scenario's sensitivity rows (:data:`COLUMNS`), scenarios in the order of ``runs``.
+
+    Parameters
+    ----------
+    runs : DataFrame
+        ``runs.parquet`` rows: ``case, controller, level, run, status``, the metrics and the ``disp_``
+        columns (a missing or all-NaN ``disp_`` column is a parameter the scenario does not draw).
+    seed : int
+        The study's master seed (the bootstrap streams).
+    metrics : sequence of str
+        The metric columns analysed.
+    """
+    rows: list[dict] = []
+    for (case, ctrl, level), g in runs.groupby(["case", "controller", "level"], sort=False, observed=True):
+        rows += scenario_rows(g, str(case), str(ctrl), str(level), seed, metrics)
+    return pd.DataFrame(rows, columns=list(COLUMNS))
