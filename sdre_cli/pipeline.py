@@ -425,6 +425,19 @@ def _stored_config(study_dir: Path) -> tuple[StudyConfig, dict, Path, pd.DataFra
     else:
         _, meta = read_runs(study_dir)
         source = study_dir / RUNS_FILE
+    return stored_config(meta, source), meta, source, worst
+
+
+def stored_config(meta: dict, source: Path) -> StudyConfig:
+    """The config a result ran with, rebuilt from its provenance ``meta`` (read from ``source``) and
+    checked against its hash.
+
+    Raises
+    ------
+    StorageError
+        When ``meta`` holds no config document (an older sdre), its overrides are not ``runs`` and
+        ``trajectories``, or the rebuilt config hashes otherwise than the result.
+    """
     if not isinstance(meta.get("document"), dict):
         raise StorageError(f"{source}: holds no stored config (written by an older sdre); rerun the study to get one")
     cfg = parse_config(meta["document"], f"{source} (stored config)")
@@ -438,7 +451,7 @@ def _stored_config(study_dir: Path) -> tuple[StudyConfig, dict, Path, pd.DataFra
         raise StorageError(
             f"{source}: the stored config hashes to {cfg.config_hash}, the study to {meta.get('config_hash')}{why}"
         )
-    return cfg, meta, source, worst
+    return cfg
 
 
 def rerun_run(

@@ -7,8 +7,10 @@ anything is written. Trajectories are read one scenario at a time.
 The page opens with the verdict (:mod:`sdre_cli.report.verdict`), then, each from its own module:
 provenance, missing and failed runs (:mod:`~sdre_cli.report.honesty`), Table 1
 (:mod:`~sdre_cli.report.table1`), the controller comparison (:mod:`~sdre_cli.report.comparison`),
-the sweep (:mod:`~sdre_cli.report.sweep`), the nominal runs (:mod:`~sdre_cli.report.nominal`) and
-the Monte Carlo runs (:mod:`~sdre_cli.report.montecarlo`); :mod:`~sdre_cli.report.page` renders
+the sweep (:mod:`~sdre_cli.report.sweep`), the nominal runs (:mod:`~sdre_cli.report.nominal`),
+the Monte Carlo runs (:mod:`~sdre_cli.report.montecarlo`), the sensitivity to the dispersion
+parameters (:mod:`~sdre_cli.report.sensitivity`) and the nominal loops' disk margins
+(:mod:`~sdre_cli.report.margins`); :mod:`~sdre_cli.report.page` renders
 that outline as ``index.html`` and ``summary.md``, :mod:`~sdre_cli.report.jobs` draws the figures.
 
 Every section is per (case, controller), and the paper figures are (named
@@ -32,6 +34,8 @@ import pyarrow as pa
 from sdre_cli.errors import StorageError
 from sdre_cli.report import figures as F
 from sdre_cli.report import honesty, montecarlo, nominal, page, table1
+from sdre_cli.report import margins as M
+from sdre_cli.report import sensitivity as S
 from sdre_cli.report import verdict as V
 from sdre_cli.report.checks import CheckedStudy, check_out_dir, check_study
 from sdre_cli.report.comparison import Comparison
@@ -150,6 +154,7 @@ def render(
     sweep = Sweep.of(runs, config, req, names)
     comparison = Comparison(runs, config, names)
     counter = Counter(progress or no_progress)
+    sens = S.table(runs, config)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
         sweep.table.to_csv(out / "sweep.csv", index=False)
@@ -161,7 +166,13 @@ def render(
 
     # Figures: every one is planned before the first is drawn, so that the count runs against its whole.
     jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
-    counter.plan((sweep is not None) + sum(png_count(j) for j in jobs) + comparison.n_refinement_figures + 1)
+    counter.plan(
+        (sweep is not None)
+        + sum(png_count(j) for j in jobs)
+        + comparison.n_refinement_figures
+        + 1
+        + S.figure_count(sens)
+    )
     if sweep is not None:
         counter.stage("sweep figure")
         F.save(F.sweep(sweep.table, PASS_FRACTION), out / "fig_sweep.png", svg=True)
@@ -183,6 +194,12 @@ def render(
         say(f"{len(failed)} failed run(s), listed in the report")
     F.save(F.distributions(runs, req.torque_limit_Nm, req.settling_time_max_s), out / "fig_distributions.png", svg=True)
     counter.wrote("tables and pages", 1)
+    counter.stage("sensitivity")
+    sens_figs = S.render(out, sens, meta, config, names)
+    counter.wrote("sensitivity", len(sens_figs))
+    counter.stage("margins")
+    margins, margins_note = M.nominal_table(study_dir, meta, present)
+    M.write_csv(out, margins, meta)
 
     # Tables for other tools.
     summary.to_csv(out / "summary.csv", index=False)
@@ -207,6 +224,8 @@ def render(
         nominal.section(nominal_figs, names, nominal.steady_table(runs, steady, config)),
         montecarlo.figures_section(mc_figs, names),
         *montecarlo.statistics_sections(summary, montecarlo.off_grid_table(runs)),
+        S.section(sens, sens_figs, names),
+        M.section(margins, margins_note, names),
     ]
     sections = [s for s in sections if s is not None]
     title = f"SDRE study report: {meta.get('study')}"

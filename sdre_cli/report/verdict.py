@@ -89,9 +89,10 @@ def section(table: pd.DataFrame, names: Names, actuator_text: str = "") -> Secti
     return Section("verdict", "Verdict", blocks, subs)
 
 
-def write_csv(path: Path, table: pd.DataFrame, meta: dict) -> None:
-    """``verdict.csv`` at ``path`` (the report's staging directory: the door commits it whole)."""
-    record = provenance(kind="verdict", study=meta.get("study"), config_hash=meta.get("config_hash"))
+def write_csv(path: Path, table: pd.DataFrame, meta: dict, kind: str = "verdict") -> None:
+    """``verdict.csv`` at ``path`` (the report's staging directory: the door commits it whole); with
+    another ``kind``, another table of the report under the same provenance line."""
+    record = provenance(kind=kind, study=meta.get("study"), config_hash=meta.get("config_hash"))
     with open(path, "w", newline="") as f:
         f.write(PROVENANCE_PREFIX + json.dumps(record) + "\n")
         table.to_csv(f, index=False)

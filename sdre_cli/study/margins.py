@@ -198,16 +198,12 @@ def nominal_margins(cfg: StudyConfig, controllers: Mapping[tuple[str, str], Cont
     rows = []
     for case, spec in cfg.scenario_pairs():
         m = loop_margins(controllers[(case.name, spec.name)], scenario, cfg.inertia)
-        for lv in cfg.montecarlo.levels:
-            rows.append(
-                {
-                    "case": case.name,
-                    "controller": spec.name,
-                    "level": lv.name,
-                    "run": 0,
-                    "disk_margin": m.disk_margin,
-                    "disk_gain_margin_dB": m.disk_gain_margin_dB,
-                    "disk_phase_margin_deg": m.disk_phase_margin_deg,
-                }
-            )
+        disk = (m.disk_margin, m.disk_gain_margin_dB, m.disk_phase_margin_deg)
+        rows += [margins_row(case.name, spec.name, lv.name, 0, disk) for lv in cfg.montecarlo.levels]
     return rows
+
+
+def margins_row(case: str, controller: str, level: str, run: int, disk: tuple[float, ...]) -> dict[str, Any]:
+    """One row of ``margins.csv``: the run's keys and its :data:`MARGIN_COLUMNS` (``disk``: the first three
+    of :func:`disk_margins_of`, alpha, dB, deg)."""
+    return {"case": case, "controller": controller, "level": level, "run": run} | dict(zip(MARGIN_COLUMNS, disk))

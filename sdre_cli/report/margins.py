@@ -1,0 +1,109 @@
+"""The margins section: the disk margins of each scenario's nominal run, and ``margins.csv``
+(#22 point 3).
+
+The margins are :mod:`sdre_cli.study.margins`'s: the loop linearised at its equilibrium and broken
+at the plant input, the balanced multiloop disk margin ``alpha`` and the gain (dB) and phase (deg)
+variations it covers, on that module's frequency grid refined by a bounded search. Run 0 of every
+level flies the nominal spacecraft from the nominal initial state
+(:func:`sdre_cli.study.dispersion.sample_run_parameters`: the set's centre), so its loop is the same
+in every level of a (case, controller): it is computed once per (case, controller), its row repeated
+for each level in ``margins.csv`` (``case, controller, level, run`` and
+:data:`~sdre_cli.study.margins.MARGIN_COLUMNS`, under the provenance line of ``verdict.csv``).
+
+The controllers come from the study's stored config and gain tables (the pipeline's
+:func:`~sdre_cli.pipeline.study_tables`, which reuses the tables the report has checked). A disk
+margin's grid costs about 1.2 s of CPU; the (case, controller)s run on all cores through the
+report's :func:`~sdre_cli.report.jobs.parallel_map`, and the margins of a loop are kept in the
+process by the exact bytes of its linearised matrices, so that a notebook (or the test suite)
+rendering several reports of the same loop computes it once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sdre_cli.errors import ConfigError, StorageError
+from sdre_cli.pipeline import stored_config, study_controllers, study_tables
+from sdre_cli.report import verdict as V
+from sdre_cli.report.jobs import parallel_map
+from sdre_cli.report.names import Names
+from sdre_cli.report.page import Files, Section, Table, Text
+from sdre_cli.storage.results import RUNS_FILE
+from sdre_cli.study.margins import MARGIN_COLUMNS, disk_margins_of, linearise_run, margins_row
+from sdre_cli.study.simulate import Scenario
+
+FILE = "margins.csv"
+COLUMNS = ("case", "controller", "level", "run", *MARGIN_COLUMNS)
+"""The columns of ``margins.csv``."""
+
+_MEMO: dict[bytes, tuple[float, float, float]] = {}
+_MEMO_SIZE = 256
+
+
+def _key(lin) -> bytes:
+    """The exact bytes of a linearised loop's matrices and hold: what its disk margins depend on."""
+    h = hashlib.sha256(repr(lin.period_s).encode())
+    for a in (lin.A, lin.B, lin.K, lin.Ad, lin.Bd):
+        h.update(b"-" if a is None else np.ascontiguousarray(a, dtype=float).tobytes())
+    return h.digest()
+
+
+def _disk(lin) -> tuple[float, float, float]:
+    return disk_margins_of(lin)[:3]
+
+
+def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFrame | None, str]:
+    """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
+    note: why there are none (a study without a stored config), or ``""``."""
+    try:
+        cfg = stored_config(meta, Path(study_dir) / RUNS_FILE)
+        controllers = study_controllers(cfg, study_tables(cfg, Path(study_dir))[0])
+    except (StorageError, ConfigError) as e:
+        return None, f"No margins: {e}."
+    scenario = Scenario.from_config(cfg)
+    pairs = list(dict.fromkeys((case, ctrl) for case, ctrl, _ in present))
+    lins = {p: linearise_run(controllers[p], scenario, cfg.inertia) for p in pairs}
+    todo = list(dict.fromkeys(_key(lins[p]) for p in pairs if _key(lins[p]) not in _MEMO))
+    first = {_key(lins[p]): lins[p] for p in reversed(pairs)}
+    for key, disk in zip(todo, parallel_map(_disk, [(first[k],) for k in todo])):
+        if len(_MEMO) >= _MEMO_SIZE:
+            _MEMO.pop(next(iter(_MEMO)))
+        _MEMO[key] = disk
+    rows = [margins_row(case, ctrl, level, 0, _MEMO[_key(lins[(case, ctrl)])]) for case, ctrl, level in present]
+    return pd.DataFrame(rows, columns=list(COLUMNS)), ""
+
+
+def write_csv(out: Path, rows: pd.DataFrame | None, meta: dict) -> None:
+    """``margins.csv`` in the report's staging directory ``out`` (nothing without rows)."""
+    if rows is not None:
+        V.write_csv(out / FILE, rows, meta, kind="margins")
+
+
+TEXT = (
+    "Disk margins of the nominal run's closed loop, linearised at its equilibrium and broken at the plant "
+    "input: the balanced multiloop disk margin alpha (python-control's disk_margins, skew 0, each torque axis "
+    "an independent disk) and the gain and phase variations, simultaneous on every axis, that it covers. Run 0 "
+    "of every level is the same nominal spacecraft, so each (case, controller) is computed once; margins.csv "
+    "repeats its row for each level."
+)
+
+
+def section(rows: pd.DataFrame | None, note: str, names: Names) -> Section:
+    """The margins section: what, the file, one row per (case, controller); or the note."""
+    if rows is None:
+        return Section("margins", "Stability margins", [Text(note)])
+    shown = rows.drop_duplicates(["case", "controller"])
+    table = pd.DataFrame(
+        {"case": shown["case"]}
+        | ({"controller": shown["controller"]} if names.several else {})
+        | {
+            "disk margin alpha": shown["disk_margin"],
+            "gain margin (dB)": shown["disk_gain_margin_dB"],
+            "phase margin (deg)": shown["disk_phase_margin_deg"],
+        }
+    )
+    return Section("margins", "Stability margins", [Text(TEXT), Files([FILE]), Table(table, keys=1 + names.several)])
