@@ -2,13 +2,25 @@
 the report's sensitivity.csv against scipy.stats.spearmanr recomputed from runs.parquet."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 from scipy.stats import spearmanr
+from test_montecarlo import small_config
+from test_report_verdict import _Page
 
+from sdre_cli.pipeline import run_study, stored_config, study_controllers, study_tables
+from sdre_cli.report import margins as RM
+from sdre_cli.report import sensitivity as RS
+from sdre_cli.report import verdict as V
+from sdre_cli.report.build import build_report
+from sdre_cli.storage.results import read_runs
 from sdre_cli.study import sensitivity as S
+from sdre_cli.study.config import parse_config
+from sdre_cli.study.dispersion import parameter_names
+from sdre_cli.study.margins import run_margins
 
 
 def test_first_order_of_a_linear_sum_of_uniforms():
@@ -91,3 +103,97 @@ def test_at_most_max_runs_the_first_by_run_number(monkeypatch):
     r = t.iloc[0]
     assert r.spearman == spearmanr(first["disp_factor_1"], first["cost_J"]).statistic
     assert r.first_order == S.first_order(first["disp_factor_1"].to_numpy(), first["cost_J"].to_numpy())
+
+
+# ------------------------------------------------------------------------------------------ the report
+
+RUNS = 40
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    """case2, two levels, 40 perturbed runs, no trajectories: the report's sensitivity and margins."""
+    d = small_config(runs=RUNS, step=10.0, horizon=1500.0)
+    d["cases"] = [c for c in d["cases"] if c["name"] == "case2"]
+    d["montecarlo"].update(trajectories="none", batch_size=100)
+    study = tmp_path_factory.mktemp("s") / "study"
+    run_study(parse_config(d, "s.yaml"), study, jobs=1)
+    return study, build_report(study, say=lambda m: None)
+
+
+def test_sensitivity_csv_is_spearmanr_of_runs_parquet(report):
+    study, rep = report
+    runs, meta = read_runs(study)
+    table, prov = V.read_csv(rep / RS.FILE)
+    assert list(table.columns) == list(S.COLUMNS)
+    assert prov["kind"] == "sensitivity" and prov["config_hash"] == meta["config_hash"]
+    cfg = stored_config(meta, study / "runs.parquet")
+    levels = {lv.name: lv for lv in cfg.montecarlo.levels}
+    for (_, _, level), g in table.groupby(["case", "controller", "level"]):
+        assert list(dict.fromkeys(g["parameter"])) == list(parameter_names(levels[level]))
+        assert set(g["metric"]) == set(S.METRICS)
+    checked = 0
+    for r in table.itertuples():
+        s = runs[(runs["case"] == r.case) & (runs["level"] == r.level) & (runs["run"] >= 1)]
+        s = s[(s["status"] == "ok") & np.isfinite(s[r.metric])]
+        x, y = s[r.parameter].to_numpy(), s[r.metric].to_numpy()
+        if np.ptp(y) == 0:  # the peak torque: the command at t = 0, the same in every run
+            assert math.isnan(r.spearman) and math.isnan(r.first_order)
+            continue
+        assert len(s) == RUNS
+        assert r.spearman == pytest.approx(spearmanr(x, y).statistic, abs=1e-12)
+        assert r.first_order_low <= r.first_order_high
+        checked += 1
+    assert checked >= 2 * 5 * 6
+
+
+def test_margins_csv_rows_are_run_margins(report):
+    study, rep = report
+    runs, meta = read_runs(study)
+    table, prov = V.read_csv(rep / RM.FILE)
+    assert prov["kind"] == "margins" and list(table.columns) == list(RM.COLUMNS)
+    assert [tuple(r) for r in table[["case", "level", "run"]].itertuples(index=False)] == [
+        ("case2", "10pct", 0),
+        ("case2", "20pct", 0),
+    ]
+    cfg = stored_config(meta, study / "runs.parquet")
+    controllers = study_controllers(cfg, study_tables(cfg, study)[0])
+    rows = table.set_index(["case", "level"])
+    m = run_margins(cfg, controllers, "case2", "sdre-table", "20pct", 0)
+    for level in ("10pct", "20pct"):  # run 0 of every level is the same loop: one row, repeated
+        got = rows.loc[("case2", level)]
+        assert (got["disk_margin"], got["disk_gain_margin_dB"], got["disk_phase_margin_deg"]) == (
+            m.disk_margin,
+            m.disk_gain_margin_dB,
+            m.disk_phase_margin_deg,
+        )
+    assert m.disk_margin > 0.5
+
+
+def test_index_html_has_the_sections(report):
+    _, rep = report
+    page = _Page()
+    page.feed((rep / "index.html").read_text())
+    assert {"sensitivity", "sensitivity-case2", "margins"} <= set(page.links) <= page.ids
+    shown = {img["src"] for img in page.imgs}
+    assert "fig_sensitivity_case2.png" in shown
+    assert all((rep / f).is_file() for f in shown)
+    assert not list(rep.glob("fig_sensitivity_*_*.png"))  # one figure per case, not per level
+    margins_text = " ".join(d for where, d in page.text if where and where[0] == "margins")
+    assert "margins.csv" in margins_text and "once" in margins_text
+
+
+def test_a_study_without_disp_values_gets_a_note():
+    runs = _runs(20)
+    runs["disp_factor_1"] = runs["disp_factor_2"] = np.nan  # as schema 4 and older read
+    assert RS.table(runs, {"montecarlo": {"seed": 1}}) is None
+    sec = RS.section(None, [], None)
+    assert len(sec.blocks) == 1 and "no dispersion parameters" in sec.blocks[0].text and not sec.subsections
+    rows, note = RM.nominal_table(Path("x"), {"config_hash": "0"}, [("c", "k", "L")])
+    assert rows is None and "no stored config" in note
+
+
+def test_widest_level_is_the_largest_percent_the_last_such():
+    config = {"montecarlo": {"levels": [{"name": n, "percent": p} for n, p in (("a", 5), ("b", 20), ("c", 20))]}}
+    assert RS.widest_level(config, ["a", "b", "c"]) == "c"
+    assert RS.widest_level(config, ["a", "b"]) == "b"

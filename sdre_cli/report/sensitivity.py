@@ -180,7 +180,8 @@ HOW = (
 
 STRONGEST = (
     "Per level, each metric's parameter of the largest first-order index, and that index; n/a: the metric "
-    "does not vary over the runs (the peak torque is the command at t = 0) or there are fewer than 3 runs."
+    "does not vary over the runs (as the peak torque where it is the command at t = 0) or there are fewer "
+    "than 3 runs."
 )
 
 

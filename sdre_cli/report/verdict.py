@@ -104,7 +104,7 @@ def read_csv(path: Path) -> tuple[pd.DataFrame, dict]:
         first = f.readline()
         if not first.startswith(PROVENANCE_PREFIX):
             raise StorageError(f"{path}: first line is not the sdre provenance ({PROVENANCE_PREFIX.strip()} ...)")
-        return pd.read_csv(f), json.loads(first[len(PROVENANCE_PREFIX) :])
+        return pd.read_csv(f, float_precision="round_trip"), json.loads(first[len(PROVENANCE_PREFIX) :])
 
 
 def actuator_text(limit: float | list | None) -> str:
