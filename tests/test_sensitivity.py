@@ -55,6 +55,10 @@ def test_epsilon_squared_by_hand():
     expected = (ssb - 2 * (sst - ssb) / 6) / sst
     assert S.first_order(x, y) == pytest.approx(expected, rel=1e-12)
     assert math.isnan(S.first_order(x, np.ones(9)))
+    # A constant whose mean rounds (a peak torque the inertia does not move): no index, not 1.
+    y = np.full(200, 2.02e-4)
+    assert np.ptp(y - y.mean()) == 0 and (y - y.mean()).any()
+    assert math.isnan(S.first_order(np.random.default_rng(0).uniform(size=200), y))
 
 
 def _runs(n, seed=0):

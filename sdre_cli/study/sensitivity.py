@@ -96,7 +96,8 @@ def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     within = total - between
     with np.errstate(invalid="ignore", divide="ignore"):
         out = (between - (b - 1) * within / (n - b)) / total
-    out[total <= 0.0] = np.nan
+    # A constant y: its deviations from its rounded mean are noise, not variance.
+    out[(total <= 0.0) | (ys.max(axis=1) == ys.min(axis=1))] = np.nan
     return out
 
 
