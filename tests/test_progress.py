@@ -57,8 +57,9 @@ def test_report_prints_its_stages_and_a_figure_count_equal_to_the_pngs_written(s
     seen = [s for s in dict.fromkeys(stages) if s in expected]
     assert seen == expected, lines
     pngs = sorted(p.name for p in out.glob("*.png"))
-    # One case: 2 nominal-run figures, 2 Monte Carlo figures for the one level, and the distributions.
-    assert len(pngs) == 2 + 2 + 1
+    # One case: 2 nominal-run figures, 2 Monte Carlo figures for the one level, the distributions, and
+    # the sensitivity figure (one per case).
+    assert len(pngs) == 2 + 2 + 1 + 1 and "fig_sensitivity_case1.png" in pngs
     final = re.fullmatch(r"report: (\d+)/(\d+) figures, (\d+\.\d) s", lines[-1])
     assert final, lines[-1]
     assert int(final[1]) == int(final[2]) == len(pngs)
@@ -209,9 +210,9 @@ def test_report_figure_count_covers_overlays_and_refinement_figures(tmp_path):
     rep = build_report(out, tmp_path / "rep", say=lambda m: None, progress=lambda *c: calls.append(c))
     pngs = sorted(p.name for p in rep.glob("*.png"))
     # 2 controllers: 2 nominal-run and 2 Monte Carlo figures each, 1 overlay, the distributions,
-    # and the refinement figure (two table sizes of the one case).
-    assert "fig_refinement_case1.png" in pngs
-    assert len(pngs) == 2 * 2 + 2 * 2 + 1 + 1 + 1
+    # the refinement figure (two table sizes of the one case) and the sensitivity figure of the case.
+    assert "fig_refinement_case1.png" in pngs and "fig_sensitivity_case1.png" in pngs
+    assert len(pngs) == 2 * 2 + 2 * 2 + 1 + 1 + 1 + 1
     stage, done, total = calls[-1]
     assert (stage, done, total) == ("commit", len(pngs), len(pngs))
     assert all(t == total for _, _, t in calls[1:])  # planned whole before the first figure

@@ -190,9 +190,11 @@ def test_index_html_has_the_sections(report):
 def test_a_study_without_disp_values_gets_a_note():
     runs = _runs(20)
     runs["disp_factor_1"] = runs["disp_factor_2"] = np.nan  # as schema 4 and older read
-    assert RS.table(runs, {"montecarlo": {"seed": 1}}) is None
-    sec = RS.section(None, [], None)
+    rows, note = RS.table(runs, {"montecarlo": {"seed": 1}})
+    assert rows is None and note == RS.NO_PARAMETERS
+    sec = RS.section(None, [], None, note)
     assert len(sec.blocks) == 1 and "no dispersion parameters" in sec.blocks[0].text and not sec.subsections
+    assert RS.table(runs[runs["run"] == 0], {}) == (None, RS.NO_PERTURBED)
     rows, note = RM.nominal_table(Path("x"), {"config_hash": "0"}, [("c", "k", "L")])
     assert rows is None and "no stored config" in note
 

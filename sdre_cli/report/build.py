@@ -154,7 +154,7 @@ def render(
     sweep = Sweep.of(runs, config, req, names)
     comparison = Comparison(runs, config, names)
     counter = Counter(progress or no_progress)
-    sens = S.table(runs, config)
+    sens, sens_note = S.table(runs, config)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
         sweep.table.to_csv(out / "sweep.csv", index=False)
@@ -224,7 +224,7 @@ def render(
         nominal.section(nominal_figs, names, nominal.steady_table(runs, steady, config)),
         montecarlo.figures_section(mc_figs, names),
         *montecarlo.statistics_sections(summary, montecarlo.off_grid_table(runs)),
-        S.section(sens, sens_figs, names),
+        S.section(sens, sens_figs, names, sens_note),
         M.section(margins, margins_note, names),
     ]
     sections = [s for s in sections if s is not None]

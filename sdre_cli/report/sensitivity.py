@@ -11,8 +11,8 @@ the config), every controller of the case side by side. The bars are Spearman's 
 (signed), the parameters sorted by its magnitude; the dots the first-order index with its 95 %
 bootstrap interval. The page also has, per case and level, each metric's strongest parameter.
 
-A study without ``disp_`` values (schema version 4 or older, where they read as NaN) gets a
-one-line note instead.
+A study without ``disp_`` values (schema version 4 or older, where they read as NaN) or without
+perturbed runs gets a one-line note instead.
 """
 
 from __future__ import annotations
@@ -42,12 +42,22 @@ METRIC_TEXT = {
 BAR_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2")
 
 
-def table(runs: pd.DataFrame, config: dict) -> pd.DataFrame | None:
-    """The sensitivity rows of the study; None when its runs hold no ``disp_`` values."""
-    if not parameters(runs[runs["run"] >= 1]):
-        return None
+NO_PERTURBED = "This study has no perturbed runs (run >= 1): no sensitivity."
+NO_PARAMETERS = (
+    "This study's runs.parquet holds no dispersion parameters (disp_ columns; schema version 4 or "
+    "older): rerun the study with this sdre for the sensitivity."
+)
+
+
+def table(runs: pd.DataFrame, config: dict) -> tuple[pd.DataFrame | None, str]:
+    """The sensitivity rows of the study, or None and the one-line note why there are none."""
+    perturbed = runs[runs["run"] >= 1]
+    if perturbed.empty:
+        return None, NO_PERTURBED
+    if not parameters(perturbed):
+        return None, NO_PARAMETERS
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
-    return sensitivity_table(runs, seed)
+    return sensitivity_table(runs, seed), ""
 
 
 def widest_level(config: dict, levels: list[str]) -> str:
@@ -185,13 +195,9 @@ STRONGEST = (
 )
 
 
-def section(rows: pd.DataFrame | None, figs: list[tuple[str, str, str]], names: Names) -> Section:
-    """The sensitivity section: how, the file, a tornado figure and a table per case; or the note."""
+def section(rows: pd.DataFrame | None, figs: list[tuple[str, str, str]], names: Names, note: str = "") -> Section:
+    """The sensitivity section: how, the file, a tornado figure and a table per case; or the ``note``."""
     if rows is None:
-        note = (
-            "This study's runs.parquet holds no dispersion parameters (disp_ columns; schema version 4 or "
-            "older): rerun the study with this sdre for the sensitivity."
-        )
         return Section("sensitivity", "Sensitivity", [Text(note)])
     blocks = [Text(HOW), Files([FILE])]
     fig_of = {case: (level, f) for case, level, f in figs}
