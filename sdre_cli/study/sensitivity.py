@@ -28,6 +28,10 @@ level draws (a column that is not all NaN in the scenario):
   coverage of the 95 % interval, 100 samples of 200 pairs of ``Y = 2 X1 + X2``: 97 % for ``S1 =
   0.8``, 94 % for 0.2, 81 % for an independent ``X3``'s 0, whose interval starts at its estimate).
 
+Cost (CPU, one core of a shared machine): 0.15 s per metric and parameter at 20,000 runs (the
+bootstrap's 200 sorts), so about 5 s for a scenario of 6 metrics and 6 parameters; 0.15 s for a
+scenario of 100 runs.
+
 SALib (not a dependency) has given-data estimators too, but its ``delta`` and ``rbd_fast`` need a
 design of their own (RBD-FAST a periodic sampling) or estimate another index; the binning estimator
 needs nothing but the stored sample.
@@ -80,7 +84,8 @@ def bins(n: int) -> int:
 def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Kelley's epsilon squared of ``y`` over ``B`` equal-count bins of ``x``, row by row.
 
-    ``x`` and ``y`` have shape ``(m, n)``; returns shape ``(m,)`` (NaN where ``y`` is constant).
+    ``x`` (values or their ranks: only the order counts) and ``y`` have shape ``(m, n)``; returns
+    shape ``(m,)`` (NaN where ``y`` is constant).
     """
     m, n = x.shape
     b = bins(n)
@@ -125,11 +130,15 @@ def bootstrap_interval(
     bootstrap resamples of the pairs ``(x, y)`` drawn with ``rng``."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     n = x.size
+    # A resample sorts by the pairs' ranks in x: the same order (ties of x kept in their order in
+    # the sample), and 16-bit keys take numpy's radix sort, a ninth of the cost of sorting floats.
+    rank = np.empty(n, dtype=np.int16 if n < 2**15 else np.int64)
+    rank[np.argsort(x, kind="stable")] = np.arange(n)
     per = max(1, _CHUNK // max(n, 1))
     est = []
     for start in range(0, resamples, per):
         idx = rng.integers(0, n, size=(min(per, resamples - start), n))
-        est.append(_epsilon_squared(x[idx], y[idx]))
+        est.append(_epsilon_squared(rank[idx], y[idx]))
     values = np.concatenate(est)
     if np.isnan(values).all():
         return math.nan, math.nan
