@@ -16,6 +16,7 @@ from sdre_cli.report import margins as RM
 from sdre_cli.report import sensitivity as RS
 from sdre_cli.report import verdict as V
 from sdre_cli.report.build import build_report
+from sdre_cli.report.names import Names
 from sdre_cli.storage.results import read_runs
 from sdre_cli.study import sensitivity as S
 from sdre_cli.study.config import parse_config
@@ -203,3 +204,17 @@ def test_widest_level_is_the_largest_percent_the_last_such():
     config = {"montecarlo": {"levels": [{"name": n, "percent": p} for n, p in (("a", 5), ("b", 20), ("c", 20))]}}
     assert RS.widest_level(config, ["a", "b", "c"]) == "c"
     assert RS.widest_level(config, ["a", "b"]) == "b"
+
+
+def test_a_loop_without_an_equilibrium_has_a_nan_row_and_a_note(report, monkeypatch):
+    study, _ = report
+    _, meta = read_runs(study)
+
+    def no_equilibrium(controller, scenario, true_inertia):
+        raise ArithmeticError("the closed loop's equilibrium: a singular Jacobian")
+
+    monkeypatch.setattr(RM, "linearise_run", no_equilibrium)
+    rows, note = RM.nominal_table(study, meta, [("case2", "sdre-table", "10pct")])
+    assert rows[list(RM.COLUMNS[4:])].isna().all(axis=None) and len(rows) == 1
+    assert note == "case2/sdre-table: no margins (the closed loop's equilibrium: a singular Jacobian)"
+    assert RM.section(rows, note, Names(rows.assign(run=0), meta["config"])).blocks[-1].warn

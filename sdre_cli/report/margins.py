@@ -21,6 +21,7 @@ rendering several reports of the same loop computes it once.
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ FILE = "margins.csv"
 COLUMNS = ("case", "controller", "level", "run", *MARGIN_COLUMNS)
 """The columns of ``margins.csv``."""
 
-_MEMO: dict[bytes, tuple[float, float, float]] = {}
+_MEMO: dict[bytes, tuple[float, float, float] | str] = {}
 _MEMO_SIZE = 256
 
 
@@ -52,13 +53,18 @@ def _key(lin) -> bytes:
     return h.digest()
 
 
-def _disk(lin) -> tuple[float, float, float]:
-    return disk_margins_of(lin)[:3]
+def _disk(lin) -> tuple[float, float, float] | str:
+    """The disk margins of ``lin``, or why there are none (a loop without a grid)."""
+    try:
+        return disk_margins_of(lin)[:3]
+    except (ValueError, ArithmeticError) as e:
+        return str(e)
 
 
 def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFrame | None, str]:
     """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
-    note: why there are none (a study without a stored config), or ``""``."""
+    note: why there are none (a study without a stored config; then the rows are None), why a
+    (case, controller) has none (its row NaN), or ``""``."""
     try:
         cfg = stored_config(meta, Path(study_dir) / RUNS_FILE)
         controllers = study_controllers(cfg, study_tables(cfg, Path(study_dir))[0])
@@ -66,15 +72,29 @@ def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFr
         return None, f"No margins: {e}."
     scenario = Scenario.from_config(cfg)
     pairs = list(dict.fromkeys((case, ctrl) for case, ctrl, _ in present))
-    lins = {p: linearise_run(controllers[p], scenario, cfg.inertia) for p in pairs}
-    todo = list(dict.fromkeys(_key(lins[p]) for p in pairs if _key(lins[p]) not in _MEMO))
-    first = {_key(lins[p]): lins[p] for p in reversed(pairs)}
+    keys, why = {}, {}
+    lins = {}
+    for p in pairs:
+        try:
+            lins[p] = linearise_run(controllers[p], scenario, cfg.inertia)
+            keys[p] = _key(lins[p])
+        except (ValueError, ArithmeticError) as e:  # no equilibrium, a law without a linearisation
+            why[p] = str(e)
+    todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
+    first = {keys[p]: lins[p] for p in reversed(list(keys))}
     for key, disk in zip(todo, parallel_map(_disk, [(first[k],) for k in todo])):
         if len(_MEMO) >= _MEMO_SIZE:
             _MEMO.pop(next(iter(_MEMO)))
         _MEMO[key] = disk
-    rows = [margins_row(case, ctrl, level, 0, _MEMO[_key(lins[(case, ctrl)])]) for case, ctrl, level in present]
-    return pd.DataFrame(rows, columns=list(COLUMNS)), ""
+    rows = []
+    for case, ctrl, level in present:
+        disk = _MEMO[keys[(case, ctrl)]] if (case, ctrl) in keys else why[(case, ctrl)]
+        if isinstance(disk, str):
+            why[(case, ctrl)] = disk
+            disk = (math.nan,) * 3
+        rows.append(margins_row(case, ctrl, level, 0, disk))
+    note = "; ".join(f"{case}/{ctrl}: no margins ({reason})" for (case, ctrl), reason in why.items())
+    return pd.DataFrame(rows, columns=list(COLUMNS)), note
 
 
 def write_csv(out: Path, rows: pd.DataFrame | None, meta: dict) -> None:
@@ -106,4 +126,5 @@ def section(rows: pd.DataFrame | None, note: str, names: Names) -> Section:
             "phase margin (deg)": shown["disk_phase_margin_deg"],
         }
     )
-    return Section("margins", "Stability margins", [Text(TEXT), Files([FILE]), Table(table, keys=1 + names.several)])
+    blocks = [Text(TEXT), Files([FILE]), Table(table, keys=1 + names.several)]
+    return Section("margins", "Stability margins", blocks + ([Text(note, warn=True)] if note else []))
