@@ -218,3 +218,14 @@ def test_a_loop_without_an_equilibrium_has_a_nan_row_and_a_note(report, monkeypa
     assert rows[list(RM.COLUMNS[4:])].isna().all(axis=None) and len(rows) == 1
     assert note == "case2/sdre-table: no margins (the closed loop's equilibrium: a singular Jacobian)"
     assert RM.section(rows, note, Names(rows.assign(run=0), meta["config"])).blocks[-1].warn
+
+
+def test_margins_through_the_parallel_path_are_the_same(report, monkeypatch):
+    study, rep = report
+    _, meta = read_runs(study)
+    expected, _ = V.read_csv(rep / RM.FILE)
+    monkeypatch.setattr(RM, "PARALLEL_FROM", 1)
+    monkeypatch.setattr(RM, "_MEMO", {})
+    rows, note = RM.nominal_table(study, meta, [("case2", "sdre-table", lv) for lv in ("10pct", "20pct")])
+    assert note == ""
+    pd.testing.assert_frame_equal(rows, expected, check_exact=True)

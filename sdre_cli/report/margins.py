@@ -12,10 +12,11 @@ for each level in ``margins.csv`` (``case, controller, level, run`` and
 
 The controllers come from the study's stored config and gain tables (the pipeline's
 :func:`~sdre_cli.pipeline.study_tables`, which reuses the tables the report has checked). A disk
-margin's grid costs about 1.2 s of CPU; the (case, controller)s run on all cores through the
-report's :func:`~sdre_cli.report.jobs.parallel_map`, and the margins of a loop are kept in the
-process by the exact bytes of its linearised matrices, so that a notebook (or the test suite)
-rendering several reports of the same loop computes it once.
+margin's grid costs about 1.2 s of CPU; from :data:`PARALLEL_FROM` (case, controller)s on, they
+run on all cores through the report's :func:`~sdre_cli.report.jobs.parallel_map` (fewer, in this
+process), and the margins of a loop are kept in the process by the exact bytes of its linearised
+matrices, so that a notebook (or the test suite) rendering several reports of the same loop
+computes it once.
 """
 
 from __future__ import annotations
@@ -40,6 +41,11 @@ from sdre_cli.study.simulate import Scenario
 FILE = "margins.csv"
 COLUMNS = ("case", "controller", "level", "run", *MARGIN_COLUMNS)
 """The columns of ``margins.csv``."""
+
+PARALLEL_FROM = 8
+"""Loops from which the margins run on all cores: a worker's start (importing sdre and python-control)
+costs about what two loops do. Measured on the paper study's 4 loops, on a shared 2-core machine
+(load 5): 10.0 s in this process (6.6 s of CPU), 20.8 s on two loky workers."""
 
 _MEMO: dict[bytes, tuple[float, float, float] | str] = {}
 _MEMO_SIZE = 256
@@ -82,7 +88,9 @@ def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFr
             why[p] = str(e)
     todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
     first = {keys[p]: lins[p] for p in reversed(list(keys))}
-    for key, disk in zip(todo, parallel_map(_disk, [(first[k],) for k in todo])):
+    args = [(first[k],) for k in todo]
+    disks = parallel_map(_disk, args) if len(args) >= PARALLEL_FROM else [_disk(*a) for a in args]
+    for key, disk in zip(todo, disks):
         if len(_MEMO) >= _MEMO_SIZE:
             _MEMO.pop(next(iter(_MEMO)))
         _MEMO[key] = disk
