@@ -89,9 +89,10 @@ def section(table: pd.DataFrame, names: Names, actuator_text: str = "") -> Secti
     return Section("verdict", "Verdict", blocks, subs)
 
 
-def write_csv(path: Path, table: pd.DataFrame, meta: dict) -> None:
-    """``verdict.csv`` at ``path`` (the report's staging directory: the door commits it whole)."""
-    record = provenance(kind="verdict", study=meta.get("study"), config_hash=meta.get("config_hash"))
+def write_csv(path: Path, table: pd.DataFrame, meta: dict, kind: str = "verdict") -> None:
+    """``verdict.csv`` at ``path`` (the report's staging directory: the door commits it whole); with
+    another ``kind``, another table of the report under the same provenance line."""
+    record = provenance(kind=kind, study=meta.get("study"), config_hash=meta.get("config_hash"))
     with open(path, "w", newline="") as f:
         f.write(PROVENANCE_PREFIX + json.dumps(record) + "\n")
         table.to_csv(f, index=False)
@@ -103,7 +104,7 @@ def read_csv(path: Path) -> tuple[pd.DataFrame, dict]:
         first = f.readline()
         if not first.startswith(PROVENANCE_PREFIX):
             raise StorageError(f"{path}: first line is not the sdre provenance ({PROVENANCE_PREFIX.strip()} ...)")
-        return pd.read_csv(f), json.loads(first[len(PROVENANCE_PREFIX) :])
+        return pd.read_csv(f, float_precision="round_trip"), json.loads(first[len(PROVENANCE_PREFIX) :])
 
 
 def actuator_text(limit: float | list | None) -> str:
