@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from sdre_cli.report import verdict as V
-from sdre_cli.report.figures import placeholder, save
+from sdre_cli.report.figstyle import placeholder, save
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
 from sdre_cli.study.sensitivity import MAX_RUNS, RESAMPLES, parameters, sensitivity_table
