@@ -6,8 +6,11 @@ signature that numba compiles (an ``inline='always'`` function is never compiled
 cost is in its callers' rows). A compile event of a caller encloses those of the callees it meets
 while typing, so every row gives *self* time, the enclosing event's minus its children's, in wall
 and in CPU seconds (this process's ``time.process_time``: the machine is shared, and CPU time is
-what other load moves less). The time the workload spent outside every compile event (import,
-tables, the runs, saving the cache) is its own row.
+what other load moves less), and of its CPU seconds those under numba's LLVM lock (``llvm s``:
+LLVM's optimisation and code generation of the function's module, which numba links with the code
+of every callee that is not inlined; the rest is numba's own typing and lowering). The time the
+workload spent outside every compile event (import, tables, the runs, saving the cache) is its own
+row.
 
 Workloads:
 
@@ -58,20 +61,34 @@ class CompileRecorder:
 
     def __init__(self) -> None:
         self.stack: list[list] = []
-        self.rows: list[tuple[str, str, float, float]] = []
+        self.rows: list[tuple[str, str, float, float, float]] = []
+        self._llvm_depth = 0
+        self._llvm_c0 = 0.0
 
     def on_start(self, event) -> None:
-        self.stack.append([event.data, time.perf_counter(), time.process_time(), 0.0, 0.0])
+        self.stack.append([event.data, time.perf_counter(), time.process_time(), 0.0, 0.0, 0.0])
 
     def on_end(self, event) -> None:
-        data, w0, c0, child_w, child_c = self.stack.pop()
+        data, w0, c0, child_w, child_c, llvm = self.stack.pop()
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         if self.stack:
             self.stack[-1][3] += wall
             self.stack[-1][4] += cpu
         disp = data["dispatcher"]
         name = f"{disp.py_func.__module__.rsplit('.', 1)[-1]}.{disp.py_func.__name__}"
-        self.rows.append((name, _signature(data["args"]), wall - child_w, cpu - child_c))
+        self.rows.append((name, _signature(data["args"]), wall - child_w, cpu - child_c, llvm))
+
+    def llvm_start(self, event) -> None:
+        if self._llvm_depth == 0:
+            self._llvm_c0 = time.process_time()
+        self._llvm_depth += 1
+
+    def llvm_end(self, event) -> None:
+        # numba holds its LLVM lock while it optimises and emits the code of the function it is
+        # compiling (the innermost open compile; a callee's compile closes before its caller lowers).
+        self._llvm_depth -= 1
+        if self._llvm_depth == 0 and self.stack:
+            self.stack[-1][5] += time.process_time() - self._llvm_c0
 
 
 def _workload(kind: str) -> None:
@@ -107,17 +124,21 @@ def main() -> None:
     class Listener(event.Listener):  # numba accepts only its own Listener subclasses
         on_start, on_end = staticmethod(recorder.on_start), staticmethod(recorder.on_end)
 
+    class LLVMListener(event.Listener):
+        on_start, on_end = staticmethod(recorder.llvm_start), staticmethod(recorder.llvm_end)
+
     event.register("numba:compile", Listener())
+    event.register("numba:llvm_lock", LLVMListener())
     _workload(args.workload)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rows = sorted(recorder.rows, key=lambda r: -r[3])
     width = max([len(r[0]) for r in rows] + [8])
     print(f"{args.workload}: NUMBA_CACHE_DIR={os.environ['NUMBA_CACHE_DIR']}")
-    print(f"{'function':<{width}}  {'wall s':>7}  {'cpu s':>7}  signature")
-    for name, sig, w, c in rows:
-        print(f"{name:<{width}}  {w:7.2f}  {c:7.2f}  ({sig})")
-    cw, cc = sum(r[2] for r in rows), sum(r[3] for r in rows)
-    print(f"{'compiles':<{width}}  {cw:7.2f}  {cc:7.2f}  {len(rows)} specialisations")
+    print(f"{'function':<{width}}  {'wall s':>7}  {'cpu s':>7}  {'llvm s':>7}  signature")
+    for name, sig, w, c, llvm in rows:
+        print(f"{name:<{width}}  {w:7.2f}  {c:7.2f}  {llvm:7.2f}  ({sig})")
+    cw, cc, cl = (sum(r[i] for r in rows) for i in (2, 3, 4))
+    print(f"{'compiles':<{width}}  {cw:7.2f}  {cc:7.2f}  {cl:7.2f}  {len(rows)} specialisations")
     print(f"{'the rest':<{width}}  {wall - cw:7.2f}  {cpu - cc:7.2f}  import, tables, runs, cache writes")
     print(f"{'total':<{width}}  {wall:7.2f}  {cpu:7.2f}")
     sys.stdout.flush()
