@@ -15,7 +15,8 @@ tree's numba cache goes to a directory under the system's temp dir, so that the
 checkout is left as it was (it compiles once, on the first round).
 
 Run: ``python benchmarks/bench_engine.py [--runs 200] [--baseline-runs 5] [--controller lqr]
-[--against /tmp/sdre-old --rounds 3]``.
+[--against /tmp/sdre-old --rounds 3] [--metrics-only]``. ``--metrics-only`` times runs that keep no
+trajectory, as a study's do (the baseline always keeps one), in both trees.
 Prints medians of CPU time per run (process time, so that other load on the
 machine counts less); ``--baseline-runs 0`` skips the baseline.
 """
@@ -84,8 +85,11 @@ def baseline_run(table, case, I_c, I_t, scenario, torque_at_samples=True):
     return sol.y, (np.array([torque(y) for y in sol.y.T]) if torque_at_samples else None)
 
 
-def engine_passes(root: Path, runs: int, repeats: int, controller: str) -> list[float]:
+def engine_passes(root: Path, runs: int, repeats: int, controller: str, metrics_only: bool = False) -> list[float]:
     """CPU seconds per run of ``repeats`` passes over ``runs`` runs of the engine of this process's package.
+
+    ``metrics_only``: the runs keep no trajectory (``keep_trajectory=False``, what a study's runs do
+    unless told to keep them), else they keep it.
 
     ``root`` is the checkout whose ``configs/paper.yaml`` is used. A checkout older than the
     controller seam has no ``make_controller``: there the table controller is built directly.
@@ -102,12 +106,13 @@ def engine_passes(root: Path, runs: int, repeats: int, controller: str) -> list[
     scenario = simulate.Scenario.from_config(cfg)
     level = Level("bench", "principal", 10.0, 5.0)
     inertias = [sample_inertia(cfg.inertia, level, 1, k)[0] for k in range(1, runs + 1)]
-    ctl.simulate(scenario, inertias[0])  # warm: load the compiled kernel
+    keep = not metrics_only
+    ctl.simulate(scenario, inertias[0], keep)  # warm: load the compiled kernel
     passes = []
     for _ in range(repeats):
         c0 = time.process_time()
         for I_t in inertias:
-            ctl.simulate(scenario, I_t)
+            ctl.simulate(scenario, I_t, keep)
         passes.append((time.process_time() - c0) / len(inertias))
     return passes
 
@@ -119,6 +124,7 @@ def tree_passes(root: Path, args: argparse.Namespace, cache_dir: Path | None) ->
         env["NUMBA_CACHE_DIR"] = str(cache_dir)
     cmd = [sys.executable, __file__, "--worker", str(root), "--runs", str(args.runs)]
     cmd += ["--repeats", str(args.repeats), "--controller", args.controller]
+    cmd += ["--metrics-only"] if args.metrics_only else []
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -141,10 +147,12 @@ def main() -> None:
     ap.add_argument("--controller", choices=CONTROLLERS, default="sdre-table")
     ap.add_argument("--against", type=Path, help="another checkout of sdre to time side by side")
     ap.add_argument("--rounds", type=int, default=3, help="alternating subprocesses per tree, with --against")
+    ap.add_argument("--against-cache", type=Path, help="NUMBA_CACHE_DIR of the other tree (default: one under tmp)")
+    ap.add_argument("--metrics-only", action="store_true", help="runs that keep no trajectory (a study's)")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker is not None:
-        print(json.dumps(engine_passes(args.worker, args.runs, args.repeats, args.controller)))
+        print(json.dumps(engine_passes(args.worker, args.runs, args.repeats, args.controller, args.metrics_only)))
         return
 
     cfg = load_config(ROOT / "configs" / "paper.yaml")
@@ -152,14 +160,15 @@ def main() -> None:
     scenario = Scenario.from_config(cfg)
     print(
         f"scenario: case2, {scenario.simulation.horizon_s:g} s horizon, {scenario.simulation.output_step_s:g} s "
-        f"output, perturbed inertias, controller {args.controller}"
+        f"output, perturbed inertias, controller {args.controller}, "
+        + ("metrics only" if args.metrics_only else "trajectory kept")
     )
     if args.against is None:
-        engine = engine_passes(ROOT, args.runs, args.repeats, args.controller)
+        engine = engine_passes(ROOT, args.runs, args.repeats, args.controller, args.metrics_only)
         other: list[float] = []
     else:
         engine, other = [], []
-        other_cache = Path(tempfile.gettempdir()) / "sdre-bench-numba-cache"
+        other_cache = args.against_cache or Path(tempfile.gettempdir()) / "sdre-bench-numba-cache"
         for r in range(args.rounds):
             # Alternate which tree goes first, so that neither always runs on a warmer machine.
             for which in ("this", "other") if r % 2 == 0 else ("other", "this"):
