@@ -526,12 +526,14 @@ def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
     from sdre_cli.study.worstcase import metric_values
 
     head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
+    head.append("disk margin")
     if runs is not None:
         head.insert(5, "Monte Carlo max (runs)")
     rows = []
     for r in found.itertuples(index=False):
         line = [r.case, r.controller, r.level, r.metric, fmt_value(r.value, ".6g"), f"{r.runs_used:,}"]
         line.append("yes" if r.meets_requirements else "no")
+        line.append(fmt_value(r.disk_margin, ".3g"))
         if runs is not None:
             g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
             mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"

@@ -102,7 +102,9 @@ def run_worstcase(
     with the gain tables (:mod:`sdre_cli.study.worstcase`, :mod:`sdre_cli.storage.worstcase`).
 
     The study context goes to the workers once per search (every generation's batch carries only
-    its points). Rows of a previous result in ``out_dir`` of the same config and tables for other
+    its points). Each worst case gets its loop's figures, disk margins included
+    (:func:`sdre_cli.study.margins.loop_margins` on its inertia, about 1.2 s each, in this process).
+    Rows of a previous result in ``out_dir`` of the same config and tables for other
     (case, controller, level, metric) are kept; a result of another config is replaced. Returns the
     new rows. ``executor`` is closed when the searches end.
 
@@ -114,6 +116,7 @@ def run_worstcase(
     import pandas as pd
 
     from sdre_cli.storage.worstcase import KEY, WORSTCASE_COLUMNS, write_worstcase
+    from sdre_cli.study.margins import linear_columns, loop_margins, row_inertia
     from sdre_cli.study.worstcase import check_metric, search
 
     check_metric(metric)
@@ -132,6 +135,10 @@ def run_worstcase(
                             context, case, controller, level, metric, cfg.requirements, budget, executor, progress
                         )
                         rows.append({**found.row, "metric": metric, "value": found.value, "runs_used": found.runs_used})
+                say(f"disk margins of {len(rows)} worst case(s)")
+                for row in rows:
+                    ctrl = context.controllers[(row["case"], row["controller"])]
+                    row.update(linear_columns(loop_margins(ctrl, context.scenario, row_inertia(row))))
                 new = pd.DataFrame(rows, columns=list(WORSTCASE_COLUMNS))
                 table = new
                 if (out_dir / WORSTCASE_FILE).is_file():

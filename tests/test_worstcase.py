@@ -367,3 +367,37 @@ def test_non_physical_points_are_not_run(context, cfg):
     assert found.points == 40 and counting.runs == found.runs_used < 40
     I = np.array([[found.row[f"I{a}{b}" if a <= b else f"I{b}{a}"] for b in "xyz"] for a in "xyz"])
     assert is_physical(I)
+
+
+def test_each_worst_case_stores_its_loop_margins(stored, cfg, context):
+    """The linear columns are python-control's figures of the worst case's own spacecraft: the inertia
+    rebuilt here from its ``disp_`` parameters (scipy's rotation vector), not from the stored entries."""
+    from sdre_cli.study.margins import loop_margins
+
+    rows, _ = read_worstcase(stored)
+    J, V = np.linalg.eigh(cfg.inertia)
+    units = {f.name: (f.metadata or {}).get(b"unit") for f in pq.read_schema(stored / "worstcase.parquet")}
+    assert units["disk_gain_margin_dB"] == b"dB" and units["disk_phase_margin_deg"] == b"deg"
+    assert units["cl_slowest_time_constant_s"] == b"s" and units["disk_margin"] == b"1"
+    for row in rows.to_dict("records"):
+        d = np.array([row[f"disp_factor_{k}"] for k in (1, 2, 3)])
+        W = Rotation.from_rotvec([row[f"disp_rot_{k}"] for k in (1, 2, 3)]).as_matrix() @ V
+        m = loop_margins(context.controllers[(CASE, CONTROLLER)], context.scenario, W @ np.diag(J * (1 + d)) @ W.T)
+        assert row["disk_margin"] == pytest.approx(m.disk_margin, rel=1e-9)
+        assert row["disk_gain_margin_dB"] == pytest.approx(m.disk_gain_margin_dB, rel=1e-9)
+        assert row["disk_phase_margin_deg"] == pytest.approx(m.disk_phase_margin_deg, rel=1e-9)
+        assert row["cl_slowest_time_constant_s"] == pytest.approx(m.slowest_time_constant_s, rel=1e-9)
+        assert row["cl_min_damping"] == pytest.approx(m.min_damping, rel=1e-9)
+        # A stable loop with a real margin: alpha in (0, 2), gain margin (1 + a/2)/(1 - a/2) in dB.
+        a = row["disk_margin"]
+        assert 0 < a < 2 and row["disk_gain_margin_dB"] == pytest.approx(20 * math.log10((2 + a) / (2 - a)), rel=1e-9)
+
+
+def test_an_older_worst_case_file_reads_with_nan_margins(stored, tmp_path):
+    table = pq.read_table(stored / "worstcase.parquet")
+    older = table.drop_columns(["disk_margin", "cl_min_damping"])
+    pq.write_table(older.replace_schema_metadata(table.schema.metadata), tmp_path / "worstcase.parquet")
+    rows, _ = read_worstcase(tmp_path)
+    assert list(rows.columns) == list(WORSTCASE_COLUMNS)
+    assert rows["disk_margin"].isna().all() and rows["cl_min_damping"].isna().all()
+    assert rows["disk_phase_margin_deg"].notna().all()

@@ -26,6 +26,17 @@ if TYPE_CHECKING:  # pandas costs 0.2 s to import; a study that never searches d
 WORSTCASE_FILE = "worstcase.parquet"
 WORSTCASE_KIND = "worstcase"
 
+LINEAR_COLUMNS: dict[str, str] = {
+    "cl_slowest_time_constant_s": "s",
+    "cl_min_damping": DIMENSIONLESS,
+    "disk_margin": DIMENSIONLESS,
+    "disk_gain_margin_dB": "dB",
+    "disk_phase_margin_deg": "deg",
+}
+"""The linear-analysis columns of :data:`WORSTCASE_COLUMNS` and their units (the fields of
+:class:`sdre_cli.study.margins.LoopMargins`); a file written before sdre stored them reads with
+them NaN."""
+
 WORSTCASE_COLUMNS: dict[str, str | None] = {
     "case": None,
     "controller": None,
@@ -42,13 +53,18 @@ WORSTCASE_COLUMNS: dict[str, str | None] = {
     "runs_used": DIMENSIONLESS,
     "n_steps": DIMENSIONLESS,
     "n_rejected": DIMENSIONLESS,
+    **LINEAR_COLUMNS,
 }
 """Columns of ``worstcase.parquet``, in order, and their units (None: not a number, or, for
 ``value``, the unit of the row's ``metric``). ``value`` is the searched metric's worst value,
 ``+inf`` when that run failed or never settles (its ``settling_time_s`` is then NaN, as in
 ``runs.parquet``); the metrics, inertia and ``disp_`` columns are those of ``runs.parquet``;
 ``requirement_margin`` is the run's largest requirement violation over its limit (above 0: it
-fails); ``runs_used`` the closed-loop runs of the search."""
+fails); ``runs_used`` the closed-loop runs of the search. The :data:`LINEAR_COLUMNS` are the
+worst case's loop figures (:func:`sdre_cli.study.margins.loop_margins` on its inertia): the
+closed-loop poles' slowest time constant and least damping ratio, and the balanced multiloop disk
+margin at the plant input with its gain and phase margins."""
+
 
 _TEXT = ("case", "controller", "level", "metric", "status", "reason")
 _INT = ("runs_used", "n_steps", "n_rejected")
@@ -91,5 +107,9 @@ def read_worstcase(directory: Path) -> tuple[pd.DataFrame, dict]:
     table, meta = read_parquet(path)
     if meta.get("kind") != WORSTCASE_KIND:
         raise StorageError(f"{path}: not a worst-case table (kind {meta.get('kind')!r})")
-    require_columns(table, list(WORSTCASE_COLUMNS), path)
-    return table.to_pandas(), meta
+    require_columns(table, [c for c in WORSTCASE_COLUMNS if c not in LINEAR_COLUMNS], path)
+    rows = table.to_pandas()
+    for name in LINEAR_COLUMNS:
+        if name not in rows.columns:  # an older worst-case file: its margins were not computed
+            rows[name] = float("nan")
+    return rows[list(WORSTCASE_COLUMNS)], meta

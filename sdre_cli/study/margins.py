@@ -34,7 +34,7 @@ import numpy as np
 
 from sdre_cli.core.linear import Linearisation, linearise, pole_figures
 from sdre_cli.study.config import StudyConfig
-from sdre_cli.study.dispersion import sample_run
+from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run
 from sdre_cli.study.simulate import Controller, Scenario, closed_loop_packs
 
 GRID_POINTS = 2000
@@ -162,6 +162,23 @@ def loop_margins(controller: Controller, scenario: Scenario, true_inertia: np.nd
     slowest, damping = pole_figures(lin.continuous_poles())
     dm, dgm, dpm, w = disk_margins_of(lin)
     return LoopMargins(slowest, damping, dm, dgm, dpm, w, lin.equilibrium_angle_deg())
+
+
+def row_inertia(row: Mapping[str, Any]) -> np.ndarray:
+    """The true inertia (kg m^2) a stored run flew, from its entries ``Ixx Iyy Izz Ixy Ixz Iyz``."""
+    inertia = np.empty((3, 3))
+    for name, (i, j) in INERTIA_ENTRIES:
+        inertia[i, j] = inertia[j, i] = float(row[name])
+    return inertia
+
+
+def linear_columns(m: LoopMargins) -> dict[str, float]:
+    """``m`` under its column names: ``cl_slowest_time_constant_s``, ``cl_min_damping`` and
+    :data:`MARGIN_COLUMNS` (as ``worstcase.parquet`` stores them)."""
+    disk = (m.disk_margin, m.disk_gain_margin_dB, m.disk_phase_margin_deg)
+    return {"cl_slowest_time_constant_s": m.slowest_time_constant_s, "cl_min_damping": m.min_damping} | dict(
+        zip(MARGIN_COLUMNS, disk)
+    )
 
 
 def run_margins(
