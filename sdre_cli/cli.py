@@ -492,6 +492,13 @@ def report(
         metavar=FLAG,
         help="Exit with status 1 when any scenario fails a requirement (the report is written all the same).",
     ),
+    worstcase: Optional[Path] = typer.Option(
+        None,
+        "--worstcase",
+        metavar="WCDIR",
+        show_default="DIR/worstcase when it holds worst cases",
+        help="Worst-case directory (`sdre worstcase`) of the study's config: its worst inside the set is shown.",
+    ),
 ) -> None:
     """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
     from sdre_cli.report import verdict
@@ -500,7 +507,7 @@ def report(
 
     t0 = time.perf_counter()
     with ReportProgress() as progress:
-        path = build_report(study_dir, out, say=_say, progress=progress)
+        path = build_report(study_dir, out, say=_say, progress=progress, worstcase_dir=worstcase)
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
     if fail_on_verdict:
         table, _ = verdict.read_csv(path / verdict.FILE)

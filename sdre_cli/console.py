@@ -523,7 +523,7 @@ def arrow_allocator_for_rlimit_as() -> None:
 def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
     """The console table of worst cases, beside the study's Monte Carlo maximum when ``runs`` is given
     (only where ``same_set`` does not say the study's level of that name is another set)."""
-    from sdre_cli.study.worstcase import metric_values
+    from sdre_cli.study.worstcase import monte_carlo_max
 
     head = ["case", "controller", "level", "metric", "worst inside the set", "runs used", "meets requirements"]
     head.append("disk margin")
@@ -535,10 +535,10 @@ def worstcase_text(found, runs, requirements, same_set: dict[str, bool]) -> str:
         line.append("yes" if r.meets_requirements else "no")
         line.append(fmt_value(r.disk_margin, ".3g"))
         if runs is not None:
-            g = runs[(runs["case"] == r.case) & (runs["controller"] == r.controller) & (runs["level"] == r.level)]
-            mc = f"{fmt_value(float(metric_values(g, r.metric, requirements).max()), '.6g')} ({len(g):,})"
+            value, n = monte_carlo_max(runs, r.case, r.controller, r.level, r.metric, requirements)
+            mc = f"{fmt_value(value, '.6g')} ({n:,})"
             if not same_set.get(r.level, True):
                 mc = "another set of that name"
-            line.insert(5, mc if len(g) else "not in the study")
+            line.insert(5, mc if n else "not in the study")
         rows.append(line)
     return text_table(head, rows)

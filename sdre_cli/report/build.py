@@ -37,6 +37,7 @@ from sdre_cli.report import honesty, montecarlo, nominal, page, table1
 from sdre_cli.report import margins as M
 from sdre_cli.report import sensitivity as S
 from sdre_cli.report import verdict as V
+from sdre_cli.report import worstcase as W
 from sdre_cli.report.checks import CheckedStudy, check_out_dir, check_study
 from sdre_cli.report.comparison import Comparison
 from sdre_cli.report.honesty import lacking_lines
@@ -63,9 +64,15 @@ from sdre_cli.study.verdict import verdict_table
 
 
 def build_report(
-    study_dir: Path, out_dir: Path | None = None, say: Callable[[str], None] = print, progress: Stage | None = None
+    study_dir: Path,
+    out_dir: Path | None = None,
+    say: Callable[[str], None] = print,
+    progress: Stage | None = None,
+    worstcase_dir: Path | None = None,
 ) -> Path:
-    """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``).
+    """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``), with the worst
+    cases of ``worstcase_dir`` (default ``study_dir/worstcase`` when it holds some;
+    :mod:`sdre_cli.report.worstcase`).
 
     ``progress(stage, done, total)`` is called at each stage (once the study is read and checked,
     then each group of figures as they are written, the tables and pages, the commit) with the PNG
@@ -82,7 +89,8 @@ def build_report(
         When ``study_dir`` is not a study result, a file of it is corrupt, its
         files come from different study runs, or ``out_dir`` is not a place the
         report may be written (the study itself, a parent of it, one of its
-        data entries, or a directory sdre did not write).
+        data entries, or a directory sdre did not write), or ``worstcase_dir`` is not a worst-case
+        result of the study's config.
     """
     study_dir = Path(study_dir)
     out_dir = Path(out_dir) if out_dir is not None else study_dir / "report"
@@ -103,6 +111,9 @@ def build_report(
             say("missing scenarios (reported without them): " + ", ".join(names.scenario(*s) for s in missing))
         for line in lacking_lines(lacking, names):
             say(line)
+        worst = W.load(study_dir, meta, runs, req, worstcase_dir)
+        if worst.note:
+            say(worst.note)
 
         with claimed(out_dir, ("report",), "report"), storage_errors(out_dir):
             # A report killed outright left its staging in the report (or, in older versions, beside it).
@@ -113,7 +124,7 @@ def build_report(
             # Only now, the study and the report directory accepted: a refusal is the one line printed.
             progress("read and checked the study", 0, 0)
             try:
-                figures = render(staging, study_dir, checked, req, names, say, progress)
+                figures = render(staging, study_dir, checked, req, names, say, progress, worst)
                 progress("commit", figures.done, figures.total)
                 new = sorted(p.name for p in staging.iterdir())
                 commit_entries(
@@ -137,8 +148,11 @@ def render(
     names: Names,
     say: Callable[[str], None] = print,
     progress: Stage | None = None,
+    worst: W.WorstCases | None = None,
 ) -> Counter:
     """Write every file of the report into ``out``, the page's sections in order; return its figure count.
+    ``worst``: the study's worst cases (:func:`sdre_cli.report.worstcase.load`), shown in the verdict and
+    the sweep figure.
 
     Failed runs and runs whose trajectories are missing are listed in the report and noted on their
     figures, never dropped silently; so are runs without a row in ``runs.parquet`` (counted as missing
@@ -175,7 +189,9 @@ def render(
     )
     if sweep is not None:
         counter.stage("sweep figure")
-        F.save(F.sweep(sweep.table, PASS_FRACTION, F.failing_requirement(runs, req)), out / "fig_sweep.png", svg=True)
+        marks = W.sweep_marks(worst.table if worst is not None else None)
+        fig = F.sweep(sweep.table, PASS_FRACTION, F.failing_requirement(runs, req), worst=marks)
+        F.save(fig, out / "fig_sweep.png", svg=True)
         counter.wrote("sweep figure", 1)
     limits = F.Limits.of(req, config)
     done = draw(study_dir, out, limits, jobs, counter)
@@ -213,11 +229,13 @@ def render(
     t1_flat.to_csv(out / "table1.csv", index=False)
     failed.to_csv(out / "failed_runs.csv", index=False)
     V.write_csv(out / V.FILE, verdict, meta)
+    if worst is not None and worst.table is not None:
+        V.write_csv(out / W.FILE, worst.table, meta, kind="worstcase")
 
     # The page, in the order a reader needs it: the verdict first.
     record = honesty.Honesty(failed, gap_lines, honesty.kept_text(kept), honesty.lacking_lines(study.lacking, names))
     sections = [
-        V.section(verdict, names, V.actuator_text(actuator)),
+        V.section(verdict, names, V.actuator_text(actuator), worst),
         *honesty.sections(meta, study.missing, record, names),
         table1.section(t1_flat, summary, req),
         comparison.section(),

@@ -240,7 +240,9 @@ def failing_requirement(runs: pd.DataFrame, req: Requirements) -> dict[tuple[str
     return out
 
 
-def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None) -> Figure:
+def sweep(
+    table: pd.DataFrame, pass_fraction: float, failing: dict | None = None, worst: pd.DataFrame | None = None
+) -> Figure:
     """Fraction of runs meeting the requirements against the sweep level's percent, per case (and
     controller, when the study has several), drawn against the rule the verdict uses.
 
@@ -249,6 +251,11 @@ def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None
     ``pass_fraction``: a filled marker passes, an open one with a red x fails. ``failing``
     (:func:`failing_requirement`) names, at each case's first failing level, the requirement that
     fails most. Cases are offset slightly along x so their bars do not hide each other.
+
+    ``worst`` (columns ``case, controller, level, requirement_margin``, from ``sdre worstcase``;
+    :func:`sdre_cli.report.worstcase.sweep_marks`) adds, on a right axis, the worst case's largest
+    requirement violation over its limit at each level that has one (stars; above the dotted 0 a
+    spacecraft inside the set fails; one that never settles is drawn at the top, marked "inf").
     """
     if table.empty:
         return S.placeholder("Robustness sweep", "no sweep level has runs")
@@ -259,6 +266,7 @@ def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None
     pct = np.sort(table["percent"].unique())
     step = float(np.min(np.diff(pct))) if len(pct) > 1 else 1.0
     markers = ("o", "s", "^", "D", "v", "P", "X", "*")
+    marks = []  # (x, worst requirement margin, color) of every level with a worst case
     for i, (case, controller) in enumerate(cases):
         g = table[(table["case"] == case) & (ctrl == controller)]
         label = f"{case}, {controller}" if several else case
@@ -273,6 +281,10 @@ def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None
         ax.plot(x[passes], y[passes], m, color=color, ms=6)
         ax.plot(x[~passes], y[~passes], m, mfc="white", mec=color, ms=6)
         ax.plot(x[~passes], low[~passes], "x", color=S.NOMINAL_COLOR, ms=6, mew=1.5)
+        if worst is not None:
+            w = worst[(worst["case"] == case) & (worst["controller"] == controller)]
+            at = dict(zip(g["level"], x))
+            marks += [(at[lv], float(v), color) for lv, v in zip(w["level"], w["requirement_margin"]) if lv in at]
         if failing and (~passes).any():
             j = int(np.nonzero(~passes)[0][0])
             why = failing.get((case, controller if "controller" in table.columns else "-", g["level"].iloc[j]))
@@ -292,6 +304,8 @@ def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None
     ax.plot([], [], "ko", ms=6, label="level passes (filled)")
     ax.plot([], [], "o", mfc="white", mec="k", ms=6, label="level fails (open)")
     ax.plot([], [], "x", color=S.NOMINAL_COLOR, ms=6, mew=1.5, label="its Wilson lower bound")
+    if marks:
+        _worst_marks(ax, marks)
     ax.set_xlabel("inertia uncertainty of the level [%]")
     ax.set_ylabel("fraction of perturbed runs meeting every requirement [-]")
     ax.set_ylim(-0.02, 1.02)
@@ -300,3 +314,21 @@ def sweep(table: pd.DataFrame, pass_fraction: float, failing: dict | None = None
         "Robustness sweep: a level passes when the lower end of its 95 % Wilson interval reaches the line", fontsize=10
     )
     return fig
+
+
+def _worst_marks(ax, marks: list[tuple[float, float, str]]) -> None:
+    """The worst cases' requirement margins (:func:`sweep`'s ``worst``) on a right axis of ``ax``."""
+    right = ax.twinx()
+    finite = [v for _, v, _ in marks if np.isfinite(v)]
+    lo = min(finite + [-0.1])
+    hi = max(finite + [0.1])
+    top = hi + 0.15 * (hi - lo)
+    for x, v, color in marks:
+        y = v if np.isfinite(v) else top
+        right.plot(x, y, "*", color=color, mec="k", mew=0.5, ms=11)
+        if not np.isfinite(v):
+            right.annotate("inf", (x, y), xytext=(0, 6), textcoords="offset points", ha="center", fontsize=7)
+    right.axhline(0.0, color="k", ls=":", lw=1)
+    right.set_ylim(lo - 0.1 * (hi - lo), top + 0.1 * (hi - lo))
+    right.set_ylabel("worst inside the set: largest requirement violation / limit [-] (> 0: fails)")
+    ax.plot([], [], "*", color="0.5", mec="k", mew=0.5, ms=11, label="worst inside the set (right axis)")

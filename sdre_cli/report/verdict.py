@@ -20,6 +20,7 @@ from pathlib import Path
 import pandas as pd
 
 from sdre_cli.errors import StorageError
+from sdre_cli.report import worstcase as W
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Files, Section, Table, Text, anchor
 from sdre_cli.report.text import percent
@@ -70,8 +71,9 @@ def matrix(table: pd.DataFrame, case: str, several: bool) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def section(table: pd.DataFrame, names: Names, actuator_text: str = "") -> Section:
-    """The verdict: a one-line outcome, a matrix per case, the rule."""
+def section(table: pd.DataFrame, names: Names, actuator_text: str = "", worst: W.WorstCases | None = None) -> Section:
+    """The verdict: a one-line outcome, a matrix per case, the rule; with ``worst`` (the study's worst
+    cases, :mod:`sdre_cli.report.worstcase`), each case's worst inside the set beside its matrix."""
     line = failure_line(table, names.several)
     n = table.loc[table["requirement"] == ALL, "verdict"].size
     if line is None:
@@ -79,13 +81,26 @@ def section(table: pd.DataFrame, names: Names, actuator_text: str = "") -> Secti
     else:
         head = Text(line.replace("verdict: ", "", 1), warn=True)
     blocks = [head, Text(RULE)] + ([Text(actuator_text)] if actuator_text else []) + [Files([FILE])]
+    worst = worst or W.WorstCases()
+    if worst.note:
+        blocks.append(Text(worst.note, warn=True))
+    if worst.table is not None:
+        bad = W.failing_count(worst.table)
+        blocks.append(Text(W.TEXT))
+        if bad:
+            line = f"{bad} scenario(s) have a spacecraft inside the set that fails the requirements."
+            blocks.append(Text(line, warn=True))
+        blocks.append(Files([W.FILE]))
     subs = []
     for case in dict.fromkeys(table["case"]):
         m = matrix(table, case, names.several)
         keys = 2 if names.several else 1
         verdicts = table[(table["case"] == case) & (table["requirement"] == ALL)]["verdict"]
         title = f"Verdict: {case}, {FAIL if (verdicts == FAIL).any() else PASS}"
-        subs.append(Section(anchor("verdict", case), title, [Table(m, keys=keys)]))
+        tables = [Table(m, keys=keys)]
+        if worst.table is not None and (worst.table["case"] == case).any():
+            tables += [Text(f"{W.TITLE}:"), Table(W.display(worst.table, case, names.several), keys=keys)]
+        subs.append(Section(anchor("verdict", case), title, tables))
     return Section("verdict", "Verdict", blocks, subs)
 
 

@@ -124,6 +124,15 @@ def metric_values(runs: pd.DataFrame, metric: str, req: Requirements) -> np.ndar
     return np.where(runs["status"].to_numpy() == "ok", values, np.inf)
 
 
+def monte_carlo_max(
+    runs: pd.DataFrame, case: str, controller: str, level: str, metric: str, req: Requirements
+) -> tuple[float, int]:
+    """The largest value for ``metric`` (:func:`metric_values`) over a study's runs of one scenario,
+    run 0 included, and their count; ``(nan, 0)`` when the study has none of that scenario."""
+    g = runs[(runs["case"] == case) & (runs["controller"] == controller) & (runs["level"] == level)]
+    return (float(metric_values(g, metric, req).max()) if len(g) else math.nan), len(g)
+
+
 def search_rng(seed: int, case: str, controller: str, level: str, metric: str) -> np.random.Generator:
     """The generator of one search, keyed by (master seed, case, controller, level, metric)."""
     key = [_SEARCH_KEY] + [zlib.crc32(name.encode("utf-8")) for name in (case, controller, level, metric)]
