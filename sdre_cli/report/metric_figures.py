@@ -309,7 +309,8 @@ def sweep(
     ax.set_xlabel("inertia uncertainty of the level [%]")
     ax.set_ylabel("fraction of perturbed runs meeting every requirement [-]")
     ax.set_ylim(-0.02, 1.02)
-    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    # Beyond the right axis's ticks and label when the worst cases have one.
+    ax.legend(loc="center left", bbox_to_anchor=(1.1 if marks else 1.01, 0.5), fontsize=8)
     ax.set_title(
         "Robustness sweep: a level passes when the lower end of its 95 % Wilson interval reaches the line", fontsize=10
     )
@@ -330,5 +331,5 @@ def _worst_marks(ax, marks: list[tuple[float, float, str]]) -> None:
             right.annotate("inf", (x, y), xytext=(0, 6), textcoords="offset points", ha="center", fontsize=7)
     right.axhline(0.0, color="k", ls=":", lw=1)
     right.set_ylim(lo - 0.1 * (hi - lo), top + 0.1 * (hi - lo))
-    right.set_ylabel("worst inside the set: largest requirement violation / limit [-] (> 0: fails)")
+    right.set_ylabel("worst case: largest violation / limit [-] (> 0: fails)")
     ax.plot([], [], "*", color="0.5", mec="k", mew=0.5, ms=11, label="worst inside the set (right axis)")

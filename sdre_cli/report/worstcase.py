@@ -145,7 +145,7 @@ _DISPLAY = {
     "disk_gain_margin_dB": "disk gain margin [dB]",
     "disk_phase_margin_deg": "disk phase margin [deg]",
     "monte_carlo_max": "Monte Carlo max",
-    "monte_carlo_runs": "Monte Carlo runs",
+    "monte_carlo_runs": "Monte Carlo runs (run 0 included)",
     "runs_used": "search runs",
 }
 
