@@ -137,3 +137,15 @@ def test_named_worst_cases_of_the_study_join_the_report(study, tmp_path):
     a = pq.read_table(study[0] / "worstcase" / "worstcase.parquet").to_pandas()
     table, _ = V.read_csv(tmp_path / "r" / W.FILE)
     assert list(table["worst_value"]) == list(a["value"])
+
+
+def test_a_study_run_with_other_runs_keeps_its_worst_cases(study, tmp_path):
+    """``--runs`` changes the study's config hash but not its sets: its worst cases are still its own."""
+    from sdre_cli.study.config import with_overrides
+
+    cfg = with_overrides(parse_config(_doc(), "wcr.yaml"), runs=2)
+    run_study(cfg, tmp_path / "few", jobs=1)
+    runs, meta = read_runs(tmp_path / "few")
+    assert meta["config_hash"] != read_worstcase(study[0] / "worstcase")[1]["config_hash"]
+    worst = W.load(tmp_path / "few", meta, runs, cfg.requirements, study[0] / "worstcase")
+    assert worst.note == "" and list(worst.table["monte_carlo_runs"]) == [3, 3]
