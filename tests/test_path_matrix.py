@@ -32,7 +32,9 @@ from typer.testing import CliRunner
 
 from sdre_cli.cli import app
 from sdre_cli.pipeline import run_study
+from sdre_cli.pipeline_worstcase import run_worstcase, worstcase_scenarios
 from sdre_cli.study.config import parse_config
+from sdre_cli.study.executors import SerialExecutor
 
 CASE, LEVEL = "case1", "10pct"
 
@@ -52,7 +54,7 @@ BASE: dict[str, dict[str, object]] = {
     "simulate": {"config": "cfg.yaml", "tables": "S"},
     "montecarlo": {"config": "cfg.yaml", "out": "new/study-out", "jobs": "1", "backend": "serial"},
     "rerun": {"study_dir": "S", "case": CASE, "level": LEVEL, "run": "1", "out": "new/run.parquet"},
-    "report": {"study_dir": "S", "out": "new/report-out"},
+    "report": {"study_dir": "S", "out": "new/report-out", "worstcase": "W"},
     "regress": {"golden": "new/golden-out", "config": "cfg.yaml", "update": True},
     "worstcase": {
         "config": "cfg.yaml",
@@ -126,7 +128,10 @@ def template(tmp_path_factory) -> Path:
     box.mkdir()
     doc = _study_doc()
     (box / "cfg.yaml").write_text(yaml.safe_dump(doc))
-    run_study(parse_config(doc, "cfg.yaml"), box / "S", jobs=1)
+    cfg = parse_config(doc, "cfg.yaml")
+    run_study(cfg, box / "S", jobs=1)
+    # The study's worst cases (report --worstcase W), of one scenario: a small search.
+    run_worstcase(cfg, box / "W", "final_angle_deg", worstcase_scenarios(cfg, CASE, None, LEVEL), 10, SerialExecutor())
     for rel, data in USER_FILES.items():
         (box / rel).parent.mkdir(parents=True, exist_ok=True)
         (box / rel).write_bytes(data)
@@ -231,7 +236,7 @@ def _changes(before: dict, after: dict) -> list[str]:
 
 def test_every_path_argument_is_in_the_matrix():
     params = path_parameters()
-    assert len(params) >= 15  # build-table, simulate, montecarlo, rerun, report, regress: two each; worstcase three
+    assert len(params) >= 16  # build-table, simulate, montecarlo, rerun, regress: two each; worstcase, report three
     missing = [(c, p) for c, p, _ in params if c not in BASE or p not in BASE[c]]
     assert not missing, f"add these to BASE (a valid invocation) so the matrix covers them: {missing}"
 
