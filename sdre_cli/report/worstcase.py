@@ -155,6 +155,8 @@ def display(t: pd.DataFrame, case: str, several: bool) -> pd.DataFrame:
     d = t[t["case"] == case].drop(columns=["case"] + ([] if several else ["controller"])).copy()
     d["meets_requirements"] = d["meets_requirements"].map(lambda v: "yes" if v else "no")
     d["requirement_margin"] = [v if v != math.inf else INF_MARGIN for v in d["requirement_margin"]]
+    for col in ("worst_value", "monte_carlo_max"):  # a margin's inf is not a settling time's "never"
+        d[col] = [INF_MARGIN if m == "requirement_margin" and v == math.inf else v for m, v in zip(d["metric"], d[col])]
     d["monte_carlo_max"] = [v if n else "not in the study" for v, n in zip(d["monte_carlo_max"], d["monte_carlo_runs"])]
     return d.rename(columns=_DISPLAY)
 
