@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import pandas as pd
@@ -119,7 +120,22 @@ def read_csv(path: Path) -> tuple[pd.DataFrame, dict]:
         first = f.readline()
         if not first.startswith(PROVENANCE_PREFIX):
             raise StorageError(f"{path}: first line is not the sdre provenance ({PROVENANCE_PREFIX.strip()} ...)")
-        return pd.read_csv(f, float_precision="round_trip"), json.loads(first[len(PROVENANCE_PREFIX) :])
+        return _read_exact(f), json.loads(first[len(PROVENANCE_PREFIX) :])
+
+
+def _read_exact(f) -> pd.DataFrame:
+    """The CSV of ``f`` with every float as written: pandas' default parser (either engine) can be
+    an ulp off; ``float_precision="round_trip"`` is exact, but deprecated from pandas 3.1 (a warning
+    we silence here, since no exact replacement exists yet) and, once removed, the default is used."""
+    start = f.tell()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return pd.read_csv(f, float_precision="round_trip")
+    except (TypeError, ValueError):
+        f.seek(start)
+        return pd.read_csv(f)
 
 
 def actuator_text(limit: float | list | None) -> str:
