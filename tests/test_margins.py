@@ -23,6 +23,7 @@ from test_lazy_imports import loaded_after
 
 from sdre_cli.core.linear import pole_figures
 from sdre_cli.study.margins import (
+    GRID_POINTS,
     disk_margins_of,
     frequency_grid,
     linearise_run,
@@ -190,7 +191,7 @@ def test_linearisation_and_margins_match_an_independent_reference(paper_cfg, cas
 
     # The disk margin: python-control on the reference matrices over the module's grid.
     grid = frequency_grid(lin)
-    assert grid.size == 2000
+    assert grid.size == GRID_POINTS
     mag = np.abs(s_ref)
     assert grid[0] == pytest.approx(10.0 ** (math.floor(math.log10(mag.min())) - 2))
     top = 10.0 ** (math.ceil(math.log10(mag.max())) + 2)

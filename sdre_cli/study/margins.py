@@ -37,8 +37,10 @@ from sdre_cli.study.config import StudyConfig
 from sdre_cli.study.dispersion import INERTIA_ENTRIES, sample_run
 from sdre_cli.study.simulate import Controller, Scenario, closed_loop_packs
 
-GRID_POINTS = 2000
-"""Frequencies of the grid (:func:`frequency_grid`)."""
+GRID_POINTS = 400
+"""Frequencies of the grid (:func:`frequency_grid`): 400 (about 60 a decade) refined by the bounded
+search give the four paper cases' margins to 8 digits of 2,000 points', at a fifth of the cost (0.3-0.4 s
+against 1.7-3.5 s CPU each)."""
 
 DECADES_AROUND = 2
 """Decades of the grid below the slowest closed-loop pole's decade and above the fastest's."""
