@@ -103,7 +103,7 @@ def run_worstcase(
 
     The study context goes to the workers once per search (every generation's batch carries only
     its points). Each worst case gets its loop's figures, disk margins included
-    (:func:`sdre_cli.study.margins.loop_margins` on its inertia, about 1.2 s each, in this process).
+    (:func:`sdre_cli.study.margins.loop_margins` on its inertia, about 0.3-0.4 s each, in this process).
     Rows of a previous result in ``out_dir`` of the same config and tables for other
     (case, controller, level, metric) are kept; a result of another config is replaced. Returns the
     new rows. ``executor`` is closed when the searches end.

@@ -207,7 +207,7 @@ def nominal_margins(cfg: StudyConfig, controllers: Mapping[tuple[str, str], Cont
     ``margins.csv``: one row per (case, controller, level) with the keys ``case, controller, level, run``
     and :data:`MARGIN_COLUMNS`, in config order. ``controllers`` as in :func:`run_margins`; for a
     stored study, ``pipeline.study_controllers(cfg, pipeline.study_tables(cfg, study_dir)[0])``
-    reuses its gain tables. About 1.2 s of CPU per (case, controller), the disk margins' grid.
+    reuses its gain tables. About 0.3-0.4 s of CPU per (case, controller), the disk margins' grid.
 
     Run 0 of every level flies the nominal inertia, so a (case, controller) is computed once and its
     row repeated for each level.
