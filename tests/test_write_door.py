@@ -336,3 +336,38 @@ def test_a_dead_writers_temporary_files_are_removed_by_the_next_command(S):
     time.sleep(0.01)
     build_tables(parse_config(_doc(), "base.yaml"), S, **QUIET)
     assert not stale.exists() and os.path.isfile(S / MARKER)
+
+
+def test_a_writer_between_its_lock_and_its_marker_is_reported_in_use(tmp_path):
+    # The race a second `montecarlo --out` once lost: the first writer holds the lock and has begun
+    # staging, but its marker is not written yet. The answer must name the holder, not call the
+    # directory foreign.
+    from sdre_cli.storage.directory import check_target
+
+    out = tmp_path / "out"
+    (out / STUDY_STAGING).mkdir(parents=True)
+    (out / STUDY_STAGING / "part.tmp").write_bytes(b"x")
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import fcntl, os, sys, time\n"
+            f"fd = os.open({str(out / LOCK)!r}, os.O_RDWR | os.O_CREAT)\n"
+            "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+            "os.write(fd, f'{os.getpid()}\\n'.encode())\n"
+            "print('held', flush=True)\n"
+            "time.sleep(60)\n",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(StorageError, match=f"in use by sdre process {holder.pid}"):
+            check_target(out, ("study",), "study")
+    finally:
+        holder.kill()
+        holder.wait()
+    # Once the holder is gone the same directory is what it is: not sdre's, and not empty.
+    with pytest.raises(StorageError, match="not a directory sdre wrote"):
+        check_target(out, ("study",), "study")

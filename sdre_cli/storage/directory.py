@@ -169,6 +169,11 @@ def check_target(path: Path, kinds: tuple[str, ...], what: str) -> str | None:
     if kind is None:
         if is_empty(path):
             return None
+        if (path / LOCK).is_file() and not (path / LOCK).is_symlink():
+            # A writer that has taken its lock but not yet written its marker: say who holds it,
+            # not that the directory is foreign (the shared probe raises when the lock is held).
+            with DirectoryLock(path, exclusive=False, what=f"or choose another --out for the {what}"):
+                pass
         raise StorageError(
             f"{path}: not a directory sdre wrote (no {MARKER}) and not empty; refusing to write the {what} "
             "into it: choose another --out"
