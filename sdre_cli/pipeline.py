@@ -64,7 +64,7 @@ from sdre_cli.storage.schema import (
     version_before_controllers,
     with_units,
 )
-from sdre_cli.storage.staging import BatchWriter, StudyStaging
+from sdre_cli.storage.staging import BatchWriter, StagedBatch, StudyStaging
 from sdre_cli.storage.tables import (
     content_hash,
     copy_table,
@@ -290,15 +290,21 @@ def run_study(
                 if on_start is not None:
                     on_start(count_runs(cfg), staging.done_runs(done))
 
+                # A worker on this machine writes its own batch's files (in parallel, and no arrays
+                # come back through the pipe); this process only commits them.
+                local = getattr(executor, "shares_files", False)
                 try:
                     with BatchWriter(staging.stage) as writer, executor:  # leaving it ends the workers
 
-                        def store(result: TaskResult) -> None:
-                            writer.put(result)
+                        def store(result: TaskResult | StagedBatch) -> None:
+                            if local:
+                                writer.put_staged(result)
+                            else:
+                                writer.put(result)
                             if progress is not None:
                                 progress(result.task.n_runs)
 
-                        execute(cfg, context, executor, store, done)
+                        execute(cfg, context, executor, store, done, then=staging.stage_batch if local else None)
                 except BaseException:
                     keep_staging = bool(staging.done_batches())
                     if keep_staging:

@@ -25,6 +25,7 @@ import json
 import queue
 import threading
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,7 +40,7 @@ from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs,
 from sdre_cli.storage.ownership import STUDY_STAGING
 from sdre_cli.storage.parquet import stage_parquet
 from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA, TRAJECTORY_COLUMNS, with_units
-from sdre_cli.study.montecarlo import TaskResult
+from sdre_cli.study.montecarlo import Task, TaskResult
 
 STAGING_INFO = "study.json"
 BATCH_DIR = "batches"
@@ -61,6 +62,15 @@ def killed_staging(out_dir: Path) -> list[Path]:
     found = [out_dir / STUDY_STAGING] if (out_dir / STUDY_STAGING).is_dir() else []
     found += [p for p in out_dir.glob(".staging-*") if p.is_dir() and p.name.removeprefix(".staging-").isdigit()]
     return found
+
+
+@dataclass(frozen=True)
+class StagedBatch:
+    """A finished task whose files are written under temporary names (:meth:`StudyStaging.stage_batch`):
+    the task and the (temporary, final) pairs for :func:`commit_files`."""
+
+    task: Task
+    staged: list[tuple[Path, Path]]
 
 
 class StudyStaging:
@@ -184,6 +194,12 @@ class StudyStaging:
             raise
         return staged
 
+    def stage_batch(self, result: TaskResult) -> StagedBatch:
+        """:meth:`stage` as the last step of a task, where the task ran: a worker on this machine
+        writes its own batch's Parquet (the workers in parallel) and hands back only the file
+        names, not the arrays (a kept trajectory is 240 kB a run); the caller commits them."""
+        return StagedBatch(result.task, self.stage(result))
+
     def rows(self, order: dict[str, dict[str, int]]) -> pd.DataFrame:
         """Every finished batch's rows, sorted by case, controller, level (each in ``order[column]``,
         the config's order) and run."""
@@ -239,6 +255,13 @@ class BatchWriter:
         if self._error is not None:
             raise self._error
         self._queue.put(self._stage(result))
+
+    def put_staged(self, batch: StagedBatch) -> None:
+        """Queue the files of a task staged elsewhere (:meth:`StudyStaging.stage_batch`); raises the
+        error of an earlier write, if any."""
+        if self._error is not None:
+            raise self._error
+        self._queue.put(batch.staged)
 
     def __exit__(self, *exc: object) -> None:
         self._queue.put(None)

@@ -72,9 +72,20 @@ Mapper = Callable[[Iterable[Any]], Iterator[Any]]
 
 
 class Executor(Protocol):
-    """Runs ``fn`` over items; the seam behind which serial, loky or cluster execution sits."""
+    """Runs ``fn`` over items; the seam behind which serial, loky or cluster execution sits.
+
+    Attributes
+    ----------
+    jobs : int
+        Tasks it runs at once.
+    shares_files : bool
+        Whether its tasks run on this machine, so that a task may write its own files into the
+        caller's staging directory (serial, loky) instead of sending its arrays back (Dask, whose
+        workers may be elsewhere).
+    """
 
     jobs: int
+    shares_files: bool
 
     def __enter__(self) -> Executor: ...
 
@@ -107,6 +118,7 @@ class SerialExecutor:
     """Everything in this process, in order."""
 
     jobs = 1
+    shares_files = True
 
     def __enter__(self) -> SerialExecutor:
         return self
@@ -236,6 +248,8 @@ class DaskExecutor:
         ``connect_timeout_s`` (nothing listens, something else does, or it never
         completes the handshake), or it has no worker after ``scheduler_wait_s``.
     """
+
+    shares_files = False  # a worker may sit on another machine: its results come back here
 
     def __init__(
         self,

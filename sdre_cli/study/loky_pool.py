@@ -96,6 +96,8 @@ class LokyExecutor:
         its tasks.
     """
 
+    shares_files = True  # its workers run on this machine
+
     def __init__(self, jobs: int, warm_up: Callable[[], Any] | None = None):
         from joblib.externals.loky import ProcessPoolExecutor
 

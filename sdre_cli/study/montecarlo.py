@@ -240,16 +240,25 @@ def run_task(task: Task, context: StudyContext) -> TaskResult:
     return TaskResult(task, rows, trajectory_columns(kept, context.trajectory_stride) if kept else None)
 
 
+def _run_then(task: Task, context: StudyContext, then: Callable[[TaskResult], Any]) -> Any:
+    return then(run_task(task, context))
+
+
 def execute(
     cfg: StudyConfig,
     context: StudyContext,
     executor: Executor,
-    on_result: Callable[[TaskResult], None],
+    on_result: Callable[[Any], None],
     done: Container[tuple[str, str, str, int]] = (),
+    then: Callable[[TaskResult], Any] | None = None,
 ) -> None:
     """Run every task of the study not in ``done`` on ``executor``; ``on_result`` gets each
-    :class:`TaskResult` as it finishes (in completion order: the writer sorts)."""
-    for result in executor.map_unordered(functools.partial(run_task, context=context), plan_tasks(cfg, done)):
+    :class:`TaskResult` as it finishes (in completion order: the writer sorts), or, with ``then``,
+    ``then(result)`` computed where the task ran (a worker that stores its own batch's files)."""
+    fn = functools.partial(run_task, context=context)
+    if then is not None:
+        fn = functools.partial(_run_then, context=context, then=then)
+    for result in executor.map_unordered(fn, plan_tasks(cfg, done)):
         on_result(result)
 
 
