@@ -290,14 +290,14 @@ def run_study(
                 if on_start is not None:
                     on_start(count_runs(cfg), staging.done_runs(done))
 
-                # A worker on this machine writes its own batch's files (in parallel, and no arrays
-                # come back through the pipe); this process only commits them.
+                # A worker on this machine writes its own batch's files when it kept trajectories (in
+                # parallel, and no arrays come back through the pipe); this process commits them.
                 local = getattr(executor, "shares_files", False)
                 try:
                     with BatchWriter(staging.stage) as writer, executor:  # leaving it ends the workers
 
                         def store(result: TaskResult | StagedBatch) -> None:
-                            if local:
+                            if isinstance(result, StagedBatch):
                                 writer.put_staged(result)
                             else:
                                 writer.put(result)

@@ -116,7 +116,7 @@ def run_worstcase(
     import pandas as pd
 
     from sdre_cli.storage.worstcase import KEY, WORSTCASE_COLUMNS, write_worstcase
-    from sdre_cli.study.margins import linear_columns, loop_margins, row_inertia
+    from sdre_cli.study.margins import import_in_background, linear_columns, loop_margins, row_inertia
     from sdre_cli.study.worstcase import check_metric, search
 
     check_metric(metric)
@@ -129,10 +129,20 @@ def run_worstcase(
                 table_hashes = {f"{c}--{x}": content_hash(t) for (c, x), t in tables.items()}
                 context = make_context(cfg, study_controllers(cfg, tables))
                 rows = []
+                importing: list = []
+
+                def advance(n: int) -> None:
+                    # After the first batch (the search's own imports are done), python-control
+                    # loads for the margins while the workers search.
+                    if not importing:
+                        importing.append(import_in_background())
+                    if progress is not None:
+                        progress(n)
+
                 with executor:
                     for case, controller, level in scenarios:
                         found = search(
-                            context, case, controller, level, metric, cfg.requirements, budget, executor, progress
+                            context, case, controller, level, metric, cfg.requirements, budget, executor, advance
                         )
                         rows.append({**found.row, "metric": metric, "value": found.value, "runs_used": found.runs_used})
                 say(f"disk margins of {len(rows)} worst case(s)")

@@ -194,10 +194,14 @@ class StudyStaging:
             raise
         return staged
 
-    def stage_batch(self, result: TaskResult) -> StagedBatch:
-        """:meth:`stage` as the last step of a task, where the task ran: a worker on this machine
-        writes its own batch's Parquet (the workers in parallel) and hands back only the file
-        names, not the arrays (a kept trajectory is 240 kB a run); the caller commits them."""
+    def stage_batch(self, result: TaskResult) -> StagedBatch | TaskResult:
+        """:meth:`stage` as the last step of a task that kept trajectories, where the task ran: a
+        worker on this machine writes its own batch's Parquet (the workers in parallel) and hands
+        back only the file names, not the arrays (a kept trajectory is 240 kB a run); the caller
+        commits them. A task that kept none returns its result as it is: its rows are small, and
+        a worker that writes no file never imports pyarrow (0.3 s of CPU)."""
+        if result.trajectories is None:
+            return result
         return StagedBatch(result.task, self.stage(result))
 
     def rows(self, order: dict[str, dict[str, int]]) -> pd.DataFrame:

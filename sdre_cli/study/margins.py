@@ -25,7 +25,9 @@ computes margins, never imports it (the start-up of the first-five-minutes issue
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -111,6 +113,24 @@ def frequency_grid(lin: Linearisation, points: int = GRID_POINTS) -> np.ndarray:
         hi = min(hi, math.log10(math.pi / lin.period_s * (1.0 - 1e-12)))
         lo = min(lo, math.floor(hi) - 2 * DECADES_AROUND)  # a hold slower than the loop: still a span
     return np.logspace(lo, hi, points)
+
+
+def import_in_background() -> threading.Thread:
+    """Start importing python-control (about 0.6 s of CPU) on a daemon thread, and return it.
+
+    For a command that computes margins after a stretch of waiting on its workers (``sdre
+    worstcase``): the import then runs while the workers search instead of after them. Start it
+    once the command's own imports are done (two threads importing modules that import each
+    other can deadlock). A failed import is left for :func:`loop_transfer` to raise.
+    """
+
+    def load() -> None:
+        with contextlib.suppress(Exception):
+            import control  # noqa: F401  (cached in sys.modules for loop_transfer)
+
+    thread = threading.Thread(target=load, name="sdre-import-control", daemon=True)
+    thread.start()
+    return thread
 
 
 def loop_transfer(lin: Linearisation):

@@ -50,11 +50,9 @@ import math
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
-from scipy.optimize import differential_evolution
-from scipy.stats import qmc
 
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import ConfigError
@@ -68,7 +66,10 @@ from sdre_cli.study.dispersion import (
 )
 from sdre_cli.study.executors import Executor, ordered_session
 from sdre_cli.study.montecarlo import StudyContext, run_point
-from sdre_cli.study.summary import requirement_flags
+
+if TYPE_CHECKING:  # pandas, scipy.optimize and scipy.stats (1.2 s of CPU) load when a search runs, not
+    # when the CLI checks its arguments: by then the workers are starting
+    import pandas as pd
 
 METRICS = {
     "settling_time_s": "s",
@@ -271,6 +272,10 @@ def search(
     progress : callable, optional
         ``progress(n)`` after each batch of ``n`` points.
     """
+    import pandas as pd
+
+    from sdre_cli.study.summary import requirement_flags
+
     check_metric(metric)
     lv = context.levels[level]
     space = SearchSpace.of(lv)
@@ -328,6 +333,9 @@ def search(
 def _differential_evolution(
     space: SearchSpace, evaluate: Callable[[np.ndarray], np.ndarray], budget: int, rng: np.random.Generator
 ) -> None:
+    from scipy.optimize import differential_evolution
+    from scipy.stats import qmc
+
     n = space.dim
     size = int(max(5, min(15 * n, budget * DE_SHARE // 4)))
     generations = int(budget * DE_SHARE // size) - 1
