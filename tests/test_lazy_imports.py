@@ -64,3 +64,13 @@ def test_simulate_imports_no_dataframe_plot_or_cluster_library(tmp_path):
     for name in ("pandas", "matplotlib", "dask", "distributed", "control", "rich", "pyarrow.dataset"):
         assert not loaded[name], name
     assert not list(tmp_path.iterdir())  # simulate writes nothing
+
+
+def test_worstcase_module_imports_no_dataframe_or_optimiser():
+    # The CLI checks --metric and --budget with it before the workers start: pandas, scipy.optimize
+    # and scipy.stats (about 1.2 s of CPU) load when the search runs.
+    loaded, _ = loaded_after(
+        "import sys, sdre_cli.study.worstcase\n"
+        "assert not [m for m in ('scipy.optimize', 'scipy.stats') if m in sys.modules]"
+    )
+    assert not loaded["pandas"] and not loaded["control"] and not loaded["matplotlib"], loaded

@@ -115,6 +115,33 @@ def test_jobs_1_and_2_identical_byte_for_byte(tmp_path):
         assert pq.read_table(f).replace_schema_metadata(None).equals(pq.read_table(g).replace_schema_metadata(None))
 
 
+def test_loky_workers_store_the_batches_that_keep_trajectories_themselves(tmp_path, monkeypatch):
+    """A batch that keeps trajectories is written by the loky worker that ran it (this process never
+    stages it); one that keeps none hands its rows back and is staged here; the study is the serial one."""
+    from sdre_cli.storage.staging import StudyStaging
+
+    cfg = parse_config(small_config(runs=6), "small.yaml")  # batches of 4: runs 0-3 and 4-6
+    serial = tmp_path / "serial"
+    run_study(cfg, serial, jobs=1, trajectories=2, say=lambda m: None)
+    staged_here = []
+    original = StudyStaging.stage
+
+    def recording(self, result):
+        staged_here.append(result.task.key)
+        return original(self, result)
+
+    monkeypatch.setattr(StudyStaging, "stage", recording)  # this process only: the workers are fresh ones
+    loky = tmp_path / "loky"
+    run_study(cfg, loky, jobs=2, trajectories=2, say=lambda m: None)
+    scenarios = [(c.name, s.name, lv.name) for c, s in cfg.scenario_pairs() for lv in cfg.montecarlo.levels]
+    assert sorted(staged_here) == sorted((*sc, 1) for sc in scenarios)  # batch 1 kept none: staged here
+    assert len(list((loky / "trajectories").rglob("part-*.parquet"))) == len(scenarios)  # batch 0's, by workers
+    (ra, ta), (rb, tb) = _data(serial), _data(loky)
+    pd.testing.assert_frame_equal(ra, rb, check_exact=True)
+    pd.testing.assert_frame_equal(ta.reset_index(drop=True), tb.reset_index(drop=True), check_exact=True)
+    assert sorted(tb["run"].unique()) == [0, 1]
+
+
 def test_output_schema_and_provenance(tmp_path):
     cfg = parse_config(small_config(runs=3), "small.yaml")
     out = tmp_path / "s"
