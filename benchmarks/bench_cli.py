@@ -37,7 +37,7 @@ def sdre(*args: str) -> list[str]:
 def breakdown(out: Path, jobs: int) -> dict[str, float]:
     """In-process phases of the Monte Carlo study (each phase starts its own worker pool)."""
     from sdre_cli.pipeline import study_controllers, study_tables
-    from sdre_cli.storage.staging import StudyStaging
+    from sdre_cli.storage.staging import BatchWriter, StagedBatch, StudyStaging
     from sdre_cli.study.config import load_config
     from sdre_cli.study.executors import LokyExecutor
     from sdre_cli.study.montecarlo import execute, make_context, warm_up
@@ -58,14 +58,22 @@ def breakdown(out: Path, jobs: int) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         staging = StudyStaging.open(Path(tmp), {"config_hash": cfg.config_hash})
         t0 = time.perf_counter()
-        with LokyExecutor(jobs, warm_up) as ex:
-            execute(cfg, context, ex, staging.write)
+        # As run_study stores them: a worker writes the batches that keep trajectories, this process the rest.
+        with LokyExecutor(jobs, warm_up) as ex, BatchWriter(staging.stage) as writer:
+
+            def store(result) -> None:
+                if isinstance(result, StagedBatch):
+                    writer.put_staged(result)
+                else:
+                    writer.put(result)
+
+            execute(cfg, context, ex, store, then=staging.stage_batch)
         t_write = time.perf_counter() - t0 - t_pool - t_sim
     return {
         "gain tables (reused from disk)": t_tables,
         f"worker pool start ({jobs} workers)": t_pool,
         "simulation (808 runs, all workers)": t_sim,
-        "storing batches (zstd Parquet, fsync)": t_write,
+        "storing batches (zstd Parquet in the workers, fsync)": t_write,
     }
 
 

@@ -27,7 +27,7 @@ from sdre_cli.study.dispersion import INITIAL_RATE, INITIAL_ROTATION, parameter_
 from sdre_cli.study.executors import DaskExecutor, LokyExecutor, SerialExecutor
 from sdre_cli.study.montecarlo import make_context, run_point
 from sdre_cli.study.simulate import Scenario
-from sdre_cli.study.worstcase import METRICS, SearchSpace, requirement_margin, search
+from sdre_cli.study.worstcase import METRICS, SearchSpace, latin_hypercube, requirement_margin, search
 
 CASE, CONTROLLER, LEVEL = "case2", "sdre-table", "20pct"
 BUDGET = 24
@@ -39,6 +39,22 @@ def _doc() -> dict:
     d["cases"] = [c for c in d["cases"] if c["name"] == CASE]
     d["requirements"] = {"torque_limit_Nm": 0.1, "settling_time_max_s": 120.0, "final_angle_max_deg": 2.0}
     return d
+
+
+@pytest.mark.parametrize("n, d", [(90, 6), (5, 1), (15, 3), (1, 4)])
+def test_latin_hypercube_is_scipys_values_and_draws(n, d):
+    # The search's start (sdre's copy, so that scipy.stats is not imported) against scipy's own.
+    from scipy.stats import qmc
+
+    ours, theirs = np.random.default_rng([20100601, n, d]), np.random.default_rng([20100601, n, d])
+    got = latin_hypercube(ours, n, d)
+    want = qmc.LatinHypercube(d=d, rng=theirs).random(n)
+    assert got.shape == (n, d) and got.tobytes() == want.tobytes()
+    # rng left as scipy leaves it (one child spawned): DE then draws the same stream.
+    assert ours.bit_generator.state == theirs.bit_generator.state
+    assert ours.bit_generator.seed_seq.n_children_spawned == theirs.bit_generator.seed_seq.n_children_spawned == 1
+    # A Latin hypercube: every column has exactly one point in each of the n strata.
+    assert all(sorted(np.floor(got[:, j] * n).astype(int)) == list(range(n)) for j in range(d))
 
 
 @pytest.fixture(scope="module")

@@ -67,8 +67,8 @@ from sdre_cli.study.dispersion import (
 from sdre_cli.study.executors import Executor, ordered_session
 from sdre_cli.study.montecarlo import StudyContext, run_point
 
-if TYPE_CHECKING:  # pandas, scipy.optimize and scipy.stats (1.2 s of CPU) load when a search runs, not
-    # when the CLI checks its arguments: by then the workers are starting
+if TYPE_CHECKING:  # pandas and scipy.optimize (0.6 s of CPU) load when a search runs, not when the
+    # CLI checks its arguments: by then the workers are starting
     import pandas as pd
 
 METRICS = {
@@ -330,18 +330,31 @@ def search(
     return WorstCase(metric, value, row, spent["runs"], spent["points"])
 
 
+def latin_hypercube(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
+    """``n`` points of a scrambled Latin hypercube in ``[0, 1)^d`` drawn from ``rng``: the
+    algorithm of ``scipy.stats.qmc.LatinHypercube(d, rng=rng).random(n)`` (strength 1, no
+    optimisation), the same values and the same use of ``rng`` (one child spawned from its seed
+    sequence; ``tests/test_worstcase.py`` checks both against scipy's), without importing
+    ``scipy.stats`` (0.5 s of CPU) for it."""
+    own = rng.spawn(1)[0]  # as scipy does: a child of rng's seed sequence draws the points
+    samples = own.uniform(size=(n, d))
+    perms = np.tile(np.arange(1, n + 1), (d, 1))
+    for i in range(d):
+        own.shuffle(perms[i, :])
+    return (perms.T - samples) / n
+
+
 def _differential_evolution(
     space: SearchSpace, evaluate: Callable[[np.ndarray], np.ndarray], budget: int, rng: np.random.Generator
 ) -> None:
     from scipy.optimize import differential_evolution
-    from scipy.stats import qmc
 
     n = space.dim
     size = int(max(5, min(15 * n, budget * DE_SHARE // 4)))
     generations = int(budget * DE_SHARE // size) - 1
     if generations < 1:
         size, generations = 5, max(0, int(budget * DE_SHARE // 5) - 1)
-    unit = qmc.LatinHypercube(d=n, rng=rng).random(size)
+    unit = latin_hypercube(rng, size, n)
     init = space.lower + unit * (space.upper - space.lower)
     if generations == 0:
         evaluate(init)
