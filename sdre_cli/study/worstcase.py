@@ -300,7 +300,12 @@ def search(
             rows = [r for batch_rows in run_batches(batches) for r in batch_rows]
         spent["points"] += len(xs)
         spent["runs"] += len(rows)
-        values = metric_values(pd.DataFrame(rows), metric, requirements) if rows else np.array([])
+        values = np.array([])
+        if rows:
+            # Only the columns a value reads: a frame of all of them costs a generation of 90 runs 7 ms.
+            read = ("status", "max_torque_Nm", "settling_time_s", "final_angle_deg", metric)
+            frame = pd.DataFrame({c: [r[c] for r in rows] for c in dict.fromkeys(read) if c in rows[0]})
+            values = metric_values(frame, metric, requirements)
         out = np.full(len(xs), PENALTY)
         it = iter(zip(values, rows))
         for k, ok in enumerate(physical):
