@@ -50,11 +50,9 @@ import math
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
-from scipy.optimize import differential_evolution
-from scipy.stats import qmc
 
 from sdre_cli.core.inertia import is_physical
 from sdre_cli.errors import ConfigError
@@ -68,7 +66,10 @@ from sdre_cli.study.dispersion import (
 )
 from sdre_cli.study.executors import Executor, ordered_session
 from sdre_cli.study.montecarlo import StudyContext, run_point
-from sdre_cli.study.summary import requirement_flags
+
+if TYPE_CHECKING:  # pandas and scipy.optimize (0.6 s of CPU) load when a search runs, not when the
+    # CLI checks its arguments: by then the workers are starting
+    import pandas as pd
 
 METRICS = {
     "settling_time_s": "s",
@@ -271,6 +272,10 @@ def search(
     progress : callable, optional
         ``progress(n)`` after each batch of ``n`` points.
     """
+    import pandas as pd
+
+    from sdre_cli.study.summary import requirement_flags
+
     check_metric(metric)
     lv = context.levels[level]
     space = SearchSpace.of(lv)
@@ -295,7 +300,12 @@ def search(
             rows = [r for batch_rows in run_batches(batches) for r in batch_rows]
         spent["points"] += len(xs)
         spent["runs"] += len(rows)
-        values = metric_values(pd.DataFrame(rows), metric, requirements) if rows else np.array([])
+        values = np.array([])
+        if rows:
+            # Only the columns a value reads: a frame of all of them costs a generation of 90 runs 7 ms.
+            read = ("status", "max_torque_Nm", "settling_time_s", "final_angle_deg", metric)
+            frame = pd.DataFrame({c: [r[c] for r in rows] for c in dict.fromkeys(read) if c in rows[0]})
+            values = metric_values(frame, metric, requirements)
         out = np.full(len(xs), PENALTY)
         it = iter(zip(values, rows))
         for k, ok in enumerate(physical):
@@ -325,15 +335,31 @@ def search(
     return WorstCase(metric, value, row, spent["runs"], spent["points"])
 
 
+def latin_hypercube(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
+    """``n`` points of a scrambled Latin hypercube in ``[0, 1)^d`` drawn from ``rng``: the
+    algorithm of ``scipy.stats.qmc.LatinHypercube(d, rng=rng).random(n)`` (strength 1, no
+    optimisation), the same values and the same use of ``rng`` (one child spawned from its seed
+    sequence; ``tests/test_worstcase.py`` checks both against scipy's), without importing
+    ``scipy.stats`` (0.5 s of CPU) for it."""
+    own = rng.spawn(1)[0]  # as scipy does: a child of rng's seed sequence draws the points
+    samples = own.uniform(size=(n, d))
+    perms = np.tile(np.arange(1, n + 1), (d, 1))
+    for i in range(d):
+        own.shuffle(perms[i, :])
+    return (perms.T - samples) / n
+
+
 def _differential_evolution(
     space: SearchSpace, evaluate: Callable[[np.ndarray], np.ndarray], budget: int, rng: np.random.Generator
 ) -> None:
+    from scipy.optimize import differential_evolution
+
     n = space.dim
     size = int(max(5, min(15 * n, budget * DE_SHARE // 4)))
     generations = int(budget * DE_SHARE // size) - 1
     if generations < 1:
         size, generations = 5, max(0, int(budget * DE_SHARE // 5) - 1)
-    unit = qmc.LatinHypercube(d=n, rng=rng).random(size)
+    unit = latin_hypercube(rng, size, n)
     init = space.lower + unit * (space.upper - space.lower)
     if generations == 0:
         evaluate(init)
