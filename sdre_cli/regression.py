@@ -32,7 +32,7 @@ from sdre_cli.storage.results import (
     result_state,
     trajectory_dataset,
 )
-from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
+from sdre_cli.storage.schema import LINEAR_COLUMNS, TRAJECTORY_COLUMNS
 from sdre_cli.storage.tables import find_table, read_table
 from sdre_cli.study.config import StudyConfig
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
@@ -70,6 +70,11 @@ TOLERANCES: dict[str, Tolerance] = {
     "max_command_torque_Nm": Tolerance(atol=1e-9),  # N m
     "saturated_fraction": Tolerance(atol=1e-12),
     "off_grid_fraction": Tolerance(atol=1e-12),
+    "cl_slowest_time_constant_s": Tolerance(rtol=1e-9),  # s; inf (an unstable loop) must stay inf
+    "cl_min_damping": Tolerance(atol=1e-12),
+    "disk_margin": Tolerance(atol=1e-6),
+    "disk_gain_margin_dB": Tolerance(atol=1e-5),  # dB
+    "disk_phase_margin_deg": Tolerance(atol=1e-4),  # deg
     "t": Tolerance(atol=1e-9),  # s
     **{f"sigma_{i}": Tolerance(atol=1e-7) for i in (1, 2, 3)},
     **{f"omega_{i}": Tolerance(atol=1e-9) for i in (1, 2, 3)},  # rad/s
@@ -118,8 +123,8 @@ def _compare_columns(where: str, old: pd.DataFrame, new: pd.DataFrame, columns, 
         a = old[col].to_numpy(dtype=float)
         b = new[col].to_numpy(dtype=float)
         tol = TOLERANCES[col]
-        both_nan = np.isnan(a) & np.isnan(b)
-        bad = ~both_nan & ~(np.abs(b - a) <= tol.limit(a))
+        same = (np.isnan(a) & np.isnan(b)) | (a == b)  # equal infinities too
+        bad = ~same & ~(np.abs(b - a) <= tol.limit(a))
         count += len(a)
         for i in np.nonzero(bad)[0]:
             diffs.append(
@@ -211,7 +216,9 @@ def compare_studies(golden: Path, new: Path, cfg: StudyConfig) -> Outcome:
             )
     # Columns a reader filled into an older golden file were not stored: not compared.
     filled = meta.get("filled_columns", ())
-    metric_cols = [c for c, _ in INERTIA_ENTRIES] + [m for m in (*METRIC_UNITS, *DISPERSION_COLUMNS) if m not in filled]
+    metric_cols = [c for c, _ in INERTIA_ENTRIES] + [
+        m for m in (*METRIC_UNITS, *DISPERSION_COLUMNS, *LINEAR_COLUMNS) if m not in filled
+    ]
     for (c, x, lv), g in old_runs.groupby(["case", "controller", "level"], sort=False):
         where = f"{c}/{x}/{lv}"
         d, n = _compare_columns(where, g, new_runs.loc[g.index], metric_cols, run_col="run")

@@ -107,7 +107,7 @@ def crossed(tmp_path_factory):
 
 def test_every_case_runs_with_every_controller_on_paired_spacecraft(crossed):
     runs, meta = read_runs(crossed)
-    assert meta["schema_version"] == SCHEMA_VERSION == 5
+    assert meta["schema_version"] == SCHEMA_VERSION == 6
     pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
     assert pairs == [("case1", "sdre-table"), ("case1", "lqr"), ("case2", "sdre-table"), ("case2", "lqr")]
     inertia = ["Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz"]

@@ -16,7 +16,7 @@ from sdre_cli.core.engine import make_plant
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.storage.results import read_runs
-from sdre_cli.storage.schema import FILLED_BEFORE_V3, FILLED_BEFORE_V5, SCHEMA_VERSION
+from sdre_cli.storage.schema import FILLED_BEFORE_V3, FILLED_BEFORE_V5, FILLED_BEFORE_V6, SCHEMA_VERSION
 from sdre_cli.study.simulate import GainTableController, LqrController, Scenario
 
 N_ORBIT = 1.0634e-3  # rad/s
@@ -267,7 +267,7 @@ def test_off_grid_fraction(paper_cfg, paper_tables):
 
 
 def test_new_metrics_are_run_columns():
-    assert SCHEMA_VERSION == 5
+    assert SCHEMA_VERSION == 6
     for name in FILLED_BEFORE_V3:
         assert name in METRIC_UNITS
 
@@ -278,7 +278,7 @@ def test_older_runs_tables_get_the_new_columns_filled():
 
     stored = pq.read_table(GOLDEN / "runs.parquet").column_names
     runs, meta = read_runs(GOLDEN)
-    missing = [c for c in (*FILLED_BEFORE_V5, *FILLED_BEFORE_V3) if c not in stored]
+    missing = [c for c in (*FILLED_BEFORE_V5, *FILLED_BEFORE_V3, *FILLED_BEFORE_V6) if c not in stored]
     assert meta.get("filled_columns", []) == missing
     if set(FILLED_BEFORE_V3) & set(missing):
         np.testing.assert_array_equal(runs["max_command_torque_Nm"], runs["max_torque_Nm"])

@@ -68,7 +68,7 @@ def test_runs_record_their_controller(tmp_path):
     assert set(runs["status"]) == {"ok"}
     assert nominal.loc["case2", "cost_J"] > 0
     _, meta = read_runs(tmp_path / "s")
-    assert meta["schema_version"] == SCHEMA_VERSION == 5
+    assert meta["schema_version"] == SCHEMA_VERSION == 6
 
 
 def test_version_1_files_read_as_sdre_table(tmp_path):

@@ -35,6 +35,7 @@ from sdre_cli.storage.schema import (
     DEFAULT_CONTROLLER,
     FILLED_BEFORE_V3,
     FILLED_BEFORE_V5,
+    FILLED_BEFORE_V6,
     RENAMED_BEFORE_V5,
     RUN_COLUMNS,
     TRAJECTORY_COLUMNS,
@@ -101,7 +102,7 @@ def _is_text(t: pa.DataType) -> bool:
 
 
 def _upgrade(table: pa.Table, version: int) -> tuple[pa.Table, list[str]]:
-    """The runs of a file of schema ``version`` as version 5 has them (see
+    """The runs of a file of schema ``version`` as version 6 has them (see
     :mod:`sdre_cli.storage.schema`), and the columns filled in because the file had none."""
     n = table.num_rows
     filled = []
@@ -131,6 +132,11 @@ def _upgrade(table: pa.Table, version: int) -> tuple[pa.Table, list[str]]:
             if name not in table.column_names:
                 table = table.append_column(name, fill[name])
                 filled.append(name)
+    if version < 6:
+        for name in FILLED_BEFORE_V6:  # unknown
+            if name not in table.column_names:
+                table = table.append_column(name, pa.nulls(n, pa.float64()))
+                filled.append(name)
     return table, filled
 
 
@@ -143,7 +149,8 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     or older are renamed to their version-5 names (:data:`~sdre_cli.storage.schema.RENAMED_BEFORE_V5`),
     and their ``reason`` of an ok run, ``""``, reads as null, as version 5 stores it; the columns
     version 5 added read as NaN (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V5`, unknown) and
-    are listed under ``"filled_columns"`` too.
+    are listed under ``"filled_columns"`` too, and so are those version 6 added, read as null
+    (:data:`~sdre_cli.storage.schema.FILLED_BEFORE_V6`).
 
     Every column and every provenance field is checked (:mod:`sdre_cli.storage.validate`): a
     damaged or edited file gives one line naming the file and the field.
@@ -170,7 +177,7 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
     table = check_runs_table(table, path)
     check_runs_meta(meta, path)
     if filled:
-        # In the order of RUN_COLUMNS, as a version-5 file has them.
+        # In the order of RUN_COLUMNS, as a version-6 file has them.
         extra = [c for c in table.column_names if c not in RUN_COLUMNS]
         table = table.select(list(RUN_COLUMNS) + extra)
         meta = {**meta, "filled_columns": filled}

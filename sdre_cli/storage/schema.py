@@ -13,13 +13,18 @@ Version 5 puts every column's unit in the files (below), renames ``effort_Ns`` t
 ``effort_Nms`` (:data:`RENAMED_BEFORE_V5`; it was in N m s all along), stores ``reason`` as null
 for an ok run (was ``""``), and adds the metric ``rms_torque_Nm`` and the ``disp_`` columns, each
 run's point of its level's uncertainty set (:data:`~sdre_cli.study.dispersion.DISPERSION_COLUMNS`).
-Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the runs
+Version 6 adds each run's linear figures (docs/model.md §M14, :data:`LINEAR_COLUMNS`): the closed
+loop's slowest time constant and least damping ratio at its equilibrium (``cl_``, every run), and
+its disk margins at the plant input (``disk_``, every run with ``analysis.margins: all``, null
+otherwise). Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the runs
 of a version 1 or 2 file they fill the missing metrics (:data:`FILLED_BEFORE_V3`):
 ``max_command_torque_Nm = max_torque_Nm`` (there was no actuator clip),
 ``saturated_fraction = 0.0`` (no limit) and ``off_grid_fraction = NaN`` (unknown). In the runs
 of a version 1 to 4 file they rename ``effort_Ns``, read an ok run's ``reason`` ``""`` as null, and
 fill ``rms_torque_Nm`` and the ``disp_`` columns with NaN (unknown, :data:`FILLED_BEFORE_V5`); the
-filled columns are listed under ``filled_columns`` of the provenance the reader returns.
+filled columns are listed under ``filled_columns`` of the provenance the reader returns. In the
+runs of a version 1 to 5 file the columns of version 6 read as null (unknown,
+:data:`FILLED_BEFORE_V6`), listed there too.
 
 Units. Every column's unit is declared here (:data:`RUN_COLUMNS`, :data:`TRAJECTORY_COLUMNS`,
 :data:`TABLE_COLUMNS`) and nowhere else, and every file sdre writes carries it in its Arrow
@@ -40,10 +45,10 @@ from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """Schema version of the files this sdre writes."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 """Schema versions this sdre reads."""
 
 DEFAULT_CONTROLLER = "sdre-table"
@@ -65,6 +70,22 @@ DIMENSIONLESS = "1"
 UNIT_KEY = b"unit"
 """The Arrow field metadata key of a column's unit."""
 
+LINEAR_COLUMNS: dict[str, str] = {
+    "cl_slowest_time_constant_s": "s",
+    "cl_min_damping": DIMENSIONLESS,
+    "disk_margin": DIMENSIONLESS,
+    "disk_gain_margin_dB": "dB",
+    "disk_phase_margin_deg": "deg",
+}
+"""The linear figures of a run's closed loop (docs/model.md §M14) and their units: the slowest time
+constant ``max -1/Re s`` and the least damping ratio ``min -Re s/|s|`` of its poles
+(:data:`sdre_cli.core.linear_jit.LINEAR_COLUMNS`, ``inf`` and negative for an unstable loop), and the
+balanced multiloop disk margin at the plant input, ``alpha`` with its gain (dB) and phase (deg)
+variations (:data:`sdre_cli.study.margins.MARGIN_COLUMNS`; ``analysis.margins: all``, else null)."""
+
+FILLED_BEFORE_V6 = tuple(LINEAR_COLUMNS)
+"""Run columns added in schema version 6, read as null (unknown) from an older file."""
+
 RUN_COLUMNS: dict[str, str | None] = {
     "case": None,
     "controller": None,
@@ -78,13 +99,15 @@ RUN_COLUMNS: dict[str, str | None] = {
     "n_steps": DIMENSIONLESS,
     "n_rejected": DIMENSIONLESS,
     **DISPERSION_COLUMNS,
+    **LINEAR_COLUMNS,
 }
 """Columns of ``runs.parquet``, in order, and their units (None: not a number): one row per
 scenario x run.
 
 ``Ixx ... Iyz`` are the run's true inertia (paper eq. 11 layout); the metrics
 are those of :mod:`sdre_cli.core.metrics`; the ``disp_`` columns the run's point of its level's
-uncertainty set (:mod:`sdre_cli.study.dispersion`, NaN where the level has no such parameter).
+uncertainty set (:mod:`sdre_cli.study.dispersion`, NaN where the level has no such parameter);
+the linear figures :data:`LINEAR_COLUMNS`.
 """
 
 _RUN_TEXT = ("case", "controller", "level", "status", "reason")

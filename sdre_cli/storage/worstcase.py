@@ -17,7 +17,7 @@ import pyarrow as pa
 from sdre_cli.core.metrics import METRIC_UNITS
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.parquet import read_parquet, require_columns, write_parquet
-from sdre_cli.storage.schema import DIMENSIONLESS, with_units
+from sdre_cli.storage.schema import DIMENSIONLESS, LINEAR_COLUMNS, with_units
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS, INERTIA_ENTRIES
 
 if TYPE_CHECKING:  # pandas costs 0.2 s to import; a study that never searches does not pay it
@@ -25,17 +25,6 @@ if TYPE_CHECKING:  # pandas costs 0.2 s to import; a study that never searches d
 
 WORSTCASE_FILE = "worstcase.parquet"
 WORSTCASE_KIND = "worstcase"
-
-LINEAR_COLUMNS: dict[str, str] = {
-    "cl_slowest_time_constant_s": "s",
-    "cl_min_damping": DIMENSIONLESS,
-    "disk_margin": DIMENSIONLESS,
-    "disk_gain_margin_dB": "dB",
-    "disk_phase_margin_deg": "deg",
-}
-"""The linear-analysis columns of :data:`WORSTCASE_COLUMNS` and their units (the fields of
-:class:`sdre_cli.study.margins.LoopMargins`); a file written before sdre stored them reads with
-them NaN."""
 
 WORSTCASE_COLUMNS: dict[str, str | None] = {
     "case": None,

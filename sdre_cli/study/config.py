@@ -23,7 +23,7 @@ import numpy as np
 
 from sdre_cli.errors import ConfigError
 from sdre_cli.study.fields import Fields, name_problem, number, vector
-from sdre_cli.study.keys import KEY, MAX_MOMENT_KG_M2, MAX_RUNS, MAX_SAMPLES_PER_RUN, MIN_MOMENT_KG_M2
+from sdre_cli.study.keys import KEY, MAX_MOMENT_KG_M2, MAX_RUNS, MAX_SAMPLES_PER_RUN, MIN_MOMENT_KG_M2, default_of
 from sdre_cli.study.model import (
     DEFAULT_CONTROLLER,
     Case,
@@ -230,6 +230,12 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         if "gravity_gradient" in env.data:
             gravity_gradient = env.boolean("gravity_gradient")
         env.done()
+    margins = default_of("analysis.margins")
+    if "analysis" in top.data:
+        an = top.section("analysis")
+        if "margins" in an.data:
+            margins = an.string("margins")
+        an.done()
 
     montecarlo = None
     if "montecarlo" in top.data:
@@ -292,6 +298,7 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         torque_limit_Nm=torque_limit,
         gravity_gradient=gravity_gradient,
         controllers=controllers,
+        margins=margins,
         source=source,
     )
     object.__setattr__(cfg, "normalized", normalized(cfg))

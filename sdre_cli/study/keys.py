@@ -87,6 +87,11 @@ DISPERSION_MODES = ("principal", "elementwise")
 """How a level disperses the inertia (see :mod:`sdre_cli.study.dispersion`)."""
 
 
+MARGIN_MODES = ("nominal", "all")
+"""``analysis.margins``: the disk margins of the nominal runs only (the report computes them), or of
+every run, into ``runs.parquet`` (:mod:`sdre_cli.study.margins`)."""
+
+
 class _Required:
     """The default of a key that must be given."""
 
@@ -265,6 +270,9 @@ KEYS: tuple[Key, ...] = (
     Key("environment", "section", "the truth plant's environment", "", UNSET),
     Key("environment.gravity_gradient", "boolean", "the plant (not the controller) feels the gravity gradient", "",
         False),
+    Key("analysis", "section", "what a study computes beside each run's metrics", "", UNSET),
+    Key("analysis.margins", "choice", "disk margins of every run into runs.parquet (all; about 0.3 s a run) or none "
+        "there (nominal: the report's)", "", "nominal", choices=MARGIN_MODES),
     Key("montecarlo", "section", "the Monte Carlo study: levels or sweep", "", UNSET),
     Key("montecarlo.runs", "integer", "perturbed runs per scenario, plus the nominal run 0", "", ge=0, le=MAX_RUNS),
     Key("montecarlo.seed", "integer", "the master seed (128 bits)", "", ge=0, le=MAX_SEED),

@@ -183,6 +183,17 @@ def linear_columns(m: LoopMargins) -> dict[str, float]:
     )
 
 
+def disk_margin_columns(controller: Controller, scenario: Scenario, row: Mapping[str, Any]) -> dict[str, float]:
+    """The :data:`MARGIN_COLUMNS` of a study's run (``analysis.margins: all``): :func:`disk_margins_of`
+    the loop of ``controller`` in ``scenario`` on the run's inertia (its ``row``'s entries,
+    :func:`row_inertia`); NaN when the loop has no equilibrium near the origin. About 0.3 s of CPU a run."""
+    try:
+        lin = linearise_run(controller, scenario, row_inertia(row))
+    except ArithmeticError:
+        return dict.fromkeys(MARGIN_COLUMNS, math.nan)
+    return dict(zip(MARGIN_COLUMNS, disk_margins_of(lin)[:3]))
+
+
 def run_margins(
     cfg: StudyConfig,
     controllers: Mapping[tuple[str, str], Controller],

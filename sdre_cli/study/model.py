@@ -215,6 +215,9 @@ class StudyConfig:
         clipped to it. None: no limit.
     gravity_gradient : bool
         ``environment.gravity_gradient``: the truth plant feels the gravity-gradient torque.
+    margins : str
+        ``analysis.margins``: ``"all"`` stores every run's disk margins in ``runs.parquet``;
+        ``"nominal"`` (the default) none there.
     """
 
     name: str
@@ -230,6 +233,7 @@ class StudyConfig:
     torque_limit_Nm: np.ndarray | None = None
     gravity_gradient: bool = False
     controllers: tuple[ControllerSpec, ...] | None = None
+    margins: str = default_of("analysis.margins")
     source: str = ""
     normalized: dict = field(default_factory=dict, repr=False, compare=False)
     document: Any = field(default=None, repr=False, compare=False)
@@ -347,6 +351,8 @@ def normalized(cfg: StudyConfig) -> dict:
         out["actuator"] = {"torque_limit_Nm": np.asarray(cfg.torque_limit_Nm, dtype=float).tolist()}
     if cfg.gravity_gradient:
         out["environment"] = {"gravity_gradient": True}
+    if cfg.margins != default_of("analysis.margins"):
+        out["analysis"] = {"margins": cfg.margins}
     if cfg.controllers is not None:
         out["controllers"] = [
             {"name": c.name, "kind": c.kind}

@@ -85,6 +85,8 @@ class StudyContext:
         Runs ``0 .. kept_runs - 1`` of a scenario keep their trajectories; None: all.
     trajectory_stride : int
         Keep every ``trajectory_stride``-th output sample (``trajectory_step_s / output_step_s``).
+    margins_all : bool
+        ``analysis.margins: all``: every run's row gets its disk margins (:mod:`sdre_cli.study.margins`).
     """
 
     seed: int
@@ -94,6 +96,7 @@ class StudyContext:
     levels: dict[str, Level]
     kept_runs: int | None = None
     trajectory_stride: int = 1
+    margins_all: bool = False
 
     def keeps(self, run: int) -> bool:
         """Whether run ``run`` of a scenario keeps its trajectory."""
@@ -125,6 +128,7 @@ def make_context(cfg: StudyConfig, controllers: dict[tuple[str, str], Controller
         levels={lv.name: lv for lv in mc.levels},
         kept_runs=mc.trajectories,
         trajectory_stride=stride,
+        margins_all=cfg.margins == "all",
     )
 
 
@@ -208,6 +212,7 @@ def _simulate_row(
     entries = I_t.tolist()
     row.update({name: entries[i][j] for name, (i, j) in INERTIA_ENTRIES})
     row.update(res.metrics)
+    row.update(res.linear)
     row.update(n_steps=res.n_steps, n_rejected=res.n_rejected)
     row.update(params)
     return row, res
@@ -234,6 +239,10 @@ def run_task(task: Task, context: StudyContext) -> TaskResult:
     rows, kept = [], []
     for run in range(task.start, task.stop):
         row, res = run_one(context, task.case, task.controller, task.level, run)
+        if context.margins_all:
+            from sdre_cli.study.margins import disk_margin_columns  # python-control only when asked for
+
+            row.update(disk_margin_columns(context.controllers[(task.case, task.controller)], context.scenario, row))
         rows.append(row)
         if context.keeps(run):
             kept.append((run, res))

@@ -54,6 +54,7 @@ from sdre_cli.core.engine import (
 )
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
+from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.registry import CONTROLLERS
@@ -145,6 +146,10 @@ class RunResult:
     law_state : ndarray, optional
         The control law's state at the end of the run (:func:`sdre_cli.core.controllers.initial_law_state`;
         for ``sdre-online`` its solver diagnostics, :data:`sdre_cli.core.controllers.ONLINE_STATE_SIZE`).
+    linear : dict
+        The run's closed loop linearised at its equilibrium (docs/model.md §M14), under its
+        ``runs.parquet`` names (:data:`sdre_cli.core.linear_jit.LINEAR_COLUMNS`): the slowest time
+        constant (s) and the least damping ratio; NaN when it has no equilibrium near the origin.
     """
 
     t: np.ndarray | None
@@ -158,6 +163,7 @@ class RunResult:
     n_rejected: int = 0
     tau_command: np.ndarray | None = None
     law_state: np.ndarray | None = None
+    linear: dict = field(default_factory=dict)
 
 
 @runtime_checkable
@@ -246,6 +252,7 @@ def simulate_closed_loop(
         scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
     )
     law_state = initial_law_state(law)
+    interp = interp_cache(law)
     status, t_end, cost, effort, torque_square, n_steps, n_rej = simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
         plant,
@@ -254,8 +261,9 @@ def simulate_closed_loop(
         make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
         samples,
         metrics,
-        interp_cache(law),
+        interp,
     )
+    linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp)[9:11]))  # compiled; README, Speed
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
     ok = status == STATUS_OK and int(metrics.acc[ACC_LAST_GOOD]) == len(t) - 1
@@ -272,7 +280,8 @@ def simulate_closed_loop(
         values["settling_time_s"] = float("nan")
     if not keep_trajectory:
         t = sigma = omega = tau = tau_cmd = None  # scratch, reused by the next run
-    return RunResult(t, sigma, omega, tau, "ok" if ok else "failed", reason, values, n_steps, n_rej, tau_cmd, law_state)
+    status_text = "ok" if ok else "failed"
+    return RunResult(t, sigma, omega, tau, status_text, reason, values, n_steps, n_rej, tau_cmd, law_state, linear)
 
 
 def _cached_law(controller: Controller, mean_motion_rad_s: float, build) -> ControlLaw:

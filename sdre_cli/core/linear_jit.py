@@ -1,0 +1,460 @@
+"""The closed loop's linearisation at its equilibrium in compiled code (docs/model.md §M14).
+
+:mod:`sdre_cli.core.linear` describes the method; this module is its only implementation:
+:func:`linearise_loop`, which the runner calls once per run for the ``cl_`` columns of
+``runs.parquet`` (:data:`LINEAR_COLUMNS`) and :func:`sdre_cli.core.linear.linearise` for the
+margins. Every derivative is taken of functions the kernel already runs:
+
+- the plant: :func:`sdre_cli.core.dynamics.error_dynamics` with the plant's
+  :func:`sdre_cli.core.disturbances.disturbance_torque` (both inlined, a few lines);
+- the law (torque, command, gain): the kernel's compiled sample path,
+  :func:`sdre_cli.core.engine.sample_torque_at` (called, not inlined: no second copy of the law is
+  compiled);
+- the feedforward: :func:`sdre_cli.core.dynamics.feedforward_torque` (the torque law's terms but
+  the gain's, inlined);
+- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_gains`.
+
+The equilibrium is found by the chord method (Newton's method with the Jacobian kept from the
+origin): ``x*`` is a few 1e-4 from the origin at most, so the Jacobian there differs from the one at
+``x*`` by about 1e-4 relative and each step gains about four digits (2 to 4 steps); every step costs
+one evaluation of the closed loop, and the linearisation is taken twice, at the origin and at ``x*``
+(once when the origin is exact). The functions allocate (numba's reference counting on): they run
+once per run, beside a kernel call of a hundred times their cost.
+
+Compile time: numba optimises and emits the module of every compiled function with the code of all
+its callees linked in, so each function compiled on its own whose call tree reaches the kernel's law
+would compile the law again (a first version so built added 49 s of CPU to the cold compile). Every
+helper here is therefore ``inline="always"`` and :func:`linearise_loop` the one compiled entry, each
+helper called from one site (loops instead of repeated calls: every inlined copy is compiled).
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+from numba import njit
+
+from sdre_cli.core.controllers import (
+    ADVANCE_PROBE,
+    GAIN_TABLE,
+    ONLINE_SDRE,
+    ONLINE_STATE_SIZE,
+    PROBE_STATE_SIZE,
+    ControlLaw,
+    law_workspace,
+)
+from sdre_cli.core.disturbances import disturbance_torque
+from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
+from sdre_cli.core.engine import Samples, sample_torque_at
+from sdre_cli.core.gain_table import interp_gains
+from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
+
+FD_STEP = 1e-3
+"""First step of the central differences (``sigma`` dimensionless, ``omega_e`` in rad/s), halved once
+for Richardson's extrapolation. ``F`` and the feedforward vary on the scale 1 of ``sigma`` and are
+quadratic in ``omega_e``, so the truncation error is about ``h^4 = 1e-12`` relative, and rounding
+``1e-16 |F| / h``."""
+
+ONLINE_FD_STEP = 1e-4
+"""First step of the central differences of the ``sdre-online`` gain ``K(x)`` (CARE solved to
+1e-13 relative residual: a noise of 1e-9 relative in the slope, which ``|x*|`` then multiplies)."""
+
+NODE_TOL = 1e-9
+"""A state coordinate within this fraction of its axis's span from a breakpoint counts as on it
+(:func:`_table_gain_slopes`): the kink is then closer than any perturbation the linearisation
+stands for, and the symmetric slope is the one a central difference sees."""
+
+NEWTON_MAX_ITER = 12
+"""Most chord steps of the equilibrium solve (it takes 2 to 4)."""
+
+NEWTON_TOL = 1e-15
+"""The equilibrium's solve stops when a step moves ``sigma`` by less than this (4e-15 rad)."""
+
+LIN_OK = 0
+LIN_NO_CONVERGENCE = 1
+LIN_NONFINITE = 2
+LIN_SINGULAR = 3
+
+LIN_STATUS_REASONS = {
+    LIN_OK: "",
+    LIN_NO_CONVERGENCE: f"no convergence in {NEWTON_MAX_ITER} chord steps",
+    LIN_NONFINITE: "a non-finite right-hand side",
+    LIN_SINGULAR: "a singular Jacobian",
+}
+"""Why :func:`linearise_loop` found no equilibrium, by status code."""
+
+LINEAR_COLUMNS = ("cl_slowest_time_constant_s", "cl_min_damping")
+"""The figures of :func:`linearise_loop` under their ``runs.parquet`` names."""
+
+# What _evaluate evaluates; passed as np.int64 (a literal int would compile a specialisation per value).
+_PLANT, _FEEDFORWARD, _GAIN = 0, 1, 2
+
+# Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
+_PADE13 = (
+    64764752532480000.0,
+    32382376266240000.0,
+    7771770303897600.0,
+    1187353796428800.0,
+    129060195264000.0,
+    10559470521600.0,
+    670442572800.0,
+    33522128640.0,
+    1323241920.0,
+    40840800.0,
+    960960.0,
+    16380.0,
+    182.0,
+    1.0,
+)
+_THETA13 = 5.371920351148152
+
+
+@njit(cache=True, inline="always")
+def continuous_law(law):
+    """``law`` without its hold (``hold_period`` 0): the sampled law computes its command with the
+    continuous one (docs/model.md §M11), and the hold is the discretisation's business."""
+    return ControlLaw(
+        law.kind,
+        law.I_c,
+        law.n,
+        law.weights_q1_q2_r,
+        law.breakpoints,
+        law.axis_offsets,
+        law.grid_gains,
+        law.K,
+        law.torque_limit,
+        0.0,
+        law.gain_bound,
+        law.feedforward_scale,
+    )
+
+
+@njit(cache=True, inline="always")
+def _scratch(law, interp):
+    """The buffers the law's compiled functions need: state, workspace, one output sample, metrics."""
+    size = ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
+    keep = law.hold_period == 0.0  # True (a continuous law), typed as the runtime bool the kernel's packs hold
+    samples = Samples(np.zeros(1), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), keep)
+    metrics = SampleMetrics(np.zeros(2), np.full(6, -np.inf), np.full(6, np.inf), np.zeros(ACC_SIZE))
+    return np.zeros(size), law_workspace(law, interp), samples, metrics
+
+
+@njit(cache=True, inline="always")
+def _law_at(law, ev, x, tau, command, gains):
+    """Applied torque, command (N m) and gain (18, row-major) of the law at ``x`` (``|sigma| <= 1``):
+    the kernel's compiled sample path (a continuous law's keeps its torque: ``samples.keep_torque``)."""
+    state, work, samples, metrics = ev
+    if law.kind == ONLINE_SDRE:
+        state[:] = 0.0  # a cold solve: the same gain whatever was evaluated before
+    sample_torque_at(np.int64(0), (x[0], x[1], x[2]), (x[3], x[4], x[5]), law, state, work, samples, metrics)
+    tau[:] = samples.tau[0]
+    command[:] = samples.tau_command[0]
+    gains[:] = work.gains
+
+
+@njit(cache=True, inline="always")
+def _plant_at(plant, x, tau, out):
+    """``[sigma_dot, omegadot_e]`` of the truth plant at ``x`` under the torque ``tau`` (N m), into ``out``:
+    the kernel's right-hand side (:func:`sdre_cli.core.engine.rhs_inline`) without the law."""
+    sigma = (x[0], x[1], x[2])
+    omega = (x[3], x[4], x[5])
+    tau_dist = disturbance_torque(plant, 0.0, sigma, omega)
+    sd, wd = error_dynamics(sigma, omega, (tau[0], tau[1], tau[2]), tau_dist, plant.I_t, plant.I_t_inv, plant.n)
+    for i in range(3):
+        out[i] = sd[i]
+        out[3 + i] = wd[i]
+
+
+@njit(cache=True, inline="always")
+def _evaluate(what, plant, law, ev, x, out):
+    """The plant at zero torque (6), the feedforward (3, N m) or the law's gain (18) at ``x``, into ``out``."""
+    if what == _PLANT:
+        _plant_at(plant, x, np.zeros(3), out)
+    elif what == _FEEDFORWARD:
+        sigma = (x[0], x[1], x[2])
+        ff = feedforward_torque((x[3], x[4], x[5]), orbit_rate_body(sigma, law.n), law.I_c)
+        for i in range(3):
+            out[i] = ff[i]
+    else:
+        _law_at(law, ev, x, np.empty(3), np.empty(3), out)
+
+
+_OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the central differences' points, in steps h
+
+
+@njit(cache=True, inline="always")
+def _jacobian(what, plant, law, ev, x, h, n_out):
+    """``d f / dx`` (n_out, 6) of :func:`_evaluate`'s ``what`` by central differences of steps ``h`` and
+    ``h/2``, extrapolated (Richardson)."""
+    J = np.empty((n_out, 6))
+    p = np.empty(6)
+    f = np.empty((4, n_out))
+    for k in range(6):
+        for m in range(4):
+            p[:] = x
+            p[k] = x[k] + _OFFSETS[m] * h
+            _evaluate(what, plant, law, ev, p, f[m])
+        for i in range(n_out):
+            d1 = (f[0, i] - f[1, i]) / (2.0 * h)
+            d2 = (f[2, i] - f[3, i]) / h
+            J[i, k] = (4.0 * d2 - d1) / 3.0
+    return J
+
+
+@njit(cache=True, inline="always")
+def _table_gain_slopes(law, ev, x):
+    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes, their mean on a breakpoint,
+    0 outside the box (docs/model.md §M14)."""
+    bp, offsets = law.breakpoints, law.axis_offsets
+    slopes = np.zeros((6, 18))
+    faces = np.empty((2, 18))
+    p = np.empty(6)
+    for k in range(6):
+        b = bp[offsets[k] : offsets[k + 1]]
+        xk = x[k]
+        span = NODE_TOL * (b[-1] - b[0])
+        if xk < b[0] - span or xk > b[-1] + span:
+            continue  # clamped: K does not move with x_k there
+        j = -1
+        for i in range(b.size):
+            if abs(b[i] - xk) <= span:
+                j = i
+                break
+        # The cells whose slope counts: the one holding x_k, or the two beside its breakpoint (a
+        # missing one, at the box's edge, counts as slope 0).
+        if j < 0:
+            first = np.searchsorted(b, xk) - 1  # b[first] < xk < b[first + 1]
+            cells, weight = (first, -1), 1.0
+        else:
+            cells, weight = (j - 1, j), 0.5
+        for c in cells:
+            if c < 0 or c >= b.size - 1:
+                continue
+            for side in range(2):
+                p[:] = x
+                p[k] = b[c + side]
+                interp_gains(p, bp, offsets, law.grid_gains, faces[side], ev[1].interp)
+            for g in range(18):
+                slopes[k, g] += weight * (faces[1, g] - faces[0, g]) / (b[c + 1] - b[c])
+    return slopes
+
+
+@njit(cache=True, inline="always")
+def _linear_parts(plant, law, ev, x):
+    """``(A, B, K, tau)`` of the loop at the state ``x`` (docs/model.md §M14)."""
+    B = np.zeros((6, 3))
+    B[3:, :] = plant.I_t_inv
+    tau = np.empty(3)
+    command = np.empty(3)
+    gains = np.empty(18)
+    _law_at(law, ev, x, tau, command, gains)
+    A = np.empty((6, 6))
+    ff = np.empty((3, 6))
+    slopes = np.zeros((6, 18))  # a constant gain's (and its test probe's)
+    if law.kind == GAIN_TABLE:
+        slopes = _table_gain_slopes(law, ev, x)
+    # One differencing site for the three (each inlined copy costs the first compile).
+    for what in range(3):
+        if what == _GAIN and law.kind != ONLINE_SDRE:
+            continue
+        n_out = 6 if what == _PLANT else 3 if what == _FEEDFORWARD else 18
+        h = ONLINE_FD_STEP if what == _GAIN else FD_STEP
+        J = _jacobian(what, plant, law, ev, x, h, n_out)
+        if what == _PLANT:
+            A[:, :] = J
+        elif what == _FEEDFORWARD:
+            ff[:, :] = J
+        else:
+            slopes[:, :] = J.T
+    K = np.empty((3, 6))
+    for i in range(3):
+        for k in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += slopes[k, 6 * i + j] * x[j]
+            K[i, k] = gains[6 * i + k] + acc - ff[i, k]
+        if abs(command[i]) > law.torque_limit[i]:
+            K[i, :] = 0.0  # saturated: the applied torque does not move with the state
+    return A, B, K, tau
+
+
+@njit(cache=True, inline="always")
+def _solve3(M, r):
+    """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting); NaN when ``M`` is singular."""
+    a = M.copy()
+    v = r.copy()
+    for c in range(3):
+        p = c
+        for i in range(c + 1, 3):
+            if abs(a[i, c]) > abs(a[p, c]):
+                p = i
+        if not a[p, c] != 0.0:
+            return np.full(3, np.nan)
+        if p != c:
+            for j in range(3):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+            v[c], v[p] = v[p], v[c]
+        for i in range(c + 1, 3):
+            f = a[i, c] / a[c, c]
+            for j in range(c, 3):
+                a[i, j] -= f * a[c, j]
+            v[i] -= f * v[c]
+    out = np.empty(3)
+    for i in range(2, -1, -1):
+        acc = v[i]
+        for j in range(i + 1, 3):
+            acc -= a[i, j] * out[j]
+        out[i] = acc / a[i, i]
+    return out
+
+
+@njit(cache=True)
+def linearise_loop(plant, law, interp):
+    """The closed loop of ``law`` on ``plant`` linearised at its equilibrium (module docstring), its
+    poles and their figures: what the runner stores per run and :mod:`sdre_cli.core.linear` returns.
+
+    The one compiled entry: every helper is inlined into it, so that the kernel's law, which it
+    calls (:func:`sdre_cli.core.engine.sample_torque_at`), is linked and optimised once (numba
+    optimises each compiled function's module with the code of every callee linked in).
+
+    Parameters
+    ----------
+    plant : Plant
+        The truth plant's pack.
+    law : ControlLaw
+        The run's law with its actuator; with a hold (``hold_period > 0``) the loop is sampled, and
+        the linearisation is of its continuous law (:func:`continuous_law`).
+    interp : InterpWork
+        The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
+
+    Returns
+    -------
+    status : int
+        ``LIN_OK`` or why the equilibrium was not found (:data:`LIN_STATUS_REASONS`); the poles and
+        figures are then NaN.
+    x_eq : ndarray, shape (6,)
+        ``[sigma*, omega_e*]`` (-, rad/s).
+    tau_eq : ndarray, shape (3,)
+        Applied torque there (N m).
+    A, B, K : ndarray, shapes (6, 6), (6, 3), (3, 6)
+        ``dF/dx``, ``dF/dtau`` and ``-dc/dx`` at ``x*``.
+    Ad, Bd : ndarray, shapes (6, 6), (6, 3)
+        The plant sampled with the hold (:func:`zero_order_hold`); ``A, B`` when continuous.
+    poles : ndarray, shape (6,), complex
+        Of ``A - B K`` (1/s), or of ``Ad - Bd K`` (``z``) when sampled.
+    slowest_time_constant_s, min_damping : float
+        :func:`pole_figures` of the poles as ``s`` (:func:`continuous_poles`).
+    steps : int
+        Chord steps taken.
+    """
+    period = law.hold_period
+    law = continuous_law(law)
+    ev = _scratch(law, interp)
+    x = np.zeros(6)
+    f = np.empty(6)
+    jac = np.empty((3, 3))
+    A, B, K, tau = np.empty((6, 6)), np.empty((6, 3)), np.empty((3, 6)), np.empty(3)  # typed before the loop
+    status = LIN_OK
+    steps = 0
+    for stage in range(2):  # the origin's linearisation, then (when x* is not the origin) x*'s
+        A, B, K, tau = _linear_parts(plant, law, ev, x)
+        if stage == 1:
+            break
+        jac[:, :] = (A - B @ K)[3:, :3]  # the chord method's Jacobian, the origin's
+        while True:
+            _law_at(law, ev, x, tau, np.empty(3), np.empty(18))
+            _plant_at(plant, x, tau, f)
+            if not np.all(np.isfinite(f)):
+                status = LIN_NONFINITE
+                break
+            delta = _solve3(jac, -f[3:])
+            if not np.all(np.isfinite(delta)):
+                status = LIN_SINGULAR
+                break
+            if np.max(np.abs(delta)) <= NEWTON_TOL:
+                break
+            if steps == NEWTON_MAX_ITER:
+                status = LIN_NO_CONVERGENCE
+                break
+            x[:3] += delta
+            steps += 1
+        if status != LIN_OK or steps == 0:
+            break
+    Ad, Bd = A, B
+    if period > 0.0:
+        Ad, Bd = zero_order_hold(A, B, period)
+    M = Ad - Bd @ K
+    if status != LIN_OK or not np.all(np.isfinite(M)):
+        return status, x, tau, A, B, K, Ad, Bd, np.full(6, np.nan + 0j), np.nan, np.nan, steps
+    poles = np.linalg.eigvals(M.astype(np.complex128))
+    slowest, damping = pole_figures(continuous_poles(poles, period))
+    return status, x, tau, A, B, K, Ad, Bd, poles, slowest, damping, steps
+
+
+@njit(cache=True, inline="always")
+def zero_order_hold(A, B, period_s):
+    """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
+
+    ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), the exponential by scaling and
+    squaring of the degree-13 Pade approximant (Higham 2005, the method of ``scipy.linalg.expm``
+    without its lower degrees for small norms: backward error at the unit roundoff either way).
+    """
+    n, m = B.shape
+    N = n + m
+    M = np.zeros((N, N))
+    M[:n, :n] = A * period_s
+    M[:n, n:] = B * period_s
+    norm1 = 0.0
+    for j in range(N):
+        norm1 = max(norm1, np.sum(np.abs(M[:, j])))
+    s = 0
+    if norm1 > _THETA13:
+        s = int(math.ceil(math.log2(norm1 / _THETA13)))
+    M = M / 2.0**s
+    b = _PADE13
+    eye = np.eye(N)
+    M2 = M @ M
+    M4 = M2 @ M2
+    M6 = M4 @ M2
+    U = M @ (M6 @ (b[13] * M6 + b[11] * M4 + b[9] * M2) + b[7] * M6 + b[5] * M4 + b[3] * M2 + b[1] * eye)
+    V = M6 @ (b[12] * M6 + b[10] * M4 + b[8] * M2) + b[6] * M6 + b[4] * M4 + b[2] * M2 + b[0] * eye
+    E = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        E = E @ E
+    return E[:n, :n].copy(), E[:n, n:].copy()
+
+
+@njit(cache=True, inline="always")
+def continuous_poles(p, period_s):
+    """Poles as ``s`` (1/s): ``p`` itself when ``period_s`` is 0 (continuous), else a sampled loop's
+    ``z`` mapped by ``s = ln(z) / T`` (principal branch; ``z = 0`` gives ``s = -inf``)."""
+    if period_s == 0.0:
+        return p.copy()
+    s = np.empty(p.size, np.complex128)
+    for i in range(p.size):
+        s[i] = cmath.log(p[i]) / period_s
+    return s
+
+
+@njit(cache=True, inline="always")
+def pole_figures(s):
+    """Slowest time constant (s) and least damping ratio of closed-loop poles ``s`` (1/s, complex).
+
+    The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
+    loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
+    pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
+    """
+    slowest = 0.0
+    zeta = np.inf
+    for i in range(s.size):
+        re = s[i].real
+        if re >= 0.0:
+            slowest = np.inf
+        elif slowest < np.inf:
+            slowest = max(slowest, -1.0 / re)
+        mag = abs(s[i])
+        z = 1.0 if math.isinf(mag) else -re / mag if mag > 0.0 else 0.0
+        zeta = min(zeta, z)
+    return slowest, zeta
