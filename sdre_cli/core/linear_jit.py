@@ -22,10 +22,13 @@ one evaluation of the closed loop, and the linearisation is taken twice, at the 
 once per run, beside a kernel call of a hundred times their cost.
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
-its callees linked in, so each function compiled on its own whose call tree reaches the kernel's law
-would compile the law again (a first version so built added 49 s of CPU to the cold compile). Every
-helper here is therefore ``inline="always"`` and :func:`linearise_loop` the one compiled entry, each
-helper called from one site (loops instead of repeated calls: every inlined copy is compiled).
+its callees linked in, so every function compiled on its own whose call tree reaches the kernel's law
+compiles the law's code again (about 3.5 s of CPU each; a first version built of small functions
+added 64 s to the cold compile). The helpers that reach the law (:func:`_law_at` and its callers) are
+therefore ``inline="always"``, each called from one site (loops instead of repeated calls: every
+inlined copy is compiled), and :func:`linearise_loop` is the one compiled function that links the law;
+the helpers that do not (the plant, the table's slopes, the hold, the pole figures) are compiled on
+their own, once each. README, Speed, has the cold compile this adds.
 """
 
 from __future__ import annotations
@@ -111,7 +114,7 @@ _PADE13 = (
 _THETA13 = 5.371920351148152
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def continuous_law(law):
     """``law`` without its hold (``hold_period`` 0): the sampled law computes its command with the
     continuous one (docs/model.md §M11), and the hold is the discretisation's business."""
@@ -131,7 +134,7 @@ def continuous_law(law):
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _scratch(law, interp):
     """The buffers the law's compiled functions need: state, workspace, one output sample, metrics."""
     size = ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
@@ -154,7 +157,7 @@ def _law_at(law, ev, x, tau, command, gains):
     gains[:] = work.gains
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _plant_at(plant, x, tau, out):
     """``[sigma_dot, omegadot_e]`` of the truth plant at ``x`` under the torque ``tau`` (N m), into ``out``:
     the kernel's right-hand side (:func:`sdre_cli.core.engine.rhs_inline`) without the law."""
@@ -203,7 +206,7 @@ def _jacobian(what, plant, law, ev, x, h, n_out):
     return J
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _table_gain_slopes(law, ev, x):
     """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes, their mean on a breakpoint,
     0 outside the box (docs/model.md §M14)."""
@@ -280,7 +283,7 @@ def _linear_parts(plant, law, ev, x):
     return A, B, K, tau
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _solve3(M, r):
     """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting); NaN when ``M`` is singular."""
     a = M.copy()
@@ -393,7 +396,7 @@ def linearise_loop(plant, law, interp):
     return status, x, tau, A, B, K, Ad, Bd, poles, slowest, damping, steps
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def zero_order_hold(A, B, period_s):
     """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
 
@@ -420,13 +423,13 @@ def zero_order_hold(A, B, period_s):
     M6 = M4 @ M2
     U = M @ (M6 @ (b[13] * M6 + b[11] * M4 + b[9] * M2) + b[7] * M6 + b[5] * M4 + b[3] * M2 + b[1] * eye)
     V = M6 @ (b[12] * M6 + b[10] * M4 + b[8] * M2) + b[6] * M6 + b[4] * M4 + b[2] * M2 + b[0] * eye
-    E = np.linalg.solve(V - U, V + U)
+    E = np.ascontiguousarray(np.linalg.solve(V - U, V + U))
     for _ in range(s):
         E = E @ E
     return E[:n, :n].copy(), E[:n, n:].copy()
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def continuous_poles(p, period_s):
     """Poles as ``s`` (1/s): ``p`` itself when ``period_s`` is 0 (continuous), else a sampled loop's
     ``z`` mapped by ``s = ln(z) / T`` (principal branch; ``z = 0`` gives ``s = -inf``)."""
@@ -438,7 +441,7 @@ def continuous_poles(p, period_s):
     return s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def pole_figures(s):
     """Slowest time constant (s) and least damping ratio of closed-loop poles ``s`` (1/s, complex).
 
