@@ -52,11 +52,10 @@ otherwise ``x*`` is within a fraction of a degree (§M4's ``K_s sigma* = tau_dis
 The computation is compiled (:mod:`sdre_cli.core.linear_jit`, its only implementation): the
 runner calls it once per run for the ``cl_`` columns of ``runs.parquet``
 (:func:`~sdre_cli.core.linear_jit.linearise_loop`), and :func:`linearise` here for the
-margins. The equilibrium's solve is the chord method: Newton's steps with the Jacobian of the
-origin's linearisation, which differs from the one at ``x*`` by about ``|x*|``, a few 1e-4
-relative, so that each step gains four digits and costs one evaluation of the closed loop. The
-linearisation is then taken afresh at ``x*``. CPU cost per run (case 2, metrics-only runs of
-about 1.2 ms): README, Speed.
+margins. The equilibrium's solve is the chord method: Newton's steps with one Jacobian, the closed
+loop's at the origin (six evaluations of it), within about ``|x*|``, a few 1e-4 relative, of the one
+at ``x*``, so that each step gains four digits and costs one evaluation of the closed loop. The
+linearisation is then taken once, at ``x*``. CPU cost per run: README, Speed.
 """
 
 from __future__ import annotations

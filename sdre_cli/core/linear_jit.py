@@ -14,12 +14,13 @@ margins. Every derivative is taken of functions the kernel already runs:
   the gain's, inlined);
 - a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_gains`.
 
-The equilibrium is found by the chord method (Newton's method with the Jacobian kept from the
-origin): ``x*`` is a few 1e-4 from the origin at most, so the Jacobian there differs from the one at
-``x*`` by about 1e-4 relative and each step gains about four digits (2 to 4 steps); every step costs
-one evaluation of the closed loop, and the linearisation is taken twice, at the origin and at ``x*``
-(once when the origin is exact). The functions allocate (numba's reference counting on): they run
-once per run, beside a kernel call of a hundred times their cost.
+The equilibrium is found by the chord method (Newton's steps with one Jacobian, the closed loop's
+``d omegadot_e / d sigma`` at the origin by central differences, :func:`_chord_jacobian`): ``x*`` is
+a few 1e-4 from the origin at most, so that Jacobian is within about 1e-4 relative of the one at
+``x*`` and each step gains about four digits (2 to 4 steps, one evaluation of the closed loop each).
+The loop is then linearised once, at ``x*``; a nominal run without disturbance, whose origin is
+exact (a zero residual there), takes no step. The functions allocate (numba's reference counting
+on): they run once per run, beside a kernel call of ten times their cost.
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
 its callees linked in, so every function compiled on its own whose call tree reaches the kernel's law
@@ -68,6 +69,9 @@ NODE_TOL = 1e-9
 """A state coordinate within this fraction of its axis's span from a breakpoint counts as on it
 (:func:`_table_gain_slopes`): the kink is then closer than any perturbation the linearisation
 stands for, and the symmetric slope is the one a central difference sees."""
+
+CHORD_STEP = 1e-6
+"""Step of the central differences of the chord method's Jacobian (``sigma``, dimensionless)."""
 
 NEWTON_MAX_ITER = 12
 """Most chord steps of the equilibrium solve (it takes 2 to 4)."""
@@ -168,6 +172,33 @@ def _plant_at(plant, x, tau, out):
     for i in range(3):
         out[i] = sd[i]
         out[3 + i] = wd[i]
+
+
+@njit(cache=True, inline="always")
+def _closed_loop_at(plant, law, ev, x, tau, out):
+    """``[sigma_dot, omegadot_e]`` of the closed loop at ``x`` into ``out`` and the torque into ``tau``:
+    the kernel's right-hand side, the law's torque on the plant."""
+    _law_at(law, ev, x, tau, np.empty(3), np.empty(18))
+    _plant_at(plant, x, tau, out)
+
+
+@njit(cache=True, inline="always")
+def _chord_jacobian(plant, law, ev):
+    """``d omegadot_e / d sigma`` (3x3) of the closed loop at the origin, by central differences of
+    step :data:`CHORD_STEP`: the chord method's fixed Jacobian (any close one converges; at the
+    origin the table's kink does not show, ``K(x) x`` having the slope ``K(0)`` on every side)."""
+    jac = np.empty((3, 3))
+    p = np.zeros(6)
+    f = np.empty((2, 6))
+    tau = np.empty(3)
+    for k in range(3):
+        for m in range(2):
+            p[:] = 0.0
+            p[k] = CHORD_STEP if m == 0 else -CHORD_STEP
+            _closed_loop_at(plant, law, ev, p, tau, f[m])
+        for i in range(3):
+            jac[i, k] = (f[0, 3 + i] - f[1, 3 + i]) / (2.0 * CHORD_STEP)
+    return jac
 
 
 @njit(cache=True, inline="always")
@@ -357,21 +388,15 @@ def linearise_loop(plant, law, interp):
     ev = _scratch(law, interp)
     x = np.zeros(6)
     f = np.empty(6)
-    jac = np.empty((3, 3))
-    A, B, K, tau = np.empty((6, 6)), np.empty((6, 3)), np.empty((3, 6)), np.empty(3)  # typed before the loop
+    tau = np.empty(3)
     status = LIN_OK
     steps = 0
-    for stage in range(2):  # the origin's linearisation, then (when x* is not the origin) x*'s
-        A, B, K, tau = _linear_parts(plant, law, ev, x)
-        if stage == 1:
-            break
-        jac[:, :] = (A - B @ K)[3:, :3]  # the chord method's Jacobian, the origin's
+    _closed_loop_at(plant, law, ev, x, tau, f)  # the origin's residual
+    if not np.all(np.isfinite(f)):
+        status = LIN_NONFINITE
+    elif np.any(f[3:] != 0.0):  # x* is not the origin (it is in a nominal run without disturbance)
+        jac = _chord_jacobian(plant, law, ev)
         while True:
-            _law_at(law, ev, x, tau, np.empty(3), np.empty(18))
-            _plant_at(plant, x, tau, f)
-            if not np.all(np.isfinite(f)):
-                status = LIN_NONFINITE
-                break
             delta = _solve3(jac, -f[3:])
             if not np.all(np.isfinite(delta)):
                 status = LIN_SINGULAR
@@ -383,8 +408,11 @@ def linearise_loop(plant, law, interp):
                 break
             x[:3] += delta
             steps += 1
-        if status != LIN_OK or steps == 0:
-            break
+            _closed_loop_at(plant, law, ev, x, tau, f)
+            if not np.all(np.isfinite(f)):
+                status = LIN_NONFINITE
+                break
+    A, B, K, tau = _linear_parts(plant, law, ev, x)
     Ad, Bd = A, B
     if period > 0.0:
         Ad, Bd = zero_order_hold(A, B, period)
