@@ -95,7 +95,8 @@ LIN_STATUS_REASONS = {
 LINEAR_COLUMNS = ("cl_slowest_time_constant_s", "cl_min_damping")
 """The figures of :func:`linearise_loop` under their ``runs.parquet`` names."""
 
-# What _evaluate evaluates; passed as np.int64 (a literal int would compile a specialisation per value).
+# What _evaluate evaluates: a loop variable at its one call site (a literal int argument would compile
+# a specialisation per value, and 0 as sample_torque_at's sample index would compile the law again).
 _PLANT, _FEEDFORWARD, _GAIN = 0, 1, 2
 
 # Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
@@ -489,3 +490,13 @@ def pole_figures(s):
         z = 1.0 if math.isinf(mag) else -re / mag if mag > 0.0 else 0.0
         zeta = min(zeta, z)
     return slowest, zeta
+
+
+def warm_linearisation() -> None:
+    """Load (or compile) :func:`linearise_loop` on dummy packs: for worker start-up, beside
+    :func:`sdre_cli.core.engine.warm_kernel` (a cold compile costs about half the kernel's)."""
+    from sdre_cli.core.controllers import constant_gain_law, interp_cache
+    from sdre_cli.core.engine import make_plant
+
+    law = constant_gain_law(np.eye(3), 0.001, 1.0, 1.0, 1.0, np.ones((3, 6)))
+    linearise_loop(make_plant(np.eye(3), 0.001), law, interp_cache(law))

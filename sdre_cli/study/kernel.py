@@ -56,14 +56,17 @@ def ensure_kernel() -> float | None:
     it loaded a cached kernel.
     """
     from sdre_cli.core.engine import warm_kernel
+    from sdre_cli.core.linear_jit import warm_linearisation  # every run's cl_ columns
 
     if kernel_is_cached():
         warm_kernel()
+        warm_linearisation()
         return None
     t0 = time.perf_counter()
     with _compile_lock():
         cold = not kernel_is_cached()  # another process may have compiled it while we waited
         warm_kernel()
+        warm_linearisation()
     if not cold:
         return None
     elapsed = time.perf_counter() - t0
