@@ -90,7 +90,7 @@ def test_unknown_schema_version_is_refused_by_name(tmp_path):
     table, meta = read_parquet(GOLDEN / "runs.parquet")
     write_parquet(tmp_path / "runs.parquet", table, {**meta, "schema_version": 7})
     (tmp_path / "trajectories").mkdir()
-    with pytest.raises(StorageError, match=r"schema version 7 is not one this sdre reads \(1, 2, 3, 4, 5\)"):
+    with pytest.raises(StorageError, match=r"schema version 7 is not one this sdre reads \(1, 2, 3, 4, 5, 6\)"):
         read_runs(tmp_path)
 
 
