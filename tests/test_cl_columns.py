@@ -122,3 +122,19 @@ def test_older_studies_read_the_new_columns_as_null(study, tmp_path):
     again, again_meta = read_runs(out)
     assert "filled_columns" not in again_meta and again[list(CL)].notna().all().all()
     assert pa.types.is_floating(table.schema.field("cl_min_damping").type)
+
+
+def test_analysis_margins_key():
+    from sdre_cli.errors import ConfigError
+
+    d = yaml.safe_load(PAPER.read_text())
+    plain = parse_config(d, "p.yaml")
+    assert plain.margins == "nominal" and "analysis" not in plain.normalized
+    # The default, written out, is the same study (same hash); "all" is another one.
+    assert parse_config({**d, "analysis": {"margins": "nominal"}}, "p.yaml").config_hash == plain.config_hash
+    every = parse_config({**d, "analysis": {"margins": "all"}}, "p.yaml")
+    assert every.margins == "all" and every.config_hash != plain.config_hash
+    with pytest.raises(ConfigError, match=r"p\.yaml: analysis\.margins: must be one of nominal, all; got 'some'"):
+        parse_config({**d, "analysis": {"margins": "some"}}, "p.yaml")
+    with pytest.raises(ConfigError, match=r"analysis\.grid"):
+        parse_config({**d, "analysis": {"grid": 3}}, "p.yaml")
