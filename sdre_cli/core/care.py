@@ -42,7 +42,7 @@ import numpy as np
 from numba import njit
 
 from sdre_cli.core.dynamics import fill_sdc
-from sdre_cli.core.jit import kernel_jit
+from sdre_cli.core.jit import inner_jit
 
 CARE_OK = 0
 CARE_NOT_CONVERGED = 1
@@ -96,7 +96,7 @@ def care_workspace(I_c: np.ndarray, q1: float, q2: float) -> CareWork:
     )
 
 
-@kernel_jit
+@inner_jit
 def _gain_and_residual(A, B, q_diag, r: float, P, K, F) -> tuple:
     """``K = B'P / r`` and ``F = A'P + PA - r K'K + Q`` (``P S P = r K'K``).
 
@@ -130,7 +130,7 @@ def _gain_and_residual(A, B, q_diag, r: float, P, K, F) -> tuple:
     return math.sqrt(norm2), math.sqrt(scale2)
 
 
-@kernel_jit
+@inner_jit
 def solve_lyapunov_sym(Ac, W, X, L, rhs, sym_index) -> bool:
     """Symmetric ``X`` (6x6) with ``Ac' X + X Ac = -W`` (``W`` symmetric), in place; False if singular.
 
@@ -186,7 +186,7 @@ def solve_lyapunov_sym(Ac, W, X, L, rhs, sym_index) -> bool:
     return True
 
 
-@kernel_jit
+@inner_jit
 def is_positive_definite(P, chol) -> bool:
     """Whether the symmetric ``P`` (6x6) is positive definite: a Cholesky factorisation into ``chol`` succeeds."""
     for j in range(6):
@@ -205,7 +205,7 @@ def is_positive_definite(P, chol) -> bool:
     return True
 
 
-@kernel_jit
+@inner_jit
 def newton_care(A, B, q_diag, r: float, max_iter: int, tol: float, work) -> tuple:
     """Newton-Kleinman (defect form) for the CARE of ``A`` (6x6), ``B`` (6x3), ``Q = diag(q_diag)``, ``R = r I3``.
 
@@ -264,7 +264,7 @@ def newton_care(A, B, q_diag, r: float, max_iter: int, tol: float, work) -> tupl
             return CARE_NOT_STABILISING, steps
 
 
-@kernel_jit
+@inner_jit
 def _cold_start(A, I_c, q_diag, r: float, work) -> bool:
     """``work.P`` from one Kleinman step of the stabilising gain ``K0 = I_c [a G^-1, M + b I3]``.
 
@@ -309,7 +309,7 @@ def _cold_start(A, I_c, q_diag, r: float, work) -> bool:
     return solve_lyapunov_sym(Ac, W, work.P, work.L, work.rhs, work.sym_index)
 
 
-@kernel_jit
+@inner_jit
 def sdre_care(
     sigma, omega_e, I_c, q_diag, r: float, P_warm, warm_offset: int, warm: bool, max_iter: int, tol: float, work
 ) -> tuple:

@@ -62,7 +62,7 @@ from sdre_cli.core.attitude import shadow_set
 from sdre_cli.core.care import CARE_OK, MAX_ITER, RESIDUAL_TOL, care_workspace, sdre_care
 from sdre_cli.core.dynamics import feedforward_torque, orbit_rate_body
 from sdre_cli.core.gain_table import CELL_SLOTS, InterpWork, flatten_breakpoints, interp_gains, interp_workspace
-from sdre_cli.core.jit import kernel_jit
+from sdre_cli.core.jit import inner_jit
 
 GAIN_TABLE = 0
 CONSTANT_GAIN = 1
@@ -357,7 +357,7 @@ def interp_cache(law: ControlLaw) -> InterpWork:
     return work
 
 
-@kernel_jit
+@inner_jit
 def online_gains(law, law_state, t: float, x, gains, care) -> None:
     """``ONLINE_SDRE``: ``K(x) = R^-1 B' P(x)`` (18, row-major) into ``gains``, the CARE solved at ``x``.
 
@@ -590,7 +590,7 @@ def advance(law, law_state, t: float, sigma, omega_e, work, at_boundary: bool) -
     return False
 
 
-@kernel_jit
+@inner_jit
 def hold_command(law, law_state, t: float, sigma, omega_e, work) -> None:
     """A sampled law at a hold boundary: recompute and hold the command and virtual input at
     ``(sigma, omega_e)`` and time ``t`` (s) (docs/model.md §M11). Compiled apart from

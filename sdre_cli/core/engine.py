@@ -30,14 +30,21 @@ The integrator is split into named pieces: :func:`initial_step` (Hairer's
 selection), :func:`dp5_step` (stages, solution, error norm), :func:`emit_samples`
 (dense output) and the loop :func:`integrate`, all compiled with
 :data:`~sdre_cli.core.jit.kernel_jit` (no reference counting: they allocate
-nothing; :func:`simulate_kernel` allocates the buffers). :func:`rhs_inline`,
-the right-hand side, is inlined into the stages of :func:`dp5_step`, and
-:func:`sample_torque` into :func:`emit_samples`: called as functions they received
-every array of the law's packs as separate arguments (about 250 words, the CARE
-workspace included) at each of a run's 700 evaluations and 3,001 samples, which cost
-a fifth of a table run. Their other, rare sites call the compiled
-:func:`closed_loop_rhs` and :func:`sample_torque_at`: each inlined copy costs the
-first, uncached compile about 20 s.
+nothing; :func:`simulate_kernel` allocates the buffers). The law is evaluated in two
+places only, each compiled once: :func:`closed_loop_stages` holds the right-hand side,
+for the six stages of a step and for the single derivatives (the initial step's, and
+after an advance that changed the law), and :func:`sample_torques` the torque of the
+output samples, for a step's samples, the initial one and a hold boundary's. Each loops
+inside over its stages or samples, so a run calls them about once a step: called once per
+evaluation they received every array of the law's packs as separate arguments (about
+250 words, the CARE workspace included) at each of a run's 700 evaluations and 3,001
+samples, which cost a fifth of a table run. The law's code is written out in those two
+loops, not in an inlined function of its own: numba's inliner copies an inlined
+function's IR at a cost of its blocks times its variables, and the outermost function
+of an inlined tree is the largest (the former layout, with two inlined copies of each
+path, cost the first, uncached compile about 20 s a copy).
+:func:`closed_loop_rhs` and :func:`sample_torque_at` wrap them for callers outside the
+kernel (:mod:`sdre_cli.core.linear`).
 
 The control law's state advances (:func:`~sdre_cli.core.controllers.advance`)
 only where the solution is committed: at the initial state, then after every
@@ -86,7 +93,7 @@ from sdre_cli.core.controllers import (
 )
 from sdre_cli.core.disturbances import DISTURBANCE_KINDS, NO_DISTURBANCE, disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics
-from sdre_cli.core.jit import kernel_jit
+from sdre_cli.core.jit import inner_jit, kernel_jit
 from sdre_cli.core.metrics import (
     add_bounded_sample,
     add_quiet_sample,
@@ -225,32 +232,55 @@ def make_samples(t: np.ndarray, keep_torque: bool = True) -> Samples:
     return Samples(t, np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), bool(keep_torque))
 
 
-@njit(cache=True, _nrt=False, inline="always")
-def rhs_inline(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
-    """Derivative of ``y = [sigma, omega_e, J, E, E2]`` of the closed loop at time ``t`` (s), into ``dy``.
+@inner_jit
+def closed_loop_stages(
+    t: float, h: float, n_stages: int, y: np.ndarray, dy: np.ndarray, plant, law, law_state, law_work, work
+) -> None:
+    """The closed loop's right-hand side, every evaluation of it the kernel makes (one compiled copy).
 
-    The truth plant (docs/model.md §M2) under the law's applied torque
-    and the plant's disturbance; ``J`` integrates the law's cost rate (paper
-    eq. 18), ``E`` the norm of the applied torque and ``E2`` its square.
+    The derivative of ``y = [sigma, omega_e, J, E, E2]`` at time ``t`` (s) is the truth plant
+    (docs/model.md §M2) under the law's applied torque and the plant's disturbance; ``J``
+    integrates the law's cost rate (paper eq. 18), ``E`` the norm of the applied torque and
+    ``E2`` its square.
+
+    ``n_stages`` 0: the derivative at ``(t, y)`` into ``dy``; ``h`` and ``work`` unused.
+    ``n_stages`` 6: stages 1 to 6 of the Dormand-Prince step of size ``h`` (s) from ``(t, y)``
+    into ``work.stage_derivs`` (whose row 0 holds the derivative at ``(t, y)``), through
+    ``work.y_stage`` and ``work.y_new`` (the 5th-order solution); ``dy`` unused.
     """
-    sigma = (y[0], y[1], y[2])
-    omega_e = (y[3], y[4], y[5])
-    tau, _, cost_rate = applied_torque(law, law_state, t, sigma, omega_e, law_work)
-    tau_dist = disturbance_torque(plant, t, sigma, omega_e)
-    sigma_dot, omegadot_e = error_dynamics(sigma, omega_e, tau, tau_dist, plant.I_t, plant.I_t_inv, plant.n)
-    for i in range(3):
-        dy[i] = sigma_dot[i]
-        dy[3 + i] = omegadot_e[i]
-    dy[6] = cost_rate
-    tau2 = tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2
-    dy[7] = math.sqrt(tau2)
-    dy[8] = tau2
+    stage_derivs = work.stage_derivs
+    for s in range(0 if n_stages == 0 else 1, n_stages + 1):
+        if s == 0:
+            t_s, y_s, dy_s = t, y, dy
+        else:
+            y_s = work.y_new if s == 6 else work.y_stage
+            for i in range(N_STATE):
+                acc = 0.0
+                for m in range(s):
+                    acc += STAGE_COEFFS[s, m] * stage_derivs[m, i]
+                y_s[i] = y[i] + h * acc
+            t_s, dy_s = t + STAGE_NODES[s] * h, stage_derivs[s]
+        # The derivative is written out here, not in an inlined function: numba's inliner copies an
+        # inlined function's IR at a cost of its blocks times its variables, the outermost the most.
+        sigma = (y_s[0], y_s[1], y_s[2])
+        omega_e = (y_s[3], y_s[4], y_s[5])
+        tau, _, cost_rate = applied_torque(law, law_state, t_s, sigma, omega_e, law_work)
+        tau_dist = disturbance_torque(plant, t_s, sigma, omega_e)
+        sigma_dot, omegadot_e = error_dynamics(sigma, omega_e, tau, tau_dist, plant.I_t, plant.I_t_inv, plant.n)
+        for i in range(3):
+            dy_s[i] = sigma_dot[i]
+            dy_s[3 + i] = omegadot_e[i]
+        dy_s[6] = cost_rate
+        tau2 = tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2
+        dy_s[7] = math.sqrt(tau2)
+        dy_s[8] = tau2
 
 
 @kernel_jit
 def closed_loop_rhs(t: float, y: np.ndarray, plant, law, law_state, law_work, dy: np.ndarray) -> None:
-    """:func:`rhs_inline` as one compiled function, for the sites that run once or rarely a run."""
-    rhs_inline(t, y, plant, law, law_state, law_work, dy)
+    """The closed loop's derivative at ``(t, y)`` into ``dy`` (:func:`closed_loop_stages` with no
+    stage), for callers outside the kernel (:mod:`sdre_cli.core.linear`)."""
+    closed_loop_stages(t, 0.0, 0, y, dy, plant, law, law_state, law_work, _no_stages(dy))
 
 
 @njit(cache=True, inline="always")
@@ -282,7 +312,15 @@ def integrator_work(steps) -> IntegratorWork:
     )
 
 
-@kernel_jit
+@njit(cache=True, inline="always")
+def _no_stages(dy: np.ndarray) -> IntegratorWork:
+    # An IntegratorWork of the kernel's numba type on ``dy`` alone, allocating nothing: for
+    # closed_loop_stages without stages, which reads none of it.
+    row = dy.reshape((1, dy.shape[0]))
+    return IntegratorWork(dy, dy, dy, dy, row, dy, row, dy, dy)
+
+
+@inner_jit
 def initial_step(t: float, t_final: float, plant, law, law_state, law_work, rtol: float, work) -> float:
     """First step size (s), as in Hairer, Norsett & Wanner (scipy's ``select_initial_step``).
 
@@ -290,7 +328,8 @@ def initial_step(t: float, t_final: float, plant, law, law_state, law_work, rtol
     right-hand side at ``t + h0`` (not a committed point: no law advance).
     """
     y, f, y_stage, f_probe, atol = work.y, work.f, work.y_stage, work.f_probe, work.atol
-    closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
+    no_stage = np.int64(0)  # not the literal 0: closed_loop_stages would compile once more for Literal[int](0)
+    closed_loop_stages(t, 0.0, no_stage, y, f, plant, law, law_state, law_work, work)
     d0 = 0.0
     d1 = 0.0
     for i in range(N_CONTROLLED):
@@ -302,7 +341,7 @@ def initial_step(t: float, t_final: float, plant, law, law_state, law_work, rtol
     h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
     for i in range(N_STATE):
         y_stage[i] = y[i] + h0 * f[i]
-    closed_loop_rhs(t + h0, y_stage, plant, law, law_state, law_work, f_probe)
+    closed_loop_stages(t + h0, 0.0, no_stage, y_stage, f_probe, plant, law, law_state, law_work, work)
     d2 = 0.0
     for i in range(N_CONTROLLED):
         scale = atol[i] + rtol * abs(y[i])
@@ -315,7 +354,7 @@ def initial_step(t: float, t_final: float, plant, law, law_state, law_work, rtol
     return min(100.0 * h0, h1, t_final - t)
 
 
-@kernel_jit
+@inner_jit
 def dp5_step(t: float, h: float, plant, law, law_state, law_work, rtol: float, work) -> float:
     """One Dormand-Prince 5(4) step of size ``h`` (s) from ``(t, work.y)``; returns the error norm.
 
@@ -327,14 +366,7 @@ def dp5_step(t: float, h: float, plant, law, law_state, law_work, rtol: float, w
     y, y_new, err, stage_derivs = work.y, work.y_new, work.err, work.stage_derivs
     for i in range(N_STATE):
         stage_derivs[0, i] = work.f[i]
-    for s in range(1, 7):
-        y_s = y_new if s == 6 else work.y_stage
-        for i in range(N_STATE):
-            acc = 0.0
-            for m in range(s):
-                acc += STAGE_COEFFS[s, m] * stage_derivs[m, i]
-            y_s[i] = y[i] + h * acc
-        rhs_inline(t + STAGE_NODES[s] * h, y_s, plant, law, law_state, law_work, stage_derivs[s])
+    closed_loop_stages(t, h, np.int64(6), y, work.f, plant, law, law_state, law_work, work)
     for i in range(N_STATE):
         acc = 0.0
         for m in range(7):
@@ -350,37 +382,72 @@ def _dense(y: np.ndarray, dense_coeffs: np.ndarray, i: int, theta: float) -> flo
     return y[i] + theta * (c[i, 0] + theta * (c[i, 1] + theta * (c[i, 2] + theta * c[i, 3])))
 
 
-@njit(cache=True, inline="always")
-def sample_torque(k: int, sigma, omega_e, law, law_state, law_work, samples, metrics) -> None:
-    """The applied and command torques of output sample ``k`` into ``samples``, and the sample into
-    the running ``metrics`` (:mod:`sdre_cli.core.metrics`).
+ROWS_INTERPOLATED = 0
+""":func:`sample_torques`: the rows hold the interpolated state, ``sigma`` in either MRP set."""
+ROWS_QUIET = 1
+""":func:`sample_torques`: interpolated rows of a step proved quiet (:func:`_quiet_step`)."""
+ROWS_STORED = 2
+""":func:`sample_torques`: the rows hold the stored state (``sigma`` as given, kept as it is)."""
 
-    ``sigma`` (any MRP set) and ``omega_e`` (rad/s) are the sample's state. In a metrics-only run
-    (``samples.keep_torque`` False) a sample whose torque provably changes no metric
-    (:func:`~sdre_cli.core.controllers.command_bound`,
-    :func:`~sdre_cli.core.metrics.torque_metrics_unchanged`) is counted without evaluating it:
-    its ``tau`` is not written.
+
+@inner_jit
+def sample_torques(
+    j: int, j_end: int, rows: int, law, law_state, law_work, samples, metrics, t_deferred: float, tol: float
+) -> None:
+    """The applied and command torques of output samples ``j .. j_end - 1`` into ``samples``, in
+    order, and the samples into the running ``metrics`` (:mod:`sdre_cli.core.metrics`), from the
+    states in their rows of ``samples.sigma`` and ``samples.omega_e`` (rad/s): the kernel's one
+    compiled copy of the sample path, for the samples of a step, the initial one and a hold boundary's.
+
+    ``rows`` says what the rows hold (:data:`ROWS_INTERPOLATED`, :data:`ROWS_QUIET`,
+    :data:`ROWS_STORED`); an interpolated ``sigma`` is replaced by its set with ``|sigma| <= 1``,
+    the stored sample, and the law gets it as interpolated (it takes that set itself, as the
+    right-hand side does). A quiet step's samples are counted (:func:`add_quiet_sample`) without
+    their torque, and a sample within ``tol`` (s) of ``t_deferred`` (s; ``-inf``: none) gets no
+    torque: the caller adds it once the law has recomputed the held command there. In a
+    metrics-only run (``samples.keep_torque`` False) a sample whose torque provably changes no
+    metric (:func:`~sdre_cli.core.controllers.command_bound`,
+    :func:`~sdre_cli.core.metrics.torque_metrics_unchanged`) is counted without evaluating it: its
+    ``tau`` is not written.
     """
-    sigma_s = shadow_set(sigma)
-    if not samples.keep_torque:
-        bound = command_bound(law, sigma_s, omega_e)
-        if torque_metrics_unchanged(metrics, bound, law.torque_limit):
-            add_bounded_sample(metrics, k, sigma_s, omega_e)
-            return
-    tau, cmd, _ = applied_torque(law, law_state, samples.t[k], sigma, omega_e, law_work)
-    for i in range(3):
-        samples.tau[k, i] = tau[i]
-        samples.tau_command[k, i] = cmd[i]
-    add_sample(metrics, k, sigma_s, omega_e, tau, cmd, law.torque_limit)
+    sigma_out, omega_out, t_out = samples.sigma, samples.omega_e, samples.t
+    for k in range(j, j_end):
+        sigma = (sigma_out[k, 0], sigma_out[k, 1], sigma_out[k, 2])
+        omega_e = (omega_out[k, 0], omega_out[k, 1], omega_out[k, 2])
+        sigma_s = shadow_set(sigma)
+        if rows != ROWS_STORED:
+            for i in range(3):
+                sigma_out[k, i] = sigma_s[i]
+        if rows == ROWS_QUIET:
+            add_quiet_sample(metrics, k)
+            continue
+        if not abs(t_out[k] - t_deferred) > tol:
+            continue
+        # The sample's torque is written out here, not in an inlined function (as the derivative
+        # in closed_loop_stages, and for the same reason: the inliner's cost).
+        if not samples.keep_torque:
+            bound = command_bound(law, sigma_s, omega_e)
+            if torque_metrics_unchanged(metrics, bound, law.torque_limit):
+                add_bounded_sample(metrics, k, sigma_s, omega_e)
+                continue
+        tau, cmd, _ = applied_torque(law, law_state, t_out[k], sigma, omega_e, law_work)
+        for i in range(3):
+            samples.tau[k, i] = tau[i]
+            samples.tau_command[k, i] = cmd[i]
+        add_sample(metrics, k, sigma_s, omega_e, tau, cmd, law.torque_limit)
 
 
 @kernel_jit
 def sample_torque_at(k: int, sigma, omega_e, law, law_state, law_work, samples, metrics) -> None:
-    """:func:`sample_torque` as one compiled function, for the initial sample and a hold boundary's."""
-    sample_torque(k, sigma, omega_e, law, law_state, law_work, samples, metrics)
+    """:func:`sample_torque` at the state ``(sigma, omega_e)`` as one compiled function, for callers
+    outside the kernel (:mod:`sdre_cli.core.linear`); the state goes into row ``k`` of ``samples``."""
+    for i in range(3):
+        samples.sigma[k, i] = sigma[i]
+        samples.omega_e[k, i] = omega_e[i]
+    sample_torques(k, k + 1, np.int64(ROWS_STORED), law, law_state, law_work, samples, metrics, -math.inf, 0.0)
 
 
-@kernel_jit
+@inner_jit
 def emit_samples(
     t: float, h: float, j: int, law, law_state, law_work, samples, metrics, work, t_deferred: float
 ) -> int:
@@ -388,7 +455,7 @@ def emit_samples(
 
     Called after the step from ``(t, work.y)`` of size ``h`` (s) was accepted, with
     ``work.stage_derivs`` of that step; every sample sees the law state of the step, the one the
-    plant felt (:func:`sample_torque`). A sample at ``t_deferred`` (s, within ``1e-9 h``; a hold
+    plant felt (:func:`sample_torques`). A sample at ``t_deferred`` (s, within ``1e-9 h``; a hold
     boundary, else ``-inf``) gets its state only: the caller adds its torque once the law has
     recomputed the held command there. Returns the index of the next sample still to come.
     """
@@ -408,29 +475,14 @@ def emit_samples(
                 acc += stage_derivs[m, i] * DENSE_OUTPUT_COEFFS[m, c]
             dense_coeffs[i, c] = h * acc
     sigma_out, omega_out = samples.sigma, samples.omega_e
-    quiet = not samples.keep_torque and _quiet_step(law, metrics, y, dense_coeffs)
     for k in range(j, j_end):
         theta = (t_out[k] - t) / h
-        # The law gets the interpolated MRP as is and takes its set with |sigma| <= 1
-        # itself, as the right-hand side does; the stored sample is that set.
-        sigma = (
-            _dense(y, dense_coeffs, 0, theta),
-            _dense(y, dense_coeffs, 1, theta),
-            _dense(y, dense_coeffs, 2, theta),
-        )
-        omega_e = (
-            _dense(y, dense_coeffs, 3, theta),
-            _dense(y, dense_coeffs, 4, theta),
-            _dense(y, dense_coeffs, 5, theta),
-        )
-        sigma_s = shadow_set(sigma)
         for i in range(3):
-            sigma_out[k, i] = sigma_s[i]
-            omega_out[k, i] = omega_e[i]
-        if quiet:
-            add_quiet_sample(metrics, k)
-        elif abs(t_out[k] - t_deferred) > 1e-9 * h:
-            sample_torque(k, sigma, omega_e, law, law_state, law_work, samples, metrics)
+            sigma_out[k, i] = _dense(y, dense_coeffs, i, theta)
+            omega_out[k, i] = _dense(y, dense_coeffs, 3 + i, theta)
+    quiet = not samples.keep_torque and _quiet_step(law, metrics, y, dense_coeffs)
+    rows = np.int64(ROWS_QUIET if quiet else ROWS_INTERPOLATED)
+    sample_torques(j, j_end, rows, law, law_state, law_work, samples, metrics, t_deferred, 1e-9 * h)
     return j_end
 
 
@@ -462,7 +514,7 @@ def _dense_bound(y: np.ndarray, dense_coeffs: np.ndarray, i: int) -> float:
     return (abs(y[i]) + abs(c[i, 0]) + abs(c[i, 1]) + abs(c[i, 2]) + abs(c[i, 3])) * (1.0 + 1e-8)
 
 
-@kernel_jit
+@inner_jit
 def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work) -> tuple:
     """The integration loop of :func:`simulate_kernel`, on buffers it allocated."""
     t_out = samples.t
@@ -485,8 +537,9 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
         samples.sigma[0, i] = y[i]
         samples.omega_e[0, i] = y[3 + i]
     start_sample_metrics(metrics)
-    # np.int64(0), not the literal 0: sample_torque_at would compile once more for Literal[int](0).
-    sample_torque_at(np.int64(0), (y[0], y[1], y[2]), (y[3], y[4], y[5]), law, law_state, law_work, samples, metrics)
+    # np.int64, not the literals: sample_torques would compile once more for each Literal[int].
+    stored = np.int64(ROWS_STORED)
+    sample_torques(np.int64(0), np.int64(1), stored, law, law_state, law_work, samples, metrics, -math.inf, 0.0)
     j = np.int64(1)  # not the literal 1: emit_samples would compile once more for Literal[int](1)
     t0 = t
     k_hold = 1  # index of the next hold boundary t0 + k_hold * hold_period
@@ -555,24 +608,13 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
             stale |= advance(law, law_state, t_out[k], samples.sigma[k], samples.omega_e[k], law_work, False)
         stale |= advance(law, law_state, t, y[0:3], y[3:6], law_work, at_boundary)
         if stale:
-            closed_loop_rhs(t, y, plant, law, law_state, law_work, f)
+            closed_loop_stages(t, 0.0, np.int64(0), y, f, plant, law, law_state, law_work, work)
         if landed:
             k_hold += 1
         if at_boundary:
             # A sample at the boundary stores the torque held from that instant on (the interval it opens).
             if j > j_first and abs(t_out[j - 1] - t) <= 1e-9 * h:
-                k = j - 1
-                sigma_k, omega_k = samples.sigma[k], samples.omega_e[k]
-                sample_torque_at(
-                    k,
-                    (sigma_k[0], sigma_k[1], sigma_k[2]),
-                    (omega_k[0], omega_k[1], omega_k[2]),
-                    law,
-                    law_state,
-                    law_work,
-                    samples,
-                    metrics,
-                )
+                sample_torques(j - 1, j, stored, law, law_state, law_work, samples, metrics, -math.inf, 0.0)
         if math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2) > steps.omega_limit:
             status = STATUS_DIVERGED
             break

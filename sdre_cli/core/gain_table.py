@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from sdre_cli.core.dynamics import sdc_A, sdc_B
-from sdre_cli.core.jit import fma, kernel_jit
+from sdre_cli.core.jit import fma, inner_jit, kernel_jit
 from sdre_cli.errors import RiccatiError
 
 AXES = ("sigma_1", "sigma_2", "sigma_3", "omega_1", "omega_2", "omega_3")
@@ -212,7 +212,7 @@ def interp_workspace(n_points: int, n_slots: int = CELL_SLOTS) -> InterpWork:
     )
 
 
-@kernel_jit
+@inner_jit
 def cell_coefficients(row0: int, steps: tuple, values: np.ndarray, coeffs: np.ndarray) -> None:
     """The multilinear polynomial of one grid cell (:func:`interp_gains`), into ``coeffs``.
 

@@ -21,6 +21,13 @@ from numba.extending import intrinsic
 kernel_jit = njit(cache=True, _nrt=False)
 """Decorator of a hot kernel function: compiled, cached, no reference counting, no allocation."""
 
+inner_jit = njit(cache=True, _nrt=False, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+""":data:`kernel_jit` for a function that only compiled code calls: numba then builds neither of its
+wrappers (the one that converts every argument from Python objects, for calls from Python, and the
+C one, for calls as a first-class function). A kernel function takes the law's packs, hundreds of
+machine words: those wrappers were a large part of the code numba lowered and LLVM optimised.
+Called from Python, such a function raises ``TypeError``."""
+
 
 @intrinsic
 def fma(typingctx, a, b, c):
