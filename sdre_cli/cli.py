@@ -124,11 +124,13 @@ def _say_cache_warning() -> None:
         _say(f"warning: {cache_warning()}")
 
 
-def _load_kernel() -> None:
-    """The cache warning, then the kernel loaded, or compiled with a live status on a cold cache
-    (one process compiles: the workers wait for it and load what it wrote)."""
+def _load_kernel(cfg) -> None:
+    """The cache warning, then the kernel variants ``cfg``'s runs need loaded, or compiled with a live
+    status on a cold cache (one process compiles: the workers wait for it and load what it wrote)."""
+    from sdre_cli.study.kernel import kernel_variants
+
     _say_cache_warning()
-    compile_kernel(_say)
+    compile_kernel(_say, kernel_variants(cfg))
 
 
 @app.command("build-table", cls=Command)
@@ -220,7 +222,7 @@ def simulate(
     if tables is not None and not tables.is_dir():
         problem = "not a directory" if tables.exists() or tables.is_symlink() else "no such directory"
         raise UsageError(f"--tables: {tables}: {problem} (name a study directory written by sdre)")
-    _load_kernel()
+    _load_kernel(cfg)
     results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)
     rows = [
         [case, controller, res.status] + [f"{res.metrics[m]:.6g}" for m in METRIC_UNITS]
@@ -289,6 +291,7 @@ def montecarlo(
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config, validate_runs, with_overrides
     from sdre_cli.study.executors import check_backend, make_executor
+    from sdre_cli.study.kernel import kernel_variants
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import capped_jobs
 
@@ -317,14 +320,15 @@ def montecarlo(
         return
     # The workers boot while the tables load; a scheduler that cannot be reached is refused here,
     # still as the only line printed.
-    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
+    warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
+    executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
     _say(plan)
     if scheduler is not None and jobs is not None:
         _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
     if warning:
         _say(f"warning: {warning}")
     if scheduler is None:  # the workers share this machine's cache: they wait for this compile, then load
-        _load_kernel()
+        _load_kernel(cfg)
     else:
         _say_cache_warning()
     from sdre_cli.study.summary import scenario_summary
@@ -390,6 +394,7 @@ def worstcase(
     """Search each level's uncertainty set for the spacecraft that maximises METRIC; write DIR/worstcase.parquet."""
     from sdre_cli.study.config import load_config
     from sdre_cli.study.executors import check_backend, make_executor
+    from sdre_cli.study.kernel import kernel_variants
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import capped_jobs
     from sdre_cli.study.worstcase import MIN_BUDGET, check_metric
@@ -412,12 +417,13 @@ def worstcase(
         runs, study_levels = opened.runs, stored_levels(opened.meta)
     check_worstcase_target(out_dir)
     _check_resources(cfg, None, n_jobs, "simulate")
-    executor = make_executor(n_jobs, warm_up, backend=backend, scheduler=scheduler)
+    warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
+    executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler)
     _say(f"{len(scenarios)} search(es) of {metric}, at most {budget:,} runs each")
     if warning:
         _say(f"warning: {warning}")
     if scheduler is None:
-        _load_kernel()
+        _load_kernel(cfg)
     else:
         _say_cache_warning()
     with Progress() as progress:

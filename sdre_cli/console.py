@@ -187,18 +187,20 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def compile_kernel(say: Callable[[str], None]) -> None:
+def compile_kernel(say: Callable[[str], None], variants: tuple[str, ...] | None = None) -> None:
     """Load the simulation kernel, compiling it first when this machine's cache lacks it, with a live
     status (the seconds elapsed against the measured estimate) instead of a progress bar stuck at 0.
 
     One process compiles (:func:`~sdre_cli.study.kernel.ensure_kernel`): the workers started after
-    this load what it compiled.
+    this load what it compiled. ``variants``: the kernel variants the command's runs need
+    (:func:`~sdre_cli.study.kernel.kernel_variants`); None: the default one.
     """
-    from sdre_cli.study.kernel import compile_estimate_s, ensure_kernel, kernel_is_cached
+    from sdre_cli.study.kernel import DEFAULT_VARIANTS, compile_estimate_s, ensure_kernel, kernel_is_cached
 
-    if kernel_is_cached():
+    variants = DEFAULT_VARIANTS if variants is None else variants
+    if kernel_is_cached(variants):
         return
-    estimate = compile_estimate_s()
+    estimate = compile_estimate_s() * sum(not kernel_is_cached((v,)) for v in variants)
     what = f"compiling the simulation kernel (once per machine; about {estimate:.0f} s)"
     t0 = time.perf_counter()
     done = threading.Event()
@@ -223,7 +225,7 @@ def compile_kernel(say: Callable[[str], None]) -> None:
     ticker = threading.Thread(target=tick, name="sdre-compile-status", daemon=True)
     ticker.start()
     try:
-        ensure_kernel()
+        ensure_kernel(variants)
     finally:
         done.set()
         ticker.join()

@@ -2,7 +2,7 @@
 loaded from numba's on-disk cache.
 
 Two subprocesses start at once on one empty cache directory, as two first runs (or two workers
-of a study) do: exactly one compiles the kernel (and fills the cache), under the compile lock of
+of a study) do: exactly one compiles the kernel, both its variants (and fills the cache), under the compile lock of
 :func:`sdre_cli.study.kernel.ensure_kernel`; the other waits and loads it. numba's own cache log
 (``NUMBA_DEBUG_CACHE``) tells which saved and which loaded. The compile takes about 70 s of one
 core, so conftest starts both (:func:`start_fresh_probe`) as soon as this test is collected, and
@@ -25,10 +25,11 @@ SCRIPT = """
 import sys
 
 import numpy as np
+from sdre_cli.core.controllers import KERNEL_VARIANTS
 from sdre_cli.study.kernel import ensure_kernel
 from tests_kernel_runs import runs
 
-print("compiled" if ensure_kernel() is not None else "loaded", flush=True)
+print("compiled" if ensure_kernel(KERNEL_VARIANTS) is not None else "loaded", flush=True)
 np.savez(sys.argv[1], **runs())
 """
 
@@ -45,7 +46,8 @@ from sdre_cli.study.tables import build_case_table
 
 
 def runs(root=Path(%r)):
-    """Case 2 for 300 s: a table run, an LQR run, and a table run with an actuator limit and a hold."""
+    """Case 2 for 300 s: a table run, an LQR run, a table run with an actuator limit and a hold, and
+    an online SDRE run (both kernel variants)."""
     cfg = load_config(root / "configs" / "paper.yaml")
     case = cfg.case("case2")
     table = build_case_table(cfg, case)
@@ -57,6 +59,7 @@ def runs(root=Path(%r)):
         ("table", "sdre-table", base),
         ("lqr", "lqr", base),
         ("held", "sdre-table", replace(base, torque_limit_Nm=np.full(3, 0.002), control_period_s=2.5)),
+        ("online", "sdre-online", base),
     ):
         r = make_controller(ctl, table, cfg.inertia, case).simulate(sc, I_t)
         for key in ("sigma", "omega_e", "tau", "tau_command"):
@@ -130,5 +133,6 @@ def test_fresh_compile_and_cache_give_the_same_bits(request, tmp_path):
         assert np.array_equal(_bits(fresh[key]), _bits(here[key])), key
     # The runs did run: finite, settled toward the equilibrium, the held run at its limit somewhere.
     assert np.isfinite(fresh["table_tau"]).all() and np.isfinite(fresh["held_tau"]).all()
+    assert np.isfinite(fresh["online_tau"]).all()
     assert np.abs(fresh["table_sigma"][-1]).max() < np.abs(fresh["table_sigma"][0]).max()
     assert np.isclose(np.abs(fresh["held_tau"]).max(), 0.002, rtol=0, atol=1e-15)

@@ -134,5 +134,6 @@ def cache_dir() -> Path:
 
 
 def kernel_is_cached() -> bool:
-    """True when numba's on-disk cache holds the compiled simulation kernel for this core's source."""
+    """True when numba's on-disk cache holds the compiled simulation kernel for this core's source
+    (some variant of it: :func:`sdre_cli.study.kernel.kernel_is_cached` tells which)."""
     return any(cache_dir().rglob("engine.simulate_kernel-*.nbi"))

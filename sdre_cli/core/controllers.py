@@ -43,9 +43,12 @@ Codes
     warm-started from the last solution (:data:`ONLINE_STATE_SIZE`). Its solver
     settings ride in ``ControlLaw.K`` (:func:`online_sdre_law`).
 
-Every pack has the same numba type whatever its kind (a constant-gain law
-carries a dummy 2-point grid, a table law a dummy ``K``), so one compiled
-kernel serves them all.
+Every pack has the same fields whatever its kind (a constant-gain law carries a
+dummy 2-point grid, a table law a dummy ``K``), so one compiled kernel serves them
+all; but for one split: a continuous law that is not ``ONLINE_SDRE`` (the paper's)
+is a :class:`PlainLaw`, a type of its own, whose kernel (the ``"plain"`` variant,
+:func:`kernel_variant`) compiles neither the online CARE solve nor the hold, which
+its runs never take: a fifth less of a cold compile for such a study.
 """
 
 from __future__ import annotations
@@ -57,12 +60,28 @@ from collections import namedtuple
 
 import numpy as np
 from numba import njit
+from numba.extending import overload
 
 from sdre_cli.core.attitude import shadow_set
-from sdre_cli.core.care import CARE_OK, MAX_ITER, RESIDUAL_TOL, care_workspace, sdre_care
+from sdre_cli.core.care import MAX_ITER, RESIDUAL_TOL, care_workspace
 from sdre_cli.core.dynamics import feedforward_torque, orbit_rate_body
 from sdre_cli.core.gain_table import CELL_SLOTS, InterpWork, flatten_breakpoints, interp_gains, interp_workspace
 from sdre_cli.core.jit import inner_jit
+from sdre_cli.core.lqr import lqr_gain as lqr_gain  # re-exported: the LQR's law is built here
+from sdre_cli.core.online import ONLINE_EVALS as ONLINE_EVALS
+from sdre_cli.core.online import ONLINE_FAIL_TIME as ONLINE_FAIL_TIME
+from sdre_cli.core.online import ONLINE_FAILED as ONLINE_FAILED
+from sdre_cli.core.online import ONLINE_FALLBACKS as ONLINE_FALLBACKS
+from sdre_cli.core.online import ONLINE_K_MAX_ITER as ONLINE_K_MAX_ITER
+from sdre_cli.core.online import ONLINE_K_TOL as ONLINE_K_TOL
+from sdre_cli.core.online import ONLINE_MAX_STEPS as ONLINE_MAX_STEPS
+from sdre_cli.core.online import ONLINE_P as ONLINE_P
+from sdre_cli.core.online import ONLINE_STATE_SIZE as ONLINE_STATE_SIZE
+from sdre_cli.core.online import ONLINE_STEPS as ONLINE_STEPS
+
+# The online SDRE's state layout and gain, re-exported: the laws' packs and state live here.
+from sdre_cli.core.online import ONLINE_WARM as ONLINE_WARM
+from sdre_cli.core.online import online_gains
 
 GAIN_TABLE = 0
 CONSTANT_GAIN = 1
@@ -76,25 +95,6 @@ LAW_KINDS = {
     ONLINE_SDRE: "online SDRE",
 }
 """Every control-law code and its name."""
-
-# Law state of ONLINE_SDRE (indices). The warm start (valid flag and P) is what the law
-# reads; the rest are diagnostics the kernel writes and never reads back.
-ONLINE_WARM = 0
-ONLINE_FAILED = 1
-ONLINE_FAIL_TIME = 2
-ONLINE_EVALS = 3
-ONLINE_STEPS = 4
-ONLINE_FALLBACKS = 5
-ONLINE_MAX_STEPS = 6
-ONLINE_P = 7
-ONLINE_STATE_SIZE = ONLINE_P + 36
-"""Law state of ``ONLINE_SDRE``: ``[warm start valid (0/1), failed (0/1), time of the first failed
-solve (s), evaluations, Newton steps (Lyapunov solves) over all evaluations, from-scratch solves,
-most Newton steps of one evaluation, P of the last solution (36, row-major)]``."""
-
-# ControlLaw.K of ONLINE_SDRE: the solver's settings.
-ONLINE_K_MAX_ITER = 0
-ONLINE_K_TOL = 1
 
 PROBE_STATE_SIZE = 3
 """Law state of ``ADVANCE_PROBE``: ``[calls, time of the last call (s), calls whose time went backwards]``."""
@@ -116,7 +116,8 @@ ControlLaw = namedtuple(
         "feedforward_scale",
     ],
 )
-ControlLaw.__doc__ = """Parameter pack of a control law (one numba type for every kind).
+ControlLaw.__doc__ = """Parameter pack of a control law (one numba type for every kind; :class:`PlainLaw`, the
+continuous laws but the online SDRE, has a type of its own).
 
 Attributes
 ----------
@@ -160,6 +161,27 @@ for the kinds that do not interpolate) and the CARE solver's
 (:func:`sdre_cli.core.care.care_workspace`, used by ``ONLINE_SDRE``).
 Contents never carry over in a way that changes a result."""
 
+
+class PlainLaw(ControlLaw):
+    """A :class:`ControlLaw` that is continuous and not ``ONLINE_SDRE`` (a gain table, a constant gain):
+    the paper's laws. Its own numba type, so that the kernel compiled for it has neither the online
+    CARE solve nor the zero-order hold (:func:`kernel_variant`): about a fifth of the whole kernel's
+    compile that a study of such laws never runs. The builders choose the class; :func:`with_actuator`
+    makes a sampled law a :class:`ControlLaw`."""
+
+    __slots__ = ()
+
+
+KERNEL_VARIANTS = ("plain", "full")
+"""The compiled kernel's variants (:func:`kernel_variant`): for :class:`PlainLaw` packs, and for every law."""
+
+
+def kernel_variant(law: ControlLaw) -> str:
+    """The kernel variant (:data:`KERNEL_VARIANTS`) that runs ``law``: ``"plain"`` for a
+    :class:`PlainLaw`, ``"full"`` (every kind, the hold) for any other pack."""
+    return "plain" if isinstance(law, PlainLaw) else "full"
+
+
 # The dummy grid of a law without a table: two breakpoints per axis, zero gains.
 _DUMMY_GRID = (*flatten_breakpoints((np.array([-1.0, 1.0]),) * 6), np.zeros((64, 18)))
 _NO_LIMIT = np.full(3, np.inf)
@@ -183,7 +205,7 @@ def _law(
     """The pack of every builder: continuous, no limit; ``grid`` is (breakpoints, offsets, gains)."""
     I_c = np.ascontiguousarray(I_c, dtype=float)
     breakpoints, axis_offsets, grid_gains = grid
-    return ControlLaw(
+    return (ControlLaw if kind == ONLINE_SDRE else PlainLaw)(
         kind,
         I_c,
         float(n),
@@ -264,7 +286,8 @@ def online_sdre_law(
 
 
 def with_actuator(law: ControlLaw, torque_limit_Nm: np.ndarray | None, hold_period_s: float | None) -> ControlLaw:
-    """``law`` with an actuator limit and/or a zero-order hold, for any kind of law.
+    """``law`` with an actuator limit and/or a zero-order hold, for any kind of law (a sampled law is
+    a :class:`ControlLaw`, not a :class:`PlainLaw`).
 
     Parameters
     ----------
@@ -278,45 +301,26 @@ def with_actuator(law: ControlLaw, torque_limit_Nm: np.ndarray | None, hold_peri
         return law  # the packs are built without a limit or a hold
     limit = _NO_LIMIT.copy() if torque_limit_Nm is None else np.array(torque_limit_Nm, dtype=float).reshape(3)
     period = 0.0 if hold_period_s is None else float(hold_period_s)
-    return law._replace(torque_limit=limit, hold_period=period)
+    law = law._replace(torque_limit=limit, hold_period=period)
+    return ControlLaw(*law) if period > 0.0 else law
 
 
 def initial_law_state(law: ControlLaw) -> np.ndarray:
     """A fresh state array for ``law``: the kind's own state (empty for the stateless kinds), then,
-    for a sampled law, the :data:`HOLD_STATE_SIZE` entries of the hold."""
+    for a sampled law, the :data:`HOLD_STATE_SIZE` entries of the hold.
+
+    Raises
+    ------
+    ValueError
+        For a :class:`PlainLaw` that is sampled or online (made with ``_replace``, not the builders):
+        its kernel has neither path.
+    """
+    if isinstance(law, PlainLaw) and (law.hold_period > 0.0 or law.kind == ONLINE_SDRE):
+        raise ValueError("initial_law_state: a sampled or online law must be a ControlLaw, not a PlainLaw")
     size = PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else 0
     if law.hold_period > 0.0:
         size += HOLD_STATE_SIZE
     return np.zeros(size)
-
-
-def lqr_gain(inertia: np.ndarray, q1: float, q2: float, r: float) -> np.ndarray:
-    """LQR gain ``K = R^-1 B' P`` (3x6) of the CARE at ``x = 0`` (paper eqs. 19-22, docs/model.md §M5).
-
-    ``A(0) = [[0, I/4], [0, 0]]``, ``B = [0; I^-1]`` with the nominal ``inertia``
-    (kg m^2) and the weights of paper eq. 26.
-
-    Raises
-    ------
-    RiccatiError
-        When the solution does not validate (see :func:`sdre_cli.core.riccati.check_problem`).
-    """
-    # Imported here: the integrator's workers need the gain, not scipy.
-    from sdre_cli.core.dynamics import sdc_A, sdc_B
-    from sdre_cli.core.gain_table import weights
-    from sdre_cli.core.riccati import care_gain, check_care, check_problem, solve_care
-    from sdre_cli.errors import RiccatiError
-
-    I = np.ascontiguousarray(inertia, dtype=float)
-    I_inv = np.linalg.inv(I)
-    A = sdc_A(np.zeros(3), np.zeros(3), I, I_inv)
-    B = sdc_B(I_inv)
-    Q, R = weights(q1, q2, r)
-    P = solve_care(A, B, Q, R)
-    problem = check_problem(check_care(A, B, Q, R, P), P)
-    if problem is not None:
-        raise RiccatiError(f"LQR at x = 0: {problem}")
-    return care_gain(B, R, P)
 
 
 @njit(cache=True)
@@ -357,64 +361,6 @@ def interp_cache(law: ControlLaw) -> InterpWork:
     return work
 
 
-@inner_jit
-def online_gains(law, law_state, t: float, x, gains, care) -> None:
-    """``ONLINE_SDRE``: ``K(x) = R^-1 B' P(x)`` (18, row-major) into ``gains``, the CARE solved at ``x``.
-
-    Warm-started from the law state's ``P`` (the last successful solve of this run) and,
-    on success, leaves its solution there for the next evaluation (docs/model.md §M12 says
-    why that keeps runs deterministic). A failed solve at a finite state marks the law
-    state failed with the time ``t`` (s) of the first failure, and the gains NaN, then and at
-    every later evaluation; the kernel ends the run at its next step (:func:`law_failed`).
-    A non-finite state (a trial stage of a step that blew up) gives NaN gains without a
-    failure: the step is rejected, as for any non-finite derivative (docs/model.md §M8).
-    """
-    # After a failure every evaluation is NaN: no sample after it looks valid.
-    finite = law_state[ONLINE_FAILED] == 0.0
-    for i in range(6):
-        if not math.isfinite(x[i]):
-            finite = False
-    if not finite:
-        for g in range(18):
-            gains[g] = math.nan
-        return
-    settings = law.K
-    status, steps, fallback = sdre_care(
-        (x[0], x[1], x[2]),
-        (x[3], x[4], x[5]),
-        law.I_c,
-        care.q_diag,
-        law.weights_q1_q2_r[2],
-        law_state,
-        ONLINE_P,
-        law_state[ONLINE_WARM] != 0.0,
-        int(settings[ONLINE_K_MAX_ITER]),
-        settings[ONLINE_K_TOL],
-        care,
-    )
-    law_state[ONLINE_EVALS] += 1.0
-    law_state[ONLINE_STEPS] += steps
-    if fallback:
-        law_state[ONLINE_FALLBACKS] += 1.0
-    if steps > law_state[ONLINE_MAX_STEPS]:
-        law_state[ONLINE_MAX_STEPS] = steps
-    if status != CARE_OK:
-        if law_state[ONLINE_FAILED] == 0.0:
-            law_state[ONLINE_FAILED] = 1.0
-            law_state[ONLINE_FAIL_TIME] = t
-        for g in range(18):
-            gains[g] = math.nan
-        return
-    P, K = care.P, care.K
-    for i in range(6):
-        for j in range(6):
-            law_state[ONLINE_P + 6 * i + j] = P[i, j]
-    law_state[ONLINE_WARM] = 1.0
-    for i in range(3):
-        for j in range(6):
-            gains[6 * i + j] = K[i, j]
-
-
 @njit(cache=True, inline="always")
 def law_failed(law, law_state) -> bool:
     """Whether the law failed in this run (an ``ONLINE_SDRE`` CARE solve that did not converge)."""
@@ -439,7 +385,7 @@ def law_gains(law, law_state, t: float, x, work) -> None:
             work.interp,
         )
     elif law.kind == ONLINE_SDRE:
-        online_gains(law, law_state, t, x, gains, work.care)
+        _online_gains(law, law_state, t, x, gains, work.care)
     else:
         K = law.K
         for g in range(18):
@@ -585,7 +531,7 @@ def advance(law, law_state, t: float, sigma, omega_e, work, at_boundary: bool) -
             law_state[2] += 1.0
         law_state[1] = t
     if at_boundary and law.hold_period > 0.0:
-        hold_command(law, law_state, t, sigma, omega_e, work)
+        _hold_command(law, law_state, t, sigma, omega_e, work)
         return True
     return False
 
@@ -605,3 +551,40 @@ def hold_command(law, law_state, t: float, sigma, omega_e, work) -> None:
     for i in range(3):
         law_state[o + 1 + i] = cmd[i]
         law_state[o + 4 + i] = u[i]
+
+
+# The two paths a PlainLaw never takes, chosen by the pack's numba type when the kernel is typed: for
+# a PlainLaw they compile to nothing, so neither the CARE solver nor a second copy of the law is
+# compiled for it. (An inlined njit function is typed whole, both branches of an `if` included;
+# an overload's implementation is picked for the types.)
+def _online_gains(law, law_state, t, x, gains, care) -> None:
+    """:func:`online_gains` in the kernel; for a :class:`PlainLaw` (never online) NaN gains."""
+    online_gains(law, law_state, t, x, gains, care)
+
+
+def _hold_command(law, law_state, t, sigma, omega_e, work) -> None:
+    """:func:`hold_command` in the kernel; for a :class:`PlainLaw` (never sampled) nothing."""
+    hold_command(law, law_state, t, sigma, omega_e, work)
+
+
+def _plain(law) -> bool:
+    return isinstance(getattr(law, "instance_class", None), type) and issubclass(law.instance_class, PlainLaw)
+
+
+def _nan_gains(law, law_state, t, x, gains, care) -> None:
+    for g in range(18):
+        gains[g] = math.nan
+
+
+def _no_hold(law, law_state, t, sigma, omega_e, work) -> None:
+    return None
+
+
+@overload(_online_gains, inline="always")
+def _online_gains_typed(law, law_state, t, x, gains, care):
+    return _nan_gains if _plain(law) else _online_gains
+
+
+@overload(_hold_command, inline="always")
+def _hold_command_typed(law, law_state, t, sigma, omega_e, work):
+    return _no_hold if _plain(law) else _hold_command

@@ -1,11 +1,16 @@
 """The compiled kernel on this machine: compiled by one process, loaded by every other.
 
-A cold cache costs a compile of about 70 s. When two worker processes of a study (or two
-first runs at once, or the Dask workers of one machine) meet a cold cache, each would
-compile the same kernel. :func:`ensure_kernel` makes exactly one of them compile, under an
-exclusive ``fcntl.flock`` on a lock file in the cache directory; the others wait for the
-lock and then load what it wrote. The cache directory is per machine (and per core source
-and toolchain, :mod:`sdre_cli.core`), so so is the compile.
+A cold cache costs a compile of about 40 s per variant of the kernel (the paper's laws need the
+``"plain"`` one only; the online SDRE and a sampled law the ``"full"`` one,
+:func:`sdre_cli.core.controllers.kernel_variant`). When two worker processes of a study (or two
+first runs at once, or the Dask workers of one machine) meet a cold cache, each would compile the
+same kernel. :func:`ensure_kernel` makes exactly one of them compile, under an exclusive
+``fcntl.flock`` on a lock file in the cache directory; the others wait for the lock and then load
+what it wrote. The cache directory is per machine (and per core source and toolchain,
+:mod:`sdre_cli.core`), so so is the compile. A marker file per variant, written under the lock
+once the variant is compiled, tells which are cached: numba's cache holds every variant in the
+same files. Every run asks for its variant first (:func:`ensure_variant`), so a variant no one
+compiled beforehand is compiled under the lock too.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import contextlib
 import fcntl
 import os
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 from sdre_cli import core as _core
@@ -22,19 +28,47 @@ from sdre_cli.core import cache_dir
 COMPILE_LOCK = ".sdre-compile.lock"
 LAST_COMPILE = ".sdre-compile-seconds"
 """Where the last measured compile time is kept (beside the cache directories), for the next estimate."""
-TYPICAL_COMPILE_S = 70.0
-"""Measured cold compile of the kernel on a quiet 2-core machine (README, Speed): the estimate
-when this machine has measured none yet."""
+VARIANT_MARKER = ".sdre-kernel-{}"
+"""The marker file of a compiled variant in the cache directory (the variant's name in the braces)."""
+TYPICAL_COMPILE_S = 40.0
+"""Measured cold compile of one kernel variant on a shared 2-core machine (README, Speed): the
+estimate when this machine has measured none yet."""
+DEFAULT_VARIANTS = ("plain",)
+"""The variant compiled when nothing says which: the paper's laws'."""
 
-__all__ = ["ensure_kernel", "compile_estimate_s", "kernel_is_cached"]
+__all__ = ["ensure_kernel", "ensure_variant", "compile_estimate_s", "kernel_is_cached", "kernel_variants"]
 
 MIN_MEASURED_COMPILE_S = 5.0
 """A shorter "compile" loaded the code another process had just written: it is no estimate."""
 
+_LOADED: set[str] = set()
+"""The variants this process has loaded (or compiled)."""
 
-def kernel_is_cached() -> bool:
-    """Whether this machine's cache holds the compiled kernel (:func:`sdre_cli.core.kernel_is_cached`)."""
-    return _core.kernel_is_cached()
+
+def kernel_variants(cfg) -> tuple[str, ...]:
+    """The kernel variants the runs of the study config ``cfg`` need (:data:`KERNEL_VARIANTS
+    <sdre_cli.core.controllers.KERNEL_VARIANTS>`): ``"full"`` for the online SDRE and for a sampled
+    controller, ``"plain"`` for the others (what :func:`~sdre_cli.core.controllers.kernel_variant` says
+    of the laws the runs build)."""
+    sampled = cfg.simulation.control_period_s is not None
+    found = {"full" if sampled or spec.kind == "sdre-online" else "plain" for _, spec in cfg.scenario_pairs()}
+    return tuple(sorted(found, reverse=True))  # "plain" first: the common one
+
+
+def _marker(variant: str) -> Path:
+    return cache_dir() / VARIANT_MARKER.format(variant)
+
+
+def _marked() -> tuple[str, ...]:
+    from sdre_cli.core.controllers import KERNEL_VARIANTS
+
+    return tuple(v for v in KERNEL_VARIANTS if _marker(v).exists())
+
+
+def kernel_is_cached(variants: Iterable[str] = DEFAULT_VARIANTS) -> bool:
+    """Whether this machine's cache holds the compiled kernel (:func:`sdre_cli.core.kernel_is_cached`)
+    in each of ``variants``."""
+    return _core.kernel_is_cached() and all(_marker(v).exists() for v in variants)
 
 
 def _lock_path() -> Path:
@@ -48,29 +82,44 @@ def compile_estimate_s() -> float:
     return TYPICAL_COMPILE_S
 
 
-def ensure_kernel() -> float | None:
-    """Load the compiled kernel into this process, compiling it first when the cache lacks it.
+def ensure_kernel(variants: Iterable[str] | None = None) -> float | None:
+    """Load the compiled kernel's ``variants`` into this process, compiling first those the cache lacks.
 
-    Exactly one process compiles: the others block on the compile lock until it is done,
-    then load the cached code. Returns the seconds this process spent compiling, or None when
-    it loaded a cached kernel.
+    ``variants`` None: those the cache holds, else :data:`DEFAULT_VARIANTS`. Exactly one process
+    compiles: the others block on the compile lock until it is done, then load the cached code.
+    Returns the seconds this process spent compiling, or None when it loaded cached kernels.
     """
     from sdre_cli.core.engine import warm_kernel
 
-    if kernel_is_cached():
-        warm_kernel()
+    wanted = tuple(variants) if variants is not None else (_marked() or DEFAULT_VARIANTS)
+    if kernel_is_cached(wanted):
+        for v in wanted:
+            warm_kernel(v)
+        _LOADED.update(wanted)
         return None
     t0 = time.perf_counter()
     with _compile_lock():
-        cold = not kernel_is_cached()  # another process may have compiled it while we waited
-        warm_kernel()
+        # Another process may have compiled some while we waited.
+        cold = [v for v in wanted if not kernel_is_cached((v,))]
+        for v in wanted:
+            warm_kernel(v)
+        for v in cold:
+            with contextlib.suppress(OSError):  # an unwritable cache: the next command compiles again
+                _marker(v).touch()
+    _LOADED.update(wanted)
     if not cold:
         return None
     elapsed = time.perf_counter() - t0
     if elapsed >= MIN_MEASURED_COMPILE_S:
         with contextlib.suppress(OSError):
-            (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed:.1f}\n")
+            (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed / len(cold):.1f}\n")
     return elapsed
+
+
+def ensure_variant(variant: str) -> None:
+    """:func:`ensure_kernel` of ``variant`` unless this process has it already (before every run)."""
+    if variant not in _LOADED:
+        ensure_kernel((variant,))
 
 
 @contextlib.contextmanager

@@ -253,9 +253,9 @@ def execute(
         on_result(result)
 
 
-def warm_up() -> int:
-    """Load the compiled kernel in a worker (from numba's on-disk cache; compiled there by one
-    process only when the cache is cold, :func:`~sdre_cli.study.kernel.ensure_kernel`); returns the
-    worker's PID."""
-    ensure_kernel()
+def warm_up(variants: tuple[str, ...] | None = None) -> int:
+    """Load the compiled kernel's ``variants`` in a worker (from numba's on-disk cache; compiled there
+    by one process only when the cache is cold, :func:`~sdre_cli.study.kernel.ensure_kernel`); returns
+    the worker's PID."""
+    ensure_kernel(variants)
     return os.getpid()

@@ -35,6 +35,7 @@ from sdre_cli.core.controllers import (
     gain_table_law,
     initial_law_state,
     interp_cache,
+    kernel_variant,
     lqr_gain,
     online_sdre_law,
     with_actuator,
@@ -56,6 +57,7 @@ from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
+from sdre_cli.study.kernel import ensure_variant
 from sdre_cli.study.registry import CONTROLLERS
 
 
@@ -240,6 +242,7 @@ def simulate_closed_loop(
     """
     sim = scenario.simulation
     law, plant = closed_loop_packs(controller, scenario, true_inertia)
+    ensure_variant(kernel_variant(law))  # compiled once per machine, under the lock, if no one has
     t = sim.output_times()
     samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
     metrics = sample_metrics(
