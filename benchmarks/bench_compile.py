@@ -15,14 +15,15 @@ row.
 Workloads:
 
 - ``warm``: :func:`sdre_cli.core.engine.warm_kernel`, what :func:`sdre_cli.study.kernel.ensure_kernel`
-  compiles before a study's runs;
+  compiles before a study's runs, of the kernel variant ``--variant`` (``plain``, the default: the
+  paper's laws; ``full``: the online SDRE and sampled laws);
 - ``simulate``: ``sdre simulate configs/paper.yaml`` in this process (in an empty working directory,
   so the gain tables are solved);
 - ``study``: ``sdre montecarlo configs/paper.yaml --jobs 1 --runs 8`` in this process (a study's
   worker compiles the same kernels: ``--jobs 1`` keeps the compile in this process).
 
-Run: ``python benchmarks/bench_compile.py [simulate|study|warm]``; prints the table sorted by CPU
-seconds and the totals.
+Run: ``python benchmarks/bench_compile.py [simulate|study|warm] [--variant plain|full]``; prints the
+table sorted by CPU seconds and the totals.
 """
 
 from __future__ import annotations
@@ -91,11 +92,11 @@ class CompileRecorder:
             self.stack[-1][5] += time.process_time() - self._llvm_c0
 
 
-def _workload(kind: str) -> None:
+def _workload(kind: str, variant: str) -> None:
     if kind == "warm":
         from sdre_cli.core.engine import warm_kernel
 
-        warm_kernel()
+        warm_kernel(variant)
         return
     from sdre_cli.cli import app
 
@@ -114,6 +115,7 @@ def _workload(kind: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("workload", nargs="?", default="simulate", choices=("simulate", "study", "warm"))
+    parser.add_argument("--variant", default="plain", choices=("plain", "full"), help="the kernel variant (warm)")
     args = parser.parse_args()
     os.environ.setdefault("NUMBA_CACHE_DIR", tempfile.mkdtemp(prefix="sdre-nc-compile-"))
     w0, c0 = time.perf_counter(), time.process_time()
@@ -129,7 +131,7 @@ def main() -> None:
 
     event.register("numba:compile", Listener())
     event.register("numba:llvm_lock", LLVMListener())
-    _workload(args.workload)
+    _workload(args.workload, args.variant)
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rows = sorted(recorder.rows, key=lambda r: -r[3])
     width = max([len(r[0]) for r in rows] + [8])

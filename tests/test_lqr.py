@@ -13,6 +13,7 @@ from sdre_cli.core import dynamics as dyn
 from sdre_cli.core.controllers import (
     ADVANCE_PROBE,
     CONSTANT_GAIN,
+    ControlLaw,
     constant_gain_law,
     initial_law_state,
     interp_cache,
@@ -117,12 +118,14 @@ def test_controller_factory(paper_cfg, paper_tables):
     table_ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, case)
     assert isinstance(table_ctl, GainTableController)
     assert isinstance(make_controller("lqr", paper_tables["case2"], paper_cfg.inertia, case), LqrController)
-    # One compiled kernel serves them all: their packs have the same numba type.
-    packs = [
+    # One compiled kernel serves each variant: the table's and the LQR's packs have one numba type
+    # (the plain variant), the online SDRE's another (the full one), which any law takes as a ControlLaw.
+    table, lqr, online = [
         make_controller(name, paper_tables["case2"], paper_cfg.inertia, case).control_law(N_ORBIT)
         for name in CONTROLLERS
     ]
-    assert all(numba.typeof(p) == numba.typeof(packs[0]) for p in packs[1:])
+    assert numba.typeof(table) == numba.typeof(lqr) != numba.typeof(online)
+    assert numba.typeof(ControlLaw(*table)) == numba.typeof(ControlLaw(*lqr)) == numba.typeof(online)
     with pytest.raises(ValueError, match="needs a gain table"):
         make_controller("sdre-table", None, paper_cfg.inertia, case)
     with pytest.raises(ValueError, match="unknown controller 'pid'"):

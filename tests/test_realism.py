@@ -287,7 +287,8 @@ def test_older_runs_tables_get_the_new_columns_filled():
 
 
 def test_one_pack_type_with_and_without_the_actuator(paper_cfg, paper_tables):
-    """A limited or sampled law has the numba type of a plain one: one compiled kernel."""
+    """A limited law has the numba type of a plain one, and every sampled law one type: one compiled
+    kernel for each of the two variants (tests/test_kernel_variants.py), whatever the controller."""
     import numba
 
     from sdre_cli.core.controllers import with_actuator
@@ -295,5 +296,7 @@ def test_one_pack_type_with_and_without_the_actuator(paper_cfg, paper_tables):
     case = paper_cfg.case("case2")
     plain = LqrController(paper_cfg.inertia, case).control_law(N_ORBIT)
     table = GainTableController(paper_tables["case2"], paper_cfg.inertia, case).control_law(N_ORBIT)
+    limited = with_actuator(table, np.array([0.02, 0.02, 0.01]), None)
+    assert numba.typeof(plain) == numba.typeof(limited) == numba.typeof(with_actuator(plain, None, None))
     wrapped = with_actuator(table, np.array([0.02, 0.02, 0.01]), 0.5)
-    assert numba.typeof(plain) == numba.typeof(wrapped) == numba.typeof(with_actuator(plain, None, None))
+    assert numba.typeof(wrapped) == numba.typeof(with_actuator(plain, None, 2.0)) != numba.typeof(plain)

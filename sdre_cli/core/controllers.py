@@ -68,7 +68,7 @@ from sdre_cli.core.dynamics import feedforward_torque, orbit_rate_body
 from sdre_cli.core.gain_table import CELL_SLOTS, InterpWork, flatten_breakpoints, interp_gains, interp_workspace
 from sdre_cli.core.jit import inner_jit
 from sdre_cli.core.lqr import lqr_gain as lqr_gain  # re-exported: the LQR's law is built here
-from sdre_cli.core.online import ONLINE_EVALS as ONLINE_EVALS
+from sdre_cli.core.online import ONLINE_EVALS as ONLINE_EVALS  # the online state's layout, re-exported
 from sdre_cli.core.online import ONLINE_FAIL_TIME as ONLINE_FAIL_TIME
 from sdre_cli.core.online import ONLINE_FAILED as ONLINE_FAILED
 from sdre_cli.core.online import ONLINE_FALLBACKS as ONLINE_FALLBACKS
@@ -78,8 +78,6 @@ from sdre_cli.core.online import ONLINE_MAX_STEPS as ONLINE_MAX_STEPS
 from sdre_cli.core.online import ONLINE_P as ONLINE_P
 from sdre_cli.core.online import ONLINE_STATE_SIZE as ONLINE_STATE_SIZE
 from sdre_cli.core.online import ONLINE_STEPS as ONLINE_STEPS
-
-# The online SDRE's state layout and gain, re-exported: the laws' packs and state live here.
 from sdre_cli.core.online import ONLINE_WARM as ONLINE_WARM
 from sdre_cli.core.online import online_gains
 
@@ -158,8 +156,8 @@ LawWork = namedtuple("LawWork", ["x", "gains", "interp", "care"])
 LawWork.__doc__ = """Scratch buffers of a law: the state ``x`` (6) the law sees, the gains (18) it
 used last, the interpolation's (:class:`sdre_cli.core.gain_table.InterpWork`; one cell's room
 for the kinds that do not interpolate) and the CARE solver's
-(:func:`sdre_cli.core.care.care_workspace`, used by ``ONLINE_SDRE``).
-Contents never carry over in a way that changes a result."""
+(:func:`sdre_cli.core.care.care_workspace`, used by ``ONLINE_SDRE``; None for a :class:`PlainLaw`:
+the kernel's calls carry a hundred words fewer). Contents never change a result."""
 
 
 class PlainLaw(ControlLaw):
@@ -172,8 +170,7 @@ class PlainLaw(ControlLaw):
     __slots__ = ()
 
 
-KERNEL_VARIANTS = ("plain", "full")
-"""The compiled kernel's variants (:func:`kernel_variant`): for :class:`PlainLaw` packs, and for every law."""
+KERNEL_VARIANTS = ("plain", "full")  # the compiled kernel's variants: for PlainLaw packs, for every law
 
 
 def kernel_variant(law: ControlLaw) -> str:
@@ -327,8 +324,7 @@ def initial_law_state(law: ControlLaw) -> np.ndarray:
 def law_workspace(law, interp=None) -> LawWork:
     """Scratch buffers for ``law`` (:class:`LawWork`); ``interp`` the interpolation's to use
     (:func:`interp_cache`), a fresh one when None."""
-    q = law.weights_q1_q2_r
-    care = care_workspace(law.I_c, q[0], q[1])
+    care = _care_workspace(law)
     if interp is None:
         n_slots = CELL_SLOTS if law.kind == GAIN_TABLE else 1
         return LawWork(np.empty(6), np.empty(18), interp_workspace(law.grid_gains.shape[0], n_slots), care)
@@ -553,10 +549,8 @@ def hold_command(law, law_state, t: float, sigma, omega_e, work) -> None:
         law_state[o + 4 + i] = u[i]
 
 
-# The two paths a PlainLaw never takes, chosen by the pack's numba type when the kernel is typed: for
-# a PlainLaw they compile to nothing, so neither the CARE solver nor a second copy of the law is
-# compiled for it. (An inlined njit function is typed whole, both branches of an `if` included;
-# an overload's implementation is picked for the types.)
+# What a PlainLaw never needs, picked by the pack's numba type (an overload's implementation is chosen
+# for the types; an inlined njit function is typed whole): for it neither the CARE nor a second law copy.
 def _online_gains(law, law_state, t, x, gains, care) -> None:
     """:func:`online_gains` in the kernel; for a :class:`PlainLaw` (never online) NaN gains."""
     online_gains(law, law_state, t, x, gains, care)
@@ -588,3 +582,18 @@ def _online_gains_typed(law, law_state, t, x, gains, care):
 @overload(_hold_command, inline="always")
 def _hold_command_typed(law, law_state, t, sigma, omega_e, work):
     return _no_hold if _plain(law) else _hold_command
+
+
+def _care_workspace(law):
+    """The CARE solver's buffers for ``law`` (:func:`care_workspace`); for a :class:`PlainLaw` None."""
+    q = law.weights_q1_q2_r
+    return care_workspace(law.I_c, q[0], q[1])
+
+
+def _no_care(law) -> None:
+    return None
+
+
+@overload(_care_workspace, inline="always")
+def _care_workspace_typed(law):
+    return _no_care if _plain(law) else _care_workspace
