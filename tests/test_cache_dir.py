@@ -106,7 +106,7 @@ def test_a_temporary_dir_that_is_not_private_is_not_used(tmp_path):
         assert r.returncode == 0, r.stderr
         message, inherited = r.stdout.splitlines()
         assert message.startswith(f"NUMBA_CACHE_DIR={bad} is not writable (")
-        head, fresh = message.split("): the kernel is compiled afresh by every command (about 70 s), in ")
+        head, fresh = message.split("): the kernel is compiled afresh by every command (about 40 s), in ")
         assert inherited == fresh
         assert Path(fresh).parent == tmp_path / "tmp" and Path(fresh).name.startswith("sdre-numba-")
         assert not Path(fresh).exists()  # removed at exit

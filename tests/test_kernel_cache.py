@@ -4,7 +4,7 @@ loaded from numba's on-disk cache.
 Two subprocesses start at once on one empty cache directory, as two first runs (or two workers
 of a study) do: exactly one compiles the kernel, both its variants (and fills the cache), under the compile lock of
 :func:`sdre_cli.study.kernel.ensure_kernel`; the other waits and loads it. numba's own cache log
-(``NUMBA_DEBUG_CACHE``) tells which saved and which loaded. The compile takes about 70 s of one
+(``NUMBA_DEBUG_CACHE``) tells which saved and which loaded. The compile takes about 80 s of one
 core, so conftest starts both (:func:`start_fresh_probe`) as soon as this test is collected, and
 they compile beside the other tests; the test waits for them. Each then runs the same short closed
 loops and saves every output array; the arrays must match bit for bit (a fastmath or a

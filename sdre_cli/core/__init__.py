@@ -17,7 +17,7 @@ cover (a stale kernel could load there) and which is no place for generated
 files. numba then caches in a private directory of this user under the system's
 temporary directory, ``<tmp>/sdre-<uid>/numba-<hash>``, keyed like the normal
 one: the next commands and every worker process of a study load from it instead
-of each compiling the kernel (about 70 s) afresh. It is used only when it is a
+of each compiling the kernel (about 40 s) afresh. It is used only when it is a
 real directory, owned by this user and closed to everyone else (a shared
 ``/tmp`` must not let another user plant the pickled code numba loads). When it
 is not, each command caches in a fresh private directory of its own (which its
@@ -115,7 +115,7 @@ def _choose_cache_dir() -> tuple[str, str | None]:
         # into one line): there is nowhere for the compiled code but the package, so no import.
         fresh = _per_command_cache_dir()
         return fresh, (
-            f"{what} is not writable ({why}): the kernel is compiled afresh by every command (about 70 s), in {fresh}"
+            f"{what} is not writable ({why}): the kernel is compiled afresh by every command (about 40 s), in {fresh}"
         )
     return private, f"{what} is not writable ({why}): the compiled kernel is cached in {private} instead"
 
