@@ -36,6 +36,9 @@ requirements:
   settle_threshold_deg: 1
   settling_time_max_s: 1000
 
+analysis:
+  poles: all   # the golden set guards the per-run closed-loop columns as well
+
 montecarlo:
   runs: 4
   seed: 20100601

@@ -24,7 +24,8 @@ from sdre_cli.storage.schema import FILLED_BEFORE_V6, LINEAR_COLUMNS, RUN_COLUMN
 from sdre_cli.storage.tables import find_table, read_table
 from sdre_cli.study.config import parse_config
 from sdre_cli.study.margins import MARGIN_COLUMNS, nominal_margins, row_inertia
-from sdre_cli.study.simulate import make_controller
+from sdre_cli.study.kernel import kernel_variants
+from sdre_cli.study.simulate import Scenario, make_controller
 
 CL = ("cl_slowest_time_constant_s", "cl_min_damping")
 
@@ -36,7 +37,7 @@ def _config(period, margins):
     if period is not None:
         d["simulation"]["control_period_s"] = period
     d["environment"] = {"gravity_gradient": True}
-    d["analysis"] = {"margins": margins}
+    d["analysis"] = {"margins": margins, "poles": "all"}
     d["montecarlo"]["runs"] = 2
     d["montecarlo"]["levels"] = [{"name": "20pct", "mode": "principal", "percent": 20, "axis_angle_deg": 10}]
     d["montecarlo"]["trajectories"] = "none"
@@ -138,3 +139,12 @@ def test_analysis_margins_key():
         parse_config({**d, "analysis": {"margins": "some"}}, "p.yaml")
     with pytest.raises(ConfigError, match=r"analysis\.grid"):
         parse_config({**d, "analysis": {"grid": 3}}, "p.yaml")
+    # analysis.poles: off by default (no cl_ columns, no linearisation compiled), "all" another study.
+    assert plain.poles == "none" and not Scenario.from_config(plain).linearise
+    assert "linear-plain" not in kernel_variants(plain)
+    poles = parse_config({**d, "analysis": {"poles": "all"}}, "p.yaml")
+    assert poles.config_hash != plain.config_hash and Scenario.from_config(poles).linearise
+    assert kernel_variants(poles) == ("plain", "linear-plain")
+    assert parse_config({**d, "analysis": {"poles": "none"}}, "p.yaml").config_hash == plain.config_hash
+    with pytest.raises(ConfigError, match=r"p\.yaml: analysis\.poles: must be one of none, all; got 'yes'"):
+        parse_config({**d, "analysis": {"poles": "yes"}}, "p.yaml")

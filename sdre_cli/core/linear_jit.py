@@ -492,11 +492,16 @@ def pole_figures(s):
     return slowest, zeta
 
 
-def warm_linearisation() -> None:
-    """Load (or compile) :func:`linearise_loop` on dummy packs: for worker start-up, beside
-    :func:`sdre_cli.core.engine.warm_kernel` (a cold compile costs about half the kernel's)."""
-    from sdre_cli.core.controllers import constant_gain_law, interp_cache
+def warm_linearisation(variant: str = "plain") -> None:
+    """Load (or compile) :func:`linearise_loop` for the laws of a kernel ``variant``
+    (:data:`~sdre_cli.core.controllers.KERNEL_VARIANTS`) on dummy packs: for worker start-up,
+    beside :func:`sdre_cli.core.engine.warm_kernel` (a cold compile costs about as much again)."""
+    from sdre_cli.core.controllers import KERNEL_VARIANTS, ControlLaw, constant_gain_law, interp_cache
     from sdre_cli.core.engine import make_plant
 
+    if variant not in KERNEL_VARIANTS:
+        raise ValueError(f"warm_linearisation: no kernel variant {variant!r}; known: {', '.join(KERNEL_VARIANTS)}")
     law = constant_gain_law(np.eye(3), 0.001, 1.0, 1.0, 1.0, np.ones((3, 6)))
+    if variant == "full":
+        law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
     linearise_loop(make_plant(np.eye(3), 0.001), law, interp_cache(law))

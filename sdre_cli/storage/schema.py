@@ -14,7 +14,8 @@ Version 5 puts every column's unit in the files (below), renames ``effort_Ns`` t
 for an ok run (was ``""``), and adds the metric ``rms_torque_Nm`` and the ``disp_`` columns, each
 run's point of its level's uncertainty set (:data:`~sdre_cli.study.dispersion.DISPERSION_COLUMNS`).
 Version 6 adds each run's linear figures (docs/model.md §M14, :data:`LINEAR_COLUMNS`): the closed
-loop's slowest time constant and least damping ratio at its equilibrium (``cl_``, every run), and
+loop's slowest time constant and least damping ratio at its equilibrium (``cl_``, every run with
+``analysis.poles: all``, null otherwise), and
 its disk margins at the plant input (``disk_``, every run with ``analysis.margins: all``, null
 otherwise). Readers accept :data:`READABLE_VERSIONS` and refuse any other by name; in the runs
 of a version 1 or 2 file they fill the missing metrics (:data:`FILLED_BEFORE_V3`):

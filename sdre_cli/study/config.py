@@ -231,10 +231,13 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
             gravity_gradient = env.boolean("gravity_gradient")
         env.done()
     margins = default_of("analysis.margins")
+    poles = default_of("analysis.poles")
     if "analysis" in top.data:
         an = top.section("analysis")
         if "margins" in an.data:
             margins = an.string("margins")
+        if "poles" in an.data:
+            poles = an.string("poles")
         an.done()
 
     montecarlo = None
@@ -299,6 +302,7 @@ def parse_config(data: Any, source: str = "<config>") -> StudyConfig:
         gravity_gradient=gravity_gradient,
         controllers=controllers,
         margins=margins,
+        poles=poles,
         source=source,
     )
     object.__setattr__(cfg, "normalized", normalized(cfg))

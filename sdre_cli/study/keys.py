@@ -91,6 +91,11 @@ MARGIN_MODES = ("nominal", "all")
 """``analysis.margins``: the disk margins of the nominal runs only (the report computes them), or of
 every run, into ``runs.parquet`` (:mod:`sdre_cli.study.margins`)."""
 
+POLE_MODES = ("none", "all")
+"""``analysis.poles``: no per-run closed-loop poles, or every run's slowest time constant and least
+damping (the ``cl_`` columns, :mod:`sdre_cli.core.linear_jit`). Off by default: it adds about 30 %
+to a metrics-only run and a compile of its own on a cold cache (README, Speed)."""
+
 
 class _Required:
     """The default of a key that must be given."""
@@ -273,6 +278,8 @@ KEYS: tuple[Key, ...] = (
     Key("analysis", "section", "what a study computes beside each run's metrics", "", UNSET),
     Key("analysis.margins", "choice", "disk margins of every run into runs.parquet (all; about 0.3 s a run) or none "
         "there (nominal: the report's)", "", "nominal", choices=MARGIN_MODES),
+    Key("analysis.poles", "choice", "every run's closed-loop slowest time constant and least damping into "
+        "runs.parquet (all; about 30 % more per run) or none", "", "none", choices=POLE_MODES),
     Key("montecarlo", "section", "the Monte Carlo study: levels or sweep", "", UNSET),
     Key("montecarlo.runs", "integer", "perturbed runs per scenario, plus the nominal run 0", "", ge=0, le=MAX_RUNS),
     Key("montecarlo.seed", "integer", "the master seed (128 bits)", "", ge=0, le=MAX_SEED),

@@ -218,6 +218,9 @@ class StudyConfig:
     margins : str
         ``analysis.margins``: ``"all"`` stores every run's disk margins in ``runs.parquet``;
         ``"nominal"`` (the default) none there.
+    poles : str
+        ``analysis.poles``: ``"all"`` stores every run's ``cl_`` columns (the closed loop's slowest
+        time constant and least damping); ``"none"`` (the default) leaves them null.
     """
 
     name: str
@@ -234,6 +237,7 @@ class StudyConfig:
     gravity_gradient: bool = False
     controllers: tuple[ControllerSpec, ...] | None = None
     margins: str = default_of("analysis.margins")
+    poles: str = default_of("analysis.poles")
     source: str = ""
     normalized: dict = field(default_factory=dict, repr=False, compare=False)
     document: Any = field(default=None, repr=False, compare=False)
@@ -351,8 +355,13 @@ def normalized(cfg: StudyConfig) -> dict:
         out["actuator"] = {"torque_limit_Nm": np.asarray(cfg.torque_limit_Nm, dtype=float).tolist()}
     if cfg.gravity_gradient:
         out["environment"] = {"gravity_gradient": True}
-    if cfg.margins != default_of("analysis.margins"):
-        out["analysis"] = {"margins": cfg.margins}
+    analysis = {
+        key: value
+        for key, value in (("margins", cfg.margins), ("poles", cfg.poles))
+        if value != default_of(f"analysis.{key}")
+    }
+    if analysis:  # only what differs from the defaults: older configs keep their hash
+        out["analysis"] = analysis
     if cfg.controllers is not None:
         out["controllers"] = [
             {"name": c.name, "kind": c.kind}

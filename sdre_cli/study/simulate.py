@@ -35,6 +35,7 @@ from sdre_cli.core.controllers import (
     gain_table_law,
     initial_law_state,
     interp_cache,
+    kernel_variant,
     lqr_gain,
     online_sdre_law,
     with_actuator,
@@ -57,6 +58,7 @@ from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
+from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
 from sdre_cli.study.registry import CONTROLLERS
 
 
@@ -83,6 +85,9 @@ class Scenario:
     control_period_s : float, optional
         Sampled controller: the torque is computed at multiples of this period (s) and held
         between them (zero-order hold). None: continuous.
+    linearise : bool
+        Whether each run's closed loop is linearised at its equilibrium for its ``cl_`` columns
+        (``analysis.poles: all``; docs/model.md §M14). False: they stay null.
     """
 
     sigma0: np.ndarray
@@ -93,6 +98,7 @@ class Scenario:
     torque_limit_Nm: np.ndarray | None = None
     gravity_gradient: bool = False
     control_period_s: float | None = None
+    linearise: bool = False
 
     @classmethod
     def from_config(cls, cfg: StudyConfig) -> Scenario:
@@ -106,6 +112,7 @@ class Scenario:
             torque_limit_Nm=cfg.torque_limit_Nm,
             gravity_gradient=cfg.gravity_gradient,
             control_period_s=cfg.simulation.control_period_s,
+            linearise=cfg.poles == "all",
         )
 
     @property
@@ -246,6 +253,9 @@ def simulate_closed_loop(
     """
     sim = scenario.simulation
     law, plant = closed_loop_packs(controller, scenario, true_inertia)
+    ensure_variant(kernel_variant(law))  # compiled once per machine, under the lock, if no one has
+    if scenario.linearise:
+        ensure_variant(LINEAR_PREFIX + kernel_variant(law))
     t = sim.output_times()
     samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
     metrics = sample_metrics(
@@ -263,7 +273,9 @@ def simulate_closed_loop(
         metrics,
         interp,
     )
-    linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp)[9:11]))  # compiled; README, Speed
+    linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
+    if scenario.linearise:
+        linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp)[9:11]))
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
     ok = status == STATUS_OK and int(metrics.acc[ACC_LAST_GOOD]) == len(t) - 1
