@@ -23,8 +23,8 @@ from sdre_cli.storage.results import read_runs
 from sdre_cli.storage.schema import FILLED_BEFORE_V6, LINEAR_COLUMNS, RUN_COLUMNS
 from sdre_cli.storage.tables import find_table, read_table
 from sdre_cli.study.config import parse_config
-from sdre_cli.study.margins import MARGIN_COLUMNS, nominal_margins, row_inertia
 from sdre_cli.study.kernel import kernel_variants
+from sdre_cli.study.margins import MARGIN_COLUMNS, nominal_margins, row_inertia
 from sdre_cli.study.simulate import Scenario, make_controller
 
 CL = ("cl_slowest_time_constant_s", "cl_min_damping")
