@@ -21,7 +21,8 @@ PINNED = {
     "controllers.yaml": ("3ee2c926c51a213c", PAPER_TABLES),
     "paper.yaml": ("00e6aeb4fdd8f3e4", PAPER_TABLES),
     "refinement.yaml": ("cdaada502e6fae3c", ["56d5bd39678868b0", "9ec96108235c847d", "f2584fa8a8303312"]),
-    "regression.yaml": ("63afc4d567130102", PAPER_TABLES),
+    # Moved deliberately when the golden study began to ask for analysis.poles: all (schema 6).
+    "regression.yaml": ("a6af5754a1fd638d", PAPER_TABLES),
     "saturation.yaml": ("05149c5eef5b3b68", PAPER_TABLES),
     "sweep.yaml": ("4f72d1d5228b6fbe", PAPER_TABLES),
 }
