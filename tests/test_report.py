@@ -27,14 +27,20 @@ def study(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def report(study, tmp_path_factory):
+    """The report of ``study``, rendered once for the tests that only read it."""
+    return build_report(study, tmp_path_factory.mktemp("report") / "rep", say=lambda m: None)
+
+
 def _png_size(path):
     head = path.read_bytes()[:24]
     assert head[:8] == b"\x89PNG\r\n\x1a\n"
     return struct.unpack(">II", head[16:24])
 
 
-def test_report_files_and_content(study, tmp_path):
-    out = build_report(study, tmp_path / "rep", say=lambda m: None)
+def test_report_files_and_content(report):
+    out = report
     pngs = sorted(out.glob("*.png"))
     names = {p.name for p in pngs}
     for case in ("case1", "case2", "case3", "case4"):
@@ -68,8 +74,8 @@ def test_report_files_and_content(study, tmp_path):
     assert not (out / "comparison.csv").exists() and "Controller comparison" not in page
 
 
-def test_table1_comments_follow_the_rule(study, tmp_path):
-    out = build_report(study, tmp_path / "rep", say=lambda m: None)
+def test_table1_comments_follow_the_rule(report):
+    out = report
     t1 = (out / "table1.csv").read_text().splitlines()
     got = {line.split(",")[0]: line.rsplit(",", 1)[1] for line in t1[1:]}
     assert got == {"case1": "exceeds 0.02 N m", "case2": "normal", "case3": "normal", "case4": "low torque but slow"}

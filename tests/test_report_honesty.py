@@ -54,6 +54,12 @@ def _report(study, tmp_path):
     return out, said, (out / "index.html").read_text(), (out / "summary.md").read_text()
 
 
+@pytest.fixture(scope="module")
+def good_report(good, tmp_path_factory):
+    """The report of ``good``, rendered once for the tests that only read it."""
+    return _report(good, tmp_path_factory.mktemp("good_report"))
+
+
 def test_failed_run_zero_renders_and_failed_runs_are_listed(failing, tmp_path):
     runs, _ = read_runs(failing)
     bad = runs[runs["status"] == "failed"]
@@ -79,8 +85,8 @@ def test_failed_run_zero_renders_and_failed_runs_are_listed(failing, tmp_path):
     assert t1.loc[case0, "comment"].endswith("(run 0 failed)")
 
 
-def test_no_failed_runs_is_said(good, tmp_path):
-    _, said, page, md = _report(good, tmp_path)
+def test_no_failed_runs_is_said(good_report):
+    _, said, page, md = good_report
     assert "## Failed runs\n\nno failed runs" in md
     assert "<h2>Failed runs</h2>\n<p>no failed runs</p>" in page
     assert "Trajectories of every run are present." in md and "Trajectories of every run are present." in page
@@ -111,11 +117,11 @@ def test_missing_part_files_are_named_as_missing_runs(good, tmp_path):
     assert list(summary["case"]) == ["case1", "case2", "case3", "case4"] and set(summary["runs"]) == {8}
 
 
-def test_case_that_never_settles_is_commented_so(good, tmp_path):
+def test_case_that_never_settles_is_commented_so(good, good_report):
     runs, _ = read_runs(good)
     nominal = runs[runs["run"] == 0].set_index("case")
     assert math.isnan(nominal.loc["case4", "settling_time_s"]) and (nominal["status"] == "ok").all()
-    out, _, _, md = _report(good, tmp_path)
+    out, _, _, md = good_report
     t1 = pd.read_csv(out / "table1.csv").set_index("case")
     assert t1.loc["case4", "comment"] == "does not settle"
     assert t1.loc["case1", "comment"] == "exceeds 0.02 N m"

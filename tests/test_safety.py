@@ -55,6 +55,23 @@ def study(study_template, tmp_path):
     return out
 
 
+@pytest.fixture(scope="module")
+def reported_template(study_template, tmp_path_factory):
+    """The template study with its report (``s/report``), rendered once: a report is the slowest step here."""
+    out = tmp_path_factory.mktemp("rep") / "s"
+    shutil.copytree(study_template, out)
+    build_report(out, **QUIET)
+    return out
+
+
+@pytest.fixture
+def reported(reported_template, tmp_path):
+    """A copy of the study and the report sdre wrote into it, for a test to change."""
+    out = tmp_path / "s"
+    shutil.copytree(reported_template, out)
+    return out
+
+
 def _tree(path: Path) -> dict:
     """Every file under ``path`` with its bytes."""
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
@@ -76,12 +93,13 @@ def _one_error_line(r, text):
 # ---------------------------------------------------------------- 1. markers and ownership
 
 
-def test_every_written_directory_carries_its_marker(study, tmp_path):
+def test_every_written_directory_carries_its_marker(study, reported_template, tmp_path):
     assert read_marker(study)["kind"] == "study"
     assert read_marker(study)["config_hash"] == read_runs(study)[1]["config_hash"]
     # The marker lists exactly the files the study wrote.
     assert set(read_marker(study)["entries"]) == set(_tree(study)) - {MARKER, LOCK}
-    rep = build_report(study, **QUIET)
+    rep = study / "report"
+    shutil.copytree(reported_template / "report", rep)  # as build_report(study) writes it
     marker = read_marker(rep)
     assert marker["kind"] == "report" and "index.html" in marker["entries"]
     assert set(marker["entries"]) == {p.name for p in rep.iterdir()} - {MARKER, LOCK}
@@ -116,8 +134,8 @@ def test_report_out_with_user_files_is_refused_and_untouched(study, tmp_path):
     assert (study / "runs.parquet").is_file()
 
 
-def test_rerender_replaces_only_the_reports_own_files(study):
-    rep = build_report(study, **QUIET)
+def test_rerender_replaces_only_the_reports_own_files(reported):
+    study, rep = reported, reported / "report"
     (rep / "my_notes.txt").write_text("keep me")
     stale = rep / "fig_attitude_oldcase.png"  # a figure of an earlier report (listed in its marker)
     stale.write_bytes(b"old")
@@ -418,10 +436,10 @@ def test_ctrl_c_during_the_commit_waits_for_it(study, monkeypatch):
     assert meta["config_hash"] == cfg.config_hash and runs["run"].max() == 1
 
 
-def test_failed_commit_puts_the_old_result_back(study, monkeypatch):
+def test_failed_commit_puts_the_old_result_back(reported, monkeypatch):
     from sdre_cli.storage import directory
 
-    build_report(study, **QUIET)
+    study = reported  # with its report
     before = _tree(study)
     monkeypatch.setattr(directory, "write_marker", _raise(errno.ENOSPC))
     changed = _small(runs=1)
@@ -435,8 +453,8 @@ def test_failed_commit_puts_the_old_result_back(study, monkeypatch):
     assert after == before  # runs, trajectories, tables and the report, byte for byte
 
 
-def test_overwrite_keeps_the_users_files_inside_sdres_report(study):
-    rep = build_report(study, **QUIET)
+def test_overwrite_keeps_the_users_files_inside_sdres_report(reported):
+    study, rep = reported, reported / "report"
     (rep / "notes.md").write_text("mine")
     run_study(_cfg(runs=1), study, jobs=1, overwrite=True, **QUIET)
     assert {p.name for p in rep.iterdir()} - {LOCK} == {"notes.md"}  # the old report's own files are gone
