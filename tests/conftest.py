@@ -58,9 +58,14 @@ def pytest_report_header(config):
 
 def pytest_collection_modifyitems(session, config, items):
     """Start the fresh-compile probe of tests/test_kernel_cache.py now, when that test is to run: it
-    compiles the kernel for about 70 s on one core, beside the other tests, instead of after them."""
+    compiles the kernel for about 70 s on one core, beside the other tests, instead of after them.
+
+    Not in a pytest-xdist worker: every worker collects every test, and only one of them runs this
+    one, so there the test starts the probe itself (while the other worker goes on)."""
     import tempfile
 
+    if hasattr(config, "workerinput"):
+        return
     if any(item.nodeid.startswith("tests/test_kernel_cache.py") for item in items):
         from test_kernel_cache import start_fresh_probe
 
