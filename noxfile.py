@@ -23,8 +23,10 @@ _SHOW_BASILISK = (
 @nox.session
 def basilisk(session: nox.Session) -> None:
     """Install ``.[test,validate]`` into the session's venv and run the Basilisk tests there."""
-    # Editable, as the README installs the tool: no build/ tree next to the source.
-    session.install("-e", ".[test,validate]")
+    # Editable, as the README installs the tool: no build/ tree next to the source. --no-compile:
+    # pip would byte-compile every module of the ~60 distributions (about half the session's CPU);
+    # the tests import a small part of them, which Python compiles on first import.
+    session.install("--no-compile", "-e", ".[test,validate]")
     # The resolved versions, in the log, so that a break can be traced to a release.
     session.run("python", "-m", "pip", "freeze")
     session.run("python", "-c", _SHOW_BASILISK)
