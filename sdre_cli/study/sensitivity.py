@@ -87,10 +87,14 @@ def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     ``x`` (values or their ranks: only the order counts) and ``y`` have shape ``(m, n)``; returns
     shape ``(m,)`` (NaN where ``y`` is constant).
     """
-    m, n = x.shape
-    b = bins(n)
     order = np.argsort(x, axis=1, kind="stable")
-    ys = np.take_along_axis(y, order, axis=1)
+    return _epsilon_squared_sorted(np.take_along_axis(y, order, axis=1))
+
+
+def _epsilon_squared_sorted(ys: np.ndarray) -> np.ndarray:
+    """:func:`_epsilon_squared` of rows ``ys`` already sorted by their parameter (shape ``(m, n)``)."""
+    m, n = ys.shape
+    b = bins(n)
     starts = (np.arange(b) * n) // b  # bin k holds sorted positions starts[k] .. starts[k + 1] - 1
     counts = np.diff(np.append(starts, n))
     mean = ys.mean(axis=1, keepdims=True)
@@ -130,15 +134,20 @@ def bootstrap_interval(
     bootstrap resamples of the pairs ``(x, y)`` drawn with ``rng``."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     n = x.size
-    # A resample sorts by the pairs' ranks in x: the same order (ties of x kept in their order in
-    # the sample), and 16-bit keys take numpy's radix sort, a ninth of the cost of sorting floats.
+    # A resample's pairs sorted by x (ties of x kept in their order in the sample) are, since a pair's
+    # rank in x names it, the pairs in the order of their sorted ranks: sorting the drawn ranks, not
+    # the pairs, gives the very array the pairs' stable sort gave, and 16-bit ranks take numpy's
+    # radix sort (half the cost of the index sort and gather it replaces).
     rank = np.empty(n, dtype=np.int16 if n < 2**15 else np.int64)
     rank[np.argsort(x, kind="stable")] = np.arange(n)
+    y_by_rank = np.empty(n)
+    y_by_rank[rank] = y
     per = max(1, _CHUNK // max(n, 1))
     est = []
     for start in range(0, resamples, per):
         idx = rng.integers(0, n, size=(min(per, resamples - start), n))
-        est.append(_epsilon_squared(rank[idx], y[idx]))
+        ys = y_by_rank[np.sort(rank[idx], axis=1, kind="stable")]
+        est.append(_epsilon_squared_sorted(ys))
     values = np.concatenate(est)
     if np.isnan(values).all():
         return math.nan, math.nan
