@@ -41,7 +41,7 @@ from sdre_cli.report import worstcase as W
 from sdre_cli.report.checks import CheckedStudy, check_out_dir, check_study
 from sdre_cli.report.comparison import Comparison
 from sdre_cli.report.honesty import lacking_lines
-from sdre_cli.report.jobs import Counter, Stage, draw, no_progress, plan, png_count
+from sdre_cli.report.jobs import PARALLEL_FROM, Counter, Stage, Workers, draw, no_progress, plan, png_count
 from sdre_cli.report.names import Names
 from sdre_cli.report.sweep import T1_COLUMN, Sweep
 from sdre_cli.storage.atomic import remove
@@ -57,7 +57,7 @@ from sdre_cli.storage.directory import (
     storage_errors,
 )
 from sdre_cli.storage.parquet import write_parquet
-from sdre_cli.storage.results import kept_runs, read_runs
+from sdre_cli.storage.results import check_runs_file, kept_runs
 from sdre_cli.study.config import Requirements
 from sdre_cli.study.summary import PASS_FRACTION, failed_runs, scenario_summary
 from sdre_cli.study.verdict import verdict_table
@@ -100,7 +100,7 @@ def build_report(
     if commit_pending(study_dir):
         raise StorageError(f"{study_dir}: {CUT_COMMIT}")
     progress = progress or no_progress
-    read_runs(study_dir)  # a study result, before its lock file is touched
+    check_runs_file(study_dir)  # a study result, before its lock file is touched (its footer: no row read)
     with DirectoryLock(study_dir, exclusive=False, what="then render the report"):
         checked = check_study(study_dir)
         runs, meta, config = checked.runs, checked.meta, checked.config
@@ -149,37 +149,44 @@ def render(
     say: Callable[[str], None] = print,
     progress: Stage | None = None,
     worst: W.WorstCases | None = None,
+    workers: Workers | None = None,
 ) -> Counter:
     """Write every file of the report into ``out``, the page's sections in order; return its figure count.
     ``worst``: the study's worst cases (:func:`sdre_cli.report.worstcase.load`), shown in the verdict and
-    the sweep figure.
+    the sweep figure. ``workers``: the worker pool the figures, the sensitivity and the margins share
+    (:class:`~sdre_cli.report.jobs.Workers`; by default one of the render's own).
 
     Failed runs and runs whose trajectories are missing are listed in the report and noted on their
     figures, never dropped silently; so are runs without a row in ``runs.parquet`` (counted as missing
     in the summary). Runs the study did not keep trajectories for (``montecarlo.trajectories``,
     recorded in the provenance) are not missing: the Monte Carlo figures draw the kept runs and say so.
     """
+    if workers is None:
+        with Workers() as own:
+            return render(out, study_dir, study, req, names, say, progress, worst, own)
     runs, meta, config, present = study.runs, study.meta, study.config, study.present
     kept = kept_runs(meta)
+    comparison = Comparison(runs, config, names)
+    gaps = honesty.missing_runs(runs, present, study.index, kept)
+    jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
+    if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
+        workers.start()
     summary = honesty.with_missing(scenario_summary(runs, req), study.lacking)
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
     t1 = table1.table1(runs, summary, config, req.torque_limit_Nm)
     sweep = Sweep.of(runs, config, req, names)
-    comparison = Comparison(runs, config, names)
     counter = Counter(progress or no_progress)
-    sens, sens_note = S.table(runs, config)
+    sens, sens_note = S.table(runs, config, workers)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
         sweep.table.to_csv(out / "sweep.csv", index=False)
     failed = failed_runs(runs)
-    gaps = honesty.missing_runs(runs, present, study.index, kept)
     gap_lines = honesty.gap_lines(gaps, names)
     for line in gap_lines:
         say(line)
 
-    # Figures: every one is planned before the first is drawn, so that the count runs against its whole.
-    jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
+    # Figures: every one is planned (above) before the first is drawn, so that the count runs against its whole.
     counter.plan(
         (sweep is not None)
         + sum(png_count(j) for j in jobs)
@@ -194,7 +201,7 @@ def render(
         F.save(fig, out / "fig_sweep.png", svg=True)
         counter.wrote("sweep figure", 1)
     limits = F.Limits.of(req, config)
-    done = draw(study_dir, out, limits, jobs, counter)
+    done = draw(study_dir, out, limits, jobs, counter, workers)
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     steady = {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}
     mc_figs = [
@@ -215,7 +222,7 @@ def render(
     sens_figs = S.render(out, sens, meta, config, names)
     counter.wrote("sensitivity", len(sens_figs))
     counter.stage("margins")
-    margins, margins_note = M.nominal_table(study_dir, meta, present)
+    margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
     M.write_csv(out, margins, meta)
 
     # Tables for other tools.

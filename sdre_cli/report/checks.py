@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from sdre_cli.errors import StorageError
+from sdre_cli.report.names import distinct
 from sdre_cli.storage.consistency import TrajectoryIndex, check_consistent
 from sdre_cli.storage.results import RUNS_FILE, TRAJ_DIR, dataset_meta, kept_runs, read_runs
 from sdre_cli.storage.validate import expected_scenarios, missing_runs
@@ -56,7 +57,7 @@ def check_study(study_dir: Path) -> CheckedStudy:
     if kept_runs(meta) != 0:  # a study that keeps no trajectory (montecarlo.trajectories: none) has none
         dataset_meta(study_dir)  # the trajectories must exist and parse before anything is written
     config = meta["config"]
-    present = list(dict.fromkeys(zip(runs["case"], runs["controller"], runs["level"])))
+    present = distinct(runs, ["case", "controller", "level"])
     missing = [s for s in expected_scenarios(config) if s not in present]
     return CheckedStudy(runs, meta, index, config, present, missing, missing_runs(runs, meta))
 

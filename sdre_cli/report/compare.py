@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from sdre_cli.core.gain_table import AXES
+from sdre_cli.report.names import distinct
 from sdre_cli.report.page import cell
 
 EXACT = "sdre-online"
@@ -44,7 +45,7 @@ NOMINAL = "nominal (run 0)"
 def controller_kinds(config: dict, runs: pd.DataFrame) -> dict[str, str]:
     """Controller name -> kind, from the stored config's ``controllers`` list (a plain name is its own kind)."""
     kinds = {str(c["name"]): str(c.get("kind", c["name"])) for c in config.get("controllers") or []}
-    for name in dict.fromkeys(runs["controller"]):
+    for name in distinct(runs, "controller"):
         kinds.setdefault(str(name), str(name))
     return kinds
 
@@ -91,11 +92,10 @@ def _stat(values: np.ndarray, q: float) -> float:
 
 def case_controllers(runs: pd.DataFrame, order: list[str]) -> dict[str, list[str]]:
     """Per case (in order of appearance), its controllers: those of ``order`` first, in that order."""
-    out = {}
-    for case, g in runs.groupby("case", sort=False, observed=True):
-        have = list(dict.fromkeys(g["controller"]))
-        out[str(case)] = [c for c in order if c in have] + [c for c in have if c not in order]
-    return out
+    ran: dict[str, list[str]] = {}
+    for case, ctrl in distinct(runs, ["case", "controller"]):
+        ran.setdefault(str(case), []).append(ctrl)
+    return {case: [c for c in order if c in have] + [c for c in have if c not in order] for case, have in ran.items()}
 
 
 def comparison_table(runs: pd.DataFrame, order: list[str], kinds: dict[str, str]) -> pd.DataFrame:
@@ -154,9 +154,9 @@ def comparison_table(runs: pd.DataFrame, order: list[str], kinds: dict[str, str]
     table = pd.DataFrame(rows, columns=cols)
     # Nominal rows first, then each level's p50 and p95; controllers in listed order within each.
     rank = {NOMINAL: 0, "p50": 1, "p95": 2}
-    level_rank = {lv: i for i, lv in enumerate(dict.fromkeys(runs["level"]))}
-    ctrl_rank = {c: i for i, c in enumerate(order + [c for c in dict.fromkeys(runs["controller"]) if c not in order])}
-    case_rank = {c: i for i, c in enumerate(dict.fromkeys(runs["case"]))}
+    level_rank = {lv: i for i, lv in enumerate(distinct(runs, "level"))}
+    ctrl_rank = {c: i for i, c in enumerate(order + [c for c in distinct(runs, "controller") if c not in order])}
+    case_rank = {c: i for i, c in enumerate(distinct(runs, "case"))}
     key = [
         (
             case_rank[r.case],

@@ -194,6 +194,9 @@ def save(fig: Figure, path_png, svg: bool = False) -> list:
     paths = [path_png]
     fig.savefig(path_png)
     if svg:
+        # The SVG keeps the layout the PNG's draw computed: a constrained layout's solver, run again,
+        # costs as much as drawing the figure (0.6 s of the distributions figure's 1.4 s).
+        fig.set_layout_engine("none")
         svg_path = path_png.with_suffix(".svg")
         fig.savefig(svg_path)
         paths.append(svg_path)

@@ -14,7 +14,7 @@ import pandas as pd
 from sdre_cli.report import figures as F
 from sdre_cli.report.envelopes import Envelope, scenario_envelope
 from sdre_cli.report.montecarlo import scenario_note
-from sdre_cli.report.names import Names
+from sdre_cli.report.names import Names, distinct
 from sdre_cli.report.nominal import nominal_source, steady_angle_deg
 from sdre_cli.storage.consistency import TrajectoryIndex
 from sdre_cli.storage.results import read_trajectories
@@ -70,8 +70,8 @@ def plan(
 ) -> list[dict]:
     """Every render job: the nominal runs, the scenarios' Monte Carlo runs, the overlays of the
     ``compared`` cases (case -> its controllers)."""
-    pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
-    case_no = {c: k for k, c in enumerate(dict.fromkeys(runs["case"]))}
+    pairs = distinct(runs, ["case", "controller"])
+    case_no = {c: k for k, c in enumerate(distinct(runs, "case"))}
     sources = {p: nominal_source(runs, present, index, *p, kept=kept) for p in pairs}
     jobs = []
     for case, ctrl in pairs:
@@ -116,8 +116,11 @@ def plan(
     return [{**j, "kept": kept} for j in jobs]
 
 
-def draw(study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter) -> list[dict]:
-    """Run the render jobs on all cores; tell ``counter`` as each group of figures is written."""
+def draw(
+    study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter, workers: Workers | None = None
+) -> list[dict]:
+    """Run the render jobs on all cores (on ``workers`` when given); tell ``counter`` as each group of
+    figures is written."""
     group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
 
     def job_done(d: dict) -> None:
@@ -126,7 +129,7 @@ def draw(study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter
 
     if jobs:
         counter.stage(GROUP[jobs[0]["kind"]])
-    return parallel_map(render_job, [(study_dir, out, limits, j) for j in jobs], on_done=job_done)
+    return parallel_map(render_job, [(study_dir, out, limits, j) for j in jobs], on_done=job_done, workers=workers)
 
 
 def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
@@ -171,12 +174,56 @@ def render_job(study_dir: Path, out: Path, limits: F.Limits, job: dict) -> dict:
     return job
 
 
-def parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
-    """``fn(*args)`` for each entry, in order, on all cores when there is enough work;
+PARALLEL_FROM = 4
+"""Tasks from which a map runs on all cores (fewer run in this process)."""
+
+
+def _warm() -> None:
+    """A worker's first task: unpickling it imports this module, and with it what the report's tasks use."""
+    return None
+
+
+class Workers:
+    """The report's worker processes, shared by every parallel map of one render
+    (:func:`parallel_map`): started once, by :meth:`start` (early, so that they boot while this process
+    reads the study) or by the first map that needs them, and ended with the render. Each pool's start
+    costs 1.5-3 s of wall time on the 2-core machine (spawned interpreters importing the report)."""
+
+    def __init__(self) -> None:
+        self._executor = None
+
+    def start(self) -> None:
+        """Start the workers now (their imports run while the caller goes on)."""
+        if self._executor is None:
+            self._executor = make_executor(usable_cores(), warm_up=_warm)
+
+    def map(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+        if len(arg_list) < PARALLEL_FROM or usable_cores() == 1:
+            with make_executor(1) as serial:
+                return map_ordered(serial, functools.partial(_star, fn), arg_list, on_done=on_done)
+        self.start()
+        return map_ordered(self._executor, functools.partial(_star, fn), arg_list, on_done=on_done)
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
+
+    def __enter__(self) -> Workers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None, workers: Workers | None = None) -> list:
+    """``fn(*args)`` for each entry, in order, on all cores when there is enough work
+    (:data:`PARALLEL_FROM` entries), on ``workers`` when given (else on a pool of its own);
     ``on_done(result)`` as each finishes."""
-    jobs = usable_cores() if len(arg_list) >= 4 else 1
-    with make_executor(jobs) as executor:
-        return map_ordered(executor, functools.partial(_star, fn), arg_list, on_done=on_done)
+    if workers is not None:
+        return workers.map(fn, arg_list, on_done)
+    with Workers() as own:
+        return own.map(fn, arg_list, on_done)
 
 
 def _star(fn, args: tuple):

@@ -32,7 +32,7 @@ import pandas as pd
 from sdre_cli.errors import ConfigError, StorageError
 from sdre_cli.pipeline import stored_config, study_controllers, study_tables
 from sdre_cli.report import verdict as V
-from sdre_cli.report.jobs import parallel_map
+from sdre_cli.report.jobs import Workers, parallel_map
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Files, Section, Table, Text
 from sdre_cli.storage.results import RUNS_FILE
@@ -68,7 +68,9 @@ def _disk(lin) -> tuple[float, float, float] | str:
         return str(e)
 
 
-def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFrame | None, str]:
+def nominal_table(
+    study_dir: Path, meta: dict, present: list, workers: Workers | None = None
+) -> tuple[pd.DataFrame | None, str]:
     """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
     note: why there are none (a study without a stored config; then the rows are None), why a
     (case, controller) has none (its row NaN), or ``""``."""
@@ -90,7 +92,8 @@ def nominal_table(study_dir: Path, meta: dict, present: list) -> tuple[pd.DataFr
     todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
     first = {keys[p]: lins[p] for p in reversed(list(keys))}
     args = [(first[k],) for k in todo]
-    disks = parallel_map(_disk, args) if len(args) >= PARALLEL_FROM else [_disk(*a) for a in args]
+    parallel = len(args) >= PARALLEL_FROM
+    disks = parallel_map(_disk, args, workers=workers) if parallel else [_disk(*a) for a in args]
     for key, disk in zip(todo, disks):
         if len(_MEMO) >= _MEMO_SIZE:
             _MEMO.pop(next(iter(_MEMO)))

@@ -10,6 +10,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
 
 from sdre_cli.report import figstyle as S
+from sdre_cli.report.names import distinct
 from sdre_cli.study.config import Requirements
 from sdre_cli.study.summary import requirement_flags
 
@@ -77,16 +78,15 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
         spec.append((effort, "effort integral ||tau|| dt [N m s]", None, None))
     width = min(max(4.7 * len(spec), 0.55 * len(spec) * len(groups)), 30)
     box_h = 5.8 if several else 5.3
-    n_pairs = len(
-        dict.fromkeys(zip(runs["case"], runs["controller"] if "controller" in runs.columns else runs["case"]))
-    )
+    n_pairs = len(distinct(runs, ["case", "controller"] if "controller" in runs.columns else "case"))
     hist_h = 3.4 * int(np.ceil(n_pairs / min(4, n_pairs))) + 1.0
     fig = plt.figure(figsize=(width, box_h + hist_h), layout="constrained")
     top, bottom = fig.subfigures(2, 1, height_ratios=[box_h, hist_h])
     axes = top.subplots(1, len(spec))
     for ax, (col, label, line, line_label) in zip(np.atleast_1d(axes), spec):
         data = [_finite(g[col]) for _, g in groups]
-        ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
+        boxes = ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
+        _distinct_fliers(boxes["fliers"])
         if any((d > 0).any() for d in data):
             ax.set_yscale("log")
         else:  # nothing a log axis can show (e.g. every run failed)
@@ -116,6 +116,17 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     top.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
     settling_histograms(runs, limits, bottom)
     return fig
+
+
+def _distinct_fliers(lines: list) -> None:
+    """One marker per distinct flier value of each box: runs share values (a settling time is a whole
+    number of output steps), and a 10^6-run study's 78,000 fliers are about 250 points, drawn and
+    saved (the SVG) in a fraction of the time; the limits, which the box plot set, stay."""
+    for line in lines:
+        x, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+        if y.size:
+            keep = np.unique(y, return_index=True)[1]
+            line.set_data(x[keep], y[keep])
 
 
 def _flat_peak_text(data: list[np.ndarray], limits: S.Limits, rms: bool) -> str:
@@ -169,7 +180,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
     """
     several = runs["controller"].nunique() > 1 if "controller" in runs.columns else False
     ctrl = runs["controller"] if "controller" in runs.columns else pd.Series("-", index=runs.index)
-    pairs = list(dict.fromkeys(zip(runs["case"], ctrl)))
+    pairs = distinct(pd.DataFrame({"case": runs["case"], "controller": ctrl}), ["case", "controller"])
     ncols = min(4, len(pairs))
     nrows = int(np.ceil(len(pairs) / ncols))
     if fig is None:

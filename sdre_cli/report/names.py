@@ -11,6 +11,15 @@ Scenario = tuple[str, str, str]
 """``(case, controller, level)``."""
 
 
+def distinct(frame: pd.DataFrame, columns: str | list[str]) -> list:
+    """The distinct values of ``frame[columns]`` in order of first appearance: of one column (a name),
+    its values; of several (a list), tuples. As ``list(dict.fromkeys(zip(...)))`` over the rows, in
+    whole-column operations (that loop takes about 4 s over a 10^6-run study's three name columns)."""
+    if isinstance(columns, str):
+        return frame[columns].unique().tolist()
+    return list(frame[list(columns)].drop_duplicates().itertuples(index=False, name=None))
+
+
 class Names:
     """File names, titles and scenario labels.
 
@@ -22,7 +31,7 @@ class Names:
 
     def __init__(self, runs: pd.DataFrame, config: dict):
         order = [ctrl for c in config.get("cases", []) for ctrl in config_controllers(config, c)]
-        ran = runs["controller"] if "controller" in runs.columns else []
+        ran = distinct(runs, "controller") if "controller" in runs.columns else []
         self.controllers = list(dict.fromkeys(order + [str(c) for c in ran]))
         self.several = len(self.controllers) > 1
 

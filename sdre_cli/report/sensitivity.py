@@ -26,9 +26,11 @@ import pandas as pd
 
 from sdre_cli.report import verdict as V
 from sdre_cli.report.figstyle import placeholder, save
+from sdre_cli.report.jobs import Workers, parallel_map
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
-from sdre_cli.study.sensitivity import MAX_RUNS, RESAMPLES, parameters, sensitivity_table
+from sdre_cli.study.dispersion import DISPERSION_COLUMNS
+from sdre_cli.study.sensitivity import COLUMNS, MAX_RUNS, RESAMPLES, scenario_rows, scenario_samples
 
 FILE = "sensitivity.csv"
 METRIC_TEXT = {
@@ -49,15 +51,29 @@ NO_PARAMETERS = (
 )
 
 
-def table(runs: pd.DataFrame, config: dict) -> tuple[pd.DataFrame | None, str]:
-    """The sensitivity rows of the study, or None and the one-line note why there are none."""
-    perturbed = runs[runs["run"] >= 1]
-    if perturbed.empty:
+PARALLEL_FROM = 50_000
+"""Sampled runs (over every scenario) from which the scenarios' analyses run on all cores: about 5 s of
+CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a worker pool's start."""
+
+
+def table(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> tuple[pd.DataFrame | None, str]:
+    """The sensitivity rows of the study, or None and the one-line note why there are none.
+
+    One scenario at a time, on all cores when the samples hold :data:`PARALLEL_FROM` runs or more
+    (each worker gets only its scenario's sample; on ``workers`` when given); the same rows either way.
+    """
+    perturbed = runs["run"].to_numpy() >= 1
+    if not perturbed.any():
         return None, NO_PERTURBED
-    if not parameters(perturbed):
+    if not any(c in runs.columns and runs.loc[perturbed, c].notna().any() for c in DISPERSION_COLUMNS):
         return None, NO_PARAMETERS
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
-    return sensitivity_table(runs, seed), ""
+    args = [(data, case, ctrl, level, seed) for case, ctrl, level, data in scenario_samples(runs)]
+    if sum(len(a[0]) for a in args) >= PARALLEL_FROM:
+        parts = parallel_map(scenario_rows, args, workers=workers)
+    else:
+        parts = [scenario_rows(*a) for a in args]
+    return pd.DataFrame([r for part in parts for r in part], columns=list(COLUMNS)), ""
 
 
 def widest_level(config: dict, levels: list[str]) -> str:

@@ -26,6 +26,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from sdre_cli.report.names import distinct
 from sdre_cli.report.page import Files, Section, Table, Text
 from sdre_cli.report.text import fmt_value, percent
 from sdre_cli.study.config import DEFAULT_CONTROLLER, Requirements
@@ -97,7 +98,7 @@ def table1(runs: pd.DataFrame, summary: pd.DataFrame, config: dict, limit_Nm: fl
         notes.update({(case, controller): text for case, text in comments(g, limit_Nm).items()})
     # A pair whose run 0 has no row (deleted from runs.parquet) keeps its row, without nominal values.
     have = set(zip(ran["case"], ran["controller"]))
-    lost = [p for p in dict.fromkeys(zip(runs["case"], runs["controller"])) if p not in have]
+    lost = [p for p in distinct(runs, ["case", "controller"]) if p not in have]
     for pair in lost:
         notes[pair] = MISSING_NOMINAL
     blank = pd.DataFrame([{"case": c, "controller": x, "status": MISSING_NOMINAL} for c, x in lost], columns=cols)

@@ -154,18 +154,9 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
         When the directory is not a (whole) study result, or a column, a provenance field or a
         row of ``runs.parquet`` is not what sdre writes.
     """
-    study_dir = Path(study_dir)
-    if not study_dir.is_dir():
-        raise StorageError(f"{study_dir}: not a directory")
-    path = study_dir / RUNS_FILE
-    if not path.exists():
-        if result_state(study_dir) == "incomplete":
-            raise StorageError(f"{study_dir}: {INCOMPLETE}; rerun `sdre montecarlo` with --overwrite")
-        raise StorageError(f"{study_dir}: not a study result (no {RUNS_FILE})")
+    path = _runs_path(study_dir)
     table, meta = read_parquet(path)
-    if meta.get("kind") != "runs":
-        raise StorageError(f"{path}: not a runs table")
-    version = check_version(meta, path)
+    version = _runs_version(meta, path)
     table, filled = _upgrade(table, version)
     table = check_runs_table(table, path)
     check_runs_meta(meta, path)
@@ -174,9 +165,44 @@ def read_runs(study_dir: Path) -> tuple[pd.DataFrame, dict]:
         extra = [c for c in table.column_names if c not in RUN_COLUMNS]
         table = table.select(list(RUN_COLUMNS) + extra)
         meta = {**meta, "filled_columns": filled}
-    runs = table.to_pandas()
-    check_runs_rows(runs, meta, path)
-    return runs, meta
+    check_runs_rows(table, meta, path)
+    # A frame of one block per column, each column's Arrow memory freed as it is converted: the
+    # runs are held about once, not twice (a 10^6-run study's 0.37 GB).
+    return table.to_pandas(split_blocks=True, self_destruct=True), meta
+
+
+def _runs_path(study_dir: Path) -> Path:
+    """``runs.parquet`` of ``study_dir``, which must be a directory holding a whole study result."""
+    study_dir = Path(study_dir)
+    if not study_dir.is_dir():
+        raise StorageError(f"{study_dir}: not a directory")
+    path = study_dir / RUNS_FILE
+    if not path.exists():
+        if result_state(study_dir) == "incomplete":
+            raise StorageError(f"{study_dir}: {INCOMPLETE}; rerun `sdre montecarlo` with --overwrite")
+        raise StorageError(f"{study_dir}: not a study result (no {RUNS_FILE})")
+    return path
+
+
+def _runs_version(meta: dict, path: Path) -> int:
+    if meta.get("kind") != "runs":
+        raise StorageError(f"{path}: not a runs table")
+    return check_version(meta, path)
+
+
+def check_runs_file(study_dir: Path) -> None:
+    """Refuse ``study_dir`` unless it holds a whole study result whose ``runs.parquet`` opens as a runs
+    table of a known schema version, reading only the file's footer (no row): what a reader checks
+    before it takes the study's lock (:func:`read_runs` checks the rest). Its refusals are
+    :func:`read_runs`'s, word for word.
+
+    Raises
+    ------
+    StorageError
+        As :func:`read_runs` for a missing, unreadable or foreign file or an unknown version.
+    """
+    path = _runs_path(study_dir)
+    _runs_version(read_parquet(path, columns=[])[1], path)
 
 
 def trajectory_dataset(study_dir: Path) -> ds.Dataset:

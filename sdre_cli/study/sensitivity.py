@@ -224,6 +224,28 @@ def scenario_rows(
     return rows
 
 
+SCENARIO = ["case", "controller", "level"]
+
+
+def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> list[tuple[str, str, str, pd.DataFrame]]:
+    """Per scenario of ``runs``, in order of appearance, ``(case, controller, level, data)``: ``data``
+    its :func:`sample`, of the columns the analysis reads (``run``, ``status``, ``metrics``, the
+    ``disp_`` columns), taken by position so that no scenario's whole rows are copied."""
+    cols = [c for c in ("run", "status", *metrics, *DISPERSION_COLUMNS) if c in runs.columns]
+    at = [runs.columns.get_loc(c) for c in cols]
+    run = runs["run"].to_numpy()
+    usable = (run >= 1) & (runs["status"] == "ok").to_numpy()
+    group = runs.groupby(SCENARIO, sort=False, observed=True).ngroup().to_numpy()  # in order of appearance
+    keys = runs[SCENARIO].drop_duplicates().itertuples(index=False, name=None)
+    by_group = np.split(np.argsort(group, kind="stable"), np.cumsum(np.bincount(group))[:-1])
+    out = []
+    for key, pos in zip(keys, by_group):
+        pos = pos[usable[pos]]
+        pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # as sample(): by run number, the first
+        out.append((*map(str, key), runs.iloc[pos, at]))
+    return out
+
+
 def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = METRICS) -> pd.DataFrame:
     """Every scenario's sensitivity rows (:data:`COLUMNS`), scenarios in the order of ``runs``.
 
@@ -238,6 +260,6 @@ def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = ME
         The metric columns analysed.
     """
     rows: list[dict] = []
-    for (case, ctrl, level), g in runs.groupby(["case", "controller", "level"], sort=False, observed=True):
-        rows += scenario_rows(g, str(case), str(ctrl), str(level), seed, metrics)
+    for case, ctrl, level, data in scenario_samples(runs, metrics):
+        rows += scenario_rows(data, case, ctrl, level, seed, metrics)
     return pd.DataFrame(rows, columns=list(COLUMNS))
