@@ -171,13 +171,13 @@ def render(
     jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
     if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
         workers.start()
+    sensitivity = S.start(runs, config, workers)  # on the workers, in the background
     summary = honesty.with_missing(scenario_summary(runs, req), study.lacking)
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
     t1 = table1.table1(runs, summary, config, req.torque_limit_Nm)
     sweep = Sweep.of(runs, config, req, names)
     counter = Counter(progress or no_progress)
-    sens, sens_note = S.table(runs, config, workers)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
         sweep.table.to_csv(out / "sweep.csv", index=False)
@@ -192,7 +192,7 @@ def render(
         + sum(png_count(j) for j in jobs)
         + comparison.n_refinement_figures
         + 1
-        + S.figure_count(sens)
+        + sensitivity.figure_count
     )
     if sweep is not None:
         counter.stage("sweep figure")
@@ -201,7 +201,12 @@ def render(
         F.save(fig, out / "fig_sweep.png", svg=True)
         counter.wrote("sweep figure", 1)
     limits = F.Limits.of(req, config)
-    done = draw(study_dir, out, limits, jobs, counter, workers)
+    drawing = draw(study_dir, out, limits, jobs, counter, workers)  # behind the sensitivity
+    # Meanwhile, in this process: the distributions figure (counted when the workers' figures are) and
+    # the margins.
+    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
+    margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
+    done = drawing.result()
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     steady = {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}
     mc_figs = [
@@ -216,13 +221,11 @@ def render(
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
         say(f"{len(failed)} failed run(s), listed in the report")
-    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
     counter.wrote("tables and pages", 1)
     counter.stage("sensitivity")
+    sens, sens_note = sensitivity.result()
     sens_figs = S.render(out, sens, meta, config, names)
     counter.wrote("sensitivity", len(sens_figs))
-    counter.stage("margins")
-    margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
     M.write_csv(out, margins, meta)
 
     # Tables for other tools.

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -118,9 +119,9 @@ def plan(
 
 def draw(
     study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter, workers: Workers | None = None
-) -> list[dict]:
-    """Run the render jobs on all cores (on ``workers`` when given); tell ``counter`` as each group of
-    figures is written."""
+) -> Future:
+    """Start the render jobs on all cores (in the background on ``workers`` when given); tell ``counter`` as
+    each group of figures is written. Returns the future of the jobs' results (:func:`render_job`), in order."""
     group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
 
     def job_done(d: dict) -> None:
@@ -129,7 +130,12 @@ def draw(
 
     if jobs:
         counter.stage(GROUP[jobs[0]["kind"]])
-    return parallel_map(render_job, [(study_dir, out, limits, j) for j in jobs], on_done=job_done, workers=workers)
+    args = [(study_dir, out, limits, j) for j in jobs]
+    if workers is not None:
+        return workers.submit(render_job, args, on_done=job_done)
+    done: Future = Future()
+    done.set_result(parallel_map(render_job, args, on_done=job_done))
+    return done
 
 
 def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
@@ -187,27 +193,49 @@ class Workers:
     """The report's worker processes, shared by every parallel map of one render
     (:func:`parallel_map`): started once, by :meth:`start` (early, so that they boot while this process
     reads the study) or by the first map that needs them, and ended with the render. Each pool's start
-    costs 1.5-3 s of wall time on the 2-core machine (spawned interpreters importing the report)."""
+    costs 1.5-3 s of wall time on the 2-core machine (spawned interpreters importing the report).
+
+    :meth:`submit` runs a map in the background: one thread of this process hands its tasks to the
+    workers and collects their results, the maps one after another in the order submitted, while this
+    process goes on with its own work (the tables, the figures drawn here).
+    """
 
     def __init__(self) -> None:
         self._executor = None
+        self._thread: ThreadPoolExecutor | None = None
 
     def start(self) -> None:
         """Start the workers now (their imports run while the caller goes on)."""
         if self._executor is None:
             self._executor = make_executor(usable_cores(), warm_up=_warm)
 
-    def map(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+    def submit(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> Future:
+        """The map of :meth:`map`, its results ``future.result()``: in the background on the workers from
+        :data:`PARALLEL_FROM` tasks on (``on_done`` is then called from the background thread), else done
+        here and now."""
+        call = functools.partial(_star, fn)
         if len(arg_list) < PARALLEL_FROM or usable_cores() == 1:
+            done: Future = Future()
             with make_executor(1) as serial:
-                return map_ordered(serial, functools.partial(_star, fn), arg_list, on_done=on_done)
+                done.set_result(map_ordered(serial, call, arg_list, on_done=on_done))
+            return done
         self.start()
-        return map_ordered(self._executor, functools.partial(_star, fn), arg_list, on_done=on_done)
+        if self._thread is None:
+            self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sdre-report-map")
+        return self._thread.submit(map_ordered, self._executor, call, arg_list, on_done)
+
+    def map(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+        """``fn(*args)`` for each entry, in order (:func:`parallel_map`)."""
+        return self.submit(fn, arg_list, on_done).result()
 
     def close(self) -> None:
+        """End the workers (a map still running ends with an error) and the background thread."""
         if self._executor is not None:
             self._executor.close()
             self._executor = None
+        if self._thread is not None:
+            self._thread.shutdown(wait=True, cancel_futures=True)
+            self._thread = None
 
     def __enter__(self) -> Workers:
         return self

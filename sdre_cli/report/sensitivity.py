@@ -18,6 +18,8 @@ perturbed runs gets a one-line note instead.
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -30,7 +32,15 @@ from sdre_cli.report.jobs import Workers, parallel_map
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS
-from sdre_cli.study.sensitivity import COLUMNS, MAX_RUNS, RESAMPLES, scenario_rows, scenario_samples
+from sdre_cli.study.sensitivity import (
+    COLUMNS,
+    MAX_RUNS,
+    METRICS,
+    RESAMPLES,
+    parameters,
+    scenario_rows,
+    scenario_samples,
+)
 
 FILE = "sensitivity.csv"
 METRIC_TEXT = {
@@ -56,24 +66,50 @@ PARALLEL_FROM = 50_000
 CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a worker pool's start."""
 
 
-def table(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> tuple[pd.DataFrame | None, str]:
-    """The sensitivity rows of the study, or None and the one-line note why there are none.
+@dataclass
+class Pending:
+    """The sensitivity of a study, computing (:func:`start`): its figure count known at once, its rows
+    (:meth:`result`) when the workers are done."""
 
-    One scenario at a time, on all cores when the samples hold :data:`PARALLEL_FROM` runs or more
-    (each worker gets only its scenario's sample; on ``workers`` when given); the same rows either way.
-    """
+    figure_count: int
+    note: str = ""
+    future: Future | None = None
+
+    def result(self) -> tuple[pd.DataFrame | None, str]:
+        """The rows of :func:`table`, or None and the one-line note why there are none."""
+        if self.future is None:
+            return None, self.note
+        parts = self.future.result()
+        return pd.DataFrame([r for part in parts for r in part], columns=list(COLUMNS)), ""
+
+
+def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> Pending:
+    """Start the sensitivity of the study: one task per scenario, on all cores (in the background on
+    ``workers`` when given) when the samples hold :data:`PARALLEL_FROM` runs or more, else here and now;
+    each task gets only its scenario's sample, and the rows are the same either way."""
     perturbed = runs["run"].to_numpy() >= 1
     if not perturbed.any():
-        return None, NO_PERTURBED
+        return Pending(0, NO_PERTURBED)
     if not any(c in runs.columns and runs.loc[perturbed, c].notna().any() for c in DISPERSION_COLUMNS):
-        return None, NO_PARAMETERS
+        return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
     args = [(data, case, ctrl, level, seed) for case, ctrl, level, data in scenario_samples(runs)]
-    if sum(len(a[0]) for a in args) >= PARALLEL_FROM:
-        parts = parallel_map(scenario_rows, args, workers=workers)
+    # A scenario has rows when its sample draws a parameter and holds a metric (scenario_rows).
+    cases = {a[1] for a in args if parameters(a[0]) and any(m in a[0].columns for m in METRICS)}
+    if sum(len(a[0]) for a in args) < PARALLEL_FROM:
+        future: Future = Future()
+        future.set_result([scenario_rows(*a) for a in args])
+    elif workers is not None:
+        future = workers.submit(scenario_rows, args)
     else:
-        parts = [scenario_rows(*a) for a in args]
-    return pd.DataFrame([r for part in parts for r in part], columns=list(COLUMNS)), ""
+        future = Future()
+        future.set_result(parallel_map(scenario_rows, args))
+    return Pending(len(cases), future=future)
+
+
+def table(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> tuple[pd.DataFrame | None, str]:
+    """The sensitivity rows of the study (:func:`start`), or None and the one-line note why there are none."""
+    return start(runs, config, workers).result()
 
 
 def widest_level(config: dict, levels: list[str]) -> str:
@@ -183,11 +219,6 @@ def render(out: Path, rows: pd.DataFrame | None, meta: dict, config: dict, names
         save(tornado(mine[mine["level"] == level], case, level, names.several), out / name)
         figs.append((case, level, name))
     return figs
-
-
-def figure_count(rows: pd.DataFrame | None) -> int:
-    """The figures :func:`render` writes."""
-    return 0 if rows is None else rows["case"].nunique()
 
 
 HOW = (
