@@ -43,16 +43,21 @@ except SystemExit as exc:
     if exc.code not in (0, None):
         raise
 wall = time.perf_counter() - t0
-me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-print(json.dumps({"wall_s": wall, "self_kB": me, "children_kB": kids}))
+me = resource.getrusage(resource.RUSAGE_SELF)
+kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({
+    "wall_s": wall, "self_kB": me.ru_maxrss, "children_kB": kids.ru_maxrss,
+    "cpu_s": me.ru_utime + me.ru_stime, "children_cpu_s": kids.ru_utime + kids.ru_stime,
+}))
 """
 
 
 def render(tree: Path, study: Path) -> dict:
-    """One report of ``study`` by the package in ``tree``: ``wall_s``, ``self_kB``, ``children_kB``."""
+    """One report of ``study`` by the package in ``tree``: ``wall_s``, ``self_kB``, ``children_kB``,
+    ``cpu_s`` and ``children_cpu_s`` (user + system), and the 1-minute load average before and after."""
     with tempfile.TemporaryDirectory(prefix="bench-report-") as tmp:
         env = {**os.environ, "PYTHONPATH": str(tree)}
+        load0 = os.getloadavg()[0]
         proc = subprocess.run(
             [sys.executable, "-c", _CHILD, str(tree), str(study), str(Path(tmp) / "report")],
             env=env,
@@ -61,7 +66,7 @@ def render(tree: Path, study: Path) -> dict:
         )
         if proc.returncode != 0:
             sys.exit(f"error: {tree}: sdre report failed:\n{proc.stderr.strip()[-2000:]}")
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return {**json.loads(proc.stdout.strip().splitlines()[-1]), "load": (load0, os.getloadavg()[0])}
 
 
 def extract(rev: str, into: Path) -> Path:
@@ -79,9 +84,13 @@ def summary(name: str, rows: list[dict]) -> str:
     each = " ".join(f"{w:.1f}" for w in walls)
     me = max(r["self_kB"] for r in rows) / 1024
     kids = max(r["children_kB"] for r in rows) / 1024
+    cpu = statistics.median(r["cpu_s"] for r in rows)
+    kid_cpu = statistics.median(r["children_cpu_s"] for r in rows)
+    loads = [x for r in rows for x in r["load"]]
     return (
         f"{name:>8}: {wall:7.1f} s median of {len(rows)} (each: {each}), "
-        f"peak RSS {max(me, kids):6.0f} MB (main {me:.0f} MB, largest worker {kids:.0f} MB)"
+        f"peak RSS {max(me, kids):6.0f} MB (main {me:.0f} MB, largest worker {kids:.0f} MB); "
+        f"CPU median {cpu:.1f} s main + {kid_cpu:.1f} s workers; 1-min load {min(loads):.1f}-{max(loads):.1f}"
     )
 
 
@@ -102,7 +111,12 @@ def main() -> None:
         for k in range(args.rounds):
             for name, tree in trees.items():
                 rows[name].append(render(tree, args.study.resolve()))
-                print(f"round {k + 1}/{args.rounds}, {name}: {rows[name][-1]['wall_s']:.1f} s", flush=True)
+                r = rows[name][-1]
+                print(
+                    f"round {k + 1}/{args.rounds}, {name}: {r['wall_s']:.1f} s wall, CPU {r['cpu_s']:.1f} s main + "
+                    f"{r['children_cpu_s']:.1f} s workers, load {r['load'][0]:.1f} -> {r['load'][1]:.1f}",
+                    flush=True,
+                )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"study {args.study}")
