@@ -73,7 +73,8 @@ def nominal_table(
 ) -> tuple[pd.DataFrame | None, str]:
     """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
     note: why there are none (a study without a stored config; then the rows are None), why a
-    (case, controller) has none (its row NaN), or ``""``."""
+    (case, controller) has none (its row NaN), or ``""``. ``workers``: the report's worker pool
+    (:class:`~sdre_cli.report.jobs.Workers`), for :data:`PARALLEL_FROM` loops or more."""
     try:
         cfg = stored_config(meta, Path(study_dir) / RUNS_FILE)
         controllers = study_controllers(cfg, study_tables(cfg, Path(study_dir))[0])

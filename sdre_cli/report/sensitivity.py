@@ -13,6 +13,10 @@ bootstrap interval. The page also has, per case and level, each metric's stronge
 
 A study without ``disp_`` values (schema version 4 or older, where they read as NaN) or without
 perturbed runs gets a one-line note instead.
+
+Cost: a scenario of 20,000 sampled runs (the most, :data:`~sdre_cli.study.sensitivity.MAX_RUNS`)
+takes about 2.6 s of CPU; from :data:`PARALLEL_FROM` sampled runs in all, the scenarios run on the
+report's workers, in the background while the report goes on (:func:`start`).
 """
 
 from __future__ import annotations

@@ -28,9 +28,11 @@ level draws (a column that is not all NaN in the scenario):
   coverage of the 95 % interval, 100 samples of 200 pairs of ``Y = 2 X1 + X2``: 97 % for ``S1 =
   0.8``, 94 % for 0.2, 81 % for an independent ``X3``'s 0, whose interval starts at its estimate).
 
-Cost (CPU, one core of a shared machine): 0.15 s per metric and parameter at 20,000 runs (the
-bootstrap's 200 sorts), so about 5 s for a scenario of 6 metrics and 6 parameters; 0.15 s for a
-scenario of 100 runs.
+Cost (CPU, one core of a shared machine): about 0.08 s per metric and parameter at 20,000 runs (the
+bootstrap's 200 resamples: drawing their indices, sorting their 16-bit ranks), so about 2.6 s for a
+scenario of 5 varying metrics and 6 parameters (4.6 s when each resample sorted its pairs; the same
+numbers); 0.15 s for a scenario of 100 runs. :func:`scenario_samples` hands each scenario's sample
+alone to a worker (the report runs the scenarios of a large study on all cores).
 
 SALib (not a dependency) has given-data estimators too, but its ``delta`` and ``rbd_fast`` need a
 design of their own (RBD-FAST a periodic sampling) or estimate another index; the binning estimator
