@@ -32,6 +32,10 @@ GROUPS = list(GROUP)
 """The render jobs' kinds in the order :func:`plan` lists them."""
 
 
+PLANNED = ("case", "controller", "level", "run", "status", "reason", "settling_time_s")
+"""The columns of ``runs.parquet`` that :func:`plan` reads."""
+
+
 def no_progress(stage: str, done: int, total: int) -> None:
     return None
 
@@ -71,6 +75,8 @@ def plan(
 ) -> list[dict]:
     """Every render job: the nominal runs, the scenarios' Monte Carlo runs, the overlays of the
     ``compared`` cases (case -> its controllers)."""
+    # The columns the jobs' notes and settling times read: each scenario's rows are copied, not all of them.
+    runs = runs[[c for c in PLANNED if c in runs.columns]]
     pairs = distinct(runs, ["case", "controller"])
     case_no = {c: k for k, c in enumerate(distinct(runs, "case"))}
     sources = {p: nominal_source(runs, present, index, *p, kept=kept) for p in pairs}

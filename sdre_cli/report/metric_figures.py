@@ -20,6 +20,9 @@ EFFORT_COLUMNS = ("effort_Nms", "effort_Ns")
 RMS_COLUMN = "rms_torque_Nm"
 """RMS of the applied torque's norm over the run (schema 5); drawn when the study has it."""
 
+DRAWN = ("settling_time_s", "max_torque_Nm", RMS_COLUMN, *EFFORT_COLUMNS)
+"""The metrics :func:`distributions` draws (those the study has)."""
+
 FLAT = 1e-9
 """Relative spread below which a metric counts as the same in every run of a scenario."""
 
@@ -66,6 +69,8 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     runs when it has any (no box when none is ok). When the peak torque is the same in every run of
     every scenario, the panel says why.
     """
+    # Only the columns drawn: each scenario's rows are copied below, not all 44 columns of them.
+    runs = runs[[c for c in ("case", "controller", "level", "status", *DRAWN) if c in runs.columns]]
     groups, labels, several = _groups(runs)
     spec = [
         ("settling_time_s", "settling time [s]", limits.settle_max_s, "settling limit {:g} s"),
@@ -189,7 +194,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
     any_clusters = False
     for ax, (case, controller) in zip(axes.flat, pairs):
         g = runs[(runs["case"] == case) & (ctrl == controller) & (runs["status"] == "ok")]
-        levels = list(dict.fromkeys(g["level"]))
+        levels = distinct(g, "level")
         if len(levels) > MAX_LEVELS:
             levels = [levels[i] for i in np.unique(np.linspace(0, len(levels) - 1, MAX_LEVELS).round().astype(int))]
         values = _finite(g["settling_time_s"])
