@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ import pandas as pd
 from sdre_cli.report import figures as F
 from sdre_cli.report.envelopes import Envelope, scenario_envelope
 from sdre_cli.report.montecarlo import scenario_note
-from sdre_cli.report.names import Names
+from sdre_cli.report.names import Names, distinct
 from sdre_cli.report.nominal import nominal_source, steady_angle_deg
 from sdre_cli.storage.consistency import TrajectoryIndex
 from sdre_cli.storage.results import read_trajectories
@@ -29,6 +30,10 @@ GROUP = {"nominal": "nominal-run figures", "montecarlo": "Monte Carlo figures", 
 
 GROUPS = list(GROUP)
 """The render jobs' kinds in the order :func:`plan` lists them."""
+
+
+PLANNED = ("case", "controller", "level", "run", "status", "reason", "settling_time_s")
+"""The columns of ``runs.parquet`` that :func:`plan` reads."""
 
 
 def no_progress(stage: str, done: int, total: int) -> None:
@@ -70,8 +75,10 @@ def plan(
 ) -> list[dict]:
     """Every render job: the nominal runs, the scenarios' Monte Carlo runs, the overlays of the
     ``compared`` cases (case -> its controllers)."""
-    pairs = list(dict.fromkeys(zip(runs["case"], runs["controller"])))
-    case_no = {c: k for k, c in enumerate(dict.fromkeys(runs["case"]))}
+    # The columns the jobs' notes and settling times read: each scenario's rows are copied, not all of them.
+    runs = runs[[c for c in PLANNED if c in runs.columns]]
+    pairs = distinct(runs, ["case", "controller"])
+    case_no = {c: k for k, c in enumerate(distinct(runs, "case"))}
     sources = {p: nominal_source(runs, present, index, *p, kept=kept) for p in pairs}
     jobs = []
     for case, ctrl in pairs:
@@ -116,8 +123,11 @@ def plan(
     return [{**j, "kept": kept} for j in jobs]
 
 
-def draw(study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter) -> list[dict]:
-    """Run the render jobs on all cores; tell ``counter`` as each group of figures is written."""
+def draw(
+    study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter, workers: Workers | None = None
+) -> Future:
+    """Start the render jobs on all cores (in the background on ``workers`` when given); tell ``counter`` as
+    each group of figures is written. Returns the future of the jobs' results (:func:`render_job`), in order."""
     group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
 
     def job_done(d: dict) -> None:
@@ -126,7 +136,12 @@ def draw(study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter
 
     if jobs:
         counter.stage(GROUP[jobs[0]["kind"]])
-    return parallel_map(render_job, [(study_dir, out, limits, j) for j in jobs], on_done=job_done)
+    args = [(study_dir, out, limits, j) for j in jobs]
+    if workers is not None:
+        return workers.submit(render_job, args, on_done=job_done)
+    done: Future = Future()
+    done.set_result(parallel_map(render_job, args, on_done=job_done))
+    return done
 
 
 def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
@@ -171,12 +186,78 @@ def render_job(study_dir: Path, out: Path, limits: F.Limits, job: dict) -> dict:
     return job
 
 
-def parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
-    """``fn(*args)`` for each entry, in order, on all cores when there is enough work;
+PARALLEL_FROM = 4
+"""Tasks from which a map runs on all cores (fewer run in this process)."""
+
+
+def _warm() -> None:
+    """A worker's first task: unpickling it imports this module, and with it what the report's tasks use."""
+    return None
+
+
+class Workers:
+    """The report's worker processes, shared by every parallel map of one render
+    (:func:`parallel_map`): started once, by :meth:`start` (early, so that they boot while this process
+    reads the study) or by the first map that needs them, and ended with the render. Each pool's start
+    costs 1.5-3 s of wall time on the 2-core machine (spawned interpreters importing the report).
+
+    :meth:`submit` runs a map in the background: one thread of this process hands its tasks to the
+    workers and collects their results, the maps one after another in the order submitted, while this
+    process goes on with its own work (the tables, the figures drawn here).
+    """
+
+    def __init__(self) -> None:
+        self._executor = None
+        self._thread: ThreadPoolExecutor | None = None
+
+    def start(self) -> None:
+        """Start the workers now (their imports run while the caller goes on)."""
+        if self._executor is None:
+            self._executor = make_executor(usable_cores(), warm_up=_warm)
+
+    def submit(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> Future:
+        """The map of :meth:`map`, its results ``future.result()``: in the background on the workers from
+        :data:`PARALLEL_FROM` tasks on (``on_done`` is then called from the background thread), else done
+        here and now."""
+        call = functools.partial(_star, fn)
+        if len(arg_list) < PARALLEL_FROM or usable_cores() == 1:
+            done: Future = Future()
+            with make_executor(1) as serial:
+                done.set_result(map_ordered(serial, call, arg_list, on_done=on_done))
+            return done
+        self.start()
+        if self._thread is None:
+            self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sdre-report-map")
+        return self._thread.submit(map_ordered, self._executor, call, arg_list, on_done)
+
+    def map(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> list:
+        """``fn(*args)`` for each entry, in order (:func:`parallel_map`)."""
+        return self.submit(fn, arg_list, on_done).result()
+
+    def close(self) -> None:
+        """End the workers (a map still running ends with an error) and the background thread."""
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
+        if self._thread is not None:
+            self._thread.shutdown(wait=True, cancel_futures=True)
+            self._thread = None
+
+    def __enter__(self) -> Workers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def parallel_map(fn, arg_list: list[tuple], on_done: Callable | None = None, workers: Workers | None = None) -> list:
+    """``fn(*args)`` for each entry, in order, on all cores when there is enough work
+    (:data:`PARALLEL_FROM` entries), on ``workers`` when given (else on a pool of its own);
     ``on_done(result)`` as each finishes."""
-    jobs = usable_cores() if len(arg_list) >= 4 else 1
-    with make_executor(jobs) as executor:
-        return map_ordered(executor, functools.partial(_star, fn), arg_list, on_done=on_done)
+    if workers is not None:
+        return workers.map(fn, arg_list, on_done)
+    with Workers() as own:
+        return own.map(fn, arg_list, on_done)
 
 
 def _star(fn, args: tuple):

@@ -10,6 +10,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
 
 from sdre_cli.report import figstyle as S
+from sdre_cli.report.names import distinct
 from sdre_cli.study.config import Requirements
 from sdre_cli.study.summary import requirement_flags
 
@@ -18,6 +19,9 @@ EFFORT_COLUMNS = ("effort_Nms", "effort_Ns")
 
 RMS_COLUMN = "rms_torque_Nm"
 """RMS of the applied torque's norm over the run (schema 5); drawn when the study has it."""
+
+DRAWN = ("settling_time_s", "max_torque_Nm", RMS_COLUMN, *EFFORT_COLUMNS)
+"""The metrics :func:`distributions` draws (those the study has)."""
 
 FLAT = 1e-9
 """Relative spread below which a metric counts as the same in every run of a scenario."""
@@ -65,6 +69,8 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     runs when it has any (no box when none is ok). When the peak torque is the same in every run of
     every scenario, the panel says why.
     """
+    # Only the columns drawn: each scenario's rows are copied below, not all 44 columns of them.
+    runs = runs[[c for c in ("case", "controller", "level", "status", *DRAWN) if c in runs.columns]]
     groups, labels, several = _groups(runs)
     spec = [
         ("settling_time_s", "settling time [s]", limits.settle_max_s, "settling limit {:g} s"),
@@ -77,16 +83,15 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
         spec.append((effort, "effort integral ||tau|| dt [N m s]", None, None))
     width = min(max(4.7 * len(spec), 0.55 * len(spec) * len(groups)), 30)
     box_h = 5.8 if several else 5.3
-    n_pairs = len(
-        dict.fromkeys(zip(runs["case"], runs["controller"] if "controller" in runs.columns else runs["case"]))
-    )
+    n_pairs = len(distinct(runs, ["case", "controller"] if "controller" in runs.columns else "case"))
     hist_h = 3.4 * int(np.ceil(n_pairs / min(4, n_pairs))) + 1.0
     fig = plt.figure(figsize=(width, box_h + hist_h), layout="constrained")
     top, bottom = fig.subfigures(2, 1, height_ratios=[box_h, hist_h])
     axes = top.subplots(1, len(spec))
     for ax, (col, label, line, line_label) in zip(np.atleast_1d(axes), spec):
         data = [_finite(g[col]) for _, g in groups]
-        ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
+        boxes = ax.boxplot(data, tick_labels=labels, showfliers=True, flierprops={"markersize": 3})
+        _distinct_fliers(boxes["fliers"])
         if any((d > 0).any() for d in data):
             ax.set_yscale("log")
         else:  # nothing a log axis can show (e.g. every run failed)
@@ -116,6 +121,17 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     top.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
     settling_histograms(runs, limits, bottom)
     return fig
+
+
+def _distinct_fliers(lines: list) -> None:
+    """One marker per distinct flier value of each box: runs share values (a settling time is a whole
+    number of output steps), and a 10^6-run study's 78,000 fliers are about 250 points, drawn and
+    saved (the SVG) in a fraction of the time; the limits, which the box plot set, stay."""
+    for line in lines:
+        x, y = np.asarray(line.get_xdata()), np.asarray(line.get_ydata())
+        if y.size:
+            keep = np.unique(y, return_index=True)[1]
+            line.set_data(x[keep], y[keep])
 
 
 def _flat_peak_text(data: list[np.ndarray], limits: S.Limits, rms: bool) -> str:
@@ -169,7 +185,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
     """
     several = runs["controller"].nunique() > 1 if "controller" in runs.columns else False
     ctrl = runs["controller"] if "controller" in runs.columns else pd.Series("-", index=runs.index)
-    pairs = list(dict.fromkeys(zip(runs["case"], ctrl)))
+    pairs = distinct(pd.DataFrame({"case": runs["case"], "controller": ctrl}), ["case", "controller"])
     ncols = min(4, len(pairs))
     nrows = int(np.ceil(len(pairs) / ncols))
     if fig is None:
@@ -178,7 +194,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
     any_clusters = False
     for ax, (case, controller) in zip(axes.flat, pairs):
         g = runs[(runs["case"] == case) & (ctrl == controller) & (runs["status"] == "ok")]
-        levels = list(dict.fromkeys(g["level"]))
+        levels = distinct(g, "level")
         if len(levels) > MAX_LEVELS:
             levels = [levels[i] for i in np.unique(np.linspace(0, len(levels) - 1, MAX_LEVELS).round().astype(int))]
         values = _finite(g["settling_time_s"])

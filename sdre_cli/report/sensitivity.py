@@ -13,11 +13,17 @@ bootstrap interval. The page also has, per case and level, each metric's stronge
 
 A study without ``disp_`` values (schema version 4 or older, where they read as NaN) or without
 perturbed runs gets a one-line note instead.
+
+Cost: a scenario of 20,000 sampled runs (the most, :data:`~sdre_cli.study.sensitivity.MAX_RUNS`)
+takes about 2.6 s of CPU; from :data:`PARALLEL_FROM` sampled runs in all, the scenarios run on the
+report's workers, in the background while the report goes on (:func:`start`).
 """
 
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -26,9 +32,19 @@ import pandas as pd
 
 from sdre_cli.report import verdict as V
 from sdre_cli.report.figstyle import placeholder, save
+from sdre_cli.report.jobs import Workers, parallel_map
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
-from sdre_cli.study.sensitivity import MAX_RUNS, RESAMPLES, parameters, sensitivity_table
+from sdre_cli.study.dispersion import DISPERSION_COLUMNS
+from sdre_cli.study.sensitivity import (
+    COLUMNS,
+    MAX_RUNS,
+    METRICS,
+    RESAMPLES,
+    parameters,
+    scenario_rows,
+    scenario_samples,
+)
 
 FILE = "sensitivity.csv"
 METRIC_TEXT = {
@@ -49,15 +65,55 @@ NO_PARAMETERS = (
 )
 
 
-def table(runs: pd.DataFrame, config: dict) -> tuple[pd.DataFrame | None, str]:
-    """The sensitivity rows of the study, or None and the one-line note why there are none."""
-    perturbed = runs[runs["run"] >= 1]
-    if perturbed.empty:
-        return None, NO_PERTURBED
-    if not parameters(perturbed):
-        return None, NO_PARAMETERS
+PARALLEL_FROM = 50_000
+"""Sampled runs (over every scenario) from which the scenarios' analyses run on all cores: about 5 s of
+CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a worker pool's start."""
+
+
+@dataclass
+class Pending:
+    """The sensitivity of a study, computing (:func:`start`): its figure count known at once, its rows
+    (:meth:`result`) when the workers are done."""
+
+    figure_count: int
+    note: str = ""
+    future: Future | None = None
+
+    def result(self) -> tuple[pd.DataFrame | None, str]:
+        """The rows of :func:`table`, or None and the one-line note why there are none."""
+        if self.future is None:
+            return None, self.note
+        parts = self.future.result()
+        return pd.DataFrame([r for part in parts for r in part], columns=list(COLUMNS)), ""
+
+
+def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> Pending:
+    """Start the sensitivity of the study: one task per scenario, on all cores (in the background on
+    ``workers`` when given) when the samples hold :data:`PARALLEL_FROM` runs or more, else here and now;
+    each task gets only its scenario's sample, and the rows are the same either way."""
+    perturbed = runs["run"].to_numpy() >= 1
+    if not perturbed.any():
+        return Pending(0, NO_PERTURBED)
+    if not any(c in runs.columns and runs.loc[perturbed, c].notna().any() for c in DISPERSION_COLUMNS):
+        return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
-    return sensitivity_table(runs, seed), ""
+    args = [(data, case, ctrl, level, seed) for case, ctrl, level, data in scenario_samples(runs)]
+    # A scenario has rows when its sample draws a parameter and holds a metric (scenario_rows).
+    cases = {a[1] for a in args if parameters(a[0]) and any(m in a[0].columns for m in METRICS)}
+    if sum(len(a[0]) for a in args) < PARALLEL_FROM:
+        future: Future = Future()
+        future.set_result([scenario_rows(*a) for a in args])
+    elif workers is not None:
+        future = workers.submit(scenario_rows, args)
+    else:
+        future = Future()
+        future.set_result(parallel_map(scenario_rows, args))
+    return Pending(len(cases), future=future)
+
+
+def table(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> tuple[pd.DataFrame | None, str]:
+    """The sensitivity rows of the study (:func:`start`), or None and the one-line note why there are none."""
+    return start(runs, config, workers).result()
 
 
 def widest_level(config: dict, levels: list[str]) -> str:
@@ -167,11 +223,6 @@ def render(out: Path, rows: pd.DataFrame | None, meta: dict, config: dict, names
         save(tornado(mine[mine["level"] == level], case, level, names.several), out / name)
         figs.append((case, level, name))
     return figs
-
-
-def figure_count(rows: pd.DataFrame | None) -> int:
-    """The figures :func:`render` writes."""
-    return 0 if rows is None else rows["case"].nunique()
 
 
 HOW = (

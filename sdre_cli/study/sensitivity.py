@@ -28,9 +28,11 @@ level draws (a column that is not all NaN in the scenario):
   coverage of the 95 % interval, 100 samples of 200 pairs of ``Y = 2 X1 + X2``: 97 % for ``S1 =
   0.8``, 94 % for 0.2, 81 % for an independent ``X3``'s 0, whose interval starts at its estimate).
 
-Cost (CPU, one core of a shared machine): 0.15 s per metric and parameter at 20,000 runs (the
-bootstrap's 200 sorts), so about 5 s for a scenario of 6 metrics and 6 parameters; 0.15 s for a
-scenario of 100 runs.
+Cost (CPU, one core of a shared machine): about 0.08 s per metric and parameter at 20,000 runs (the
+bootstrap's 200 resamples: drawing their indices, sorting their 16-bit ranks), so about 2.6 s for a
+scenario of 5 varying metrics and 6 parameters (4.6 s when each resample sorted its pairs; the same
+numbers); 0.15 s for a scenario of 100 runs. :func:`scenario_samples` hands each scenario's sample
+alone to a worker (the report runs the scenarios of a large study on all cores).
 
 SALib (not a dependency) has given-data estimators too, but its ``delta`` and ``rbd_fast`` need a
 design of their own (RBD-FAST a periodic sampling) or estimate another index; the binning estimator
@@ -87,10 +89,14 @@ def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     ``x`` (values or their ranks: only the order counts) and ``y`` have shape ``(m, n)``; returns
     shape ``(m,)`` (NaN where ``y`` is constant).
     """
-    m, n = x.shape
-    b = bins(n)
     order = np.argsort(x, axis=1, kind="stable")
-    ys = np.take_along_axis(y, order, axis=1)
+    return _epsilon_squared_sorted(np.take_along_axis(y, order, axis=1))
+
+
+def _epsilon_squared_sorted(ys: np.ndarray) -> np.ndarray:
+    """:func:`_epsilon_squared` of rows ``ys`` already sorted by their parameter (shape ``(m, n)``)."""
+    m, n = ys.shape
+    b = bins(n)
     starts = (np.arange(b) * n) // b  # bin k holds sorted positions starts[k] .. starts[k + 1] - 1
     counts = np.diff(np.append(starts, n))
     mean = ys.mean(axis=1, keepdims=True)
@@ -130,15 +136,20 @@ def bootstrap_interval(
     bootstrap resamples of the pairs ``(x, y)`` drawn with ``rng``."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     n = x.size
-    # A resample sorts by the pairs' ranks in x: the same order (ties of x kept in their order in
-    # the sample), and 16-bit keys take numpy's radix sort, a ninth of the cost of sorting floats.
+    # A resample's pairs sorted by x (ties of x kept in their order in the sample) are, since a pair's
+    # rank in x names it, the pairs in the order of their sorted ranks: sorting the drawn ranks, not
+    # the pairs, gives the very array the pairs' stable sort gave, and 16-bit ranks take numpy's
+    # radix sort (half the cost of the index sort and gather it replaces).
     rank = np.empty(n, dtype=np.int16 if n < 2**15 else np.int64)
     rank[np.argsort(x, kind="stable")] = np.arange(n)
+    y_by_rank = np.empty(n)
+    y_by_rank[rank] = y
     per = max(1, _CHUNK // max(n, 1))
     est = []
     for start in range(0, resamples, per):
         idx = rng.integers(0, n, size=(min(per, resamples - start), n))
-        est.append(_epsilon_squared(rank[idx], y[idx]))
+        ys = y_by_rank[np.sort(rank[idx], axis=1, kind="stable")]
+        est.append(_epsilon_squared_sorted(ys))
     values = np.concatenate(est)
     if np.isnan(values).all():
         return math.nan, math.nan
@@ -215,6 +226,28 @@ def scenario_rows(
     return rows
 
 
+SCENARIO = ["case", "controller", "level"]
+
+
+def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> list[tuple[str, str, str, pd.DataFrame]]:
+    """Per scenario of ``runs``, in order of appearance, ``(case, controller, level, data)``: ``data``
+    its :func:`sample`, of the columns the analysis reads (``run``, ``status``, ``metrics``, the
+    ``disp_`` columns), taken by position so that no scenario's whole rows are copied."""
+    cols = [c for c in ("run", "status", *metrics, *DISPERSION_COLUMNS) if c in runs.columns]
+    at = [runs.columns.get_loc(c) for c in cols]
+    run = runs["run"].to_numpy()
+    usable = (run >= 1) & (runs["status"] == "ok").to_numpy()
+    group = runs.groupby(SCENARIO, sort=False, observed=True).ngroup().to_numpy()  # in order of appearance
+    keys = runs[SCENARIO].drop_duplicates().itertuples(index=False, name=None)
+    by_group = np.split(np.argsort(group, kind="stable"), np.cumsum(np.bincount(group))[:-1])
+    out = []
+    for key, pos in zip(keys, by_group):
+        pos = pos[usable[pos]]
+        pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # as sample(): by run number, the first
+        out.append((*map(str, key), runs.iloc[pos, at]))
+    return out
+
+
 def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = METRICS) -> pd.DataFrame:
     """Every scenario's sensitivity rows (:data:`COLUMNS`), scenarios in the order of ``runs``.
 
@@ -229,6 +262,6 @@ def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = ME
         The metric columns analysed.
     """
     rows: list[dict] = []
-    for (case, ctrl, level), g in runs.groupby(["case", "controller", "level"], sort=False, observed=True):
-        rows += scenario_rows(g, str(case), str(ctrl), str(level), seed, metrics)
+    for case, ctrl, level, data in scenario_samples(runs, metrics):
+        rows += scenario_rows(data, case, ctrl, level, seed, metrics)
     return pd.DataFrame(rows, columns=list(COLUMNS))
