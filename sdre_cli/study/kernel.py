@@ -52,7 +52,8 @@ def kernel_variants(cfg) -> tuple[str, ...]:
     """The kernel variants the runs of the study config ``cfg`` need (:data:`KERNEL_VARIANTS
     <sdre_cli.core.controllers.KERNEL_VARIANTS>`): ``"full"`` for the online SDRE and for a sampled
     controller, ``"plain"`` for the others (what :func:`~sdre_cli.core.controllers.kernel_variant` says
-    of the laws the runs build)."""
+    of the laws the runs build); with ``analysis.poles: all``, also ``"linear-"`` and each of those
+    (:data:`LINEAR_PREFIX`: the per-run linearisation for the same laws)."""
     sampled = cfg.simulation.control_period_s is not None
     found = {"full" if sampled or spec.kind == "sdre-online" else "plain" for _, spec in cfg.scenario_pairs()}
     kernels = tuple(sorted(found, reverse=True))  # "plain" first: the common one
