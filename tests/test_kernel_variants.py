@@ -16,12 +16,12 @@ from numba import typeof
 from sdre_cli.core.controllers import (
     ControlLaw,
     PlainLaw,
-    _plain,
     constant_gain_law,
     gain_table_law,
     initial_law_state,
     kernel_variant,
     online_sdre_law,
+    plain_law_type,
     with_actuator,
 )
 from sdre_cli.core.gain_table import flatten_breakpoints
@@ -49,7 +49,7 @@ def test_the_paper_laws_are_plain_and_the_online_or_sampled_ones_full():
     assert type(held) is ControlLaw and held.hold_period == 2.5 and held.K.tolist() == lqr.K.tolist()
     # The class is what numba sees: a plain law has its own type, and the typed dispatch reads it.
     assert typeof(table) == typeof(lqr) != typeof(online) == typeof(held)
-    assert _plain(typeof(table)) and not _plain(typeof(online)) and not _plain(typeof(held))
+    assert plain_law_type(typeof(table)) and not plain_law_type(typeof(online)) and not plain_law_type(typeof(held))
     # Workers receive the packs pickled: the class survives.
     assert type(pickle.loads(pickle.dumps(table))) is PlainLaw
 

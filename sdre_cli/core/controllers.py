@@ -561,7 +561,9 @@ def _hold_command(law, law_state, t, sigma, omega_e, work) -> None:
     hold_command(law, law_state, t, sigma, omega_e, work)
 
 
-def _plain(law) -> bool:
+def plain_law_type(law) -> bool:
+    """Whether the numba type ``law`` is a :class:`PlainLaw`'s (for an ``@overload`` that picks what a
+    PlainLaw's compiled code leaves out)."""
     return isinstance(getattr(law, "instance_class", None), type) and issubclass(law.instance_class, PlainLaw)
 
 
@@ -576,12 +578,12 @@ def _no_hold(law, law_state, t, sigma, omega_e, work) -> None:
 
 @overload(_online_gains, inline="always")
 def _online_gains_typed(law, law_state, t, x, gains, care):
-    return _nan_gains if _plain(law) else _online_gains
+    return _nan_gains if plain_law_type(law) else _online_gains
 
 
 @overload(_hold_command, inline="always")
 def _hold_command_typed(law, law_state, t, sigma, omega_e, work):
-    return _no_hold if _plain(law) else _hold_command
+    return _no_hold if plain_law_type(law) else _hold_command
 
 
 def _care_workspace(law):
@@ -596,4 +598,4 @@ def _no_care(law) -> None:
 
 @overload(_care_workspace, inline="always")
 def _care_workspace_typed(law):
-    return _no_care if _plain(law) else _care_workspace
+    return _no_care if plain_law_type(law) else _care_workspace

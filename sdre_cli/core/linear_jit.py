@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import overload
 
 from sdre_cli.core.controllers import (
     ADVANCE_PROBE,
@@ -48,6 +49,7 @@ from sdre_cli.core.controllers import (
     PROBE_STATE_SIZE,
     ControlLaw,
     law_workspace,
+    plain_law_type,
 )
 from sdre_cli.core.disturbances import disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
@@ -385,7 +387,7 @@ def linearise_loop(plant, law, interp):
         Chord steps taken.
     """
     period = law.hold_period
-    law = continuous_law(law)
+    law = _continuous(law)
     ev = _scratch(law, interp)
     x = np.zeros(6)
     f = np.empty(6)
@@ -414,15 +416,47 @@ def linearise_loop(plant, law, interp):
                 status = LIN_NONFINITE
                 break
     A, B, K, tau = _linear_parts(plant, law, ev, x)
-    Ad, Bd = A, B
-    if period > 0.0:
-        Ad, Bd = zero_order_hold(A, B, period)
+    Ad, Bd = _sampled_plant(law, A, B, period)
     M = Ad - Bd @ K
     if status != LIN_OK or not np.all(np.isfinite(M)):
         return status, x, tau, A, B, K, Ad, Bd, np.full(6, np.nan + 0j), np.nan, np.nan, steps
     poles = np.linalg.eigvals(M.astype(np.complex128))
     slowest, damping = pole_figures(continuous_poles(poles, period))
     return status, x, tau, A, B, K, Ad, Bd, poles, slowest, damping, steps
+
+
+# What a PlainLaw (never sampled, never online) leaves out, picked by the pack's numba type as in
+# sdre_cli.core.controllers: a PlainLaw's linearisation compiles neither the hold's discretisation
+# nor, through a ControlLaw copy of the pack, the online CARE and the hold of the "full" law path
+# (about half of its cold compile).
+def _continuous(law):
+    """:func:`continuous_law`; a :class:`~sdre_cli.core.controllers.PlainLaw` itself."""
+    return continuous_law(law)
+
+
+def _same_law(law):
+    return law
+
+
+def _sampled_plant(law, A, B, period_s):
+    """``(A, B)`` sampled with the hold (:func:`zero_order_hold`) when ``period_s > 0``, else ``(A, B)``."""
+    if period_s > 0.0:
+        return zero_order_hold(A, B, period_s)
+    return A, B
+
+
+def _continuous_plant(law, A, B, period_s):
+    return A, B
+
+
+@overload(_continuous, inline="always")
+def _continuous_typed(law):
+    return _same_law if plain_law_type(law) else _continuous
+
+
+@overload(_sampled_plant, inline="always")
+def _sampled_plant_typed(law, A, B, period_s):
+    return _continuous_plant if plain_law_type(law) else _sampled_plant
 
 
 @njit(cache=True)
