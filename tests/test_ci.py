@@ -32,6 +32,24 @@ def _steps(command: str) -> list[list[str]]:
     return [*steps, step]
 
 
+XDIST_OPTIONS = ("-n", "--dist")
+"""pytest-xdist's options of the test command: they say where the tests run, not which."""
+
+
+def _selection(args: list[str]) -> list[str]:
+    """A pytest command's arguments without :data:`XDIST_OPTIONS` and their values (pytest-xdist
+    reports no deselected count)."""
+    kept, skip = [], False
+    for word in args:
+        if skip:
+            skip = False
+        elif word in XDIST_OPTIONS:
+            skip = True
+        elif not word.startswith(tuple(o + "=" for o in XDIST_OPTIONS)):
+            kept.append(word)
+    return kept
+
+
 def _pytest(args: list[str], tmp_path) -> subprocess.CompletedProcess:
     """``python -m pytest ARGS`` from the checkout, under ``CI=true``, with Basilisk made unimportable."""
     blocked = tmp_path / "Basilisk"
@@ -59,7 +77,8 @@ def test_main_environment_gets_no_validate_extra_and_deselects_basilisk_even_und
     assert session == ["nox", "-s", "basilisk"]
     assert main_run[:3] == ["python", "-m", "pytest"]
     # The main run's own selection, on the Basilisk tests, with bsk missing and CI=true: nothing runs, nothing fails.
-    done = _pytest([*main_run[3:], "tests/test_basilisk.py"], tmp_path)
+    assert _selection(main_run[3:]) == ["-m", "not basilisk"]
+    done = _pytest([*_selection(main_run[3:]), "tests/test_basilisk.py"], tmp_path)
     assert done.returncode == 5, done.stdout + done.stderr  # pytest's "no tests collected"
     assert re.search(r"\b5 deselected\b", done.stdout), done.stdout
 
