@@ -56,6 +56,30 @@ def pytest_report_header(config):
     return ["installed: " + " ".join(names)]
 
 
+def pytest_configure(config):
+    """On a whole-suite run (no paths given), compile every kernel variant the tests use in one
+    background process as the run starts, one variant after another, each under the compile lock of
+    :func:`sdre_cli.study.kernel.ensure_kernel`.
+
+    The tests would compile them anyway, each variant in the first process that needs it; compiled in
+    one process, a later variant reuses the compiled code of the functions an earlier one shares with it
+    (about 60 s of CPU less on a cold cache), and the compile runs beside the tests that need no
+    kernel. A test that needs a variant still being compiled waits for that one on the lock (the
+    behaviour tests/test_kernel_cache.py checks); on a warm cache the process only loads them.
+    """
+    import subprocess
+
+    if hasattr(config, "workerinput") or config.args_source != pytest.Config.ArgsSource.TESTPATHS:
+        return
+    code = (
+        "from sdre_cli.core.controllers import KERNEL_VARIANTS as K\n"
+        "from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_kernel\n"
+        "for v in K + tuple(LINEAR_PREFIX + k for k in K):\n"
+        "    ensure_kernel((v,))\n"
+    )
+    config.sdre_kernel_compile = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL)
+
+
 def pytest_collection_modifyitems(session, config, items):
     """Start the fresh-compile probe of tests/test_kernel_cache.py now, when that test is to run: it
     compiles the kernel for about 70 s on one core, beside the other tests, instead of after them.
@@ -74,6 +98,10 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 def pytest_unconfigure(config):
+    compiling = getattr(config, "sdre_kernel_compile", None)
+    if compiling is not None and compiling.poll() is None:
+        compiling.kill()
+        compiling.wait()
     started = getattr(config, "sdre_fresh_probe", None)
     if started is not None:
         import shutil
