@@ -61,22 +61,19 @@ def pytest_configure(config):
     background process as the run starts, one variant after another, each under the compile lock of
     :func:`sdre_cli.study.kernel.ensure_kernel`.
 
-    The tests would compile them anyway, each variant in the first process that needs it; compiled in
-    one process, a later variant reuses the compiled code of the functions an earlier one shares with it
-    (about 60 s of CPU less on a cold cache), and the compile runs beside the tests that need no
-    kernel. A test that needs a variant still being compiled waits for that one on the lock (the
-    behaviour tests/test_kernel_cache.py checks); on a warm cache the process only loads them.
+    The tests would compile them anyway, each variant in the first process that needs it. Started
+    first, the compile runs beside the tests that need no kernel, and a test that needs a variant
+    still being compiled waits for that one on the lock (the behaviour tests/test_kernel_cache.py
+    checks) instead of compiling it while the other core idles on the same lock: a fresh clone's
+    `pytest` took 586 s with it and 749 s without. In one process a later variant also reuses what
+    an earlier one compiled (153 s of CPU for the four, against about 166 s in four processes). On a
+    warm cache the process only loads them.
     """
     import subprocess
 
     if hasattr(config, "workerinput") or config.args_source != pytest.Config.ArgsSource.TESTPATHS:
         return
-    code = (
-        "from sdre_cli.core.controllers import KERNEL_VARIANTS as K\n"
-        "from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_kernel\n"
-        "for v in K + tuple(LINEAR_PREFIX + k for k in K):\n"
-        "    ensure_kernel((v,))\n"
-    )
+    code = "from sdre_cli.study.kernel import ensure_kernel as e, known_variants as k\nfor v in k(): e((v,))"
     config.sdre_kernel_compile = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL)
 
 

@@ -39,7 +39,14 @@ LINEAR_PREFIX = "linear-"
 """A variant named ``linear-<kernel variant>`` is the per-run linearisation
 (:func:`sdre_cli.core.linear_jit.linearise_loop`, ``analysis.poles: all``) for that variant's laws."""
 
-__all__ = ["ensure_kernel", "ensure_variant", "compile_estimate_s", "kernel_is_cached", "kernel_variants"]
+__all__ = [
+    "ensure_kernel",
+    "ensure_variant",
+    "compile_estimate_s",
+    "kernel_is_cached",
+    "kernel_variants",
+    "known_variants",
+]
 
 MIN_MEASURED_COMPILE_S = 5.0
 """A shorter "compile" loaded the code another process had just written: it is no estimate."""
@@ -66,11 +73,16 @@ def _marker(variant: str) -> Path:
     return cache_dir() / VARIANT_MARKER.format(variant)
 
 
-def _marked() -> tuple[str, ...]:
+def known_variants() -> tuple[str, ...]:
+    """Every variant :func:`ensure_kernel` can compile: each kernel variant
+    (:data:`~sdre_cli.core.controllers.KERNEL_VARIANTS`), then its linearisation (:data:`LINEAR_PREFIX`)."""
     from sdre_cli.core.controllers import KERNEL_VARIANTS
 
-    known = KERNEL_VARIANTS + tuple(LINEAR_PREFIX + v for v in KERNEL_VARIANTS)
-    return tuple(v for v in known if _marker(v).exists())
+    return KERNEL_VARIANTS + tuple(LINEAR_PREFIX + v for v in KERNEL_VARIANTS)
+
+
+def _marked() -> tuple[str, ...]:
+    return tuple(v for v in known_variants() if _marker(v).exists())
 
 
 def _warm(variant: str) -> None:
