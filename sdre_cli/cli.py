@@ -34,6 +34,7 @@ from sdre_cli.console import (
     preflight_text,
     say,
     summary_text,
+    tables_text,
     worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
@@ -150,7 +151,6 @@ def build_table(
     Stored tables that match the config (same inertia, weights and grid) are reused.
     """
     from sdre_cli.pipeline import build_tables
-    from sdre_cli.storage.tables import content_hash
     from sdre_cli.study.config import load_config
 
     t0 = time.perf_counter()
@@ -160,44 +160,9 @@ def build_table(
     _say_cache_warning()
     tables = build_tables(cfg, out_dir, rebuild=rebuild, say=_say)
     tables_dir = out_dir / "tables"
-    rows = []
-    for case, spec in cfg.scenario_pairs():
-        if (case.name, spec.name) not in tables:
-            continue
-        table = tables[(case.name, spec.name)]
-        digest = content_hash(table)
-        rows.append(
-            [
-                case.name,
-                spec.name,
-                f"{case.q1:g}",
-                f"{case.q2:g}",
-                f"{case.r:g}",
-                str(len(table.gains)),
-                f"{table.p_min_eig.min():.3e}",
-                f"{table.care_residual.max():.1e}",
-                f"{table.closed_loop_max_real.max():.3e}",
-                digest,
-            ]
-        )
-    print(
-        text_table(
-            [
-                "case",
-                "controller",
-                "q1",
-                "q2",
-                "r",
-                "points",
-                "min eig P",
-                "max CARE resid",
-                "max Re(A-BK) [1/s]",
-                "content hash",
-            ],
-            rows,
-        )
-    )
-    _say(f"committed {len(rows)} tables to {tables_dir} in {time.perf_counter() - t0:.2f} s")
+    text, n = tables_text(cfg, tables)
+    print(text)
+    _say(f"committed {n} tables to {tables_dir} in {time.perf_counter() - t0:.2f} s")
 
 
 @app.command("simulate", cls=Command)
@@ -505,6 +470,13 @@ def report(
         show_default="DIR/worstcase when it holds worst cases",
         help="Worst-case directory (`sdre worstcase`) of the study's config: its worst inside the set is shown.",
     ),
+    all_levels: bool = typer.Option(
+        False,
+        "--all-levels",
+        metavar=FLAG,
+        help="Draw the Monte Carlo figures of every level (default: of a (case, controller) with more than 3 "
+        "levels, its deciding ones only).",
+    ),
 ) -> None:
     """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
     from sdre_cli.report import verdict
@@ -513,7 +485,7 @@ def report(
 
     t0 = time.perf_counter()
     with ReportProgress() as progress:
-        path = build_report(study_dir, out, say=_say, progress=progress, worstcase_dir=worstcase)
+        path = build_report(study_dir, out, say=_say, progress=progress, worstcase_dir=worstcase, all_levels=all_levels)
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
     if fail_on_verdict:
         table, _ = verdict.read_csv(path / verdict.FILE)

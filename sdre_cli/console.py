@@ -466,6 +466,26 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+TABLE_HEADERS = ["case", "controller", "q1", "q2", "r", "points", "min eig P", "max CARE resid"]
+TABLE_HEADERS += ["max Re(A-BK) [1/s]", "content hash"]
+
+
+def tables_text(cfg, tables: dict) -> tuple[str, int]:
+    """The table ``sdre build-table`` prints, a row per gain table of ``tables`` (``(case, controller) ->
+    GainTable``) in the config's order: weights, breakpoints, the checks' worst values, its content
+    hash; and the row count."""
+    from sdre_cli.storage.tables import content_hash
+
+    rows = [
+        [case.name, spec.name, f"{case.q1:g}", f"{case.q2:g}", f"{case.r:g}", str(len(t.gains))]
+        + [f"{t.p_min_eig.min():.3e}", f"{t.care_residual.max():.1e}", f"{t.closed_loop_max_real.max():.3e}"]
+        + [content_hash(t)]
+        for case, spec in cfg.scenario_pairs()
+        if (t := tables.get((case.name, spec.name))) is not None
+    ]
+    return text_table(TABLE_HEADERS, rows), len(rows)
+
+
 def summary_text(summary, verdict) -> str:
     """The console summary of ``sdre montecarlo``: per scenario its percentiles (``summary``, of
     :func:`~sdre_cli.study.summary.scenario_summary`) and its verdict (``verdict``, of

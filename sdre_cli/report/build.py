@@ -58,8 +58,8 @@ from sdre_cli.storage.directory import (
 )
 from sdre_cli.storage.parquet import write_parquet
 from sdre_cli.storage.results import check_runs_file, kept_runs
-from sdre_cli.study.config import Requirements
-from sdre_cli.study.summary import PASS_FRACTION, failed_runs, scenario_summary
+from sdre_cli.study.config import Requirements, config_levels
+from sdre_cli.study.summary import PASS_FRACTION, failed_runs, scenario_summary, sweep_table
 from sdre_cli.study.verdict import verdict_table
 
 
@@ -69,10 +69,15 @@ def build_report(
     say: Callable[[str], None] = print,
     progress: Stage | None = None,
     worstcase_dir: Path | None = None,
+    all_levels: bool = False,
 ) -> Path:
     """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``), with the worst
     cases of ``worstcase_dir`` (default ``study_dir/worstcase`` when it holds some;
     :mod:`sdre_cli.report.worstcase`).
+
+    A (case, controller) with more than :data:`~sdre_cli.report.montecarlo.FEW_LEVELS` levels gets the
+    Monte Carlo figures of its deciding levels only (:func:`~sdre_cli.report.montecarlo.deciding_levels`),
+    every level's with ``all_levels``.
 
     ``progress(stage, done, total)`` is called at each stage (once the study is read and checked,
     then each group of figures as they are written, the tables and pages, the commit) with the PNG
@@ -124,7 +129,7 @@ def build_report(
             # Only now, the study and the report directory accepted: a refusal is the one line printed.
             progress("read and checked the study", 0, 0)
             try:
-                figures = render(staging, study_dir, checked, req, names, say, progress, worst)
+                figures = render(staging, study_dir, checked, req, names, say, progress, worst, all_levels=all_levels)
                 progress("commit", figures.done, figures.total)
                 new = sorted(p.name for p in staging.iterdir())
                 commit_entries(
@@ -150,11 +155,13 @@ def render(
     progress: Stage | None = None,
     worst: W.WorstCases | None = None,
     workers: Workers | None = None,
+    all_levels: bool = False,
 ) -> Counter:
     """Write every file of the report into ``out``, the page's sections in order; return its figure count.
     ``worst``: the study's worst cases (:func:`sdre_cli.report.worstcase.load`), shown in the verdict and
     the sweep figure. ``workers``: the worker pool the figures, the sensitivity and the margins share
-    (:class:`~sdre_cli.report.jobs.Workers`; by default one of the render's own).
+    (:class:`~sdre_cli.report.jobs.Workers`; by default one of the render's own). ``all_levels``: the
+    Monte Carlo figures of every level, not only the deciding ones of a many-level (case, controller).
 
     Failed runs and runs whose trajectories are missing are listed in the report and noted on their
     figures, never dropped silently; so are runs without a row in ``runs.parquet`` (counted as missing
@@ -163,12 +170,17 @@ def render(
     """
     if workers is None:
         with Workers() as own:
-            return render(out, study_dir, study, req, names, say, progress, worst, own)
+            return render(out, study_dir, study, req, names, say, progress, worst, own, all_levels)
     runs, meta, config, present = study.runs, study.meta, study.config, study.present
     kept = kept_runs(meta)
     comparison = Comparison(runs, config, names)
     gaps = honesty.missing_runs(runs, present, study.index, kept)
-    jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
+    sweep = Sweep.of(runs, config, req, names)
+    # The levels judged by the sweep's (and the verdict's) rule; a sweep's table is that already.
+    levels = sweep.table if sweep is not None else sweep_table(runs, req, config_levels(config))
+    deciding = {} if all_levels else montecarlo.deciding_levels(levels)
+    skip = {(*pair, lv) for pair, d in deciding.items() for lv in d.skipped}
+    jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases, skip)
     if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
         workers.start()
     sensitivity = S.start(runs, config, workers)  # on the workers, in the background
@@ -176,7 +188,6 @@ def render(
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
     t1 = table1.table1(runs, summary, config, req.torque_limit_Nm)
-    sweep = Sweep.of(runs, config, req, names)
     counter = Counter(progress or no_progress)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
@@ -217,6 +228,8 @@ def render(
     comparison.render(out)
     counter.wrote("distribution figure", comparison.n_refinement_figures)
     say(f"rendered {2 * len(nominal_figs)} nominal-run and {2 * len(mc_figs)} Monte Carlo figures")
+    if skip:
+        say(f"{len(skip)} scenario(s) besides the deciding levels have no Monte Carlo figures (see --all-levels)")
     if comparison.cases:
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
@@ -251,7 +264,7 @@ def render(
         comparison.section(),
         sweep.section() if sweep is not None else None,
         nominal.section(nominal_figs, names, nominal.steady_table(runs, steady, config)),
-        montecarlo.figures_section(mc_figs, names),
+        montecarlo.figures_section(mc_figs, names, deciding, sweep is not None),
         *montecarlo.statistics_sections(summary, montecarlo.off_grid_table(runs)),
         S.section(sens, sens_figs, names, sens_note),
         M.section(margins, margins_note, names),

@@ -5,7 +5,7 @@ it draws (memory stays bounded); and the count of figures written, told to the p
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -72,9 +72,12 @@ def plan(
     gaps: dict,
     names: Names,
     compared: dict[str, list[str]],
+    skip: Collection[tuple[str, str, str]] = (),
 ) -> list[dict]:
-    """Every render job: the nominal runs, the scenarios' Monte Carlo runs, the overlays of the
-    ``compared`` cases (case -> its controllers)."""
+    """Every render job: the nominal runs, the Monte Carlo runs of the scenarios of ``present`` but
+    those of ``skip`` ((case, controller, level); the levels a many-level study does not draw,
+    :func:`sdre_cli.report.montecarlo.deciding_levels`), the overlays of the ``compared`` cases
+    (case -> its controllers)."""
     # The columns the jobs' notes and settling times read: each scenario's rows are copied, not all of them.
     runs = runs[[c for c in PLANNED if c in runs.columns]]
     pairs = distinct(runs, ["case", "controller"])
@@ -98,6 +101,8 @@ def plan(
             }
         )
     for case, ctrl, level in present:
+        if (case, ctrl, level) in skip:
+            continue
         tag = names.tag(case, ctrl)
         jobs.append(
             {

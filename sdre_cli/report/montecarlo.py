@@ -1,14 +1,23 @@
 """The Monte Carlo sections: paper Figs. 9-10 per scenario, the distributions of the per-run
-metrics, the statistics per scenario and the runs that left the gain table's grid."""
+metrics, the statistics per scenario and the runs that left the gain table's grid.
+
+A (case, controller) with more than :data:`FEW_LEVELS` levels (a robustness sweep) gets Figs. 9-10
+only for its deciding levels (:func:`deciding_levels`): the levels between them look much alike and
+the sweep's figure and table summarise them; the section names the levels left out and how to draw
+them (``sdre report --all-levels``).
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import pandas as pd
 
 from sdre_cli.report.names import Names
-from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
+from sdre_cli.report.page import Figure, Files, Items, Section, Table, Text, anchor
 from sdre_cli.report.text import percent
 from sdre_cli.storage.consistency import run_ranges
+from sdre_cli.study.summary import largest_passing_level
 
 STATISTICS_TEXT = (
     "Percentiles over the runs with status ok; a run that never settles counts as an infinite settling time. "
@@ -33,6 +42,79 @@ def scenario_note(
     if (case, controller, level) in gaps:
         notes.append(f"trajectories missing for runs {run_ranges(gaps[(case, controller, level)])}")
     return "; ".join(notes) or None
+
+
+FEW_LEVELS = 3
+"""Most levels of a (case, controller) whose Monte Carlo figures are all drawn (paper.yaml has 2, a
+sweep 11): more, and only its deciding levels are (:func:`deciding_levels`)."""
+
+
+@dataclass(frozen=True)
+class Deciding:
+    """The levels of a (case, controller) with more than :data:`FEW_LEVELS` levels whose Monte Carlo
+    figures are drawn: the widest (largest ``percent``) that passes, the narrowest that fails (None when
+    there is none) and the widest of all; ``skipped``, the others, in sweep order."""
+
+    passing: str | None
+    failing: str | None
+    widest: str
+    skipped: tuple[str, ...]
+
+
+def deciding_levels(table: pd.DataFrame) -> dict[tuple[str, str], Deciding]:
+    """The deciding levels of each (case, controller) of ``table`` that has more than :data:`FEW_LEVELS`.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A :func:`~sdre_cli.study.summary.sweep_table` of the study's levels: its ``passes`` is the rule
+        of the sweep and of the verdict's 'all requirements' row (Wilson lower bound >= 0.95).
+
+    Returns
+    -------
+    dict
+        ``(case, controller) -> Deciding``; a pair with at most :data:`FEW_LEVELS` levels is absent
+        (every level of it is drawn).
+    """
+    passing = largest_passing_level(table)
+    out = {}
+    for pair, g in table.groupby(["case", "controller"], sort=False):
+        if len(g) <= FEW_LEVELS:
+            continue
+        failing = g[~g["passes"]]
+        narrowest = None if failing.empty else str(failing.loc[failing["percent"].idxmin(), "level"])
+        widest = str(g.loc[g["percent"].idxmax(), "level"])
+        shown = {passing[pair], narrowest, widest}
+        skipped = tuple(str(lv) for lv in g["level"] if lv not in shown)
+        out[pair] = Deciding(passing[pair], narrowest, widest, skipped)
+    return out
+
+
+def skipped_lines(deciding: dict[tuple[str, str], Deciding], names: Names, sweep: bool = True) -> list[str]:
+    """One sentence per (case, controller) with levels left out: which, why, and how to draw them
+    (``sweep``: whether the page has the sweep's section, which summarises them)."""
+    lines = []
+    for pair, d in deciding.items():
+        if not d.skipped:
+            continue
+        roles: dict[str, list[str]] = {}
+        if d.passing is not None:
+            roles[d.passing] = ["the widest that passes"]
+        if d.failing is not None:
+            roles.setdefault(d.failing, []).append("the narrowest that fails")
+        roles.setdefault(d.widest, []).append("the widest of all")
+        if d.passing is None or d.failing is None:
+            roles[next(iter(roles))][-1] += ": no level passes" if d.passing is None else ": every level passes"
+        drawn = [f"{lv} ({', '.join(r)})" for lv, r in roles.items()]
+        drawn_text = drawn[0] if len(drawn) == 1 else ", ".join(drawn[:-1]) + " and " + drawn[-1]
+        where = "the sweep's figure and table and the verdict" if sweep else "the verdict and the statistics"
+        lines.append(
+            f"{names.label(*pair)}: {len(d.skipped)} of its {len(d.skipped) + len(roles)} levels have no Monte "
+            f"Carlo figures ({', '.join(d.skipped)}): with more than {FEW_LEVELS} levels only the deciding ones "
+            f"get them, here {drawn_text}; {where} give every level, and `sdre report STUDY --all-levels` "
+            "draws every level's figures."
+        )
+    return lines
 
 
 def off_grid_table(runs: pd.DataFrame) -> pd.DataFrame | None:
@@ -81,9 +163,15 @@ def summary_display(summary: pd.DataFrame) -> pd.DataFrame:
     return d
 
 
-def figures_section(figs: list[tuple[str, str, str, str, str, str]], names: Names) -> Section:
+def figures_section(
+    figs: list[tuple[str, str, str, str, str, str]],
+    names: Names,
+    deciding: dict[tuple[str, str], Deciding] | None = None,
+    sweep: bool = True,
+) -> Section:
     """Paper Figs. 9-10: a subsection per scenario (``figs``: ``(case, controller, title, level,
-    attitude file, torque file)``)."""
+    attitude file, torque file)``), after a sentence per (case, controller) naming its levels left
+    without figures (``deciding``: :func:`deciding_levels`; ``sweep``: the page has the sweep's section)."""
     subs = [
         Section(
             anchor("mc", names.tag(case, ctrl), level),
@@ -95,7 +183,10 @@ def figures_section(figs: list[tuple[str, str, str, str, str, str]], names: Name
         )
         for case, ctrl, title, level, a, b in figs
     ]
-    return Section("montecarlo", "Monte Carlo runs (paper Figs. 9-10, every case)", [], subs)
+    skipped = skipped_lines(deciding or {}, names, sweep)
+    return Section(
+        "montecarlo", "Monte Carlo runs (paper Figs. 9-10, every case)", [Items(skipped)] if skipped else [], subs
+    )
 
 
 def statistics_sections(summary: pd.DataFrame, off_grid: pd.DataFrame | None) -> list[Section]:
