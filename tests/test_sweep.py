@@ -500,3 +500,130 @@ def test_steady_state_pointing_under_gravity_gradient_is_reported(tmp_path):
         section = md.split("## Steady-state pointing under gravity gradient")[1]
         row = next(ln for ln in section.splitlines() if ln.startswith(f"| {case} |"))
         assert f"{expected:.4g}" in row, (row, expected)
+
+
+# ---------------------------------------------------------------- a many-level sweep: figures at its deciding levels
+
+FIVE = [0, 10, 20, 30, 40]
+SETTLE_MAX_S = 97.0  # case 1 settles in 95 s at 0 %; from 20 % some runs take 100 s: later levels fail
+
+
+@pytest.fixture(scope="module")
+def five_level_study(tmp_path_factory):
+    """Case 1 under a 5-level sweep, 80 perturbed runs per level (enough to pass: 73 are needed), two
+    trajectories kept per level (cheap figures)."""
+    from sdre_cli.pipeline import run_study
+
+    d = _sweep_cfg({"mode": "principal", "percent": FIVE, "axis_angle_deg_per_percent": 0.5})
+    d["name"] = "fivesweep"
+    d["cases"] = d["cases"][:1]
+    d["simulation"].update(horizon_s=400.0, output_step_s=5.0)
+    d["montecarlo"].update(runs=80, trajectories=2)
+    d["requirements"].update(torque_limit_Nm=0.1, settling_time_max_s=SETTLE_MAX_S)
+    out = tmp_path_factory.mktemp("five") / "fivesweep"
+    run_study(parse_config(d, "fivesweep.yaml"), out, jobs=1, say=lambda m: None)
+    return out
+
+
+def _expected_figure_levels(study) -> tuple[list[str], list[str]]:
+    """The levels whose Monte Carlo figures the report draws, and the others, recomputed here from
+    ``runs.parquet``: a level passes when the Wilson lower bound (z = 1.96) of its perturbed runs
+    meeting every requirement is at least 0.95; drawn are the widest passing, the narrowest failing
+    and the widest level."""
+    runs = pd.read_parquet(study / "runs.parquet")
+    z = 1.96
+    passes = {}
+    for p in FIVE:
+        g = runs[(runs["level"] == f"{p}pct") & (runs["run"] >= 1)]
+        ok = (g["status"] == "ok") & (g["max_torque_Nm"] <= 0.1) & (g["settling_time_s"] <= SETTLE_MAX_S)
+        n, f = len(g), ok.mean()
+        low = (f + z * z / (2 * n) - z * math.sqrt(f * (1 - f) / n + z * z / (4 * n * n))) / (1 + z * z / n)
+        passes[p] = low >= 0.95
+    passing, failing = [p for p in FIVE if passes[p]], [p for p in FIVE if not passes[p]]
+    # The fixture is meant to have both, and levels between them (else it tests less than it claims).
+    assert passing and failing, passes
+    drawn = {max(passing), min(failing), max(FIVE)}
+    return [f"{p}pct" for p in FIVE if p in drawn], [f"{p}pct" for p in FIVE if p not in drawn]
+
+
+def _mc_levels(report) -> set[str]:
+    files = {p.name for p in report.glob("fig_mc_*.png")}
+    levels = {n.removeprefix("fig_mc_attitude_case1_").removesuffix(".png") for n in files if "attitude" in n}
+    assert files == {f"fig_mc_{k}_case1_{lv}.png" for lv in levels for k in ("attitude", "torque")}
+    return levels
+
+
+def test_many_level_report_draws_the_deciding_levels_and_names_the_others(five_level_study, tmp_path):
+    from sdre_cli.report import verdict as V
+    from sdre_cli.report.build import build_report
+
+    drawn, skipped = _expected_figure_levels(five_level_study)
+    assert skipped  # 5 levels, at most 3 drawn
+    lines = []
+    out = build_report(five_level_study, tmp_path / "rep", say=lines.append)
+    assert _mc_levels(out) == set(drawn)
+    # The written tables judge each level as the recomputation does (the same rule, three places).
+    sweep = pd.read_csv(out / "sweep.csv")
+    table, _ = V.read_csv(out / V.FILE)
+    every = table[table["requirement"] == V.ALL]
+    assert list(every["verdict"] == V.PASS) == list(sweep["passes"])
+    widest_pass = sweep.loc[sweep["passes"], "percent"].max()
+    narrowest_fail = sweep.loc[~sweep["passes"], "percent"].min()
+    assert {f"{widest_pass:g}pct", f"{narrowest_fail:g}pct", "40pct"} == set(drawn)
+    # The page: a subsection per drawn level only, and one sentence naming the others, why and how.
+    md = (out / "summary.md").read_text()
+    section = md.split("## Monte Carlo runs")[1].split("\n## ")[0]
+    assert [ln.removeprefix("### case1, ") for ln in section.splitlines() if ln.startswith("### ")] == drawn
+    (sentence,) = [ln for ln in section.splitlines() if ln.startswith("- case1:")]
+    assert f"{len(skipped)} of its 5 levels have no Monte Carlo figures ({', '.join(skipped)})" in sentence
+    assert "--all-levels" in sentence and "only the deciding ones" in sentence
+    assert f"{widest_pass:g}pct (the widest that passes)" in sentence
+    assert f"{narrowest_fail:g}pct (the narrowest that fails)" in sentence
+    page = (out / "index.html").read_text()
+    assert f"have no Monte Carlo figures ({', '.join(skipped)})" in page
+    assert any(f"{len(skipped)} scenario(s) besides the deciding levels" in ln for ln in lines)
+
+
+def test_all_levels_plans_every_level(five_level_study, tmp_path, monkeypatch):
+    """``--all-levels`` reaches the render, whose figure plan then has every level (a second render of the
+    study would cost ~20 s of CPU, mostly the figures every report draws; the one above renders what is
+    planned)."""
+    from typer.testing import CliRunner
+
+    from sdre_cli.cli import app
+    from sdre_cli.report import build
+    from sdre_cli.report.checks import check_study
+    from sdre_cli.report.names import Names
+
+    study = check_study(five_level_study)
+    names, req = Names(study.runs, study.config), Requirements(**study.config["requirements"])
+    drawn, _ = _expected_figure_levels(five_level_study)
+    for all_levels, levels in ((True, [f"{p}pct" for p in FIVE]), (False, drawn)):
+        jobs, deciding = build.figure_jobs(study, req, names, None, {}, {}, all_levels)
+        mc = [j for j in jobs if j["kind"] == "montecarlo"]
+        assert [j["level"] for j in mc] == levels
+        assert [f for j in mc for f in j["files"]] == [
+            f"fig_mc_{k}_case1_{lv}.png" for lv in levels for k in ("attitude", "torque")
+        ]
+        assert (deciding == {}) == all_levels
+    seen = []
+    monkeypatch.setattr(build, "build_report", lambda *a, **k: seen.append(k["all_levels"]) or tmp_path)
+    for flag in ([], ["--all-levels"]):
+        r = CliRunner().invoke(app, ["report", str(five_level_study), *flag])
+        assert r.exit_code == 0, r.output
+    assert seen == [False, True]
+
+
+def test_few_levels_draw_every_level():
+    """A (case, controller) with at most 3 levels keeps every level's figures (paper.yaml: 2)."""
+    from sdre_cli.report.montecarlo import FEW_LEVELS, Deciding, deciding_levels
+
+    runs = pd.concat([_runs("a", f"{p}pct", 10 * k) for k, p in enumerate((0, 5, 10))], ignore_index=True)
+    levels = [{"name": f"{p}pct", "percent": p} for p in (0, 5, 10)]
+    assert FEW_LEVELS == 3 and deciding_levels(sweep_table(runs, Requirements(), levels)) == {}
+    # A fourth level: the deciding ones only. 0 % and 15 % pass (no failure), 5 % and 10 % fail (10 and
+    # 20 of 200): 15 % is the widest passing and the widest, 5 % the narrowest failing.
+    runs = pd.concat([runs, _runs("a", "15pct", 0)], ignore_index=True)
+    d = deciding_levels(sweep_table(runs, Requirements(), [*levels, {"name": "15pct", "percent": 15}]))
+    expected = Deciding(passing="15pct", failing="5pct", widest="15pct", skipped=("0pct", "10pct"))
+    assert d == {("a", "sdre-table"): expected}

@@ -145,6 +145,26 @@ def build_report(
     return out_dir
 
 
+def figure_jobs(
+    study: CheckedStudy,
+    req: Requirements,
+    names: Names,
+    kept: int | None,
+    gaps: dict,
+    compared: dict[str, list[str]],
+    all_levels: bool = False,
+) -> tuple[list[dict], dict[tuple[str, str], montecarlo.Deciding]]:
+    """The render jobs of the figures (:func:`~sdre_cli.report.jobs.plan`; ``kept``, ``gaps``, ``compared``
+    as it takes them) and the deciding levels of each (case, controller) with more than
+    :data:`~sdre_cli.report.montecarlo.FEW_LEVELS` levels, the only ones whose Monte Carlo figures are
+    drawn (none with ``all_levels``: every level's are)."""
+    # Levels judged by the sweep's rule (the verdict's too), for a study of explicit levels as well.
+    levels = sweep_table(study.runs, req, config_levels(study.config))
+    deciding = {} if all_levels else montecarlo.deciding_levels(levels)
+    skip = {(*pair, lv) for pair, d in deciding.items() for lv in d.skipped}
+    return plan(study.runs, study.present, study.index, kept, gaps, names, compared, skip), deciding
+
+
 def render(
     out: Path,
     study_dir: Path,
@@ -175,12 +195,7 @@ def render(
     kept = kept_runs(meta)
     comparison = Comparison(runs, config, names)
     gaps = honesty.missing_runs(runs, present, study.index, kept)
-    sweep = Sweep.of(runs, config, req, names)
-    # The levels judged by the sweep's (and the verdict's) rule; a sweep's table is that already.
-    levels = sweep.table if sweep is not None else sweep_table(runs, req, config_levels(config))
-    deciding = {} if all_levels else montecarlo.deciding_levels(levels)
-    skip = {(*pair, lv) for pair, d in deciding.items() for lv in d.skipped}
-    jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases, skip)
+    jobs, deciding = figure_jobs(study, req, names, kept, gaps, comparison.cases, all_levels)
     if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
         workers.start()
     sensitivity = S.start(runs, config, workers)  # on the workers, in the background
@@ -188,6 +203,7 @@ def render(
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
     t1 = table1.table1(runs, summary, config, req.torque_limit_Nm)
+    sweep = Sweep.of(runs, config, req, names)
     counter = Counter(progress or no_progress)
     if sweep is not None:
         t1[T1_COLUMN] = sweep.table1_column(t1)
@@ -228,8 +244,8 @@ def render(
     comparison.render(out)
     counter.wrote("distribution figure", comparison.n_refinement_figures)
     say(f"rendered {2 * len(nominal_figs)} nominal-run and {2 * len(mc_figs)} Monte Carlo figures")
-    if skip:
-        say(f"{len(skip)} scenario(s) besides the deciding levels have no Monte Carlo figures (see --all-levels)")
+    if skipped := sum(len(d.skipped) for d in deciding.values()):
+        say(f"{skipped} scenario(s) besides the deciding levels have no Monte Carlo figures (see --all-levels)")
     if comparison.cases:
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
