@@ -1,3 +1,4 @@
+import os
 import sys
 from pathlib import Path
 
@@ -70,8 +71,23 @@ def pytest_configure(config):
     warm cache the process only loads them.
     """
     import subprocess
+    import tempfile
 
     if hasattr(config, "workerinput") or config.args_source != pytest.Config.ArgsSource.TESTPATHS:
+        return
+    from test_kernel_cache import PROBE_ENV, cold_here, start_fresh_probe
+
+    from sdre_cli.core.controllers import KERNEL_VARIANTS
+    from sdre_cli.study.kernel import known_variants
+
+    if cold_here():
+        # Both probes of tests/test_kernel_cache.py start now on this machine's empty cache; the one
+        # that compiles the kernel is the one every test needs, and the first goes on with the other
+        # variants: it is the background compile, and the kernel is not compiled twice.
+        work = Path(tempfile.mkdtemp(prefix="sdre-kernel-probe-"))
+        procs = start_fresh_probe(work, tuple(v for v in known_variants() if v not in KERNEL_VARIANTS))
+        config.sdre_kernel_compile, config.sdre_fresh_probe = procs[0], (work, procs)
+        os.environ[PROBE_ENV] = str(work)  # for the pytest-xdist worker that runs the test
         return
     code = "from sdre_cli.study.kernel import ensure_kernel as e, known_variants as k\nfor v in k(): e((v,))"
     config.sdre_kernel_compile = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL)
@@ -79,13 +95,15 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(session, config, items):
     """Start the fresh-compile probe of tests/test_kernel_cache.py now, when that test is to run: it
-    compiles the kernel for about 70 s on one core, beside the other tests, instead of after them.
+    compiles the kernel for about 70 s on one core, beside the other tests, instead of after them
+    (on a cold cache pytest_configure has started it already).
 
     Not in a pytest-xdist worker: every worker collects every test, and only one of them runs this
-    one, so there the test starts the probe itself (while the other worker goes on)."""
+    one, so there the test starts the probe itself (while the other worker goes on), unless the
+    controller started it on a cold cache."""
     import tempfile
 
-    if hasattr(config, "workerinput"):
+    if hasattr(config, "workerinput") or hasattr(config, "sdre_fresh_probe"):
         return
     if any(item.nodeid.startswith("tests/test_kernel_cache.py") for item in items):
         from test_kernel_cache import start_fresh_probe
@@ -101,11 +119,11 @@ def pytest_unconfigure(config):
         compiling.wait()
     started = getattr(config, "sdre_fresh_probe", None)
     if started is not None:
-        import shutil
-
         work, procs = started
         for proc in procs:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+        import shutil
+
         shutil.rmtree(work, ignore_errors=True)

@@ -10,11 +10,17 @@ they compile beside the other tests; the test waits for them. Each then runs the
 loops and saves every output array; the arrays must match bit for bit (a fastmath or a
 CPU-dependent code path would show up here as last-bit differences), and match the same runs in
 this process.
+
+The empty cache is this machine's own when it lacks the kernel (a fresh clone's first suite run,
+as in CI): the probes' compile is then the one every other test needs, and a whole-suite run
+(conftest) makes the first probe its background compile, which goes on with the other variants,
+instead of compiling the kernel twice. Otherwise it is an empty directory of the test's own.
 """
 
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +35,15 @@ from sdre_cli.core.controllers import KERNEL_VARIANTS
 from sdre_cli.study.kernel import ensure_kernel
 from tests_kernel_runs import runs
 
-print("compiled" if ensure_kernel(KERNEL_VARIANTS) is not None else "loaded", flush=True)
-np.savez(sys.argv[1], **runs())
+try:
+    print("compiled" if ensure_kernel(KERNEL_VARIANTS) is not None else "loaded", flush=True)
+    np.savez(sys.argv[1], **runs())
+except BaseException:
+    print("failed", flush=True)
+    raise
+print("probed", flush=True)
+for variant in sys.argv[2:]:  # the suite's background compile goes on with the other variants
+    ensure_kernel((variant,))
 """
 
 RUNS = '''
@@ -74,28 +87,61 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a).view(np.uint8)
 
 
-def _probe(work: Path, k: int) -> tuple[list[str], dict, Path]:
+PROBE_ENV = "SDRE_TEST_KERNEL_PROBE"
+"""The directory of the probes a whole-suite run's controller started (conftest), for the worker that runs the test."""
+
+
+def cold_here() -> bool:
+    """Whether this machine's own cache lacks the kernel's variants (then the probes compile there)."""
+    from sdre_cli.core.controllers import KERNEL_VARIANTS
+    from sdre_cli.study.kernel import kernel_is_cached
+
+    return not kernel_is_cached(KERNEL_VARIANTS)
+
+
+def start_probe(work: Path, k: int, cache: Path, then: tuple[str, ...] = ()) -> subprocess.Popen:
+    """Start probe ``k`` on the cache directory ``cache``; it compiles the variants ``then`` after its runs."""
+    if not (work / "probe.py").exists():
+        (work / "tests_kernel_runs.py").write_text(RUNS % str(ROOT))
+        (work / "probe.py").write_text(SCRIPT)
     env = {
         **os.environ,
-        "NUMBA_CACHE_DIR": str(work / "numba-cache"),
+        "NUMBA_CACHE_DIR": str(cache),
         "PYTHONPATH": os.pathsep.join([str(ROOT), str(work)]),
         "NUMBA_DEBUG_CACHE": "1",
     }
-    return [sys.executable, str(work / "probe.py"), str(work / f"run{k}.npz")], env, work / f"run{k}.npz"
+    cmd = [sys.executable, str(work / "probe.py"), str(work / f"run{k}.npz"), *then]
+    # The cache log is long: into files, so that a full pipe never stalls a probe nobody reads yet.
+    with open(work / f"out{k}.txt", "w") as out, open(work / f"err{k}.txt", "w") as err:
+        return subprocess.Popen(cmd, cwd=work, env=env, stdout=out, stderr=err, text=True)
 
 
-def start_fresh_probe(work: Path) -> list[subprocess.Popen]:
-    """Start both probes at once on the empty cache ``work/numba-cache``."""
-    (work / "tests_kernel_runs.py").write_text(RUNS % str(ROOT))
-    (work / "probe.py").write_text(SCRIPT)
-    (work / "numba-cache").mkdir()
-    procs = []
-    for k in range(2):
-        cmd, env, _ = _probe(work, k)
-        # The cache log is long: into files, so that a full pipe never stalls a probe nobody reads yet.
-        with open(work / f"out{k}.txt", "w") as out, open(work / f"err{k}.txt", "w") as err:
-            procs.append(subprocess.Popen(cmd, cwd=work, env=env, stdout=out, stderr=err, text=True))
-    return procs
+def probe_cache(work: Path) -> Path:
+    """The empty cache the probes share: this machine's own when it lacks the kernel, else ``work/numba-cache``."""
+    from sdre_cli.core import cache_dir
+
+    if cold_here():
+        return cache_dir()
+    (work / "numba-cache").mkdir(exist_ok=True)
+    return work / "numba-cache"
+
+
+def start_fresh_probe(work: Path, then: tuple[str, ...] = ()) -> list[subprocess.Popen]:
+    """Start both probes at once on an empty cache (:func:`probe_cache`); the first one compiles the
+    variants ``then`` after its runs (the suite's background compile, conftest)."""
+    cache = probe_cache(work)
+    return [start_probe(work, 0, cache, then), start_probe(work, 1, cache)]
+
+
+def _wait_probed(out: Path, proc: subprocess.Popen | None) -> str:
+    """Wait until a probe has saved its runs (or failed, or ended); its output. ``proc`` None: a probe
+    started by another process (the suite's controller, under pytest-xdist), known by its files only."""
+    deadline = time.monotonic() + 900
+    while time.monotonic() < deadline and (proc is None or proc.poll() is None):
+        if {"probed", "failed"} & set(out.read_text().splitlines()):
+            break
+        time.sleep(0.2)
+    return out.read_text()
 
 
 def _saved_kernels(log: str) -> int:
@@ -105,14 +151,18 @@ def _saved_kernels(log: str) -> int:
 
 def test_fresh_compile_and_cache_give_the_same_bits(request, tmp_path):
     started = getattr(request.config, "sdre_fresh_probe", None)
+    if started is None and os.environ.get(PROBE_ENV):  # started by the suite's controller (pytest-xdist)
+        started = (Path(os.environ[PROBE_ENV]), [None, None])
     if started is None:  # not started by conftest (run on its own, say): start them now
         started = (tmp_path, start_fresh_probe(tmp_path))
     work, procs = started
     outcome = []
     for k, proc in enumerate(procs):
-        proc.wait(timeout=900)
-        out, err = (work / f"out{k}.txt").read_text(), (work / f"err{k}.txt").read_text()
-        assert proc.returncode == 0, err
+        out = _wait_probed(work / f"out{k}.txt", proc)
+        if proc is not None and len(proc.args) == 3:  # a probe only (not also the background compile): its end
+            proc.wait(timeout=120)
+            assert proc.returncode == 0, (work / f"err{k}.txt").read_text()
+        assert "probed" in out.splitlines(), (work / f"err{k}.txt").read_text()
         said = [line for line in out.splitlines() if line in ("compiled", "loaded")]
         outcome.append((said[0], _saved_kernels(out), dict(np.load(work / f"run{k}.npz"))))
     # Exactly one of the two compiled the kernel and saved it; the other saved none: it loaded.
