@@ -72,6 +72,17 @@ def reported(reported_template, tmp_path):
     return out
 
 
+@pytest.fixture
+def render_here(monkeypatch):
+    """Render reports in this process, not on a pool of worker processes: what these tests check (the
+    report's staging, its marker, its commit, the study's lock) is done by this process either way,
+    and the template's report (``reported_template``) is still drawn on the pool. Each pool costs two
+    interpreters importing the report stack, about 5 s of CPU per render."""
+    import sdre_cli.report.jobs as jobs
+
+    monkeypatch.setattr(jobs, "usable_cores", lambda: 1)
+
+
 def _tree(path: Path) -> dict:
     """Every file under ``path`` with its bytes."""
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
@@ -134,6 +145,7 @@ def test_report_out_with_user_files_is_refused_and_untouched(study, tmp_path):
     assert (study / "runs.parquet").is_file()
 
 
+@pytest.mark.usefixtures("render_here")
 def test_rerender_replaces_only_the_reports_own_files(reported):
     study, rep = reported, reported / "report"
     (rep / "my_notes.txt").write_text("keep me")
@@ -148,6 +160,7 @@ def test_rerender_replaces_only_the_reports_own_files(reported):
     assert (rep / "index.html").is_file()
 
 
+@pytest.mark.usefixtures("render_here")
 def test_report_into_an_empty_directory_and_a_new_one(study, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -247,6 +260,7 @@ def test_build_table_refuses_to_mix_tables_into_a_result(study):
 # ---------------------------------------------------------------- 4. one writer per directory
 
 
+@pytest.mark.usefixtures("render_here")
 def test_second_writer_is_refused_naming_the_holder(study):
     with DirectoryLock(study, exclusive=True, what="x"):
         with pytest.raises(StorageError, match=f"in use by sdre process {os.getpid()}"):
@@ -403,6 +417,7 @@ def test_regress_update_onto_read_only_golden_is_one_line(study, monkeypatch):
 # ---------------------------------------------------------------- 8. staging of killed processes
 
 
+@pytest.mark.usefixtures("render_here")
 def test_killed_reports_staging_is_cleaned_by_the_next_report(study):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
