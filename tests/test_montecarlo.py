@@ -307,7 +307,8 @@ def test_existing_result_refused_by_cli_in_one_line(tmp_path):
     p.write_text(yaml.safe_dump(small_config(runs=1)))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(p), "--out", str(out), "--jobs", "2"]
-    assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
+    # The existing result, written on one process (two loky workers would only cost their start-up).
+    assert subprocess.run([*cmd[:-1], "1"], capture_output=True, text=True).returncode == 0
     before = (out / "runs.parquet").read_bytes()
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 2
