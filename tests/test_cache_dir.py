@@ -133,3 +133,29 @@ def test_the_cache_key_covers_numba_llvmlite_and_python(monkeypatch):
         monkeypatch.undo()
     core._source_digest.cache_clear()
     assert core._cache_dir() == base
+
+
+def test_the_cache_key_is_per_checkout_as_numbas_own_files_are(tmp_path):
+    """Numba files a source file's compiled code under the file's directory and keeps it only while
+    the file's modification time and size are those it was compiled from: a copy of the core
+    elsewhere, or a file of it with another stamp, needs a compile of its own, so it must not find
+    this checkout's compiled-variant markers (its processes would skip the compile lock)."""
+    from sdre_cli import core
+
+    here = Path(core.__file__).parent
+    a, b = tmp_path / "a" / "core", tmp_path / "b" / "core"
+    for d in (a, b):
+        shutil.copytree(here, d, copy_function=shutil.copy2, ignore=shutil.ignore_patterns("__pycache__"))
+    key = core._source_digest
+    assert key(a) == key(a) and len({key(here), key(a), key(b)}) == 3  # same files, three directories
+    before = key(a)
+    key.cache_clear()
+    assert key(a) == before  # nothing changed: the same key
+    engine = a / "engine.py"
+    st = engine.stat()
+    os.utime(engine, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))  # the same bytes, a new stamp
+    key.cache_clear()
+    assert key(a) != before
+    os.utime(engine, ns=(st.st_atime_ns, st.st_mtime_ns))
+    key.cache_clear()
+    assert key(a) == before

@@ -6,8 +6,9 @@ caches the compiled code, at import.
 Numba caches compiled kernels on disk, but it invalidates a cached function
 only when its *own* source file changes, not when a callee in another file
 does. The cache therefore lives in a directory keyed by a hash of the whole
-core's source and of the numba, llvmlite and Python versions, so an edit
-anywhere in the core (or another toolchain) never runs a stale kernel.
+core's source (with its directory and its files' stamps, as numba keys its own
+files) and of the numba, llvmlite and Python versions, so an edit anywhere in the
+core (or another toolchain) never runs a stale kernel.
 Set ``NUMBA_CACHE_DIR`` to override the location.
 
 A cache directory that cannot be written (``NUMBA_CACHE_DIR``, or the default
@@ -46,15 +47,23 @@ from numba.core import config as _numba_config
 
 
 @functools.cache
-def _source_digest() -> str:
+def _source_digest(core_dir: Path = Path(__file__).parent) -> str:
     """The cache key: the core's source, and the numba, llvmlite and Python that compile it (two
     environments on one machine, e.g. the main one and the Basilisk tests', never load each
-    other's compiled code, nor recompile over it)."""
+    other's compiled code, nor recompile over it).
+
+    It also holds the core's directory and each file's modification time and size: numba files the
+    compiled code of a source file under that file's directory and accepts it only while the file
+    keeps the stamp it was compiled from, so another checkout (a fresh clone) must not find the
+    compiled-variant markers (:mod:`sdre_cli.study.kernel`) of this one and skip the compile lock:
+    each of its processes would compile the kernel on its own."""
     digest = hashlib.sha256()
     toolchain = (numba.__version__, llvmlite.__version__, sys.version, platform.machine())
     digest.update(repr(toolchain).encode())
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        digest.update(path.name.encode())
+    digest.update(str(core_dir.resolve()).encode())
+    for path in sorted(core_dir.glob("*.py")):
+        st = path.stat()
+        digest.update(f"{path.name}\0{st.st_mtime}\0{st.st_size}\0".encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
