@@ -9,6 +9,8 @@ with units, and a legend wherever more than one line is drawn. Requirement lines
 from __future__ import annotations
 
 import math
+import re
+import textwrap
 from dataclasses import dataclass
 
 import matplotlib
@@ -18,6 +20,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.font_manager import FontProperties  # noqa: E402
+from matplotlib.textpath import text_to_path  # noqa: E402
+from matplotlib.ticker import FixedFormatter, FixedLocator  # noqa: E402
 
 from sdre_cli.study.config import Requirements  # noqa: E402
 
@@ -35,7 +40,17 @@ ZOOM_SETTLING_TIMES = 3.0
 ZOOM_MAX_FRACTION = 0.6
 """No zoomed panel when it would span more than this fraction of the run (it would show little more)."""
 
-plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 10})
+plt.rcParams.update(
+    {
+        "figure.dpi": 110,
+        "axes.grid": True,
+        "grid.alpha": 0.3,
+        "font.size": 10,
+        # Titles at the top of their axes, not moved above top tick labels (no figure has any): the
+        # automatic placement measures every tick label again at every draw (an eighth of a figure's).
+        "axes.titley": 1.0,
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -166,11 +181,30 @@ def mark_peak(ax, t: np.ndarray, values: np.ndarray) -> None:
     )
 
 
+def wrap(text: str, width_in: float, fontsize: float) -> str:
+    """``text`` broken at spaces into lines at most about ``width_in`` (inches) wide at ``fontsize`` (pt).
+
+    Matplotlib's own ``wrap=True`` measures every candidate line again at every draw (a sixth of the
+    distributions figure's cost, more in the SVG); this measures each paragraph once, and breaks it at
+    its average glyph width, with a margin for lines of wider glyphs.
+    """
+    lines = []
+    for paragraph in text.split("\n"):
+        width_pt = text_to_path.get_text_width_height_descent(paragraph, FontProperties(size=fontsize), False)[0]
+        if width_pt <= 0:
+            lines.append(paragraph)
+            continue
+        chars = max(12, int(0.92 * len(paragraph) * width_in * 72 / width_pt))
+        lines.append(textwrap.fill(paragraph, chars, break_long_words=False, break_on_hyphens=False))
+    return "\n".join(lines)
+
+
 def placeholder(title: str, message: str, figsize: tuple[float, float] = (8, 4.5)) -> Figure:
     """A figure that says, in place of a plot, why there is nothing to draw."""
     fig, ax = plt.subplots(figsize=figsize, constrained_layout=True)
     ax.set_axis_off()
-    ax.text(0.5, 0.5, message, ha="center", va="center", wrap=True, fontsize=12, color=NOTE_COLOR)
+    message = wrap(message, figsize[0] - 0.6, 12)
+    ax.text(0.5, 0.5, message, ha="center", va="center", fontsize=12, color=NOTE_COLOR)
     fig.suptitle(title)
     return fig
 
@@ -189,10 +223,77 @@ def title(text: str, fig_no: int | None) -> str:
     return f"{text}  (cf. paper Fig. {fig_no})" if fig_no else text
 
 
+_SUBSCRIPT = str.maketrans("0123456789i", "₀₁₂₃₄₅₆₇₈₉ᵢ")
+
+
+def component(symbol: str, i: int | str) -> str:
+    """``symbol`` with the subscript ``i`` in plain Unicode, e.g. ``σ₁`` (no mathtext to parse)."""
+    return symbol + str(i).translate(_SUBSCRIPT)
+
+
+_SUPERSCRIPT = str.maketrans("0123456789-\u2212+", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻⁻⁺")
+_POWER = re.compile(r"\$\\mathdefault\{(?:([0-9.]+)\\times)?([0-9.]+)\^\{([-\u22120-9]+)\}\}\$")
+
+
+def plain_power(label: str) -> str:
+    """A log axis' tick label as plain text: ``$\\mathdefault{2\\times10^{-3}}$`` -> ``2×10⁻³``; any other
+    label unchanged. Mathtext costs a parse per label and renderer (a tenth of a figure's draw)."""
+    m = _POWER.fullmatch(label)
+    if m is None:
+        return label
+    mantissa, base, exponent = m.groups()
+    return (f"{mantissa}×" if mantissa else "") + base + exponent.translate(_SUPERSCRIPT)
+
+
+def _in_view(axis, locs: np.ndarray) -> np.ndarray:
+    """Which of ``locs`` lie on ``axis``' view interval (with a margin: one just outside is not drawn
+    anyway). A locator also returns ticks beyond it, and matplotlib makes a tick object for each."""
+    transform = axis.get_transform()
+    lo, hi = np.sort(transform.transform(np.asarray(axis.get_view_interval(), float)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        at = transform.transform(np.asarray(locs, float))
+    margin = 1e-6 * (hi - lo)
+    return np.isfinite(at) & (at >= lo - margin) & (at <= hi + margin)
+
+
+def freeze_ticks(fig: Figure) -> None:
+    """Fix every axis' ticks on its view, and their labels, as its locators and formatters give them now.
+
+    Each draw (the PNG's, the SVG's, every pass of a constrained layout) would otherwise run every
+    locator and formatter again, several times per axis, and make a tick object for every location a
+    locator returns, also off the axis. A log axis' labels become plain text (:func:`plain_power`).
+    Called once the figure is complete (its limits set); a colorbar keeps its own ticks.
+    """
+    done = set()  # shared axes share their tickers: each is fixed once
+    for ax in fig.axes:
+        if not ax.axison or hasattr(ax, "_colorbar"):
+            continue
+        for axis in (ax.xaxis, ax.yaxis):
+            if id(axis.major) in done:
+                continue
+            done.update((id(axis.major), id(axis.minor)))
+            major, minor = axis.get_majorticklocs(), axis.get_minorticklocs()
+            labels = np.array([plain_power(s) for s in axis.major.formatter.format_ticks(major)], dtype=object)
+            offset = plain_power(axis.major.formatter.get_offset())
+            minor_labels = np.array([plain_power(s) for s in axis.minor.formatter.format_ticks(minor)], dtype=object)
+            on, minor_on = _in_view(axis, major), _in_view(axis, minor)
+            formatter = FixedFormatter(list(labels[on]))
+            formatter.set_offset_string(offset)
+            axis.set_major_locator(FixedLocator(np.asarray(major)[on]))
+            axis.set_major_formatter(formatter)
+            axis.set_minor_locator(FixedLocator(np.asarray(minor)[minor_on]))
+            axis.set_minor_formatter(FixedFormatter(list(minor_labels[minor_on])))
+
+
+PNG_COMPRESSION = 3
+"""zlib level of the PNGs: level 6 (the default) takes a sixth of a figure's save for files 10 % smaller."""
+
+
 def save(fig: Figure, path_png, svg: bool = False) -> list:
     """Save ``fig`` as PNG (and SVG when asked); close it; return the paths written."""
     paths = [path_png]
-    fig.savefig(path_png)
+    freeze_ticks(fig)
+    fig.savefig(path_png, pil_kwargs={"compress_level": PNG_COMPRESSION})
     if svg:
         # The SVG keeps the layout the PNG's draw computed: a constrained layout's solver, run again,
         # costs as much as drawing the figure (0.6 s of the distributions figure's 1.4 s).

@@ -30,11 +30,13 @@ from sdre_cli.report.figstyle import (
     ZOOM_SETTLING_TIMES,
     Limits,
     angle_lines,
+    component,
     mark_failure,
     mark_peak,
     placeholder,
     save,
     torque_scale,
+    wrap,
     zoom_end,
     zoom_title,
 )
@@ -106,12 +108,14 @@ def _columns(t: np.ndarray, settle_s: float | None, width: float, height: float,
     top = 1.0 - (1.05 if note else 0.75) / height
     fig.subplots_adjust(left=1.05 / w, right=1.0 - 0.2 / w, top=top, bottom=0.5 / height, hspace=0.2, wspace=0.2)
     if note:
-        fig.text(1.05 / w, top + 0.5 / height, note, color=NOTE_COLOR, fontsize=9, va="center", wrap=True)
+        note = wrap(note, w - 1.25, 9)
+        fig.text(1.05 / w, top + 0.5 / height, note, color=NOTE_COLOR, fontsize=9, va="center")
     for j, e in enumerate(ends):
         axes[0, j].set_title("whole run" if e is None else zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")
         for i in range(1, nrows):
             axes[i, j].sharex(axes[0, j])
+            axes[i - 1, j].tick_params(axis="x", labelbottom=False)  # the bottom row's labels read for all
     return fig, axes, ends
 
 
@@ -129,7 +133,7 @@ def _coinciding(values: np.ndarray, symbol: str) -> str | None:
         for j in range(i + 1, values.shape[1]):
             d = _peak(values[:, i] - values[:, j])
             if scale > 0 and d < COINCIDE * scale:
-                pairs.append(f"${symbol}_{i + 1}$ and ${symbol}_{j + 1}$ coincide (|diff| <= {d:.2g})")
+                pairs.append(f"{component(symbol, i + 1)} and {component(symbol, j + 1)} coincide (|diff| <= {d:.2g})")
     return "; ".join(pairs) or None
 
 
@@ -147,7 +151,7 @@ def _components(ax, t, values, idx, symbol, note_text=None):
             ms=4,
             mfc="none",
             markevery=(i * max(1, n // 36), max(1, n // 12)),
-            label=f"${symbol}_{i + 1}$",
+            label=component(symbol, i + 1),
         )
     if note_text:
         ax.plot([], [], " ", label=note_text)
@@ -176,14 +180,14 @@ def nominal_attitude(
     angle = np.degrees(principal_angle(sigma))
     t_fail = _last_finite_time(t, sigma)
     fig, axes, ends = _columns(t, settle_s, 8, 6.5, 2, note)
-    same = _coinciding(sigma, "\\sigma")
+    same = _coinciding(sigma, "σ")
     for j, end in enumerate(ends):
         idx = _window(t, end)
         a1, a2 = axes[0, j], axes[1, j]
-        _components(a1, t, sigma, idx, "\\sigma", same if j == 0 else None)
+        _components(a1, t, sigma, idx, "σ", same if j == 0 else None)
         mark_failure(a1, t_fail)
-        a1.set_ylabel("MRP $\\sigma$ [-]")
-        a2.plot(t[idx], angle[idx], color="k", label="principal angle $4\\,\\arctan|\\sigma|$")
+        a1.set_ylabel("MRP σ [-]")
+        a2.plot(t[idx], angle[idx], color="k", label="principal angle 4 arctan|σ|")
         angle_lines(a2, limits, settle_s)
         mark_failure(a2, t_fail)
         a2.set_yscale("log")
@@ -223,7 +227,7 @@ def nominal_torque(
         ax = axes[0, j]
         idx = _window(t, end)
         idx = np.union1d(idx, [j_peak]) if j_peak <= idx[-1] else idx  # the peak sample is always drawn
-        _components(ax, t, tau, idx, "\\tau", _coinciding(tau, "\\tau") if j == 0 else None)
+        _components(ax, t, tau, idx, "τ", _coinciding(tau, "τ") if j == 0 else None)
         torque_scale(ax, limits, top)
         mark_peak(ax, t, tau[:, i_peak])
         mark_failure(ax, t_fail)
@@ -294,7 +298,7 @@ def controller_overlay(
         t_end = max(t_end, float(t[-1]))
     angle_lines(a1, limits)
     a1.set_yscale("log")
-    a1.set_ylabel("principal angle $4\\,\\arctan|\\sigma|$ [deg]")
+    a1.set_ylabel("principal angle 4 arctan|σ| [deg]")
     a1.set_xlim(0, t_end)
     a1.set_xlabel("time [s]")
     a1.legend(loc="upper right", fontsize=8)
@@ -302,11 +306,11 @@ def controller_overlay(
     t_zoom = min(t_end, max(1.5 * settle, t_end / 50))
     for ax, end in ((a2, t_end), (a3, t_zoom)):
         torque_scale(ax, limits, peak, symmetric=False)
-        ax.set_ylabel("$\\max_i|\\tau_i|$ [N m]")
+        ax.set_ylabel("maxᵢ|τᵢ| [N m]")
         ax.set_xlabel("time [s]")
         ax.set_xlim(0, end)
         ax.legend(loc="upper right", fontsize=8)
-    a2.set_title("largest torque component $\\max_i|\\tau_i(t)|$ over the whole run", fontsize=9)
+    a2.set_title("largest torque component maxᵢ|τᵢ(t)| over the whole run", fontsize=9)
     a3.set_title(f"the same, first {t_zoom:.4g} s (1.5x the slowest settling time)", fontsize=9)
     fig.suptitle(title)
     return fig

@@ -91,13 +91,15 @@ def _frame(env: Envelope, columns, what, case, level, fig_no, note, nrows, zoom_
     for j in range(len(ends)):
         for i in range(1, nrows):
             axes[i, j].sharex(axes[0, j])
+            axes[i - 1, j].tick_params(axis="x", labelbottom=False)  # the bottom row's labels read for all
     how = "lines" if env.lines is not None else "density image"
     fig.suptitle(S.title(f"{what}, {case}, {level} inertia uncertainty, {env.n_runs} runs ({how})", fig_no))
     for j, e in enumerate(ends):
         axes[0, j].set_title("whole run" if e is None else S.zoom_title(e), fontsize=9)
         axes[-1, j].set_xlabel("time [s]")
     if note:  # under the figure's title: the panels' titles name the columns
-        fig.text(1.05 / width, top + 0.5 / height, note, color=S.NOTE_COLOR, fontsize=9, va="center", wrap=True)
+        note = S.wrap(note, width - 1.25, 9)
+        fig.text(1.05 / width, top + 0.5 / height, note, color=S.NOTE_COLOR, fontsize=9, va="center")
     return fig, axes, ends
 
 
@@ -121,7 +123,7 @@ def montecarlo_attitude(
         return fig
     for j, end in enumerate(ends):
         for i in range(3):
-            _panel(axes[i, j], env, f"sigma_{i + 1}", end, f"$\\sigma_{i + 1}$ [-]", j == len(ends) - 1)
+            _panel(axes[i, j], env, f"sigma_{i + 1}", end, S.component("σ", i + 1) + " [-]", j == len(ends) - 1)
         a = axes[3, j]
         _panel(a, env, "angle_deg", end, "principal angle [deg]", j == len(ends) - 1)
         a.set_yscale("log")
@@ -150,7 +152,7 @@ def montecarlo_torque(
     for j, end in enumerate(ends):
         for i in range(3):
             c = f"tau_{i + 1}"
-            _panel(axes[i, j], env, c, end, f"$\\tau_{i + 1}$ [N m]", j == len(ends) - 1)
+            _panel(axes[i, j], env, c, end, S.component("τ", i + 1) + " [N m]", j == len(ends) - 1)
             top = max(S.peak(env.low[c]), S.peak(env.high[c]))
             if env.lines is not None:
                 top = max(top, S.peak(env.lines[c]))

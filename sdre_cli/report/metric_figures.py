@@ -115,7 +115,6 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
                 fontsize=7.5,
                 va="bottom",
                 ha="left",
-                wrap=True,
                 bbox={"boxstyle": "round", "fc": "#fff8e0", "ec": "0.6"},
             )
     top.suptitle("Distributions of per-run metrics over the Monte Carlo runs")
@@ -235,7 +234,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
     text = f"Settling times of the ok runs (threshold {limits.threshold_deg:g} deg)."
     if any_clusters:
         text += "\n" + CLUSTER_TEXT.replace("the threshold", f"{limits.threshold_deg:g} deg")
-    fig.suptitle(text, fontsize=9, wrap=True)
+    fig.suptitle(S.wrap(text, fig.figure.get_figwidth() - 0.5, 9), fontsize=9)
     return fig
 
 
