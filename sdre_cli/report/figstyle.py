@@ -286,7 +286,8 @@ def freeze_ticks(fig: Figure) -> None:
 
 
 PNG_COMPRESSION = 3
-"""zlib level of the PNGs: level 6 (the default) takes a sixth of a figure's save for files 10 % smaller."""
+"""zlib level of the PNGs: measured on the paper's figures, 0.04-0.08 s to encode against the default
+level 6's 0.08-0.11 s, for files 5-11 % larger."""
 
 
 def save(fig: Figure, path_png, svg: bool = False) -> list:
@@ -299,7 +300,10 @@ def save(fig: Figure, path_png, svg: bool = False) -> list:
         # costs as much as drawing the figure (0.6 s of the distributions figure's 1.4 s).
         fig.set_layout_engine("none")
         svg_path = path_png.with_suffix(".svg")
-        fig.savefig(svg_path)
+        # Text as SVG text (selectable, searchable), not as glyph outlines: a third of the SVG's time
+        # and size. A viewer without DejaVu Sans shows it in another sans-serif font.
+        with matplotlib.rc_context({"svg.fonttype": "none"}):
+            fig.savefig(svg_path)
         paths.append(svg_path)
     plt.close(fig)
     return paths
