@@ -285,6 +285,21 @@ def freeze_ticks(fig: Figure) -> None:
             axis.set_minor_formatter(FixedFormatter(list(minor_labels[minor_on])))
 
 
+def _freeze_axis_labels(fig: Figure) -> None:
+    """Keep every axis label where the last draw put it (in axes coordinates, the same at any dpi).
+
+    Otherwise each draw measures the tick labels of the axis and of all its shared siblings again to
+    place the label beside them (a tenth of the SVG's time); the ticks are fixed (:func:`freeze_ticks`).
+    """
+    for ax in fig.axes:
+        if not ax.axison or hasattr(ax, "_colorbar"):
+            continue
+        for axis in (ax.xaxis, ax.yaxis):
+            label = axis.label
+            at = label.get_transform().transform(label.get_position())
+            axis.set_label_coords(*ax.transAxes.inverted().transform(at))
+
+
 PNG_COMPRESSION = 3
 """zlib level of the PNGs: measured on the paper's figures, 0.04-0.08 s to encode against the default
 level 6's 0.08-0.11 s, for files 5-11 % larger."""
@@ -299,6 +314,7 @@ def save(fig: Figure, path_png, svg: bool = False) -> list:
         # The SVG keeps the layout the PNG's draw computed: a constrained layout's solver, run again,
         # costs as much as drawing the figure (0.6 s of the distributions figure's 1.4 s).
         fig.set_layout_engine("none")
+        _freeze_axis_labels(fig)
         svg_path = path_png.with_suffix(".svg")
         # Text as SVG text (selectable, searchable), not as glyph outlines: a third of the SVG's time
         # and size. A viewer without DejaVu Sans shows it in another sans-serif font.
