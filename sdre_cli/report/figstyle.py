@@ -4,6 +4,12 @@ titles, notes, placeholders and saving.
 Every figure is a matplotlib ``Figure`` (Agg backend, no display needed) with a title, axis labels
 with units, and a legend wherever more than one line is drawn. Requirement lines are labelled
 "<requirement> <value> <unit>", e.g. "settling limit 1000 s", "torque limit 0.02 N m".
+
+A figure's cost is matplotlib's work per tick, text and draw, not its data, so the figures keep it
+down: :func:`save` fixes the ticks once (:func:`freeze_ticks`) and the SVG reuses the PNG's layout;
+symbols are plain Unicode (``σ₁``, ``10⁻³``: :func:`component`, :func:`plain_power`), never mathtext;
+long text is broken once by :func:`wrap`, never with ``wrap=True``; stacked panels that share their
+time axis label it on the bottom row only.
 """
 
 from __future__ import annotations
