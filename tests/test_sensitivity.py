@@ -229,3 +229,20 @@ def test_margins_through_the_parallel_path_are_the_same(report, monkeypatch):
     rows, note = RM.nominal_table(study, meta, [("case2", "sdre-table", lv) for lv in ("10pct", "20pct")])
     assert note == ""
     pd.testing.assert_frame_equal(rows, expected, check_exact=True)
+
+
+def test_spearman_is_scipys_on_ties():
+    # Ties in both variables (rounded draws, a repeated block, a shared maximum): the average ranks and
+    # their Pearson correlation are scipy's, to round-off (here bit for bit: the same arithmetic).
+    rng = np.random.default_rng(5)
+    from scipy.stats import rankdata
+
+    for n in (4, 7, 40, 201):
+        x = np.round(rng.normal(size=n), 1)
+        y = np.round(x + rng.normal(size=n), 0)
+        x[: n // 3] = x[0]
+        assert np.ptp(x) > 0 and np.ptp(y) > 0
+        for a, b in ((x, y), (y, x), (x, -x), (x, rng.permutation(y))):
+            assert np.array_equal(S.average_ranks(a), rankdata(a))
+            assert S.spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+    assert math.isnan(S.spearman(np.ones(5), np.arange(5.0))) and math.isnan(S.spearman([1.0], [2.0]))

@@ -39,10 +39,8 @@ from sdre_cli.study.dispersion import DISPERSION_COLUMNS
 from sdre_cli.study.sensitivity import (
     COLUMNS,
     MAX_RUNS,
-    METRICS,
     RESAMPLES,
-    parameters,
-    scenario_rows,
+    sample_rows,
     scenario_samples,
 )
 
@@ -97,17 +95,16 @@ def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> P
     if not any(c in runs.columns and runs.loc[perturbed, c].notna().any() for c in DISPERSION_COLUMNS):
         return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
-    args = [(data, case, ctrl, level, seed) for case, ctrl, level, data in scenario_samples(runs)]
-    # A scenario has rows when its sample draws a parameter and holds a metric (scenario_rows).
-    cases = {a[1] for a in args if parameters(a[0]) and any(m in a[0].columns for m in METRICS)}
-    if sum(len(a[0]) for a in args) < PARALLEL_FROM:
+    args = [(sample, seed) for sample in scenario_samples(runs)]
+    cases = {a[0].case for a in args if a[0].has_rows}
+    if sum(a[0].runs for a in args) < PARALLEL_FROM:
         future: Future = Future()
-        future.set_result([scenario_rows(*a) for a in args])
+        future.set_result([sample_rows(*a) for a in args])
     elif workers is not None:
-        future = workers.submit(scenario_rows, args)
+        future = workers.submit(sample_rows, args)
     else:
         future = Future()
-        future.set_result(parallel_map(scenario_rows, args))
+        future.set_result(parallel_map(sample_rows, args))
     return Pending(len(cases), future=future)
 
 

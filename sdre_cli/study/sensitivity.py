@@ -41,9 +41,11 @@ needs nothing but the stored sample.
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -93,12 +95,21 @@ def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return _epsilon_squared_sorted(np.take_along_axis(y, order, axis=1))
 
 
+@functools.lru_cache(maxsize=64)
+def _bin_layout(n: int) -> tuple[int, np.ndarray, np.ndarray]:
+    """``(B, starts, counts)`` of :func:`bins` equal-count bins of ``n`` sorted pairs: bin ``k`` holds the
+    sorted positions ``starts[k] .. starts[k] + counts[k] - 1`` (read only)."""
+    b = bins(n)
+    starts = (np.arange(b) * n) // b
+    counts = np.diff(np.append(starts, n))
+    starts.flags.writeable = counts.flags.writeable = False
+    return b, starts, counts
+
+
 def _epsilon_squared_sorted(ys: np.ndarray) -> np.ndarray:
     """:func:`_epsilon_squared` of rows ``ys`` already sorted by their parameter (shape ``(m, n)``)."""
-    m, n = ys.shape
-    b = bins(n)
-    starts = (np.arange(b) * n) // b  # bin k holds sorted positions starts[k] .. starts[k + 1] - 1
-    counts = np.diff(np.append(starts, n))
+    n = ys.shape[1]
+    b, starts, counts = _bin_layout(n)
     mean = ys.mean(axis=1, keepdims=True)
     dev = ys - mean
     total = np.einsum("ij,ij->i", dev, dev)
@@ -126,7 +137,12 @@ def first_order(x: np.ndarray, y: np.ndarray) -> float:
         The estimate of ``Var(E[y | x]) / Var(y)`` (-); NaN when ``y`` is constant.
     """
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    return float(_epsilon_squared(x[None, :], y[None, :])[0])
+    return _first_order_ordered(np.argsort(x, kind="stable"), y)
+
+
+def _first_order_ordered(order: np.ndarray, y: np.ndarray) -> float:
+    """:func:`first_order` given ``order``, the parameter's stable argsort."""
+    return float(_epsilon_squared_sorted(y[order][None, :])[0])
 
 
 def bootstrap_interval(
@@ -135,37 +151,76 @@ def bootstrap_interval(
     """The :data:`CONFIDENCE` percentile interval of :func:`first_order` over ``resamples``
     bootstrap resamples of the pairs ``(x, y)`` drawn with ``rng``."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    n = x.size
+    return _bootstrap_ordered(np.argsort(x, kind="stable"), y, rng, resamples)
+
+
+def _bootstrap_ordered(
+    order: np.ndarray, y: np.ndarray, rng: np.random.Generator, resamples: int = RESAMPLES
+) -> tuple[float, float]:
+    """:func:`bootstrap_interval` given ``order``, the parameter's stable argsort."""
+    n = order.size
     # A resample's pairs sorted by x (ties of x kept in their order in the sample) are, since a pair's
     # rank in x names it, the pairs in the order of their sorted ranks: sorting the drawn ranks, not
     # the pairs, gives the very array the pairs' stable sort gave, and 16-bit ranks take numpy's
     # radix sort (half the cost of the index sort and gather it replaces).
     rank = np.empty(n, dtype=np.int16 if n < 2**15 else np.int64)
-    rank[np.argsort(x, kind="stable")] = np.arange(n)
-    y_by_rank = np.empty(n)
-    y_by_rank[rank] = y
+    rank[order] = np.arange(n)
+    y_by_rank = y[order]
     per = max(1, _CHUNK // max(n, 1))
     est = []
     for start in range(0, resamples, per):
         idx = rng.integers(0, n, size=(min(per, resamples - start), n))
         ys = y_by_rank[np.sort(rank[idx], axis=1, kind="stable")]
         est.append(_epsilon_squared_sorted(ys))
-    values = np.concatenate(est)
-    if np.isnan(values).all():
+    values = est[0] if len(est) == 1 else np.concatenate(est)
+    nan = np.isnan(values)
+    if nan.all():
         return math.nan, math.nan
     tail = 100.0 * (1.0 - CONFIDENCE) / 2.0
-    lo, hi = np.nanpercentile(values, [tail, 100.0 - tail])
+    # Without NaN, nanpercentile is percentile (the same numbers) at a third of its overhead.
+    lo, hi = (np.nanpercentile if nan.any() else np.percentile)(values, [tail, 100.0 - tail])
     return float(lo), float(hi)
 
 
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's rank correlation of the pairs (:func:`scipy.stats.spearmanr`); NaN when either is constant."""
-    from scipy.stats import spearmanr
+def average_ranks(x: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
+    """The 1-based ranks of ``x`` (finite, shape ``(n,)``), ties given the mean of their positions: the
+    ranks of ``scipy.stats.rankdata(x, method="average")``, exactly (each is a half-integer).
+    ``order``: the stable argsort of ``x``, when known."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    order = np.argsort(x, kind="stable") if order is None else order
+    ranks = np.empty(n)
+    if n == 0:
+        return ranks
+    xs = x[order]
+    first = np.flatnonzero(np.concatenate(([True], xs[1:] != xs[:-1])))  # each run of equal values
+    end = np.append(first[1:], n)
+    ranks[order] = np.repeat((first + 1 + end) / 2.0, end - first)  # positions first+1 .. end, 1-based
+    return ranks
 
+
+def rank_correlation(rx: np.ndarray, ry: np.ndarray) -> float:
+    """The Pearson correlation of two rank vectors: Spearman's rho of the pairs they rank.
+
+    The very arithmetic of :func:`scipy.stats.spearmanr` on those ranks (``numpy.corrcoef`` of the two
+    rows), so the two agree bit for bit; NaN when either is constant.
+    """
+    if rx.size < 2 or rx.min() == rx.max() or ry.min() == ry.max():
+        return math.nan
+    return float(np.corrcoef(np.vstack((rx, ry)))[1, 0])
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation of the pairs (that of :func:`scipy.stats.spearmanr`): the Pearson
+    correlation of their :func:`average_ranks`; NaN when either is constant.
+
+    scipy's own function costs about 4 ms a call (its p-value, its checks), 20 times the correlation
+    of 200 pairs, and importing ``scipy.stats`` about 1 s: the report computes thousands.
+    """
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     if x.size < 2 or np.ptp(x) == 0.0 or np.ptp(y) == 0.0:
         return math.nan
-    return float(spearmanr(x, y).statistic)
+    return rank_correlation(average_ranks(x), average_ranks(y))
 
 
 def sample(runs: pd.DataFrame) -> pd.DataFrame:
@@ -177,7 +232,12 @@ def sample(runs: pd.DataFrame) -> pd.DataFrame:
 
 def parameters(runs: pd.DataFrame) -> list[str]:
     """The ``disp_`` columns of ``runs`` that are not all NaN (the parameters its level draws)."""
-    return [c for c in DISPERSION_COLUMNS if c in runs.columns and runs[c].notna().any()]
+    cols = [c for c in DISPERSION_COLUMNS if c in runs.columns]
+    if not cols:
+        return []
+    # One array of the columns: a Series per column costs a millisecond each on a sample's frame.
+    drawn = ~np.isnan(runs[cols].to_numpy(dtype=float)).all(axis=0)
+    return [c for c, d in zip(cols, drawn) if d]
 
 
 def stream_key(case: str, controller: str, level: str, metric: str) -> int:
@@ -185,36 +245,81 @@ def stream_key(case: str, controller: str, level: str, metric: str) -> int:
     return zlib.crc32("\x1f".join((case, controller, level, metric)).encode())
 
 
-def scenario_rows(
-    runs: pd.DataFrame, case: str, controller: str, level: str, seed: int, metrics: Sequence[str] = METRICS
-) -> list[dict]:
-    """The rows (:data:`COLUMNS`) of one scenario, given its rows of ``runs.parquet``."""
-    data = sample(runs)
-    params = parameters(data)
+@dataclass(frozen=True)
+class Sample:
+    """One scenario's :func:`sample`, as the analysis reads it: its metric columns and the ``disp_``
+    columns its level draws (each a float array of the sample's runs, by run number)."""
+
+    case: str
+    controller: str
+    level: str
+    metrics: dict[str, np.ndarray]
+    parameters: dict[str, np.ndarray]
+
+    @property
+    def runs(self) -> int:
+        """The runs of the sample."""
+        return next(iter(self.metrics.values()), np.zeros(0)).size
+
+    @property
+    def has_rows(self) -> bool:
+        """Whether :func:`sample_rows` gives rows: the level draws a parameter and a metric is there."""
+        return bool(self.metrics) and bool(self.parameters)
+
+
+def _sample_of(key: tuple[str, str, str], block: np.ndarray, metrics: list[str], params: list[str]) -> Sample:
+    """The :class:`Sample` of the rows ``block`` (runs x ``metrics + params``, floats)."""
+    cols = np.ascontiguousarray(block.T)
+    k = len(metrics)
+    drawn = ~np.isnan(cols[k:]).all(axis=1)
+    return Sample(
+        *key,
+        metrics=dict(zip(metrics, cols[:k])),
+        parameters={p: cols[k + j] for j, p in enumerate(params) if drawn[j]},
+    )
+
+
+def _columns(runs: pd.DataFrame, metrics: Sequence[str]) -> tuple[list[str], list[str]]:
+    return [m for m in metrics if m in runs.columns], [c for c in DISPERSION_COLUMNS if c in runs.columns]
+
+
+def sample_rows(s: Sample, seed: int) -> list[dict]:
+    """The rows (:data:`COLUMNS`) of one scenario's :class:`Sample`.
+
+    Each parameter is sorted (and ranked) once per set of runs its pairs use, not once per metric:
+    one set, all of the sample, unless a metric or a parameter is not finite in some runs.
+    """
     rows = []
-    for metric in metrics:
-        if metric not in data.columns:
-            continue
-        y_all = data[metric].to_numpy(dtype=float)
+    by_x: dict[tuple[str, bytes], tuple[np.ndarray, np.ndarray]] = {}  # the order and ranks of x
+    for metric, y_all in s.metrics.items():
         keep = np.isfinite(y_all)
         y = y_all[keep]
         rng = np.random.default_rng(
-            np.random.SeedSequence(seed, spawn_key=(stream_key(case, controller, level, metric),))
+            np.random.SeedSequence(seed, spawn_key=(stream_key(s.case, s.controller, s.level, metric),))
         )
-        for p in params:
-            x_all = data[p].to_numpy(dtype=float)
-            ok = np.isfinite(x_all[keep])
-            x, yy = x_all[keep][ok], y[ok]
+        by_y: dict[bytes, np.ndarray] = {}  # the ranks of y on the runs of a parameter's pairs
+        for p, x_all in s.parameters.items():
+            x_keep = x_all[keep]
+            ok = np.isfinite(x_keep)
+            whole = bool(ok.all())
+            x, yy = (x_keep, y) if whole else (x_keep[ok], y[ok])
             if x.size >= 3:
-                rho, s1 = spearman(x, yy), first_order(x, yy)
-                lo, hi = bootstrap_interval(x, yy, rng) if math.isfinite(s1) else (math.nan, math.nan)
+                used = b"" if whole and keep.all() else np.flatnonzero(keep)[ok].tobytes()
+                if (p, used) not in by_x:
+                    order = np.argsort(x, kind="stable")
+                    by_x[(p, used)] = order, average_ranks(x, order)
+                order, rx = by_x[(p, used)]
+                if used not in by_y:
+                    by_y[used] = average_ranks(yy)
+                rho, s1 = rank_correlation(rx, by_y[used]), _first_order_ordered(order, yy)
+                lo, hi = _bootstrap_ordered(order, yy, rng) if math.isfinite(s1) else (math.nan, math.nan)
             else:
                 rho = s1 = lo = hi = math.nan
             rows.append(
                 {
-                    "case": case,
-                    "controller": controller,
-                    "level": level,
+                    "case": s.case,
+                    "controller": s.controller,
+                    "level": s.level,
                     "metric": metric,
                     "parameter": p,
                     "spearman": rho,
@@ -226,15 +331,24 @@ def scenario_rows(
     return rows
 
 
+def scenario_rows(
+    runs: pd.DataFrame, case: str, controller: str, level: str, seed: int, metrics: Sequence[str] = METRICS
+) -> list[dict]:
+    """The rows (:data:`COLUMNS`) of one scenario, given its rows of ``runs.parquet``."""
+    data = sample(runs)
+    ms, ps = _columns(data, metrics)
+    return sample_rows(_sample_of((case, controller, level), data[ms + ps].to_numpy(dtype=float), ms, ps), seed)
+
+
 SCENARIO = ["case", "controller", "level"]
 
 
-def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> list[tuple[str, str, str, pd.DataFrame]]:
-    """Per scenario of ``runs``, in order of appearance, ``(case, controller, level, data)``: ``data``
-    its :func:`sample`, of the columns the analysis reads (``run``, ``status``, ``metrics``, the
-    ``disp_`` columns), taken by position so that no scenario's whole rows are copied."""
-    cols = [c for c in ("run", "status", *metrics, *DISPERSION_COLUMNS) if c in runs.columns]
-    at = [runs.columns.get_loc(c) for c in cols]
+def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> list[Sample]:
+    """Per scenario of ``runs``, in order of appearance, its :class:`Sample` (of :func:`sample`'s runs):
+    taken by position from one array of the columns the analysis reads, so that no scenario's whole
+    rows are copied and a worker is sent only the sample's arrays."""
+    ms, ps = _columns(runs, metrics)
+    block = runs[ms + ps].to_numpy(dtype=float)
     run = runs["run"].to_numpy()
     usable = (run >= 1) & (runs["status"] == "ok").to_numpy()
     group = runs.groupby(SCENARIO, sort=False, observed=True).ngroup().to_numpy()  # in order of appearance
@@ -244,7 +358,7 @@ def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> li
     for key, pos in zip(keys, by_group):
         pos = pos[usable[pos]]
         pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # as sample(): by run number, the first
-        out.append((*map(str, key), runs.iloc[pos, at]))
+        out.append(_sample_of(tuple(map(str, key)), block[pos], ms, ps))
     return out
 
 
@@ -262,6 +376,6 @@ def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = ME
         The metric columns analysed.
     """
     rows: list[dict] = []
-    for case, ctrl, level, data in scenario_samples(runs, metrics):
-        rows += scenario_rows(data, case, ctrl, level, seed, metrics)
+    for s in scenario_samples(runs, metrics):
+        rows += sample_rows(s, seed)
     return pd.DataFrame(rows, columns=list(COLUMNS))
