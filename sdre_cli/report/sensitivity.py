@@ -128,42 +128,76 @@ def _short(parameter: str) -> str:
     return parameter.removeprefix("disp_")
 
 
+# The tornado figure's fixed layout (inches): its shape is known before anything is drawn (a panel per
+# metric, a bar per parameter and controller), so the axes are placed by hand and no layout solver runs
+# (tight_layout draws the whole figure once more to measure it: half of the figure's cost).
+_TITLE_IN = 0.5  # the figure's title
+_PANEL_TOP_IN = 0.3  # a panel's title
+_PANEL_BOTTOM_IN = 0.62  # a panel's tick labels and axis label
+_LEGEND_IN = 0.35  # the legend under the panels, when no panel is spare
+_CHAR_IN = 0.078  # a tick label's character at the figure's 10 pt
+_XTICKS = (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+
 def tornado(rows: pd.DataFrame, case: str, level: str, several: bool):
     """The tornado figure of one case at one level: a panel per metric (module docstring)."""
-    metrics = [m for m in dict.fromkeys(rows["metric"]) if rows.loc[rows["metric"] == m, "spearman"].notna().any()]
+    varies = rows.groupby("metric", sort=False)["spearman"].apply(lambda s: s.notna().any())
+    metrics = [m for m in dict.fromkeys(rows["metric"]) if varies[m]]
     title = f"Sensitivity, {case}, level {level}"
     if not metrics:
         return placeholder(title, "no metric varies over the runs")
     ctrls = list(dict.fromkeys(rows["controller"]))
     ncols = min(3, len(metrics))
     nrows = math.ceil(len(metrics) / ncols)
-    n_params = rows["parameter"].nunique()
-    fig, axes = plt.subplots(
-        nrows, ncols, figsize=(4.2 * ncols, 0.9 + (0.32 * n_params * max(1, len(ctrls)) + 0.9) * nrows), squeeze=False
-    )
-    fig.suptitle(title)
-    height = 0.8 / len(ctrls)
-    for ax, metric in zip(axes.flat, metrics):
-        mine = rows[rows["metric"] == metric]
-        order = (
-            mine[mine["controller"] == ctrls[0]]
-            .assign(size=lambda d: d["spearman"].abs().fillna(0.0))
-            .sort_values("size", kind="stable")["parameter"]
-            .tolist()
-        )
-        order += [p for p in dict.fromkeys(mine["parameter"]) if p not in order]
-        y = {p: k for k, p in enumerate(order)}
+    params = list(dict.fromkeys(rows["parameter"]))
+    width, height = 4.2 * ncols, 0.9 + (0.32 * len(params) * max(1, len(ctrls)) + 0.9) * nrows
+    fig = plt.figure(figsize=(width, height))
+    fig.suptitle(title, y=1.0 - 0.12 / height, va="top")
+    spare = nrows * ncols - len(metrics)
+    bottom = 0.08 + (0.0 if spare else _LEGEND_IN)
+    label_in = 0.15 + _CHAR_IN * max(len(_short(p)) for p in params)
+    cell_w, cell_h = width / ncols, (height - _TITLE_IN - bottom) / nrows
+    ax_w, ax_h = cell_w - label_in - 0.2, cell_h - _PANEL_TOP_IN - _PANEL_BOTTOM_IN
+
+    def place(k: int) -> list[float]:
+        r, c = divmod(k, ncols)
+        low = bottom + (nrows - 1 - r) * cell_h + _PANEL_BOTTOM_IN
+        return [(c * cell_w + label_in) / width, low / height, ax_w / width, ax_h / height]
+
+    height_bar = 0.8 / len(ctrls)
+    sp = rows[["metric", "controller", "parameter", "spearman", "first_order", "first_order_low", "first_order_high"]]
+    by = {key: g for key, g in sp.groupby(["metric", "controller"], sort=False)}
+    first_axes = None
+    for k, metric in enumerate(metrics):
+        ax = fig.add_axes(place(k))
+        first_axes = first_axes or ax
+        lead = by.get((metric, ctrls[0]))
+        lead = lead if lead is not None else sp.iloc[:0]
+        size = lead["spearman"].abs().fillna(0.0).to_numpy()
+        order = list(lead["parameter"].to_numpy()[np.argsort(size, kind="stable")])
+        order += [p for p in dict.fromkeys(sp.loc[sp["metric"] == metric, "parameter"]) if p not in order]
+        y = {p: i for i, p in enumerate(order)}
         for j, ctrl in enumerate(ctrls):
-            g = mine[mine["controller"] == ctrl]
-            pos = np.array([y[p] for p in g["parameter"]]) + (j - (len(ctrls) - 1) / 2) * height
+            g = by.get((metric, ctrl))
+            if g is None:
+                continue
+            pos = np.array([y[p] for p in g["parameter"]]) + (j - (len(ctrls) - 1) / 2) * height_bar
             color = BAR_COLORS[j % len(BAR_COLORS)]
             label = ctrl if several else "Spearman rho"
-            ax.barh(pos, g["spearman"].fillna(0.0), height=height * 0.9, color=color, alpha=0.6, label=label)
-            err = np.vstack([g["first_order"] - g["first_order_low"], g["first_order_high"] - g["first_order"]])
-            ax.errorbar(
-                g["first_order"],
+            s1, lo, hi = (g[c].to_numpy(dtype=float) for c in ("first_order", "first_order_low", "first_order_high"))
+            ax.barh(
                 pos,
-                xerr=np.clip(np.nan_to_num(err), 0.0, None),
+                np.nan_to_num(g["spearman"].to_numpy(dtype=float)),
+                height=height_bar * 0.9,
+                color=color,
+                alpha=0.6,
+                label=label,
+            )
+            err = np.clip(np.nan_to_num(np.vstack([s1 - lo, hi - s1])), 0.0, None)
+            ax.errorbar(
+                s1,
+                pos,
+                xerr=err,
                 fmt="o",
                 color="k",
                 ms=3.5,
@@ -172,38 +206,35 @@ def tornado(rows: pd.DataFrame, case: str, level: str, several: bool):
             )
         ax.axvline(0.0, color="#555", lw=0.8)
         ax.set_yticks(range(len(order)), [_short(p) for p in order])
+        ax.set_xticks(_XTICKS)
         ax.set_xlim(-1.05, 1.05)
         ax.set_title(METRIC_TEXT.get(metric, metric))
         ax.set_xlabel("Spearman rho (bar), first-order index (dot)")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    spare = list(axes.flat)[len(metrics) :]
-    for ax in spare:
-        ax.axis("off")
+    handles, labels = first_axes.get_legend_handles_labels()
     if spare:  # the legend in an empty panel, where it hides no bar
-        spare[0].legend(handles, labels, loc="center")
-        fig.tight_layout()
+        box = place(len(metrics))
+        fig.legend(handles, labels, loc="center", bbox_to_anchor=(box[0] + box[2] / 2, box[1] + box[3] / 2))
     else:
-        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8)
-        fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, 0.02))
     return fig
 
 
 def strongest(rows: pd.DataFrame, several: bool) -> pd.DataFrame:
     """The page's table of one case: a row per controller and level, per metric the parameter of the
     largest first-order index and that index (``factor_1 0.82``)."""
-    out = []
-    for (ctrl, level), g in rows.groupby(["controller", "level"], sort=False, observed=True):
-        row = {"controller": ctrl} if several else {}
-        row["level"] = level
-        for metric, m in g.groupby("metric", sort=False, observed=True):
-            m = m[m["first_order"].notna()]
-            if m.empty:
-                row[METRIC_TEXT.get(metric, metric)] = "n/a"
-                continue
-            r = m.loc[m["first_order"].idxmax()]
-            row[METRIC_TEXT.get(metric, metric)] = f"{_short(r['parameter'])} {r['first_order']:.2f}"
-        out.append(row)
-    return pd.DataFrame(out)
+    keys = ["controller", "level", "metric"]
+    valid = rows[rows["first_order"].notna()]
+    # The first of the largest in each group, as idxmax: one groupby for the case, not one per level.
+    best = valid.loc[valid.groupby(keys, sort=False, observed=True)["first_order"].idxmax()]
+    text = {
+        (c, lv, m): f"{_short(p)} {v:.2f}"
+        for c, lv, m, p, v in best[[*keys, "parameter", "first_order"]].itertuples(index=False, name=None)
+    }
+    out: dict[tuple[str, str], dict] = {}
+    for c, lv, m in rows[keys].drop_duplicates().itertuples(index=False, name=None):
+        row = out.setdefault((c, lv), ({"controller": c} if several else {}) | {"level": lv})
+        row[METRIC_TEXT.get(m, m)] = text.get((c, lv, m), "n/a")
+    return pd.DataFrame(list(out.values()))
 
 
 def render(out: Path, rows: pd.DataFrame | None, meta: dict, config: dict, names: Names) -> list[tuple[str, str, str]]:
