@@ -171,7 +171,7 @@ def render(
     jobs = plan(runs, present, study.index, kept, gaps, names, comparison.cases)
     if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
         workers.start()
-    sensitivity = S.start(runs, config, workers)  # on the workers, in the background
+    sensitivity = S.start(runs, config, workers)  # a large one on the workers, in the background
     summary = honesty.with_missing(scenario_summary(runs, req), study.lacking)
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
@@ -202,9 +202,11 @@ def render(
         counter.wrote("sweep figure", 1)
     limits = F.Limits.of(req, config)
     drawing = draw(study_dir, out, limits, jobs, counter, workers)  # behind the sensitivity
-    # Meanwhile, in this process: the distributions figure (counted when the workers' figures are) and
-    # the margins.
+    # Meanwhile, in this process: the distributions figure, a small study's sensitivity and its figures
+    # (counted when the workers' figures are), and the margins.
     F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
+    sens, sens_note = sensitivity.result()
+    sens_figs = S.render(out, sens, meta, config, names)
     margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
     done = drawing.result()
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
@@ -223,8 +225,6 @@ def render(
         say(f"{len(failed)} failed run(s), listed in the report")
     counter.wrote("tables and pages", 1)
     counter.stage("sensitivity")
-    sens, sens_note = sensitivity.result()
-    sens_figs = S.render(out, sens, meta, config, names)
     counter.wrote("sensitivity", len(sens_figs))
     M.write_csv(out, margins, meta)
 

@@ -12,7 +12,7 @@ for each level in ``margins.csv`` (``case, controller, level, run`` and
 
 The controllers come from the study's stored config and gain tables (the pipeline's
 :func:`~sdre_cli.pipeline.study_tables`, which reuses the tables the report has checked). A disk
-margin's grid costs about 0.3-0.4 s of CPU (1.2-3.5 s on the 2,000 points of the time
+margin costs about 0.15 s of CPU (1.2-3.5 s on the 2,000 points of the time
 :data:`PARALLEL_FROM` was measured); from :data:`PARALLEL_FROM` (case, controller)s on, they
 run on all cores through the report's :func:`~sdre_cli.report.jobs.parallel_map` (fewer, in this
 process), and the margins of a loop are kept in the process by the exact bytes of its linearised

@@ -16,12 +16,15 @@ perturbed runs gets a one-line note instead.
 
 Cost: a scenario of 20,000 sampled runs (the most, :data:`~sdre_cli.study.sensitivity.MAX_RUNS`)
 takes about 2.6 s of CPU; from :data:`PARALLEL_FROM` sampled runs in all, the scenarios run on the
-report's workers, in the background while the report goes on (:func:`start`).
+report's workers, in the background while the report goes on (:func:`start`); fewer are computed in
+the report's own process while its workers draw the figures (the sweep's 44 scenarios of 200 runs:
+about 2.5 s of CPU, and 0.5 s a tornado figure).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,15 +73,20 @@ CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a w
 
 @dataclass
 class Pending:
-    """The sensitivity of a study, computing (:func:`start`): its figure count known at once, its rows
-    (:meth:`result`) when the workers are done."""
+    """The sensitivity of a study, started (:func:`start`): its figure count known at once, its rows
+    (:meth:`result`) when the workers are done, or, for a small study, computed by the first call of
+    :meth:`result` (in the report's own process, while its workers draw the figures)."""
 
     figure_count: int
     note: str = ""
     future: Future | None = None
+    compute: Callable[[], list] | None = None
 
     def result(self) -> tuple[pd.DataFrame | None, str]:
         """The rows of :func:`table`, or None and the one-line note why there are none."""
+        if self.future is None and self.compute is not None:
+            self.future = Future()
+            self.future.set_result(self.compute())
         if self.future is None:
             return None, self.note
         parts = self.future.result()
@@ -87,24 +95,24 @@ class Pending:
 
 def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> Pending:
     """Start the sensitivity of the study: one task per scenario, on all cores (in the background on
-    ``workers`` when given) when the samples hold :data:`PARALLEL_FROM` runs or more, else here and now;
-    each task gets only its scenario's sample, and the rows are the same either way."""
+    ``workers`` when given) when the samples hold :data:`PARALLEL_FROM` runs or more, else deferred to
+    :meth:`Pending.result`, in this process; each task gets only its scenario's sample, and the rows
+    are the same either way."""
     perturbed = runs["run"].to_numpy() >= 1
     if not perturbed.any():
         return Pending(0, NO_PERTURBED)
-    if not any(c in runs.columns and runs.loc[perturbed, c].notna().any() for c in DISPERSION_COLUMNS):
+    drawn = [c for c in DISPERSION_COLUMNS if c in runs.columns]
+    if not drawn or np.isnan(runs[drawn].to_numpy(dtype=float)[perturbed]).all():
         return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
     args = [(sample, seed) for sample in scenario_samples(runs)]
     cases = {a[0].case for a in args if a[0].has_rows}
     if sum(a[0].runs for a in args) < PARALLEL_FROM:
-        future: Future = Future()
-        future.set_result([sample_rows(*a) for a in args])
-    elif workers is not None:
-        future = workers.submit(sample_rows, args)
-    else:
-        future = Future()
-        future.set_result(parallel_map(sample_rows, args))
+        return Pending(len(cases), compute=lambda: [sample_rows(*a) for a in args])
+    if workers is not None:
+        return Pending(len(cases), future=workers.submit(sample_rows, args))
+    future: Future = Future()
+    future.set_result(parallel_map(sample_rows, args))
     return Pending(len(cases), future=future)
 
 

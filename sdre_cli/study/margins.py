@@ -14,7 +14,9 @@ input, continuous or sampled with the hold. Two kinds of figure come out of it:
 The frequency grid (:func:`frequency_grid`): :data:`GRID_POINTS` log-spaced frequencies from
 :data:`DECADES_AROUND` decades below the decade of the slowest closed-loop pole's magnitude to as
 many above the fastest's (the loop's bandwidth lies between them), cut at the Nyquist frequency
-``pi / T`` for a sampled loop. The smallest disk margin on the grid is then refined by a bounded
+``pi / T`` for a sampled loop. The grid's smallest disk margin is found without evaluating every point
+(:func:`_grid_margins`: a coarse pass, then the grid's points around its minimum; the same point, bit
+for bit, on every loop checked) and then refined by a bounded
 scalar search (``scipy.optimize.minimize_scalar``) in ``log10(omega)`` between the grid neighbours
 of the minimum; the gain and phase margins are those of the disk at the refined frequency (both
 are increasing functions of ``alpha``).
@@ -42,7 +44,8 @@ from sdre_cli.study.simulate import Controller, Scenario, closed_loop_packs
 GRID_POINTS = 400
 """Frequencies of the grid (:func:`frequency_grid`): 400 (about 60 a decade) refined by the bounded
 search give the four paper cases' margins to 8 digits of 2,000 points', at a fifth of the cost (0.3-0.4 s
-against 1.7-3.5 s CPU each)."""
+against 1.7-3.5 s CPU each), and :func:`_grid_margins` evaluates about 110 of them (0.15 s CPU a loop
+against 0.58 s, the sweep's loops)."""
 
 DECADES_AROUND = 2
 """Decades of the grid below the slowest closed-loop pole's decade and above the fastest's."""
@@ -143,6 +146,45 @@ def loop_transfer(lin: Linearisation):
     return control.ss(lin.Ad, lin.Bd, lin.K, np.zeros((3, 3)), lin.period_s)
 
 
+COARSE_STRIDE = 4
+"""Every so many points of the grid are evaluated first (:func:`_grid_margins`)."""
+
+
+def _grid_margins(L, omega: np.ndarray) -> np.ndarray:
+    """The disk margin ``alpha`` of ``L`` on the grid ``omega`` where it matters: NaN at the points not
+    evaluated.
+
+    Every :data:`COARSE_STRIDE`-th point first (and the last), then every point between the coarse
+    neighbours of the coarse minimum, widened one coarse step at a time while the least evaluated point
+    is at an edge of the evaluated window: the grid's minimum is found with a third of the evaluations
+    (one ``ab13md`` call, about 1.5 ms, each), the same point as evaluating the whole grid wherever the
+    margin has one minimum within a coarse step (0.07 decade at 400 points over 7 decades) of the grid's,
+    as in every loop of the paper and sweep studies (checked against 4,000 points).
+    """
+    import control
+
+    def at(idx: np.ndarray) -> None:
+        idx = idx[np.isnan(dm[idx])]
+        if idx.size:
+            dm[idx] = control.disk_margins(L, omega[idx], skew=0.0, returnall=True)[0]
+
+    n = omega.size
+    dm = np.full(n, np.nan)
+    coarse = np.unique(np.append(np.arange(0, n, COARSE_STRIDE), n - 1))
+    at(coarse)
+    j = int(np.nanargmin(dm[coarse]))
+    lo, hi = coarse[max(j - 1, 0)], coarse[min(j + 1, coarse.size - 1)]
+    while True:
+        at(np.arange(lo, hi + 1))
+        i = lo + int(np.argmin(dm[lo : hi + 1]))
+        if i == lo and lo > 0:
+            lo = max(lo - COARSE_STRIDE, 0)
+        elif i == hi and hi < n - 1:
+            hi = min(hi + COARSE_STRIDE, n - 1)
+        else:
+            return dm
+
+
 def disk_margins_of(lin: Linearisation, omega: np.ndarray | None = None) -> tuple[float, float, float, float]:
     """Balanced multiloop disk margins at the plant input: ``(alpha, gain margin dB, phase margin deg,
     frequency rad/s)`` on the grid ``omega`` (default :func:`frequency_grid`), refined (module docstring).
@@ -156,8 +198,8 @@ def disk_margins_of(lin: Linearisation, omega: np.ndarray | None = None) -> tupl
         return 0.0, 0.0, 0.0, math.nan
     omega = frequency_grid(lin) if omega is None else np.asarray(omega, dtype=float)
     L = loop_transfer(lin)
-    dm, _, _ = control.disk_margins(L, omega, skew=0.0, returnall=True)
-    i = int(np.argmin(dm))
+    dm = _grid_margins(L, omega)
+    i = int(np.nanargmin(dm))
     u = np.log10(omega)
 
     def alpha(log_w: float) -> float:
@@ -206,7 +248,7 @@ def linear_columns(m: LoopMargins) -> dict[str, float]:
 def disk_margin_columns(controller: Controller, scenario: Scenario, row: Mapping[str, Any]) -> dict[str, float]:
     """The :data:`MARGIN_COLUMNS` of a study's run (``analysis.margins: all``): :func:`disk_margins_of`
     the loop of ``controller`` in ``scenario`` on the run's inertia (its ``row``'s entries,
-    :func:`row_inertia`); NaN when the loop has no equilibrium near the origin. About 0.3 s of CPU a run."""
+    :func:`row_inertia`); NaN when the loop has no equilibrium near the origin. About 0.15 s of CPU a run."""
     try:
         lin = linearise_run(controller, scenario, row_inertia(row))
     except ArithmeticError:
@@ -238,7 +280,7 @@ def nominal_margins(cfg: StudyConfig, controllers: Mapping[tuple[str, str], Cont
     ``margins.csv``: one row per (case, controller, level) with the keys ``case, controller, level, run``
     and :data:`MARGIN_COLUMNS`, in config order. ``controllers`` as in :func:`run_margins`; for a
     stored study, ``pipeline.study_controllers(cfg, pipeline.study_tables(cfg, study_dir)[0])``
-    reuses its gain tables. About 0.3-0.4 s of CPU per (case, controller), the disk margins' grid.
+    reuses its gain tables. About 0.15 s of CPU per (case, controller), the disk margins' grid.
 
     Run 0 of every level flies the nominal inertia, so a (case, controller) is computed once and its
     row repeated for each level.
