@@ -23,7 +23,9 @@ from test_lazy_imports import loaded_after
 
 from sdre_cli.core.linear import pole_figures
 from sdre_cli.study.margins import (
+    COARSE_STRIDE,
     GRID_POINTS,
+    _grid_margins,
     disk_margins_of,
     frequency_grid,
     linearise_run,
@@ -262,3 +264,20 @@ def test_nominal_margins_rows(paper_cfg, monkeypatch):
 def test_a_study_never_imports_python_control():
     loaded, _ = loaded_after("import sdre_cli.pipeline, sdre_cli.study.margins")
     assert not loaded["control"]
+
+
+@pytest.mark.parametrize("span", [(-3.0, 2.0), (-3.0, -1.2), (-0.2, 2.0)])
+def test_the_grid_search_finds_the_whole_grids_minimum(span):
+    # Three decoupled loops k / (s (s + a)): one smooth minimum of the disk margin near crossover (about
+    # 0.1-1 rad/s). Over the whole span, and over spans that end before it (the minimum at the last
+    # point) or start after it (at the first): the points evaluated are python-control's on the whole
+    # grid, and their least is the whole grid's least, found from far fewer evaluations.
+    a, k, z = np.diag([0.3, 1.0, 2.0]), np.diag([0.2, 0.8, 3.0]), np.zeros((3, 3))
+    L = control.ss(np.block([[-a, z], [np.eye(3), z]]), np.vstack([np.eye(3), z]), np.hstack([z, k]), z)
+    omega = np.logspace(*span, GRID_POINTS)
+    full = control.disk_margins(L, omega, skew=0.0, returnall=True)[0]
+    dm = _grid_margins(L, omega)
+    seen = ~np.isnan(dm)
+    assert np.array_equal(dm[seen], full[seen])
+    assert np.nanargmin(dm) == np.argmin(full)
+    assert seen.sum() <= GRID_POINTS / COARSE_STRIDE + 3 * COARSE_STRIDE

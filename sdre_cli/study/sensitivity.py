@@ -9,8 +9,9 @@ level draws (a column that is not all NaN in the scenario):
   draws, so this is a plain random sample of the scenario and it is deterministic). Then, per
   metric, the runs whose metric is not finite are dropped (NaN, or inf for a run that never
   settles): both figures below are computed on the same pairs.
-- **Spearman's rank correlation** ``rho`` (:func:`scipy.stats.spearmanr`), in [-1, 1]: the sign
-  says whether the metric grows with the parameter.
+- **Spearman's rank correlation** ``rho`` (that of :func:`scipy.stats.spearmanr`, bit for bit: the
+  Pearson correlation of the average ranks, :func:`spearman`), in [-1, 1]: the sign says whether the
+  metric grows with the parameter.
 - **A first-order variance index** ``S1 = Var(E[Y | X]) / Var(Y)``, the share of the metric's
   variance that the parameter alone explains (given-data estimate, no extra runs). The estimator
   (:func:`first_order`) is the correlation ratio over ``B = floor(sqrt(n))`` equal-count bins of the
@@ -31,8 +32,12 @@ level draws (a column that is not all NaN in the scenario):
 Cost (CPU, one core of a shared machine): about 0.08 s per metric and parameter at 20,000 runs (the
 bootstrap's 200 resamples: drawing their indices, sorting their 16-bit ranks), so about 2.6 s for a
 scenario of 5 varying metrics and 6 parameters (4.6 s when each resample sorted its pairs; the same
-numbers); 0.15 s for a scenario of 100 runs. :func:`scenario_samples` hands each scenario's sample
-alone to a worker (the report runs the scenarios of a large study on all cores).
+numbers). At 200 runs the overheads count: each parameter is sorted and ranked once per scenario
+(:func:`sample_rows`), and Spearman is computed from those ranks rather than by
+:func:`scipy.stats.spearmanr`, which costs 4 ms a call (its p-value and checks) and a 1 s import: the
+sweep's 44 scenarios of 200 runs (1,584 rows) take 2.3 s against 6.4 s (11.7 s with the import).
+:func:`scenario_samples` hands each scenario's sample alone to a worker (the report runs the
+scenarios of a large study on all cores).
 
 SALib (not a dependency) has given-data estimators too, but its ``delta`` and ``rbd_fast`` need a
 design of their own (RBD-FAST a periodic sampling) or estimate another index; the binning estimator
