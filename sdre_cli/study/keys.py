@@ -276,7 +276,7 @@ KEYS: tuple[Key, ...] = (
     Key("environment.gravity_gradient", "boolean", "the plant (not the controller) feels the gravity gradient", "",
         False),
     Key("analysis", "section", "what a study computes beside each run's metrics", "", UNSET),
-    Key("analysis.margins", "choice", "disk margins of every run into runs.parquet (all; about 0.3 s a run) or none "
+    Key("analysis.margins", "choice", "disk margins of every run into runs.parquet (all; about 0.15 s a run) or none "
         "there (nominal: the report's)", "", "nominal", choices=MARGIN_MODES),
     Key("analysis.poles", "choice", "every run's closed-loop slowest time constant and least damping into "
         "runs.parquet (all; about 30 % more per run) or none", "", "none", choices=POLE_MODES),
