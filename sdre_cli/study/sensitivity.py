@@ -90,16 +90,6 @@ def bins(n: int) -> int:
     return max(2, math.isqrt(n))
 
 
-def _epsilon_squared(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Kelley's epsilon squared of ``y`` over ``B`` equal-count bins of ``x``, row by row.
-
-    ``x`` (values or their ranks: only the order counts) and ``y`` have shape ``(m, n)``; returns
-    shape ``(m,)`` (NaN where ``y`` is constant).
-    """
-    order = np.argsort(x, axis=1, kind="stable")
-    return _epsilon_squared_sorted(np.take_along_axis(y, order, axis=1))
-
-
 @functools.lru_cache(maxsize=64)
 def _bin_layout(n: int) -> tuple[int, np.ndarray, np.ndarray]:
     """``(B, starts, counts)`` of :func:`bins` equal-count bins of ``n`` sorted pairs: bin ``k`` holds the
@@ -112,7 +102,9 @@ def _bin_layout(n: int) -> tuple[int, np.ndarray, np.ndarray]:
 
 
 def _epsilon_squared_sorted(ys: np.ndarray) -> np.ndarray:
-    """:func:`_epsilon_squared` of rows ``ys`` already sorted by their parameter (shape ``(m, n)``)."""
+    """Kelley's epsilon squared of each row of ``ys`` (shape ``(m, n)``, each row sorted by its
+    parameter: only the order counts) over :func:`bins` equal-count bins; shape ``(m,)``, NaN where a
+    row is constant."""
     n = ys.shape[1]
     b, starts, counts = _bin_layout(n)
     mean = ys.mean(axis=1, keepdims=True)
@@ -228,23 +220,6 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     return rank_correlation(average_ranks(x), average_ranks(y))
 
 
-def sample(runs: pd.DataFrame) -> pd.DataFrame:
-    """A scenario's runs that the analysis uses: the ok perturbed runs, the first :data:`MAX_RUNS`
-    by run number."""
-    ok = runs[(runs["run"] >= 1) & (runs["status"] == "ok")].sort_values("run", kind="stable")
-    return ok.iloc[:MAX_RUNS]
-
-
-def parameters(runs: pd.DataFrame) -> list[str]:
-    """The ``disp_`` columns of ``runs`` that are not all NaN (the parameters its level draws)."""
-    cols = [c for c in DISPERSION_COLUMNS if c in runs.columns]
-    if not cols:
-        return []
-    # One array of the columns: a Series per column costs a millisecond each on a sample's frame.
-    drawn = ~np.isnan(runs[cols].to_numpy(dtype=float)).all(axis=0)
-    return [c for c, d in zip(cols, drawn) if d]
-
-
 def stream_key(case: str, controller: str, level: str, metric: str) -> int:
     """The bootstrap stream's spawn key of one scenario and metric (CRC-32 of their names)."""
     return zlib.crc32("\x1f".join((case, controller, level, metric)).encode())
@@ -252,8 +227,9 @@ def stream_key(case: str, controller: str, level: str, metric: str) -> int:
 
 @dataclass(frozen=True)
 class Sample:
-    """One scenario's :func:`sample`, as the analysis reads it: its metric columns and the ``disp_``
-    columns its level draws (each a float array of the sample's runs, by run number)."""
+    """One scenario's sample, as the analysis reads it: its ok perturbed runs (the first :data:`MAX_RUNS`
+    by run number; :func:`scenario_samples`), its metric columns and the ``disp_`` columns its level
+    draws (each a float array of the sample's runs, by run number)."""
 
     case: str
     controller: str
@@ -336,20 +312,12 @@ def sample_rows(s: Sample, seed: int) -> list[dict]:
     return rows
 
 
-def scenario_rows(
-    runs: pd.DataFrame, case: str, controller: str, level: str, seed: int, metrics: Sequence[str] = METRICS
-) -> list[dict]:
-    """The rows (:data:`COLUMNS`) of one scenario, given its rows of ``runs.parquet``."""
-    data = sample(runs)
-    ms, ps = _columns(data, metrics)
-    return sample_rows(_sample_of((case, controller, level), data[ms + ps].to_numpy(dtype=float), ms, ps), seed)
-
-
 SCENARIO = ["case", "controller", "level"]
 
 
 def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> list[Sample]:
-    """Per scenario of ``runs``, in order of appearance, its :class:`Sample` (of :func:`sample`'s runs):
+    """Per scenario of ``runs``, in order of appearance, its :class:`Sample` (the ok runs >= 1, the first
+    :data:`MAX_RUNS` by run number):
     taken by position from one array of the columns the analysis reads, so that no scenario's whole
     rows are copied and a worker is sent only the sample's arrays."""
     ms, ps = _columns(runs, metrics)
@@ -362,7 +330,7 @@ def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> li
     out = []
     for key, pos in zip(keys, by_group):
         pos = pos[usable[pos]]
-        pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # as sample(): by run number, the first
+        pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # by run number, the first
         out.append(_sample_of(tuple(map(str, key)), block[pos], ms, ps))
     return out
 
