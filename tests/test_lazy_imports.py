@@ -61,9 +61,27 @@ def test_simulate_imports_no_dataframe_plot_or_cluster_library(tmp_path):
     )
     lines = [ln.split() for ln in run.stdout.splitlines()]
     assert [ln[0] for ln in lines if len(ln) > 1 and ln[1] == "sdre-table"] == ["case1", "case2", "case3", "case4"]
-    for name in ("pandas", "matplotlib", "dask", "distributed", "control", "rich", "pyarrow.dataset"):
-        assert not loaded[name], name
+    for name in ("pandas", "matplotlib", "dask", "distributed", "control", "rich", "pyarrow.dataset", "scipy.linalg"):
+        assert not loaded[name], name  # scipy.linalg: the tables' batched solve is numpy's; numba's LAPACK below
     assert not list(tmp_path.iterdir())  # simulate writes nothing
+
+
+def test_numba_lapack_calls_load_scipys_bindings_but_not_scipy_linalg():
+    """Numba's compiled LAPACK calls need only scipy's two Cython binding modules (sdre_cli.core.lapack):
+    the whole scipy.linalg package is not imported for them; imported later, it is whole."""
+    loaded, run = loaded_after(
+        "import sys, numpy as np\n"
+        "from sdre_cli.core.inertia import inertia_problem\n"
+        "from sdre_cli.core.engine import make_plant\n"
+        "assert inertia_problem(np.diag([1.0, 2.0, 2.5])) is None\n"
+        "make_plant(np.diag([1.0, 2.0, 2.5]), 0.001)\n"
+        "print('linalg before:', 'scipy.linalg' in sys.modules)\n"
+        "import scipy.linalg\n"
+        "assert scipy.linalg.cython_lapack is sys.modules['scipy.linalg.cython_lapack']\n"
+        "assert scipy.linalg.cython_blas is sys.modules['scipy.linalg.cython_blas']\n"
+        "assert np.allclose(scipy.linalg.solve(np.eye(2) * 2.0, np.ones(2)), 0.5)\n"
+    )
+    assert "linalg before: False" in run.stdout, run.stdout
 
 
 def test_worstcase_module_imports_no_dataframe_or_optimiser():

@@ -52,3 +52,18 @@ def test_every_breakpoint_of_every_paper_case_is_valid(paper_cfg, paper_tables):
         assert np.all(table.p_min_eig > 0)
         assert np.all(table.care_residual < 1e-8)
         assert np.all(table.closed_loop_max_real < 0)
+
+
+@pytest.mark.parametrize("r", [1.0, 1000.0, 0.3, 7.0, 1e-6, 2.5e4])
+def test_spd_solve_is_scipys_bit_for_bit(rng, r):
+    """The batched solver's ``R^-1 M`` without scipy (a diagonal ``R``): the bits of
+    ``scipy.linalg.solve(R, M, assume_a="pos")``, which the tables were built with before."""
+    from scipy.linalg import solve
+
+    from sdre_cli.core.riccati import _solve_spd
+
+    M = rng.normal(size=(3, 6)) * 10.0 ** rng.integers(-3, 3, size=(3, 6))
+    R = weights(0.1, 1e-6, r)[1]
+    assert _solve_spd(R, M).tobytes() == solve(R, M, assume_a="pos").tobytes()
+    full = R + 0.1 * r * np.ones((3, 3))  # not diagonal: scipy's own solve
+    np.testing.assert_array_equal(_solve_spd(full, M), solve(full, M, assume_a="pos"))

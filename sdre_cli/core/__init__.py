@@ -1,7 +1,8 @@
 """Pure numeric core: kinematics, dynamics, Riccati, interpolation, the integrator.
 
 Nothing here does I/O or knows of YAML, Parquet or the CLI, but for choosing where numba
-caches the compiled code, at import.
+caches the compiled code, and loading scipy's LAPACK bindings for it (:mod:`sdre_cli.core.lapack`),
+at import.
 
 Numba caches compiled kernels on disk, but it invalidates a cached function
 only when its *own* source file changes, not when a callee in another file
@@ -44,6 +45,10 @@ from pathlib import Path
 import llvmlite
 import numba
 from numba.core import config as _numba_config
+
+from sdre_cli.core import lapack as _lapack
+
+_lapack.preload()  # before numba's first cached function: it would import all of scipy.linalg
 
 
 @functools.cache

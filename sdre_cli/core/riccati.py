@@ -5,7 +5,9 @@ Model-notes correction 5 (the paper's eq. 19 and its gain formula are garbled):
 - ``A' P + P A - P B R^-1 B' P + Q = 0``, ``P`` the stabilising SPD solution;
 - ``K = R^-1 B' P`` and ``u = -K x``.
 
-All Riccati numerics of sdre live here.
+All Riccati numerics of sdre live here. scipy.linalg (0.2 to 0.4 s to import) is imported only by
+the one-point solver and its checks: a gain table's batched solve (:func:`solve_care_batch`) is
+numpy's, and needs them only for a point it missed.
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import schur, solve, solve_continuous_lyapunov
 
 from sdre_cli.errors import RiccatiError
 
@@ -63,6 +64,8 @@ def solve_care(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np
     RiccatiError
         When the Hamiltonian has no n-dimensional stable invariant subspace.
     """
+    from scipy.linalg import schur, solve, solve_continuous_lyapunov
+
     n = A.shape[0]
     BRB = B @ solve(R, B.T, assume_a="pos")
     H = np.block([[A, -BRB], [-Q, -A.T]])
@@ -94,6 +97,24 @@ def _newton_step_batch(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     return 0.5 * (X + np.swapaxes(X, -1, -2))
 
 
+def _solve_spd(R: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``R^-1 M`` for a symmetric positive definite ``R``, as ``scipy.linalg.solve(R, M, assume_a="pos")``.
+
+    A diagonal ``R`` (every table's: ``r I``, paper eq. 26) needs no scipy: the Cholesky solve's
+    operations spelled out, ``(M s) s`` with ``s = 1 / sqrt(diag R)`` per row. That is what LAPACK's
+    ``potrs`` does there with the OpenBLAS that scipy's wheels carry (its triangular solves multiply
+    by the inverted diagonal), so the tables are the same bits as with scipy (every table of
+    ``configs/`` was compared); and, as elementwise IEEE operations, the same on any BLAS.
+    """
+    d = np.diag(R)
+    if np.array_equal(R, np.diag(d)) and np.all(d > 0.0):
+        s = (1.0 / np.sqrt(d))[:, None]
+        return (M * s) * s
+    from scipy.linalg import solve
+
+    return solve(R, M, assume_a="pos")
+
+
 def solve_care_batch(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, newton_steps: int = 2) -> np.ndarray:
     """Stabilising CARE solutions for a stack of ``A`` matrices sharing ``B``, ``Q``, ``R``.
 
@@ -114,7 +135,7 @@ def solve_care_batch(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     P : ndarray, shape (N, n, n)
     """
     N, n, _ = A.shape
-    BRB = B @ solve(R, B.T, assume_a="pos")
+    BRB = B @ _solve_spd(R, B.T)
     H = np.empty((N, 2 * n, 2 * n))
     H[:, :n, :n] = A
     H[:, :n, n:] = -BRB
@@ -157,6 +178,8 @@ def check_care_batch(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
 
 def care_gain(B: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
     """SDRE gain ``K = R^-1 B' P``."""
+    from scipy.linalg import solve
+
     return solve(R, B.T @ P, assume_a="pos")
 
 

@@ -17,14 +17,13 @@ def build_case_table(cfg: StudyConfig, case: Case, spec: ControllerSpec | None =
     RiccatiError
         Naming the case and the first breakpoint that fails validation.
     """
-    from scipy.linalg import LinAlgWarning  # scipy.linalg costs ~0.3 s: only a build needs it
-
     try:
-        # Ill-conditioned points warn from inside scipy; the validation of every point decides
-        # the outcome, and a warning line would only stand before the one-line error.
+        # Ill-conditioned points warn from inside numpy or scipy; the validation of every point
+        # decides the outcome, and a warning line would only stand before the one-line error.
+        # scipy's LinAlgWarning is a RuntimeWarning (and scipy.linalg is imported only by the
+        # fallback solver of a point the batched one missed).
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            warnings.simplefilter("ignore", LinAlgWarning)
             return build_gain_table(cfg.inertia, case.q1, case.q2, case.r, cfg.grid(spec))
     except RiccatiError as exc:
         label = case.name if spec is None or spec.breakpoints is None else f"{case.name}/{spec.name}"
