@@ -35,6 +35,7 @@ from sdre_cli.console import (
     say,
     summary_text,
     tables_text,
+    threads_instead,
     worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
@@ -208,7 +209,7 @@ def montecarlo(
         "--jobs",
         metavar="N",
         show_default="all usable cores",
-        help="Worker processes (with --backend dask: the local cluster's workers).",
+        help="Workers: processes (threads with --backend threads; with --backend dask, the local cluster's).",
     ),
     runs: Optional[int] = typer.Option(
         None,
@@ -230,8 +231,12 @@ def montecarlo(
         show_default="the config's montecarlo.trajectories, else all",
         help="Keep the trajectories of all runs, none, or runs 0..N-1 of each scenario.",
     ),
-    backend: str = typer.Option(
-        "loky", "--backend", metavar="serial|loky|dask", help="Where the runs go: this process, local processes, Dask."
+    backend: Optional[str] = typer.Option(
+        None,
+        "--backend",
+        metavar="serial|threads|loky|dask",
+        show_default="loky, or threads for a study of a few seconds",
+        help="Where the runs go: this process, its threads, local processes, Dask.",
     ),
     scheduler: Optional[str] = typer.Option(
         None,
@@ -261,6 +266,7 @@ def montecarlo(
     from sdre_cli.study.resources import capped_jobs
 
     t0 = time.perf_counter()
+    chosen, backend = backend, backend or "loky"
     check_backend(backend)
     if resume and overwrite:
         raise UsageError("--resume and --overwrite: choose one (continue the killed study, or discard it)")
@@ -280,6 +286,9 @@ def montecarlo(
     check_study_target(cfg, out_dir, overwrite, resume)
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
     plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
+    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, estimate)
+    if in_process is not None:
+        backend, plan = "threads", f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts
         _say(plan)
         return
@@ -315,6 +324,7 @@ def montecarlo(
     summary = scenario_summary(runs_df, cfg.requirements)
     print(summary_text(summary, verdict_table(runs_df, cfg.requirements, cfg.torque_limit_Nm is not None)))
     workers = f"{executor.jobs} job(s)" if scheduler is None else f"the cluster at {scheduler}"
+    workers += " (threads)" if backend == "threads" and executor.jobs > 1 else ""
     _say(f"wrote {len(runs_df)} runs to {out_dir} in {time.perf_counter() - t0:.2f} s with {workers}")
 
 
@@ -340,7 +350,10 @@ def worstcase(
     ),
     jobs: Optional[int] = typer.Option(None, "--jobs", metavar="N", show_default="all usable cores", help="Workers."),
     backend: str = typer.Option(
-        "loky", "--backend", metavar="serial|loky|dask", help="Where the runs go: this process, local processes, Dask."
+        "loky",
+        "--backend",
+        metavar="serial|threads|loky|dask",
+        help="Where the runs go: this process, its threads, local processes, Dask.",
     ),
     scheduler: Optional[str] = typer.Option(
         None, "--scheduler", metavar="ADDR", show_default="a local cluster", help="Dask scheduler address."

@@ -150,8 +150,8 @@ def _help(*command: str) -> str:
             [
                 "[default: (results/<study name>)]",
                 "[default: (all usable cores)]",
-                "serial|loky|dask",
-                "[default: loky]",
+                "serial|threads|loky|dask",
+                "[default: (loky, or threads for a study of a few seconds)]",
                 "all|none|N",
                 "ADDR",
             ],

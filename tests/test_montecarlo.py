@@ -94,11 +94,14 @@ def _data(study_dir):
     return runs, traj
 
 
-def test_jobs_1_and_2_identical_byte_for_byte(tmp_path):
+@pytest.mark.parametrize("backend", ["loky", "threads"])
+def test_jobs_1_and_2_identical_byte_for_byte(tmp_path, backend):
+    from sdre_cli.study.executors import make_executor
+
     cfg = parse_config(small_config(), "small.yaml")
     a, b = tmp_path / "a", tmp_path / "b"
     run_study(cfg, a, jobs=1, say=lambda m: None)
-    run_study(cfg, b, jobs=2, say=lambda m: None)
+    run_study(cfg, b, executor=make_executor(2, backend=backend), say=lambda m: None)
     ra, ta = _data(a)
     rb, tb = _data(b)
     pd.testing.assert_frame_equal(ra, rb, check_exact=True)
@@ -224,13 +227,14 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     assert any("--resume continues the study" in m for m in said)
 
 
-def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path):
+@pytest.mark.parametrize("backend", [[], ["--backend", "threads"]])
+def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path, backend):
     cfg_path = tmp_path / "big.yaml"
     d = small_config(runs=400, step=1.0, horizon=3000.0)
     cfg_path.write_text(yaml.safe_dump(d))
     out = tmp_path / "out"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(cfg_path), "--out", str(out), "--jobs", "2"],
+        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(cfg_path), "--out", str(out), "--jobs", "2", *backend],
         stderr=subprocess.PIPE,
         text=True,
     )

@@ -167,6 +167,23 @@ def test_dry_run_prints_the_plan_writes_nothing_and_starts_no_worker(tmp_path):
     assert time.perf_counter() - t0 < 60
 
 
+def test_a_small_study_runs_on_threads_unless_a_backend_is_named(tmp_path):
+    d = small_config(runs=6, step=20.0, horizon=600.0)
+    cfg = _write(tmp_path, d)
+    r = _sdre("montecarlo", cfg, "--out", tmp_path / "out", "--jobs", "2", "--dry-run", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    note = [line for line in r.stderr.splitlines() if line.startswith("note:")]
+    assert len(note) == 1 and note[0].endswith("they run on 2 threads of this process (--backend threads)"), r.stderr
+    for named in ("loky", "threads"):
+        r = _sdre("montecarlo", cfg, "--out", tmp_path / "out", "--jobs", "2", "--backend", named, "--dry-run")
+        assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
+    # The study itself: no worker process, and the line at the end says threads.
+    r = _sdre("montecarlo", cfg, "--out", tmp_path / "out", "--jobs", "2", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"wrote 56 runs to .* with 2 job\(s\) \(threads\)$", r.stderr.strip()), r.stderr
+    assert _noise(r.stderr) == []
+
+
 def test_dry_run_refusal_is_one_line_and_exit_2(tmp_path):
     d = small_config(runs=6, step=20.0, horizon=600.0)
     r = _sdre("montecarlo", _write(tmp_path, d), "--out", tmp_path / "out", "--runs", 10**9, "--dry-run")

@@ -453,7 +453,9 @@ def integrate(x0, plant, law, law_state, steps, samples, metrics, law_work, work
     return status, t, y[6], y[7], y[8], n_steps, n_rejected
 
 
-@njit(cache=True)
+# nogil: the kernel touches no Python object, so threads of one process (--backend threads, a small
+# study) run their kernels in parallel; the arguments are unboxed and the result boxed under the GIL.
+@njit(cache=True, nogil=True)
 def simulate_kernel(x0: np.ndarray, plant, law, law_state: np.ndarray, steps, samples, metrics, interp) -> tuple:
     """Integrate one closed-loop run and sample it at ``samples.t`` (s).
 

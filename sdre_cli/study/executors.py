@@ -7,6 +7,8 @@ flight), so a study of a million runs never builds its task list in memory.
 Results must never depend on the executor: callers sort what they get.
 
 - :class:`SerialExecutor` runs everything in this process.
+- :class:`ThreadExecutor` runs on threads of this process (the kernel releases the GIL), in
+  :mod:`sdre_cli.study.thread_pool`: for a study too small to pay back worker processes' start-up.
 - :class:`LokyExecutor` runs on a pool of loky worker processes (joblib's
   process pool), in :mod:`sdre_cli.study.loky_pool`, where everything joblib-specific lives.
 - :class:`DaskExecutor` runs on a ``dask.distributed`` cluster: one at a
@@ -17,7 +19,7 @@ Results must never depend on the executor: callers sort what they get.
   Dask is imported only when this executor is made (it is the optional extra
   ``sdre-cli[dask]``).
 
-:func:`make_executor` picks one by backend name (``serial``, ``loky``, ``dask``).
+:func:`make_executor` picks one by backend name (``serial``, ``threads``, ``loky``, ``dask``).
 
 Results are identical on every executor, bit for bit, given the same platform
 and the same wheels (numpy, scipy, numba, llvmlite) wherever a task runs: a
@@ -43,8 +45,9 @@ from typing import Any, Protocol
 from sdre_cli.errors import SdreError
 from sdre_cli.study.loky_pool import ONE_THREAD_ENV, LokyExecutor
 from sdre_cli.study.quoting import short_repr
+from sdre_cli.study.thread_pool import ThreadExecutor
 
-BACKENDS = ("serial", "loky", "dask")
+BACKENDS = ("serial", "threads", "loky", "dask")
 """The executor backends :func:`make_executor` knows (``sdre montecarlo --backend``)."""
 
 DASK_INSTALL = "pip install 'sdre-cli[dask]'"
@@ -509,6 +512,7 @@ def make_executor(
     """The executor for ``backend`` (``sdre montecarlo --backend``), started now so its workers boot early.
 
     - ``serial``: :class:`SerialExecutor` (``jobs`` is ignored).
+    - ``threads``: a :class:`SerialExecutor` for one job, else a :class:`ThreadExecutor` of ``jobs``.
     - ``loky`` (default): a :class:`SerialExecutor` for one job, else a :class:`LokyExecutor` of ``jobs``.
     - ``dask``: a :class:`DaskExecutor` on the cluster at ``scheduler``, or, without one, on a
       LocalCluster of ``jobs`` workers (``jobs`` is ignored with ``scheduler``), trying
@@ -539,6 +543,8 @@ def make_executor(
         )
     if backend == "serial" or jobs <= 1:
         return SerialExecutor()
+    if backend == "threads":
+        return ThreadExecutor(jobs, warm_up)
     return LokyExecutor(jobs, warm_up)
 
 

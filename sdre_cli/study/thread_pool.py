@@ -1,0 +1,77 @@
+"""The threads executor: ``jobs`` threads of this process, for a study too small to pay back worker processes.
+
+A loky worker costs its start-up before its first run: a Python process, the imports (numpy,
+numba, sdre) and the kernel loaded from numba's cache, about 0.6 s of CPU each (README, Speed).
+The paper's 808 runs compute in about that. Threads need none of it: the kernel is loaded once,
+in this process, while the gain tables are solved, and the runs share it. They run in parallel
+where it matters: the kernel (:func:`~sdre_cli.core.engine.simulate_kernel`, three quarters of a
+run) and the Parquet writes of the kept trajectories release the GIL; a run's Python (drawing its
+inertia, packing its arguments, its row) holds it. Everything a run touches is its own or
+read-only (the controllers' tables and law packs), and what is per thread is kept per thread (the
+random generator, the scratch samples), so the results are those of every other executor, bit
+for bit. The interface is :class:`sdre_cli.study.executors.Executor`'s.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from typing import Any
+
+
+class ThreadExecutor:
+    """``jobs`` threads of this process.
+
+    Parameters
+    ----------
+    jobs : int
+        Threads.
+    warm_up : callable, optional
+        Run once, on one of the threads, as soon as the executor is made (loading the compiled
+        kernel: the threads share it), so that it overlaps the caller's preparation of its tasks.
+    """
+
+    shares_files = True  # its tasks run in this process
+
+    def __init__(self, jobs: int, warm_up: Callable[[], Any] | None = None):
+        self.jobs = jobs
+        self._pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sdre-run")
+        self._warming = [self._pool.submit(warm_up)] if warm_up is not None else []
+
+    def __enter__(self) -> ThreadExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Drop the tasks not started and wait for the running ones (a task is one batch of runs); idempotent."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def map_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        # The warm-up's error (a kernel that cannot load) ends the map, as on the other executors.
+        for f in self._warming:
+            f.result()
+        self._warming = []
+        it = iter(items)
+        pending: set = set()
+        try:
+            while True:
+                for item in it:  # a few tasks per thread in flight: a million items never sit in memory
+                    pending.add(self._pool.submit(fn, item))
+                    if len(pending) >= 2 * self.jobs:
+                        break
+                if not pending:
+                    return
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    yield f.result()
+        finally:
+            for f in pending:
+                f.cancel()
+
+    @contextlib.contextmanager
+    def session(self, fn: Callable[[Any], Any]) -> Iterator[Callable[[Iterable[Any]], Iterator[Any]]]:
+        yield functools.partial(self.map_unordered, fn)
