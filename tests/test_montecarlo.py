@@ -118,6 +118,17 @@ def test_jobs_1_and_2_identical_byte_for_byte(tmp_path, backend):
         assert pq.read_table(f).replace_schema_metadata(None).equals(pq.read_table(g).replace_schema_metadata(None))
 
 
+def test_thread_executor_yields_every_result_and_raises_a_task_or_warm_up_error():
+    from sdre_cli.study.thread_pool import ThreadExecutor
+
+    with ThreadExecutor(2) as ex:
+        assert sorted(ex.map_unordered(lambda x: x * x, range(50))) == [x * x for x in range(50)]
+        with pytest.raises(ZeroDivisionError):
+            list(ex.map_unordered(lambda x: 1 / x, [1, 0, 2]))
+    with ThreadExecutor(2, warm_up=lambda: 1 / 0) as ex, pytest.raises(ZeroDivisionError):
+        list(ex.map_unordered(abs, [1]))
+
+
 def test_loky_workers_store_the_batches_that_keep_trajectories_themselves(tmp_path, monkeypatch):
     """A batch that keeps trajectories is written by the loky worker that ran it (this process never
     stages it); one that keeps none hands its rows back and is staged here; the study is the serial one."""
