@@ -269,7 +269,7 @@ def test_batches_are_fsynced(tmp_path, monkeypatch):
     [
         (["--trajectories", "-1"], "--trajectories: must be all, none or a number of runs N >= 0, got -1"),
         (["--trajectories", "some"], "--trajectories: must be all, none or a number of runs N >= 0, got 'some'"),
-        (["--backend", "spark"], "--backend: must be one of serial, loky, dask, got 'spark'"),
+        (["--backend", "spark"], "--backend: must be one of serial, threads, loky, dask, got 'spark'"),
         (["--resume"], "--resume: no killed study to resume here"),
         (["--resume", "--overwrite"], "--resume and --overwrite: choose one"),
     ],

@@ -317,7 +317,7 @@ def test_unreachable_scheduler_is_one_line_within_the_timeout(tmp_path):
 def test_unknown_backend_lists_the_choices():
     with pytest.raises(BackendError) as err:
         make_executor(2, backend="spark")
-    assert str(err.value) == "--backend: must be one of serial, loky, dask, got 'spark'"
+    assert str(err.value) == "--backend: must be one of serial, threads, loky, dask, got 'spark'"
     with pytest.raises(BackendError, match="^--scheduler: needs --backend dask, got --backend loky$"):
         make_executor(2, scheduler="tcp://127.0.0.1:8786")
 

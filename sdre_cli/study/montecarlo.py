@@ -228,9 +228,9 @@ def trajectory_columns(runs: list[tuple[int, RunResult]], stride: int = 1) -> di
         "t": np.concatenate([res.t[pick] for _, res in runs]),
     }
     for name, attr in TRAJECTORY_ARRAYS:
-        block = np.concatenate([getattr(res, attr)[pick] for _, res in runs])
-        for i in range(3):
-            cols[f"{name}_{i + 1}"] = np.ascontiguousarray(block[:, i])
+        arrays = [getattr(res, attr)[pick] for _, res in runs]
+        for i in range(3):  # each column gathered in one copy (not the rows' block, then its columns)
+            cols[f"{name}_{i + 1}"] = np.concatenate([a[:, i] for a in arrays])
     return cols
 
 
