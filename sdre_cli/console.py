@@ -424,9 +424,10 @@ KEPT_S_PER_SAMPLE = 2.2e-3 / PLAN_SAMPLES
 all --jobs 1`` took 2.3 to 2.8 s of runs, 2.2 ms per run more than with ``none`` (same machine)."""
 
 
-WORKER_START_S = 0.6
+WORKER_START_S = 0.8
 """CPU seconds a loky worker spends before its first run: a Python process, numpy, numba and sdre
-imported, the kernel loaded from numba's cache (measured on the 2-core development machine, quiet)."""
+imported, the kernel loaded from numba's cache (0.8 to 0.9 s measured on the 2-core development
+machine, shared at a load of 4 to 6; a quiet machine's is lower)."""
 
 THREADS_BELOW_S = 5.0
 """A study whose runs :func:`one_job_s` estimates below this runs on threads of this process

@@ -1,7 +1,7 @@
 """The threads executor: ``jobs`` threads of this process, for a study too small to pay back worker processes.
 
 A loky worker costs its start-up before its first run: a Python process, the imports (numpy,
-numba, sdre) and the kernel loaded from numba's cache, about 0.6 s of CPU each (README, Speed).
+numba, sdre) and the kernel loaded from numba's cache, about 0.8 s of CPU each here (README, Speed).
 The paper's 808 runs compute in about that. Threads need none of it: the kernel is loaded once,
 in this process, while the gain tables are solved, and the runs share it. They run in parallel
 where it matters: the kernel (:func:`~sdre_cli.core.engine.simulate_kernel`, three quarters of a
