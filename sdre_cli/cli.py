@@ -31,11 +31,11 @@ from sdre_cli.console import (
     compile_kernel,
     differences_text,
     guard_std_streams,
+    one_job_s,
     preflight_text,
     say,
     summary_text,
     tables_text,
-    threads_instead,
     worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
@@ -263,7 +263,8 @@ def montecarlo(
     from sdre_cli.study.executors import check_backend, make_executor
     from sdre_cli.study.kernel import kernel_variants
     from sdre_cli.study.montecarlo import warm_up
-    from sdre_cli.study.resources import capped_jobs
+    from sdre_cli.study.resources import address_space_limit, capped_jobs
+    from sdre_cli.study.thread_pool import threads_instead
 
     t0 = time.perf_counter()
     chosen, backend = backend, backend or "loky"
@@ -286,7 +287,9 @@ def montecarlo(
     check_study_target(cfg, out_dir, overwrite, resume)
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
     plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
-    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, estimate)
+    one_job = one_job_s(estimate, [s.kind for _, s in cfg.scenario_pairs()])
+    limit = address_space_limit()
+    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, limit)
     if in_process is not None:
         backend, plan = "threads", f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts

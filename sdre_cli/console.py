@@ -424,18 +424,6 @@ KEPT_S_PER_SAMPLE = 2.2e-3 / PLAN_SAMPLES
 all --jobs 1`` took 2.3 to 2.8 s of runs, 2.2 ms per run more than with ``none`` (same machine)."""
 
 
-WORKER_START_S = 0.8
-"""CPU seconds a loky worker spends before its first run: a Python process, numpy, numba and sdre
-imported, the kernel loaded from numba's cache (0.8 to 0.9 s measured on the 2-core development
-machine, shared at a load of 4 to 6; a quiet machine's is lower)."""
-
-THREADS_BELOW_S = 5.0
-"""A study whose runs :func:`one_job_s` estimates below this runs on threads of this process
-(``--backend threads``) when ``--backend loky`` would start workers: at most about 2 s of real run time
-there (the estimate is a loaded machine's), which the workers' start-up (:data:`WORKER_START_S` each, on
-the same cores) would not pay back, while threads run the kernel and the Parquet writes in parallel."""
-
-
 def _slowest_kind(kinds: list[str]) -> tuple[str, float]:
     unknown = max(RUN_S_PER_SAMPLE.values())  # a kind not measured: the slowest known
     slowest = max(kinds or ["sdre-table"], key=lambda k: RUN_S_PER_SAMPLE.get(k, unknown))
@@ -448,25 +436,6 @@ def one_job_s(est, kinds: list[str]) -> float:
     _, per_sample = _slowest_kind(kinds)
     kept_samples = est.kept_runs * est.kept_samples_per_run
     return est.n_runs * est.samples_per_run * per_sample + kept_samples * KEPT_S_PER_SAMPLE
-
-
-def threads_instead(scheduler: str | None, jobs: int, cfg, est) -> str | None:
-    """With no ``--backend`` given, the line saying that the study ``cfg``'s runs (``est`` as
-    :func:`preflight_text`'s) go on threads of this process, not on loky workers whose start-up they
-    would not pay back (:data:`THREADS_BELOW_S`); else None (loky). Not for ``analysis.margins: all``,
-    whose runs call python-control, nor under an address-space limit (``ulimit -v``), which the resource
-    checks model per process: there one process would hold every thread's task."""
-    from sdre_cli.study.resources import address_space_limit
-
-    one_job = one_job_s(est, [s.kind for _, s in cfg.scenario_pairs()])
-    if scheduler is not None or jobs <= 1 or cfg.margins == "all" or one_job >= THREADS_BELOW_S:
-        return None
-    if address_space_limit() is not None:
-        return None
-    return (
-        f"note: about {one_job:.1f} s of runs on one job would not pay back starting {jobs} worker processes "
-        f"(about {WORKER_START_S:g} s of CPU each): they run on {jobs} threads of this process (--backend threads)"
-    )
 
 
 def preflight_text(est, jobs: int | None, kinds: list[str]) -> str:

@@ -9,7 +9,8 @@ run) and the Parquet writes of the kept trajectories release the GIL; a run's Py
 inertia, packing its arguments, its row) holds it. Everything a run touches is its own or
 read-only (the controllers' tables and law packs), and what is per thread is kept per thread (the
 random generator, the scratch samples), so the results are those of every other executor, bit
-for bit. The interface is :class:`sdre_cli.study.executors.Executor`'s.
+for bit. The interface is :class:`sdre_cli.study.executors.Executor`'s; :func:`threads_instead` is
+the rule by which ``sdre montecarlo`` picks it for a small study.
 """
 
 from __future__ import annotations
@@ -19,6 +20,35 @@ import functools
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from typing import Any
+
+WORKER_START_S = 0.8
+"""CPU seconds a loky worker spends before its first run: a Python process, numpy, numba and sdre
+imported, the kernel loaded from numba's cache (0.8 to 0.9 s measured on the 2-core development
+machine, shared at a load of 4 to 6; a quiet machine's is lower)."""
+
+THREADS_BELOW_S = 5.0
+"""A study whose runs :func:`sdre_cli.console.one_job_s` estimates below this runs on threads of this
+process (``--backend threads``) when ``--backend loky`` would start workers: at most about 2 s of real
+run time there (the estimate is a loaded machine's), which the workers' start-up
+(:data:`WORKER_START_S` each, on the same cores) would not pay back, while threads run the kernel
+and the Parquet writes in parallel."""
+
+
+def threads_instead(scheduler: str | None, jobs: int, cfg, one_job: float, address_limit: int | None) -> str | None:
+    """With no ``--backend`` given, the line saying that the study ``cfg``'s runs, estimated at
+    ``one_job`` seconds on one job (:func:`sdre_cli.console.one_job_s`), go on ``jobs`` threads of this
+    process, not on loky workers whose start-up they would not pay back (:data:`THREADS_BELOW_S`);
+    else None (loky). Not for ``analysis.margins: all``, whose runs call python-control, nor under an
+    ``address_limit`` (``ulimit -v``, :func:`~sdre_cli.study.resources.address_space_limit`), which the
+    resource checks model per process: there one process would hold every thread's task."""
+    if scheduler is not None or jobs <= 1 or cfg.margins == "all" or one_job >= THREADS_BELOW_S:
+        return None
+    if address_limit is not None:
+        return None
+    return (
+        f"note: about {one_job:.1f} s of runs on one job would not pay back starting {jobs} worker processes "
+        f"(about {WORKER_START_S:g} s of CPU each): they run on {jobs} threads of this process (--backend threads)"
+    )
 
 
 class ThreadExecutor:
