@@ -424,6 +424,20 @@ KEPT_S_PER_SAMPLE = 2.2e-3 / PLAN_SAMPLES
 all --jobs 1`` took 2.3 to 2.8 s of runs, 2.2 ms per run more than with ``none`` (same machine)."""
 
 
+def _slowest_kind(kinds: list[str]) -> tuple[str, float]:
+    unknown = max(RUN_S_PER_SAMPLE.values())  # a kind not measured: the slowest known
+    slowest = max(kinds or ["sdre-table"], key=lambda k: RUN_S_PER_SAMPLE.get(k, unknown))
+    return slowest, RUN_S_PER_SAMPLE.get(slowest, unknown)
+
+
+def one_job_s(est, kinds: list[str]) -> float:
+    """The estimated seconds of a study's runs on one job (``est`` as :func:`preflight_text`'s), from
+    :data:`RUN_S_PER_SAMPLE` (of the slowest controller kind in ``kinds``) and :data:`KEPT_S_PER_SAMPLE`."""
+    _, per_sample = _slowest_kind(kinds)
+    kept_samples = est.kept_runs * est.kept_samples_per_run
+    return est.n_runs * est.samples_per_run * per_sample + kept_samples * KEPT_S_PER_SAMPLE
+
+
 def preflight_text(est, jobs: int | None, kinds: list[str]) -> str:
     """The line before a study: its runs, the estimated disk and memory (``est``, the
     :class:`~sdre_cli.study.resources.StudyEstimate` the resource checks computed) and the expected
@@ -433,11 +447,8 @@ def preflight_text(est, jobs: int | None, kinds: list[str]) -> str:
     from sdre_cli.study.executors import usable_cores
     from sdre_cli.study.resources import format_bytes
 
-    unknown = max(RUN_S_PER_SAMPLE.values())  # a kind not measured: the slowest known
-    slowest = max(kinds or ["sdre-table"], key=lambda k: RUN_S_PER_SAMPLE.get(k, unknown))
-    per_sample = RUN_S_PER_SAMPLE.get(slowest, unknown)
-    kept_samples = est.kept_runs * est.kept_samples_per_run
-    one_job = est.n_runs * est.samples_per_run * per_sample + kept_samples * KEPT_S_PER_SAMPLE
+    slowest, per_sample = _slowest_kind(kinds)
+    one_job = one_job_s(est, kinds)
     run_ms, kept_ms = 1e3 * PLAN_SAMPLES * per_sample, 1e3 * PLAN_SAMPLES * KEPT_S_PER_SAMPLE
     basis = (
         f"basis: {run_ms:.2g} ms per {slowest} run and {kept_ms:.2g} ms per kept trajectory of {PLAN_SAMPLES} "

@@ -94,11 +94,14 @@ def _data(study_dir):
     return runs, traj
 
 
-def test_jobs_1_and_2_identical_byte_for_byte(tmp_path):
+@pytest.mark.parametrize("backend", ["loky", "threads"])
+def test_jobs_1_and_2_identical_byte_for_byte(tmp_path, backend):
+    from sdre_cli.study.executors import make_executor
+
     cfg = parse_config(small_config(), "small.yaml")
     a, b = tmp_path / "a", tmp_path / "b"
     run_study(cfg, a, jobs=1, say=lambda m: None)
-    run_study(cfg, b, jobs=2, say=lambda m: None)
+    run_study(cfg, b, executor=make_executor(2, backend=backend), say=lambda m: None)
     ra, ta = _data(a)
     rb, tb = _data(b)
     pd.testing.assert_frame_equal(ra, rb, check_exact=True)
@@ -113,6 +116,17 @@ def test_jobs_1_and_2_identical_byte_for_byte(tmp_path):
     for f in sorted((a / "trajectories").rglob("*.parquet")):
         g = b / f.relative_to(a)
         assert pq.read_table(f).replace_schema_metadata(None).equals(pq.read_table(g).replace_schema_metadata(None))
+
+
+def test_thread_executor_yields_every_result_and_raises_a_task_or_warm_up_error():
+    from sdre_cli.study.thread_pool import ThreadExecutor
+
+    with ThreadExecutor(2) as ex:
+        assert sorted(ex.map_unordered(lambda x: x * x, range(50))) == [x * x for x in range(50)]
+        with pytest.raises(ZeroDivisionError):
+            list(ex.map_unordered(lambda x: 1 / x, [1, 0, 2]))
+    with ThreadExecutor(2, warm_up=lambda: 1 / 0) as ex, pytest.raises(ZeroDivisionError):
+        list(ex.map_unordered(abs, [1]))
 
 
 def test_loky_workers_store_the_batches_that_keep_trajectories_themselves(tmp_path, monkeypatch):
@@ -224,13 +238,14 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
     assert any("--resume continues the study" in m for m in said)
 
 
-def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path):
+@pytest.mark.parametrize("backend", [[], ["--backend", "threads"]])
+def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path, backend):
     cfg_path = tmp_path / "big.yaml"
     d = small_config(runs=400, step=1.0, horizon=3000.0)
     cfg_path.write_text(yaml.safe_dump(d))
     out = tmp_path / "out"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(cfg_path), "--out", str(out), "--jobs", "2"],
+        [sys.executable, "-m", "sdre_cli.cli", "montecarlo", str(cfg_path), "--out", str(out), "--jobs", "2", *backend],
         stderr=subprocess.PIPE,
         text=True,
     )
