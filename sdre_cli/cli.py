@@ -479,13 +479,19 @@ def report(
     ),
 ) -> None:
     """Render the paper's figures, Table 1, summaries and index.html from a study's Parquet results."""
-    from sdre_cli.report import verdict
-    from sdre_cli.report.build import build_report
-    from sdre_cli.study.verdict import failure_line
+    from sdre_cli.report.workers import early_executor
 
     t0 = time.perf_counter()
-    with ReportProgress() as progress:
-        path = build_report(study_dir, out, say=_say, progress=progress, worstcase_dir=worstcase, all_levels=all_levels)
+    executor = early_executor(study_dir)  # first: the workers boot while the report's own imports run
+    from sdre_cli.report import verdict
+    from sdre_cli.report.build import build_report
+    from sdre_cli.report.jobs import Workers
+    from sdre_cli.study.verdict import failure_line
+
+    with Workers(executor) as workers, ReportProgress() as progress:
+        path = build_report(
+            study_dir, out, _say, progress, worstcase_dir=worstcase, all_levels=all_levels, workers=workers
+        )
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
     if fail_on_verdict:
         table, _ = verdict.read_csv(path / verdict.FILE)

@@ -41,7 +41,21 @@ from sdre_cli.report import worstcase as W
 from sdre_cli.report.checks import CheckedStudy, check_out_dir, check_study
 from sdre_cli.report.comparison import Comparison
 from sdre_cli.report.honesty import lacking_lines
-from sdre_cli.report.jobs import PARALLEL_FROM, Counter, Stage, Workers, draw, no_progress, plan, png_count
+from sdre_cli.report.jobs import (
+    GROUP,
+    PARALLEL_FROM,
+    Counter,
+    Stage,
+    Workers,
+    distributions_figure,
+    no_progress,
+    plan,
+    png_count,
+    render_job,
+    run_tasks,
+    sweep_figure,
+)
+from sdre_cli.report.metric_figures import distribution_columns
 from sdre_cli.report.names import Names
 from sdre_cli.report.sweep import T1_COLUMN, Sweep
 from sdre_cli.storage.atomic import remove
@@ -59,6 +73,7 @@ from sdre_cli.storage.directory import (
 from sdre_cli.storage.parquet import write_parquet
 from sdre_cli.storage.results import check_runs_file, kept_runs
 from sdre_cli.study.config import Requirements, config_levels
+from sdre_cli.study.executors import usable_cores
 from sdre_cli.study.summary import PASS_FRACTION, failed_runs, scenario_summary, sweep_table
 from sdre_cli.study.verdict import verdict_table
 
@@ -70,6 +85,7 @@ def build_report(
     progress: Stage | None = None,
     worstcase_dir: Path | None = None,
     all_levels: bool = False,
+    workers: Workers | None = None,
 ) -> Path:
     """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``), with the worst
     cases of ``worstcase_dir`` (default ``study_dir/worstcase`` when it holds some;
@@ -78,6 +94,9 @@ def build_report(
     A (case, controller) with more than :data:`~sdre_cli.report.montecarlo.FEW_LEVELS` levels gets the
     Monte Carlo figures of its deciding levels only (:func:`~sdre_cli.report.montecarlo.deciding_levels`),
     every level's with ``all_levels``.
+
+    ``workers``: the render's worker pool (:class:`~sdre_cli.report.workers.Workers`; by default one of its
+    own), perhaps started already (:meth:`~sdre_cli.report.workers.Workers.start_for`).
 
     ``progress(stage, done, total)`` is called at each stage (once the study is read and checked,
     then each group of figures as they are written, the tables and pages, the commit) with the PNG
@@ -129,7 +148,7 @@ def build_report(
             # Only now, the study and the report directory accepted: a refusal is the one line printed.
             progress("read and checked the study", 0, 0)
             try:
-                figures = render(staging, study_dir, checked, req, names, say, progress, worst, all_levels=all_levels)
+                figures = render(staging, study_dir, checked, req, names, say, progress, worst, workers, all_levels)
                 progress("commit", figures.done, figures.total)
                 new = sorted(p.name for p in staging.iterdir())
                 commit_entries(
@@ -196,9 +215,16 @@ def render(
     comparison = Comparison(runs, config, names)
     gaps = honesty.missing_runs(runs, present, study.index, kept)
     jobs, deciding = figure_jobs(study, req, names, kept, gaps, comparison.cases, all_levels)
-    if len(jobs) >= PARALLEL_FROM:  # the figures will need the workers: they boot while the tables are computed
+    sensitivity = S.start(runs, config)
+    # Enough work for the workers: then every figure, the sensitivity and the margins are their tasks, and
+    # this process only computes the tables and writes the pages meanwhile.
+    pooled = (
+        workers.started
+        or workers.pools(len(jobs))
+        or (sensitivity.runs >= S.PARALLEL_FROM and workers.pools(PARALLEL_FROM))
+    )
+    if pooled:  # they boot while the tables are computed
         workers.start()
-    sensitivity = S.start(runs, config, workers)  # a large one on the workers, in the background
     summary = honesty.with_missing(scenario_summary(runs, req), study.lacking)
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
@@ -221,21 +247,42 @@ def render(
         + 1
         + sensitivity.figure_count
     )
-    if sweep is not None:
-        counter.stage("sweep figure")
-        marks = W.sweep_marks(worst.table if worst is not None else None)
-        fig = F.sweep(sweep.table, PASS_FRACTION, F.failing_requirement(runs, req), worst=marks)
-        F.save(fig, out / "fig_sweep.png", svg=True)
-        counter.wrote("sweep figure", 1)
     limits = F.Limits.of(req, config)
-    drawing = draw(study_dir, out, limits, jobs, counter, workers)  # behind the sensitivity
-    # Meanwhile, in this process: the distributions figure, a small study's sensitivity and its figures
-    # (counted when the workers' figures are), and the margins.
-    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
-    sens, sens_note = sensitivity.result()
-    sens_figs = S.render(out, sens, meta, config, names)
-    margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
-    done = drawing.result()
+    tasks = []
+    if sweep is not None:
+        marks = W.sweep_marks(worst.table if worst is not None else None)
+        failing = F.failing_requirement(runs, req)
+        tasks.append(("sweep", sweep_figure, out, sweep.table, PASS_FRACTION, failing, marks))
+    tasks += [(j["kind"], render_job, study_dir, out, limits, j) for j in jobs]
+    tasks.append(("distributions", distributions_figure, out, runs[distribution_columns(runs)], limits))
+    tasks += sensitivity.tasks(out, config, names.several)
+    n_margins = 0
+    if pooled:  # else computed here, below (from 8 loops on, on the workers)
+        margin_tasks = M.tasks(study_dir, meta, present, usable_cores())
+        n_margins = len(margin_tasks)
+        tasks += [("margins", *t) for t in margin_tasks]
+    running = run_tasks(tasks, counter, workers, pooled)
+    if not pooled:
+        margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
+    # Tables for other tools, and the verdict's section, while the workers draw.
+    summary.to_csv(out / "summary.csv", index=False)
+    write_parquet(
+        out / "summary.parquet",
+        pa.Table.from_pandas(summary, preserve_index=False),
+        {"kind": "summary", "config_hash": meta.get("config_hash")},
+    )
+    t1_flat = table1.flatten(t1)
+    t1_flat.to_csv(out / "table1.csv", index=False)
+    failed.to_csv(out / "failed_runs.csv", index=False)
+    V.write_csv(out / V.FILE, verdict, meta)
+    if worst is not None and worst.table is not None:
+        V.write_csv(out / W.FILE, worst.table, meta, kind="worstcase")
+    verdict_section = V.section(verdict, names, V.actuator_text(actuator), worst)
+    results = running.result()
+    if pooled:
+        margins, margins_note = M.table(present, [r for _, r in results[len(results) - n_margins :]])
+    sens, sens_note, sens_figs = sensitivity.collect([r for k, r in results if k.startswith("sensitivity")])
+    done = [r for k, r in results if k in GROUP]
     nominal_figs = [(d["case"], d["controller"], d["label"], *d["files"]) for d in done if d["kind"] == "nominal"]
     steady = {(d["case"], d["controller"]): d["steady"] for d in done if d["kind"] == "nominal"}
     mc_figs = [
@@ -252,29 +299,14 @@ def render(
         say(f"compared {len(names.controllers)} controllers on {len(comparison.cases)} case(s): comparison.csv")
     if len(failed):
         say(f"{len(failed)} failed run(s), listed in the report")
-    counter.wrote("tables and pages", 1)
-    counter.stage("sensitivity")
-    counter.wrote("sensitivity", len(sens_figs))
+    counter.wrote("tables and pages", 0)  # the distributions figure was counted when it was written
+    S.write_csv(out, sens, meta)
     M.write_csv(out, margins, meta)
-
-    # Tables for other tools.
-    summary.to_csv(out / "summary.csv", index=False)
-    write_parquet(
-        out / "summary.parquet",
-        pa.Table.from_pandas(summary, preserve_index=False),
-        {"kind": "summary", "config_hash": meta.get("config_hash")},
-    )
-    t1_flat = table1.flatten(t1)
-    t1_flat.to_csv(out / "table1.csv", index=False)
-    failed.to_csv(out / "failed_runs.csv", index=False)
-    V.write_csv(out / V.FILE, verdict, meta)
-    if worst is not None and worst.table is not None:
-        V.write_csv(out / W.FILE, worst.table, meta, kind="worstcase")
 
     # The page, in the order a reader needs it: the verdict first.
     record = honesty.Honesty(failed, gap_lines, honesty.kept_text(kept), honesty.lacking_lines(study.lacking, names))
     sections = [
-        V.section(verdict, names, V.actuator_text(actuator), worst),
+        verdict_section,
         *honesty.sections(meta, study.missing, record, names),
         table1.section(t1_flat, summary, req),
         comparison.section(),

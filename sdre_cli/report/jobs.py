@@ -5,7 +5,8 @@ it draws (memory stays bounded); and the count of figures written, told to the p
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Collection
+import threading
+from collections.abc import Callable, Collection, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from sdre_cli.report.envelopes import Envelope, scenario_envelope
 from sdre_cli.report.montecarlo import scenario_note
 from sdre_cli.report.names import Names, distinct
 from sdre_cli.report.nominal import nominal_source, steady_angle_deg
+from sdre_cli.report.workers import PARALLEL_FROM, pool
 from sdre_cli.storage.consistency import TrajectoryIndex
 from sdre_cli.storage.results import read_trajectories
 from sdre_cli.storage.schema import TRAJECTORY_COLUMNS
@@ -47,6 +49,7 @@ class Counter:
         self.progress = progress
         self.done = 0
         self.total = 0
+        self._lock = threading.Lock()  # figures are written by this process's threads too (:class:`Running`)
 
     def plan(self, n: int) -> None:
         self.total += n
@@ -56,8 +59,9 @@ class Counter:
 
     def wrote(self, stage: str, n: int) -> None:
         """``n`` more figures are written; the report is now at ``stage``."""
-        self.done += n
-        self.progress(stage, self.done, self.total)
+        with self._lock:
+            self.done += n
+            self.progress(stage, self.done, self.total)
 
 
 def png_count(job: dict) -> int:
@@ -128,25 +132,116 @@ def plan(
     return [{**j, "kept": kept} for j in jobs]
 
 
-def draw(
-    study_dir: Path, out: Path, limits: F.Limits, jobs: list[dict], counter: Counter, workers: Workers | None = None
-) -> Future:
-    """Start the render jobs on all cores (in the background on ``workers`` when given); tell ``counter`` as
-    each group of figures is written. Returns the future of the jobs' results (:func:`render_job`), in order."""
-    group = [0]  # the jobs finish out of order: the stage is the latest group any finished job belongs to
+STAGE = {**GROUP, "distributions": "distribution figure", "sensitivity": "sensitivity", "sweep": "sweep figure"}
+"""The progress stage of each kind of task (:func:`run_tasks`) that writes figures; the others (the margins,
+the sensitivity rows of a scenario without a figure) write none."""
 
-    def job_done(d: dict) -> None:
-        group[0] = max(group[0], GROUPS.index(d["kind"]))
-        counter.wrote(GROUP[GROUPS[group[0]]], png_count(d))
+LONGEST_FIRST = (
+    "distributions",
+    "margins",
+    "sensitivity-rows",
+    "montecarlo",
+    "nominal",
+    "overlay",
+    "sensitivity",
+    "sweep",
+)
+"""The order in which the workers are handed the tasks, the longest kinds first, so that the last task to
+start is a short one and both cores stay busy to the end. Measured on the sweep (8,844 runs, CPU per task):
+the distributions figure 2.5 s; the margins 1.0-1.5 s (python-control's import, the kernel's load); a batch
+of sensitivity rows up to 2.6 s (:mod:`sdre_cli.report.sensitivity`; the sweep's 0.6 s); a scenario's Monte
+Carlo figures 0.5-1.2 s; a nominal run's 0.3-0.6 s; a case's tornado 0.2-0.4 s; the sweep figure 0.2 s."""
 
-    if jobs:
-        counter.stage(GROUP[jobs[0]["kind"]])
-    args = [(study_dir, out, limits, j) for j in jobs]
-    if workers is not None:
-        return workers.submit(render_job, args, on_done=job_done)
-    done: Future = Future()
-    done.set_result(parallel_map(render_job, args, on_done=job_done))
-    return done
+
+def run_task(kind: str, fn: Callable, *args) -> tuple[str, object]:
+    """One task of :func:`run_tasks` (in a worker, or here): ``(kind, fn(*args))``."""
+    return kind, fn(*args)
+
+
+def _run_indexed(k: int, task: tuple) -> tuple[int, tuple[str, object]]:
+    return k, run_task(*task)
+
+
+class _Shared:
+    """An iterator that several threads take items from, each item once (the workers' feeding thread and
+    this process's own, :class:`Running`)."""
+
+    def __init__(self, items: Iterable) -> None:
+        self._it = iter(items)
+        self._lock = threading.Lock()
+
+    def __iter__(self) -> _Shared:
+        return self
+
+    def __next__(self):
+        with self._lock:
+            return next(self._it)
+
+
+class Running:
+    """The tasks of :func:`run_tasks` under way; :meth:`result` waits for them."""
+
+    def __init__(self, n: int, queue: _Shared | None, future: Future, done: Callable) -> None:
+        self._n, self._queue, self._future, self._done = n, queue, future, done
+
+    def result(self) -> list[tuple[str, object]]:
+        """The results ``(kind, fn(*args))`` in the order of the tasks. While the workers have tasks left to
+        start, this process runs them too, the next in line each time (it is ready before its workers have
+        booted, and otherwise idle until they are done)."""
+        mine = []
+        if self._queue is not None:
+            for k, task in self._queue:
+                mine.append(_run_indexed(k, task))
+                self._done(mine[-1])
+        results = dict(mine)
+        results.update(self._future.result())
+        return [results[k] for k in range(self._n)]
+
+
+def run_tasks(tasks: list[tuple], counter: Counter, workers: Workers, pooled: bool) -> Running:
+    """Run ``tasks``, each ``(kind, fn, *args)`` with ``kind`` one of :data:`LONGEST_FIRST`: when ``pooled``,
+    in the background on ``workers``, longest kinds first, and in this process too when it waits for them
+    (:meth:`Running.result`); else here and now, in the order given. Tell ``counter`` as each figure task
+    finishes (a task of a figure kind returns a dict with its ``files``)."""
+    group = [0]  # the figure jobs finish out of order: the stage is the latest group any finished job belongs to
+
+    def task_done(done: tuple[int, tuple[str, object]]) -> None:
+        kind, result = done[1]
+        if kind in GROUP:
+            group[0] = max(group[0], GROUPS.index(kind))
+            counter.wrote(GROUP[GROUPS[group[0]]], png_count(result))
+        elif kind in STAGE:
+            counter.wrote(STAGE[kind], png_count(result))
+
+    if not pooled:
+        results = []
+        for k, t in enumerate(tasks):
+            if t[0] in STAGE:
+                counter.stage(STAGE[t[0]])
+            results.append(_run_indexed(k, t))
+            task_done(results[-1])
+        future: Future = Future()
+        future.set_result(results)
+        return Running(len(tasks), None, future, task_done)
+    order = sorted(range(len(tasks)), key=lambda k: LONGEST_FIRST.index(tasks[k][0]))
+    first = next((tasks[k][0] for k in order if tasks[k][0] in STAGE), None)
+    if first is not None:
+        counter.stage(STAGE[first])
+    queue = _Shared((k, tasks[k]) for k in order)
+    return Running(len(tasks), queue, workers.submit(_run_indexed, queue, on_done=task_done, pooled=True), task_done)
+
+
+def distributions_figure(out: Path, runs: pd.DataFrame, limits: F.Limits) -> dict:
+    """Draw ``fig_distributions.png`` (and its SVG) into ``out`` (:func:`~sdre_cli.report.figures.distributions`;
+    ``runs`` with at least its :func:`~sdre_cli.report.metric_figures.distribution_columns`)."""
+    F.save(F.distributions(runs, limits), out / "fig_distributions.png", svg=True)
+    return {"files": ("fig_distributions.png",)}
+
+
+def sweep_figure(out: Path, table: pd.DataFrame, pass_fraction: float, failing: dict, marks) -> dict:
+    """Draw ``fig_sweep.png`` (and its SVG) into ``out`` (:func:`~sdre_cli.report.figures.sweep`, its arguments)."""
+    F.save(F.sweep(table, pass_fraction, failing, worst=marks), out / "fig_sweep.png", svg=True)
+    return {"files": ("fig_sweep.png",)}
 
 
 def _read(study_dir: Path, job: dict, case: str, level: str, runs: list[int] | None, ctrl: str) -> pd.DataFrame:
@@ -191,41 +286,51 @@ def render_job(study_dir: Path, out: Path, limits: F.Limits, job: dict) -> dict:
     return job
 
 
-PARALLEL_FROM = 4
-"""Tasks from which a map runs on all cores (fewer run in this process)."""
-
-
-def _warm() -> None:
-    """A worker's first task: unpickling it imports this module, and with it what the report's tasks use."""
-    return None
-
-
 class Workers:
-    """The report's worker processes, shared by every parallel map of one render
-    (:func:`parallel_map`): started once, by :meth:`start` (early, so that they boot while this process
-    reads the study) or by the first map that needs them, and ended with the render. Each pool's start
-    costs 1.5-3 s of wall time on the 2-core machine (spawned interpreters importing the report).
+    """The report's worker processes (:func:`sdre_cli.report.workers.pool`: one per core but one), shared by
+    every parallel map of one render (:func:`parallel_map`): started once, before the report's imports
+    (:func:`sdre_cli.report.workers.early_executor`, given here), by :meth:`start` (early, so that they
+    boot while this process reads the study) or by the first map that needs them, and ended with the
+    render. A worker's start costs 1.2-1.5 s of CPU (a spawned interpreter importing the report).
 
     :meth:`submit` runs a map in the background: one thread of this process hands its tasks to the
     workers and collects their results, the maps one after another in the order submitted, while this
     process goes on with its own work (the tables, the figures drawn here).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, executor=None) -> None:
+        """``executor``: workers started already (:func:`sdre_cli.report.workers.early_executor`), or None."""
         self._executor = None
         self._thread: ThreadPoolExecutor | None = None
+        if executor is not None:
+            self._adopt(executor)
+
+    def _adopt(self, executor) -> None:
+        self._executor = executor
+        # One task per worker at a time: the others wait where this process can take them (Running).
+        self._executor.ahead = 1
+
+    @property
+    def started(self) -> bool:
+        """Whether the workers are started (:meth:`start`, or given started)."""
+        return self._executor is not None
 
     def start(self) -> None:
         """Start the workers now (their imports run while the caller goes on)."""
         if self._executor is None:
-            self._executor = make_executor(usable_cores(), warm_up=_warm)
+            self._adopt(pool(usable_cores()) if usable_cores() > 1 else make_executor(1))
 
-    def submit(self, fn, arg_list: list[tuple], on_done: Callable | None = None) -> Future:
-        """The map of :meth:`map`, its results ``future.result()``: in the background on the workers from
-        :data:`PARALLEL_FROM` tasks on (``on_done`` is then called from the background thread), else done
-        here and now."""
+    @staticmethod
+    def pools(tasks: int) -> bool:
+        """Whether a map of ``tasks`` tasks runs on the workers (:data:`PARALLEL_FROM` and more cores than one)."""
+        return tasks >= PARALLEL_FROM and usable_cores() > 1
+
+    def submit(self, fn, arg_list: list[tuple], on_done: Callable | None = None, pooled: bool | None = None) -> Future:
+        """The map of :meth:`map`, its results ``future.result()``: in the background on the workers when
+        ``pooled`` (by default: from :data:`PARALLEL_FROM` tasks on, :meth:`pools`; ``on_done`` is then called
+        from the background thread), else done here and now."""
         call = functools.partial(_star, fn)
-        if len(arg_list) < PARALLEL_FROM or usable_cores() == 1:
+        if not (self.pools(len(arg_list)) if pooled is None else pooled and usable_cores() > 1):
             done: Future = Future()
             with make_executor(1) as serial:
                 done.set_result(map_ordered(serial, call, arg_list, on_done=on_done))

@@ -13,11 +13,14 @@ for each level in ``margins.csv`` (``case, controller, level, run`` and
 The controllers come from the study's stored config and gain tables (the pipeline's
 :func:`~sdre_cli.pipeline.study_tables`, which reuses the tables the report has checked). A disk
 margin costs about 0.15 s of CPU (1.2-3.5 s on the 2,000 points of the time
-:data:`PARALLEL_FROM` was measured); from :data:`PARALLEL_FROM` (case, controller)s on, they
-run on all cores through the report's :func:`~sdre_cli.report.jobs.parallel_map` (fewer, in this
-process), and the margins of a loop are kept in the process by the exact bytes of its linearised
-matrices, so that a notebook (or the test suite) rendering several reports of the same loop
-computes it once.
+:data:`PARALLEL_FROM` was measured), and python-control's import about 1 s. A report whose figures
+run on its workers gives them the margins as tasks too (:func:`tasks`, :func:`loop_margins`: one for
+fewer than :data:`PARALLEL_FROM` loops, else about one per core), so that they overlap the figures
+and python-control is imported by one process only; otherwise :func:`nominal_table` computes them
+in this process (from :data:`PARALLEL_FROM` (case, controller)s on, on all cores through the report's
+:func:`~sdre_cli.report.jobs.parallel_map`). The margins of a loop are kept in the process by the
+exact bytes of its linearised matrices, so that a notebook (or the test suite) rendering several
+reports of the same loop computes it once.
 """
 
 from __future__ import annotations
@@ -68,46 +71,100 @@ def _disk(lin) -> tuple[float, float, float] | str:
         return str(e)
 
 
-def nominal_table(
-    study_dir: Path, meta: dict, present: list, workers: Workers | None = None
-) -> tuple[pd.DataFrame | None, str]:
-    """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
-    note: why there are none (a study without a stored config; then the rows are None), why a
-    (case, controller) has none (its row NaN), or ``""``. ``workers``: the report's worker pool
-    (:class:`~sdre_cli.report.jobs.Workers`), for :data:`PARALLEL_FROM` loops or more."""
+def _loops(study_dir: Path, meta: dict, pairs: list) -> tuple[dict, dict, dict] | str:
+    """The linearised nominal loop of each (case, controller) of ``pairs`` and its memo key, and why a pair
+    has none (``(lins, keys, why)``); or why no pair has any (a study without a stored config)."""
     try:
         cfg = stored_config(meta, Path(study_dir) / RUNS_FILE)
         controllers = study_controllers(cfg, study_tables(cfg, Path(study_dir))[0])
     except (StorageError, ConfigError) as e:
-        return None, f"No margins: {e}."
+        return f"No margins: {e}."
     scenario = Scenario.from_config(cfg)
-    pairs = list(dict.fromkeys((case, ctrl) for case, ctrl, _ in present))
-    keys, why = {}, {}
-    lins = {}
+    lins, keys, why = {}, {}, {}
     for p in pairs:
         try:
             lins[p] = linearise_run(controllers[p], scenario, cfg.inertia)
             keys[p] = _key(lins[p])
         except (ValueError, ArithmeticError) as e:  # no equilibrium, a law without a linearisation
             why[p] = str(e)
-    todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
-    first = {keys[p]: lins[p] for p in reversed(list(keys))}
-    args = [(first[k],) for k in todo]
-    parallel = len(args) >= PARALLEL_FROM
-    disks = parallel_map(_disk, args, workers=workers) if parallel else [_disk(*a) for a in args]
-    for key, disk in zip(todo, disks):
-        if len(_MEMO) >= _MEMO_SIZE:
-            _MEMO.pop(next(iter(_MEMO)))
-        _MEMO[key] = disk
-    rows = []
+    return lins, keys, why
+
+
+def _remember(key: bytes, disk: tuple[float, float, float] | str) -> None:
+    if len(_MEMO) >= _MEMO_SIZE:
+        _MEMO.pop(next(iter(_MEMO)))
+    _MEMO[key] = disk
+
+
+def loop_margins(study_dir: Path, meta: dict, pairs: list) -> dict | str:
+    """The disk margins of the nominal loop of each (case, controller) of ``pairs``, in this process: per
+    pair, the ``(alpha, gain dB, phase deg)`` of :func:`_disk` or why it has none; or why no pair has any
+    (a study without a stored config). A task of the report's workers (:func:`tasks`)."""
+    loops = _loops(study_dir, meta, pairs)
+    if isinstance(loops, str):
+        return loops
+    lins, keys, why = loops
+    for p, key in keys.items():
+        if key not in _MEMO:
+            _remember(key, _disk(lins[p]))
+    return {p: _MEMO[keys[p]] if p in keys else why[p] for p in pairs}
+
+
+def _pairs(present: list) -> list:
+    return list(dict.fromkeys((case, ctrl) for case, ctrl, _ in present))
+
+
+def tasks(study_dir: Path, meta: dict, present: list, cores: int) -> list[tuple]:
+    """The margins of the ``present`` scenarios as tasks ``(loop_margins, study_dir, meta, pairs)`` for the
+    report's workers: one for fewer than :data:`PARALLEL_FROM` loops (each task reads the gain tables and
+    imports python-control), else about one per core. :func:`table` makes their results the rows."""
+    pairs = _pairs(present)
+    n = 1 if len(pairs) < PARALLEL_FROM else max(1, min(cores, len(pairs)))
+    size = math.ceil(len(pairs) / n) if pairs else 1
+    return [(loop_margins, study_dir, meta, pairs[k : k + size]) for k in range(0, len(pairs), size)] or [
+        (loop_margins, study_dir, meta, [])
+    ]
+
+
+def table(present: list, results: list[dict | str]) -> tuple[pd.DataFrame | None, str]:
+    """The rows and note of :func:`nominal_table` from the results of its :func:`tasks`, in their order."""
+    disks: dict = {}
+    for r in results:
+        if isinstance(r, str):
+            return None, r
+        disks.update(r)
+    rows, why = [], {}
     for case, ctrl, level in present:
-        disk = _MEMO[keys[(case, ctrl)]] if (case, ctrl) in keys else why[(case, ctrl)]
+        disk = disks[(case, ctrl)]
         if isinstance(disk, str):
             why[(case, ctrl)] = disk
             disk = (math.nan,) * 3
         rows.append(margins_row(case, ctrl, level, 0, disk))
     note = "; ".join(f"{case}/{ctrl}: no margins ({reason})" for (case, ctrl), reason in why.items())
     return pd.DataFrame(rows, columns=list(COLUMNS)), note
+
+
+def nominal_table(
+    study_dir: Path, meta: dict, present: list, workers: Workers | None = None
+) -> tuple[pd.DataFrame | None, str]:
+    """The rows of ``margins.csv`` for the ``present`` scenarios ``(case, controller, level)``, and a
+    note: why there are none (a study without a stored config; then the rows are None), why a
+    (case, controller) has none (its row NaN), or ``""``. ``workers``: the report's worker pool
+    (:class:`~sdre_cli.report.jobs.Workers`), for :data:`PARALLEL_FROM` loops or more; fewer are
+    computed in this process."""
+    pairs = _pairs(present)
+    loops = _loops(study_dir, meta, pairs)
+    if isinstance(loops, str):
+        return None, loops
+    lins, keys, why = loops
+    todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
+    first = {keys[p]: lins[p] for p in reversed(list(keys))}
+    args = [(first[k],) for k in todo]
+    parallel = len(args) >= PARALLEL_FROM
+    disks = parallel_map(_disk, args, workers=workers) if parallel else [_disk(*a) for a in args]
+    for key, disk in zip(todo, disks):
+        _remember(key, disk)
+    return table(present, [{p: _MEMO[keys[p]] if p in keys else why[p] for p in pairs}])
 
 
 def write_csv(out: Path, rows: pd.DataFrame | None, meta: dict) -> None:

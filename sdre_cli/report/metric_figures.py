@@ -61,6 +61,11 @@ def _peak_is_flat(data: list[np.ndarray]) -> bool:
     return bool(spread) and all(spread)
 
 
+def distribution_columns(runs: pd.DataFrame) -> list[str]:
+    """The columns of ``runs`` that :func:`distributions` reads."""
+    return [c for c in ("case", "controller", "level", "status", *DRAWN) if c in runs.columns]
+
+
 def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     """Box plots per scenario of settling time, peak torque, the torque's RMS (when the study has
     ``rms_torque_Nm``) and effort, side by side, with the requirement lines.
@@ -70,7 +75,7 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
     every scenario, the panel says why.
     """
     # Only the columns drawn: each scenario's rows are copied below, not all 44 columns of them.
-    runs = runs[[c for c in ("case", "controller", "level", "status", *DRAWN) if c in runs.columns]]
+    runs = runs[distribution_columns(runs)]
     groups, labels, several = _groups(runs)
     spec = [
         ("settling_time_s", "settling time [s]", limits.settle_max_s, "settling limit {:g} s"),

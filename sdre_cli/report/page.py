@@ -127,7 +127,9 @@ def html_table(df: pd.DataFrame, keys: int = 1) -> str:
     out = []
     for part in split_columns(df, keys):
         head = "".join(f"<th>{html.escape(str(c))}</th>" for c in part.columns)
-        body = "".join("<tr>" + "".join(_td(cell(v)) for v in row) + "</tr>" for row in part.itertuples(index=False))
+        body = "".join(
+            "<tr>" + "".join(_td(cell(v)) for v in row) + "</tr>" for row in part.itertuples(index=False, name=None)
+        )
         out.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
     return "\n".join(out)
 
@@ -208,7 +210,7 @@ def md_table(df: pd.DataFrame, keys: int = 1) -> str:
     out = []
     for part in split_columns(df, keys):
         lines = ["| " + " | ".join(str(c) for c in part.columns) + " |", "|" + "---|" * len(part.columns)]
-        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in part.itertuples(index=False)]
+        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in part.itertuples(index=False, name=None)]
         out.append("\n".join(lines))
     return "\n\n".join(out)
 

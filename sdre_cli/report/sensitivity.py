@@ -15,18 +15,17 @@ A study without ``disp_`` values (schema version 4 or older, where they read as 
 perturbed runs gets a one-line note instead.
 
 Cost: a scenario of 20,000 sampled runs (the most, :data:`~sdre_cli.study.sensitivity.MAX_RUNS`)
-takes about 2.6 s of CPU; from :data:`PARALLEL_FROM` sampled runs in all, the scenarios run on the
-report's workers, in the background while the report goes on (:func:`start`); fewer are computed in
-the report's own process while its workers draw the figures (the sweep's 44 scenarios of 200 runs:
-about 2.5 s of CPU, and 0.5 s a tornado figure).
+takes about 2.6 s of CPU, the sweep's 44 scenarios of 200 runs about 0.6 s in all, and a tornado figure
+0.2-0.4 s. The work is planned as tasks (:meth:`Pending.tasks`): per case, the rows of its widest level
+with its figure, and the other scenarios' rows in batches; a report whose figures run on its workers
+gives them these tasks too (from :data:`PARALLEL_FROM` sampled runs the sensitivity alone starts them),
+otherwise they run in the report's own process.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -35,7 +34,6 @@ import pandas as pd
 
 from sdre_cli.report import verdict as V
 from sdre_cli.report.figstyle import placeholder, save
-from sdre_cli.report.jobs import Workers, parallel_map
 from sdre_cli.report.names import Names
 from sdre_cli.report.page import Figure, Files, Section, Table, Text, anchor
 from sdre_cli.study.dispersion import DISPERSION_COLUMNS
@@ -43,6 +41,7 @@ from sdre_cli.study.sensitivity import (
     COLUMNS,
     MAX_RUNS,
     RESAMPLES,
+    Sample,
     sample_rows,
     scenario_samples,
 )
@@ -67,37 +66,90 @@ NO_PARAMETERS = (
 
 
 PARALLEL_FROM = 50_000
-"""Sampled runs (over every scenario) from which the scenarios' analyses run on all cores: about 5 s of
-CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a worker pool's start."""
+"""Sampled runs (over every scenario) from which the sensitivity alone warrants the report's workers: about 5 s
+of CPU at 6 metrics and 6 parameters (:mod:`sdre_cli.study.sensitivity`), twice a worker pool's start."""
 
 
 @dataclass
 class Pending:
-    """The sensitivity of a study, started (:func:`start`): its figure count known at once, its rows
-    (:meth:`result`) when the workers are done, or, for a small study, computed by the first call of
-    :meth:`result` (in the report's own process, while its workers draw the figures)."""
+    """The sensitivity of a study, planned (:func:`start`): its figure count known at once, its work as
+    tasks (:meth:`tasks`) for the report's workers or this process, their results made the rows by
+    :meth:`collect`; or, without any, the one-line note why."""
 
     figure_count: int
     note: str = ""
-    future: Future | None = None
-    compute: Callable[[], list] | None = None
+    samples: list[Sample] = field(default_factory=list)
+    seed: int = 0
+    runs: int = 0
+    """The sampled runs, over every scenario."""
+
+    def tasks(self, out: Path, config: dict, several: bool) -> list[tuple]:
+        """The tasks ``(kind, fn, *args)`` of :func:`sdre_cli.report.jobs.run_tasks`: per case with rows, one that
+        computes the scenarios of its widest level (:func:`widest_level`) and draws its tornado figure into
+        ``out`` (:func:`case_figure`); the other scenarios with rows in batches of at most
+        :data:`~sdre_cli.study.sensitivity.MAX_RUNS` sampled runs (but one larger scenario)
+        (:func:`scenario_rows`)."""
+        with_rows = [k for k, s in enumerate(self.samples) if s.has_rows]
+        cases: dict[str, list[int]] = {}
+        for k in with_rows:
+            cases.setdefault(self.samples[k].case, []).append(k)
+        tasks, drawn = [], set()
+        for case, ks in cases.items():
+            level = widest_level(config, list(dict.fromkeys(self.samples[k].level for k in ks)))
+            mine = [k for k in ks if self.samples[k].level == level]
+            drawn.update(mine)
+            picked = {k: self.samples[k] for k in mine}
+            tasks.append(("sensitivity", case_figure, out, picked, self.seed, case, level, several))
+        batch: dict[int, Sample] = {}  # the other scenarios, in batches of about MAX_RUNS sampled runs
+        for k in (k for k in with_rows if k not in drawn):
+            if batch and sum(s.runs for s in batch.values()) + self.samples[k].runs > MAX_RUNS:
+                tasks.append(("sensitivity-rows", scenario_rows, batch, self.seed))
+                batch = {}
+            batch[k] = self.samples[k]
+        if batch:
+            tasks.append(("sensitivity-rows", scenario_rows, batch, self.seed))
+        return tasks
+
+    def collect(self, results: list[dict]) -> tuple[pd.DataFrame | None, str, list[tuple[str, str, str]]]:
+        """The rows of :func:`table` (or None and the note), and the figures ``(case, level, file)``, from the
+        results of :meth:`tasks` (in any order)."""
+        if not self.samples:
+            return None, self.note, []
+        parts: dict[int, list[dict]] = {}
+        figs = []
+        for r in results:
+            parts.update(r["parts"])
+            if r["files"]:
+                figs.append((r["case"], r["level"], r["files"][0]))
+        rows = [row for k in sorted(parts) for row in parts[k]]
+        return pd.DataFrame(rows, columns=list(COLUMNS)), "", figs
 
     def result(self) -> tuple[pd.DataFrame | None, str]:
-        """The rows of :func:`table`, or None and the one-line note why there are none."""
-        if self.future is None and self.compute is not None:
-            self.future = Future()
-            self.future.set_result(self.compute())
-        if self.future is None:
-            return None, self.note
-        parts = self.future.result()
-        return pd.DataFrame([r for part in parts for r in part], columns=list(COLUMNS)), ""
+        """The rows of :func:`table` computed here (no figure), or None and the one-line note why there are none."""
+        part = scenario_rows({k: s for k, s in enumerate(self.samples) if s.has_rows}, self.seed)
+        rows, note, _ = self.collect([part])
+        return rows, note
 
 
-def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> Pending:
-    """Start the sensitivity of the study: one task per scenario, on all cores (in the background on
-    ``workers`` when given) when the samples hold :data:`PARALLEL_FROM` runs or more, else deferred to
-    :meth:`Pending.result`, in this process; each task gets only its scenario's sample, and the rows
-    are the same either way."""
+def scenario_rows(samples: dict[int, Sample], seed: int) -> dict:
+    """A task of :meth:`Pending.tasks`: the rows of ``samples`` (by their index;
+    :func:`~sdre_cli.study.sensitivity.sample_rows`)."""
+    return {"parts": {k: sample_rows(s, seed) for k, s in samples.items()}, "files": ()}
+
+
+def case_figure(out: Path, samples: dict[int, Sample], seed: int, case: str, level: str, several: bool) -> dict:
+    """A task of :meth:`Pending.tasks`: the rows of ``samples`` (by their index; the scenarios of ``case`` at
+    ``level``) and ``fig_sensitivity_<case>.png`` drawn from them into ``out``."""
+    parts = {k: sample_rows(s, seed) for k, s in samples.items()}
+    name = f"fig_sensitivity_{case}.png"
+    rows = pd.DataFrame([r for k in sorted(parts) for r in parts[k]], columns=list(COLUMNS))
+    save(tornado(rows, case, level, several), out / name)
+    return {"parts": parts, "files": (name,), "case": case, "level": level}
+
+
+def start(runs: pd.DataFrame, config: dict) -> Pending:
+    """Plan the sensitivity of the study: one :class:`~sdre_cli.study.sensitivity.Sample` per scenario, each
+    task (:meth:`Pending.tasks`) given only its scenarios' samples; the rows are the same wherever they run."""
     perturbed = runs["run"].to_numpy() >= 1
     if not perturbed.any():
         return Pending(0, NO_PERTURBED)
@@ -105,20 +157,14 @@ def start(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> P
     if not drawn or np.isnan(runs[drawn].to_numpy(dtype=float)[perturbed]).all():
         return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
-    args = [(sample, seed) for sample in scenario_samples(runs)]
-    cases = {a[0].case for a in args if a[0].has_rows}
-    if sum(a[0].runs for a in args) < PARALLEL_FROM:
-        return Pending(len(cases), compute=lambda: [sample_rows(*a) for a in args])
-    if workers is not None:
-        return Pending(len(cases), future=workers.submit(sample_rows, args))
-    future: Future = Future()
-    future.set_result(parallel_map(sample_rows, args))
-    return Pending(len(cases), future=future)
+    samples = scenario_samples(runs)
+    cases = {s.case for s in samples if s.has_rows}
+    return Pending(len(cases), samples=samples, seed=seed, runs=sum(s.runs for s in samples))
 
 
-def table(runs: pd.DataFrame, config: dict, workers: Workers | None = None) -> tuple[pd.DataFrame | None, str]:
+def table(runs: pd.DataFrame, config: dict) -> tuple[pd.DataFrame | None, str]:
     """The sensitivity rows of the study (:func:`start`), or None and the one-line note why there are none."""
-    return start(runs, config, workers).result()
+    return start(runs, config).result()
 
 
 def widest_level(config: dict, levels: list[str]) -> str:
@@ -245,20 +291,10 @@ def strongest(rows: pd.DataFrame, several: bool) -> pd.DataFrame:
     return pd.DataFrame(list(out.values()))
 
 
-def render(out: Path, rows: pd.DataFrame | None, meta: dict, config: dict, names: Names) -> list[tuple[str, str, str]]:
-    """Write ``sensitivity.csv`` and one tornado figure per case into ``out``; return the figures
-    ``(case, level, file)`` (none without ``disp_`` values)."""
-    if rows is None:
-        return []
-    V.write_csv(out / FILE, rows, meta, kind="sensitivity")
-    figs = []
-    for case in dict.fromkeys(rows["case"]):
-        mine = rows[rows["case"] == case]
-        level = widest_level(config, list(dict.fromkeys(mine["level"])))
-        name = f"fig_sensitivity_{case}.png"
-        save(tornado(mine[mine["level"] == level], case, level, names.several), out / name)
-        figs.append((case, level, name))
-    return figs
+def write_csv(out: Path, rows: pd.DataFrame | None, meta: dict) -> None:
+    """``sensitivity.csv`` in the report's staging directory ``out`` (nothing without rows)."""
+    if rows is not None:
+        V.write_csv(out / FILE, rows, meta, kind="sensitivity")
 
 
 HOW = (

@@ -94,7 +94,16 @@ class LokyExecutor:
         Run once per worker as soon as the pool starts (for example, loading the
         compiled kernel), so that the workers boot while the caller prepares
         its tasks.
+
+    Attributes
+    ----------
+    ahead : int
+        Tasks of a map handed to the pool per worker at a time (default 2: one running, one queued, so
+        that no worker waits for the next). The report sets 1: its own process takes the tasks the pool
+        has not been handed yet (:class:`sdre_cli.report.jobs.Running`).
     """
+
+    ahead = 2
 
     shares_files = True  # its workers run on this machine
 
@@ -139,7 +148,7 @@ class LokyExecutor:
         warming = set(self._warming)
         self._warming = []
         pending: set = set(warming)
-        limit = 2 * self.jobs + len(warming)
+        limit = self.ahead * self.jobs + len(warming)
         try:
             while True:
                 for item in it:
