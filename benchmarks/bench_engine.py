@@ -14,9 +14,16 @@ times each, so that a change of the machine's load hits both alike. The other
 tree's numba cache goes to a directory under the system's temp dir, so that the
 checkout is left as it was (it compiles once, on the first round).
 
+``--poles`` times, in this process, the same runs with and without ``analysis.poles: all`` (the
+per-run ``cl_`` columns, docs/model.md §M14): the two alternate pass by pass, ``--rounds`` rounds of
+one pass each (the first of a round alternating too), so that a change of the machine's load hits
+both alike; it prints both medians, the median of the rounds' differences and its ratio to the
+runs without. The tree timed is the package the interpreter imports (``PYTHONPATH``), so this
+script also times an older checkout.
+
 Run: ``python benchmarks/bench_engine.py [--runs 200] [--baseline-runs 5] [--controller lqr]
-[--against /tmp/sdre-old --rounds 3] [--metrics-only]``. ``--metrics-only`` times runs that keep no
-trajectory, as a study's do (the baseline always keeps one), in both trees.
+[--against /tmp/sdre-old --rounds 3] [--metrics-only] [--poles --rounds 10]``. ``--metrics-only``
+times runs that keep no trajectory, as a study's do (the baseline always keeps one), in both trees.
 Prints medians of CPU time per run (process time, so that other load on the
 machine counts less); ``--baseline-runs 0`` skips the baseline.
 """
@@ -24,6 +31,7 @@ machine counts less); ``--baseline-runs 0`` skips the baseline.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -85,15 +93,8 @@ def baseline_run(table, case, I_c, I_t, scenario, torque_at_samples=True):
     return sol.y, (np.array([torque(y) for y in sol.y.T]) if torque_at_samples else None)
 
 
-def engine_passes(root: Path, runs: int, repeats: int, controller: str, metrics_only: bool = False) -> list[float]:
-    """CPU seconds per run of ``repeats`` passes over ``runs`` runs of the engine of this process's package.
-
-    ``metrics_only``: the runs keep no trajectory (``keep_trajectory=False``, what a study's runs do
-    unless told to keep them), else they keep it.
-
-    ``root`` is the checkout whose ``configs/paper.yaml`` is used. A checkout older than the
-    controller seam has no ``make_controller``: there the table controller is built directly.
-    """
+def _bench_runs(root: Path, runs: int, controller: str):
+    """``(controller, scenario, inertias)`` of the benchmark's runs (case 2 of ``root``'s paper config)."""
     cfg = load_config(root / "configs" / "paper.yaml")
     case = cfg.case("case2")
     table = build_case_table(cfg, case)
@@ -106,15 +107,45 @@ def engine_passes(root: Path, runs: int, repeats: int, controller: str, metrics_
     scenario = simulate.Scenario.from_config(cfg)
     level = Level("bench", "principal", 10.0, 5.0)
     inertias = [sample_inertia(cfg.inertia, level, 1, k)[0] for k in range(1, runs + 1)]
+    return ctl, scenario, inertias
+
+
+def _pass(ctl, scenario, inertias, keep: bool) -> float:
+    """CPU seconds per run of one pass over ``inertias``."""
+    c0 = time.process_time()
+    for I_t in inertias:
+        ctl.simulate(scenario, I_t, keep)
+    return (time.process_time() - c0) / len(inertias)
+
+
+def engine_passes(root: Path, runs: int, repeats: int, controller: str, metrics_only: bool = False) -> list[float]:
+    """CPU seconds per run of ``repeats`` passes over ``runs`` runs of the engine of this process's package.
+
+    ``metrics_only``: the runs keep no trajectory (``keep_trajectory=False``, what a study's runs do
+    unless told to keep them), else they keep it.
+
+    ``root`` is the checkout whose ``configs/paper.yaml`` is used. A checkout older than the
+    controller seam has no ``make_controller``: there the table controller is built directly.
+    """
+    ctl, scenario, inertias = _bench_runs(root, runs, controller)
     keep = not metrics_only
     ctl.simulate(scenario, inertias[0], keep)  # warm: load the compiled kernel
-    passes = []
-    for _ in range(repeats):
-        c0 = time.process_time()
-        for I_t in inertias:
-            ctl.simulate(scenario, I_t, keep)
-        passes.append((time.process_time() - c0) / len(inertias))
-    return passes
+    return [_pass(ctl, scenario, inertias, keep) for _ in range(repeats)]
+
+
+def poles_passes(root: Path, runs: int, rounds: int, controller: str, metrics_only: bool) -> tuple[list, list]:
+    """CPU seconds per run of ``rounds`` interleaved pairs of passes without and with the per-run
+    linearisation (``analysis.poles: all``), in this process: ``(without, with)``."""
+    ctl, scenario, inertias = _bench_runs(root, runs, controller)
+    poles = dataclasses.replace(scenario, linearise=True)
+    keep = not metrics_only
+    ctl.simulate(scenario, inertias[0], keep)  # warm: load the compiled kernel and linearisation
+    ctl.simulate(poles, inertias[0], keep)
+    off, on = [], []
+    for r in range(rounds):
+        for lin in (False, True) if r % 2 == 0 else (True, False):
+            (on if lin else off).append(_pass(ctl, poles if lin else scenario, inertias, keep))
+    return off, on
 
 
 def tree_passes(root: Path, args: argparse.Namespace, cache_dir: Path | None) -> list[float]:
@@ -149,6 +180,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="alternating subprocesses per tree, with --against")
     ap.add_argument("--against-cache", type=Path, help="NUMBA_CACHE_DIR of the other tree (default: one under tmp)")
     ap.add_argument("--metrics-only", action="store_true", help="runs that keep no trajectory (a study's)")
+    ap.add_argument("--poles", action="store_true", help="this tree with and without analysis.poles: all")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker is not None:
@@ -163,6 +195,19 @@ def main() -> None:
         f"output, perturbed inertias, controller {args.controller}, "
         + ("metrics only" if args.metrics_only else "trajectory kept")
     )
+    if args.poles:
+        off, on = poles_passes(ROOT, args.runs, args.rounds, args.controller, args.metrics_only)
+        print(f"tree     : {Path(simulate.__file__).parents[2]}, {args.rounds} rounds of one pass each")
+        o_ms = _report("poles off", off, f"{args.runs} runs")
+        n_ms = _report("poles on", on, f"{args.runs} runs")
+        diffs = [b - a for a, b in zip(off, on)]
+        d_ms = 1e3 * statistics.median(diffs)
+        print(
+            f"added    : {d_ms:8.4f} ms CPU per run  (median of the rounds' differences; "
+            f"{n_ms - o_ms:.4f} ms between the medians)"
+        )
+        print(f"ratio    : {100 * d_ms / o_ms:+8.1f} %  (added / poles off)")
+        return
     if args.against is None:
         engine = engine_passes(ROOT, args.runs, args.repeats, args.controller, args.metrics_only)
         other: list[float] = []

@@ -344,6 +344,20 @@ def interp_gains(
     i3, f3, n3 = _axis_position(x, 3, breakpoints, axis_offsets)
     i4, f4, n4 = _axis_position(x, 4, breakpoints, axis_offsets)
     i5, f5, n5 = _axis_position(x, 5, breakpoints, axis_offsets)
+    # A view of the slot, indexed from 0: offsets known to be non-negative compile
+    # without numba's wraparound of negative indices, and vectorise.
+    a = work.coeffs[_cell_slot((i0, i1, i2, i3, i4, i5), (n0, n1, n2, n3, n4, n5), values, work)]
+    f = (f0, f1, f2, f3, f4, f5)
+    for g in range(N_VALUES):
+        out[g] = fma(f0, _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
+
+
+@njit(cache=True, inline="always")
+def _cell_slot(i, n, values: np.ndarray, work: InterpWork) -> int:
+    """The slot of ``work`` holding the coefficients of the cell with lower corner ``i`` (6 indices)
+    on axes of ``n`` breakpoints (:func:`cell_coefficients`), computed first if it holds none."""
+    i0, i1, i2, i3, i4, i5 = i
+    n0, n1, n2, n3, n4, n5 = n
     # The cell's key is the row of its lower corner (C order of the axes).
     cell = ((((i0 * n1 + i1) * n2 + i2) * n3 + i3) * n4 + i4) * n5 + i5
     slot = work.slot_of_cell[cell]
@@ -370,9 +384,61 @@ def interp_gains(
             1 if i5 < n5 - 1 else 0,
         )
         cell_coefficients(cell, steps, values, work.coeffs[slot])
-    # A view of the slot, indexed from 0: offsets known to be non-negative compile
-    # without numba's wraparound of negative indices, and vectorise.
-    a = work.coeffs[slot]
-    f = (f0, f1, f2, f3, f4, f5)
+    return slot
+
+
+@kernel_jit
+def interp_cell_slope(
+    x,
+    k: int,
+    c: int,
+    breakpoints: np.ndarray,
+    axis_offsets: np.ndarray,
+    values: np.ndarray,
+    out: np.ndarray,
+    work: InterpWork,
+) -> None:
+    """Slope along axis ``k`` (per unit of ``x[k]``) of the 18 interpolated gains in the cell ``c`` of that
+    axis (``0 <= c`` < its breakpoints - 1), the other axes at ``x``'s cell and fraction (clamped as in
+    :func:`interp_gains`): the interpolation is affine along ``k`` in the cell, so this is its value at
+    the cell's upper face less that at its lower one, over the width, both from the cell's own
+    polynomial (the cell's coefficients are kept in ``work`` as :func:`interp_gains` keeps them).
+    Exact to rounding, with one cell's coefficients (the faces, through :func:`interp_gains`, would
+    need the next cell's too). For the linearisation (docs/model.md §M14)."""
+    i0, f0, n0 = _axis_position(x, 0, breakpoints, axis_offsets)
+    i1, f1, n1 = _axis_position(x, 1, breakpoints, axis_offsets)
+    i2, f2, n2 = _axis_position(x, 2, breakpoints, axis_offsets)
+    i3, f3, n3 = _axis_position(x, 3, breakpoints, axis_offsets)
+    i4, f4, n4 = _axis_position(x, 4, breakpoints, axis_offsets)
+    i5, f5, n5 = _axis_position(x, 5, breakpoints, axis_offsets)
+    i = (
+        c if k == 0 else i0,
+        c if k == 1 else i1,
+        c if k == 2 else i2,
+        c if k == 3 else i3,
+        c if k == 4 else i4,
+        c if k == 5 else i5,
+    )
+    a = work.coeffs[_cell_slot(i, (n0, n1, n2, n3, n4, n5), values, work)]
+    f_lo = (
+        0.0 if k == 0 else f0,
+        0.0 if k == 1 else f1,
+        0.0 if k == 2 else f2,
+        0.0 if k == 3 else f3,
+        0.0 if k == 4 else f4,
+        0.0 if k == 5 else f5,
+    )
+    f_hi = (
+        1.0 if k == 0 else f0,
+        1.0 if k == 1 else f1,
+        1.0 if k == 2 else f2,
+        1.0 if k == 3 else f3,
+        1.0 if k == 4 else f4,
+        1.0 if k == 5 else f5,
+    )
+    lo = axis_offsets[k] + c
+    width = breakpoints[lo + 1] - breakpoints[lo]
     for g in range(N_VALUES):
-        out[g] = fma(f0, _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
+        hi_value = fma(f_hi[0], _horner_1(a, 32 * N_VALUES, g, f_hi), _horner_1(a, 0, g, f_hi))
+        lo_value = fma(f_lo[0], _horner_1(a, 32 * N_VALUES, g, f_lo), _horner_1(a, 0, g, f_lo))
+        out[g] = (hi_value - lo_value) / width

@@ -20,21 +20,23 @@ kernel runs, and the way each one is taken is chosen for its accuracy:
 - ``A``: central differences of the plant at zero torque, the kernel's own
   :func:`sdre_cli.core.dynamics.error_dynamics` with the plant's disturbance
   (:func:`sdre_cli.core.disturbances.disturbance_torque`). The plant is affine in ``tau`` with a
-  coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque. Richardson's
-  extrapolation of steps ``h`` and ``h/2`` (:data:`FD_STEP`) leaves an ``O(h^4)`` truncation error
-  (``F`` is smooth; quadratic, so exact, in ``omega_e``).
+  coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque. In ``sigma``
+  Richardson's extrapolation of steps ``h`` and ``h/2`` (:data:`FD_STEP`) leaves an ``O(h^4)``
+  truncation error (``F`` is smooth); in ``omega_e``, where ``F`` is quadratic, the central
+  difference of step ``h`` is exact but for rounding.
 - ``B``: read from the code, ``error_dynamics`` applies ``I_t^-1`` to the torque: the plant
   pack's own ``I_t_inv``.
 - ``K(x*)``: the gain the law computes at ``x*`` (its ``law_work.gains`` after
   :func:`sdre_cli.core.engine.sample_torque_at`), exact.
-- ``d ff/dx``: central differences, extrapolated as for ``A``, of
+- ``d ff/dx``: central differences, extrapolated as for ``A`` (quadratic in ``omega_e`` too), of
   :func:`sdre_cli.core.dynamics.torque_law` with a zero gain, the feedforward alone.
 - ``dK/dx_k``: for a gain table, exactly: the multilinear interpolation (§M6) is affine along
-  each axis inside a cell, so its slope is the difference of :func:`interp_gains` at the cell's
-  two faces over the cell's width. Where ``x*_k`` lies on a breakpoint (within :data:`NODE_TOL`;
-  ``omega_e* = 0`` always does, at the paper grid's middle node) the interpolant has a kink and
-  no derivative; the linearisation then takes the symmetric one, the mean of the two cells' slopes (what a
-  central difference converges to), and 0 outside the box (clamped). Its weight is ``|x*|``,
+  each axis inside a cell, so its slope is the difference of the cell's polynomial at its two
+  faces over the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slope`). Where ``x*_k``
+  lies on a breakpoint (within :data:`NODE_TOL`; ``omega_e* = 0`` always does, at the paper grid's
+  middle node) the interpolant has a kink and no derivative; the linearisation then takes the
+  symmetric one, the mean of the two cells' slopes (what a central difference converges to), and 0
+  outside the box (clamped). Its weight is ``|x*|``,
   a few 1e-5 at most. For ``sdre-online`` (a smooth ``K(x)``) central differences of the CARE
   solution, extrapolated; 0 for a constant gain.
 - the actuator clip (§M10): an axis saturated at ``x*`` has a zero row in ``dc/dx``.
@@ -53,9 +55,10 @@ The computation is compiled (:mod:`sdre_cli.core.linear_jit`, its only implement
 runner calls it once per run for the ``cl_`` columns of ``runs.parquet``
 (:func:`~sdre_cli.core.linear_jit.linearise_loop`), and :func:`linearise` here for the
 margins. The equilibrium's solve is the chord method: Newton's steps with one Jacobian, the closed
-loop's at the origin (six evaluations of it), within about ``|x*|``, a few 1e-4 relative, of the one
-at ``x*``, so that each step gains four digits and costs one evaluation of the closed loop. The
-linearisation is then taken once, at ``x*``. CPU cost per run: README, Speed.
+loop's at the origin (from its parts: no evaluation of the law but the origin's), within about
+``|x*|``, a few 1e-4 relative, of the one at ``x*``, so that each step gains four digits and costs
+one evaluation of the closed loop. The linearisation is then taken once, at ``x*``. CPU cost per
+run: README, Speed.
 """
 
 from __future__ import annotations
@@ -169,9 +172,17 @@ def linearise(plant, law) -> Linearisation:
     """
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
-    status, x, tau, A, B, K, Ad, Bd, poles, _, _, steps = _jit.linearise_loop(plant, law, interp_cache(law))
+    out = np.empty(_jit.LINEAR_OUT_SIZE)
+    status, _, _, steps = _jit.linearise_loop(plant, law, interp_cache(law), out)
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")
+    parts, o = {}, 0
+    for name, shape in _jit.LINEAR_OUT_FIELDS:
+        size = math.prod(shape)
+        parts[name] = out[o : o + size].reshape(shape).copy()
+        o += size
+    x, tau, A, B, K, Ad, Bd = (parts[n] for n in ("x_eq", "tau_eq", "A", "B", "K", "Ad", "Bd"))
+    poles = parts["poles_real"] + 1j * parts["poles_imag"]
     if law.hold_period > 0.0:
         return Linearisation(x, tau, A, B, K, float(law.hold_period), Ad, Bd, int(steps), poles)
     return Linearisation(x, tau, A, B, K, None, None, None, int(steps), poles)

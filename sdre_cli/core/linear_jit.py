@@ -12,15 +12,24 @@ margins. Every derivative is taken of functions the kernel already runs:
   compiled);
 - the feedforward: :func:`sdre_cli.core.dynamics.feedforward_torque` (the torque law's terms but
   the gain's, inlined);
-- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_gains`.
+- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slope`.
 
 The equilibrium is found by the chord method (Newton's steps with one Jacobian, the closed loop's
-``d omegadot_e / d sigma`` at the origin by central differences, :func:`_chord_jacobian`): ``x*`` is
-a few 1e-4 from the origin at most, so that Jacobian is within about 1e-4 relative of the one at
-``x*`` and each step gains about four digits (2 to 4 steps, one evaluation of the closed loop each).
-The loop is then linearised once, at ``x*``; a nominal run without disturbance, whose origin is
-exact (a zero residual there), takes no step. The functions allocate (numba's reference counting
-on): they run once per run, beside a kernel call of ten times their cost.
+``d omegadot_e / d sigma`` at the origin, :func:`_chord_jacobian`): ``x*`` is a few 1e-4 from the
+origin at most, so that Jacobian is within about 1e-4 relative of the one at ``x*`` and each step
+gains about four digits (2 to 4 steps, one evaluation of the closed loop each). The Jacobian is
+built from its parts, the plant's and the feedforward's by differences and the law's gain from the
+origin's own evaluation, so it costs no evaluation of the law. The loop is then linearised once, at
+``x*``, with the gain of the solve's last evaluation (there); a nominal run without disturbance,
+whose origin is exact (a zero residual there), takes no step.
+
+Cost (README, Speed): the runner pays this once per run from Python beside a kernel call about ten
+times as long, so the evaluations of the law are counted (four, typically), the slopes of a table
+use the cell the state is in (:func:`~sdre_cli.core.gain_table.interp_cell_slope`: the faces through
+``interp_gains`` would compute the neighbouring cells' coefficients, about 2 us each), the
+eigenvalues are real ``dgeev`` (:func:`real_eigvals`), and the entry returns scalars with its
+matrices in one buffer (every array returned to Python costs a conversion). The functions allocate
+(numba's reference counting on).
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
 its callees linked in, so every function compiled on its own whose call tree reaches the kernel's law
@@ -28,8 +37,10 @@ compiles the law's code again (about 3.5 s of CPU each; a first version built of
 added 64 s to the cold compile). The helpers that reach the law (:func:`_law_at` and its callers) are
 therefore ``inline="always"``, each called from one site (loops instead of repeated calls: every
 inlined copy is compiled), and :func:`linearise_loop` is the one compiled function that links the law;
-the helpers that do not (the plant, the table's slopes, the hold, the pole figures) are compiled on
-their own, once each. README, Speed, has the cold compile this adds.
+the helpers that do not (the plant and feedforward Jacobians, the table's slopes, the hold, the
+eigenvalues, the pole figures) are compiled on their own, once each; the online SDRE's gain slopes, a
+second site of the law, are compiled only for the laws that may be online (not a ``PlainLaw``).
+README, Speed, has the cold compile this adds.
 """
 
 from __future__ import annotations
@@ -38,7 +49,7 @@ import cmath
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numba.extending import overload
 
 from sdre_cli.core.controllers import (
@@ -54,7 +65,7 @@ from sdre_cli.core.controllers import (
 from sdre_cli.core.disturbances import disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
 from sdre_cli.core.engine import Samples, sample_torque_at
-from sdre_cli.core.gain_table import interp_gains
+from sdre_cli.core.gain_table import interp_cell_slope
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
 
 FD_STEP = 1e-3
@@ -96,10 +107,6 @@ LIN_STATUS_REASONS = {
 
 LINEAR_COLUMNS = ("cl_slowest_time_constant_s", "cl_min_damping")
 """The figures of :func:`linearise_loop` under their ``runs.parquet`` names."""
-
-# What _evaluate evaluates: a loop variable at its one call site (a literal int argument would compile
-# a specialisation per value, and 0 as sample_torque_at's sample index would compile the law again).
-_PLANT, _FEEDFORWARD, _GAIN = 0, 1, 2
 
 # Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
 _PADE13 = (
@@ -166,88 +173,99 @@ def _law_at(law, ev, x, tau, command, gains):
 
 @njit(cache=True)
 def _plant_at(plant, x, tau, out):
-    """``[sigma_dot, omegadot_e]`` of the truth plant at ``x`` under the torque ``tau`` (N m), into ``out``:
-    the kernel's right-hand side (:func:`sdre_cli.core.engine.rhs_inline`) without the law."""
+    """``[sigma_dot, omegadot_e]`` of the truth plant at ``x`` under the torque ``tau`` (N m, a 3-tuple),
+    into ``out``: the kernel's right-hand side (:func:`sdre_cli.core.engine.rhs_inline`) without the law."""
     sigma = (x[0], x[1], x[2])
     omega = (x[3], x[4], x[5])
     tau_dist = disturbance_torque(plant, 0.0, sigma, omega)
-    sd, wd = error_dynamics(sigma, omega, (tau[0], tau[1], tau[2]), tau_dist, plant.I_t, plant.I_t_inv, plant.n)
+    sd, wd = error_dynamics(sigma, omega, tau, tau_dist, plant.I_t, plant.I_t_inv, plant.n)
     for i in range(3):
         out[i] = sd[i]
         out[3 + i] = wd[i]
 
 
-@njit(cache=True, inline="always")
-def _closed_loop_at(plant, law, ev, x, tau, out):
-    """``[sigma_dot, omegadot_e]`` of the closed loop at ``x`` into ``out`` and the torque into ``tau``:
-    the kernel's right-hand side, the law's torque on the plant."""
-    _law_at(law, ev, x, tau, np.empty(3), np.empty(18))
-    _plant_at(plant, x, tau, out)
-
-
-@njit(cache=True, inline="always")
-def _chord_jacobian(plant, law, ev):
-    """``d omegadot_e / d sigma`` (3x3) of the closed loop at the origin, by central differences of
-    step :data:`CHORD_STEP`: the chord method's fixed Jacobian (any close one converges; at the
-    origin the table's kink does not show, ``K(x) x`` having the slope ``K(0)`` on every side)."""
-    jac = np.empty((3, 3))
-    p = np.zeros(6)
-    f = np.empty((2, 6))
-    tau = np.empty(3)
-    for k in range(3):
-        for m in range(2):
-            p[:] = 0.0
-            p[k] = CHORD_STEP if m == 0 else -CHORD_STEP
-            _closed_loop_at(plant, law, ev, p, tau, f[m])
-        for i in range(3):
-            jac[i, k] = (f[0, 3 + i] - f[1, 3 + i]) / (2.0 * CHORD_STEP)
-    return jac
-
-
-@njit(cache=True, inline="always")
-def _evaluate(what, plant, law, ev, x, out):
-    """The plant at zero torque (6), the feedforward (3, N m) or the law's gain (18) at ``x``, into ``out``."""
-    if what == _PLANT:
-        _plant_at(plant, x, np.zeros(3), out)
-    elif what == _FEEDFORWARD:
-        sigma = (x[0], x[1], x[2])
-        ff = feedforward_torque((x[3], x[4], x[5]), orbit_rate_body(sigma, law.n), law.I_c)
-        for i in range(3):
-            out[i] = ff[i]
-    else:
-        _law_at(law, ev, x, np.empty(3), np.empty(3), out)
-
-
 _OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the central differences' points, in steps h
 
 
-@njit(cache=True, inline="always")
-def _jacobian(what, plant, law, ev, x, h, n_out):
-    """``d f / dx`` (n_out, 6) of :func:`_evaluate`'s ``what`` by central differences of steps ``h`` and
-    ``h/2``, extrapolated (Richardson)."""
-    J = np.empty((n_out, 6))
+@njit(cache=True)
+def _state_jacobians(plant, I_c, n, x, h, n_cols, extrapolate):
+    """``d/dx_k`` (9, 6) at ``x`` of the plant at zero torque (rows 0-5, ``A``) and of the feedforward
+    (rows 6-8, N m; the torque law's terms but the gain's, :func:`feedforward_torque` with the
+    controller's inertia ``I_c``), for ``k < n_cols`` (the other columns 0): central differences of
+    step ``h``; with ``extrapolate``, in the ``sigma`` columns those of ``h`` and ``h/2`` extrapolated
+    (Richardson). Both functions are quadratic in ``omega_e`` (docs/model.md §M2, §M4), so a central
+    difference is exact there but for rounding, and extrapolating it would buy nothing. Neither
+    function reaches the law, so this is compiled on its own, once (module docstring)."""
+    J = np.zeros((9, 6))
     p = np.empty(6)
-    f = np.empty((4, n_out))
-    for k in range(6):
-        for m in range(4):
+    f = np.empty((4, 9))
+    row = np.empty(6)
+    zero = (0.0, 0.0, 0.0)
+    for k in range(n_cols):
+        richardson = extrapolate and k < 3
+        for m in range(4 if richardson else 2):
             p[:] = x
             p[k] = x[k] + _OFFSETS[m] * h
-            _evaluate(what, plant, law, ev, p, f[m])
-        for i in range(n_out):
+            _plant_at(plant, p, zero, row)
+            ff = feedforward_torque((p[3], p[4], p[5]), orbit_rate_body((p[0], p[1], p[2]), n), I_c)
+            for i in range(6):
+                f[m, i] = row[i]
+            for i in range(3):
+                f[m, 6 + i] = ff[i]
+        for i in range(9):
             d1 = (f[0, i] - f[1, i]) / (2.0 * h)
-            d2 = (f[2, i] - f[3, i]) / h
-            J[i, k] = (4.0 * d2 - d1) / 3.0
+            if richardson:
+                d2 = (f[2, i] - f[3, i]) / h
+                J[i, k] = (4.0 * d2 - d1) / 3.0
+            else:
+                J[i, k] = d1
     return J
 
 
 @njit(cache=True)
+def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
+    """``K = -dc/dx`` (3x6) of the law at ``x``: its gain ``gains`` (18), the gain's slopes ``slopes``
+    (6, 18) times ``x``, less the feedforward's Jacobian ``ff_jac`` (3, 6); a zero row on an axis whose
+    ``command`` (N m) exceeds ``torque_limit`` (saturated: the applied torque does not move)."""
+    K = np.empty((3, 6))
+    for i in range(3):
+        for k in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += slopes[k, 6 * i + j] * x[j]
+            K[i, k] = gains[6 * i + k] + acc - ff_jac[i, k]
+        if abs(command[i]) > torque_limit[i]:
+            K[i, :] = 0.0
+    return K
+
+
+@njit(cache=True)
+def _chord_jacobian(plant, law, gains, command):
+    """``d omegadot_e / d sigma`` (3x3) of the closed loop at the origin from its parts: the plant's
+    and the feedforward's by central differences of step :data:`CHORD_STEP`, and the law's gain
+    ``gains`` there (the slope term ``dK/dx_k x`` is 0 at ``x = 0``: at the origin the table's kink
+    does not show, ``K(x) x`` having the slope ``K(0)`` on every side). The chord method's fixed
+    Jacobian (any close one converges), with no evaluation of the law."""
+    x = np.zeros(6)
+    J = _state_jacobians(plant, law.I_c, law.n, x, CHORD_STEP, 3, False)
+    K = _loop_gain(gains, np.zeros((6, 18)), J[6:, :], x, command, law.torque_limit)
+    jac = np.empty((3, 3))
+    for i in range(3):
+        for k in range(3):
+            acc = J[3 + i, k]
+            for j in range(3):
+                acc -= plant.I_t_inv[i, j] * K[j, k]
+            jac[i, k] = acc
+    return jac
+
+
+@njit(cache=True)
 def _table_gain_slopes(law, ev, x):
-    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes, their mean on a breakpoint,
-    0 outside the box (docs/model.md §M14)."""
+    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes (:func:`interp_cell_slope`), their
+    mean on a breakpoint, 0 outside the box (docs/model.md §M14)."""
     bp, offsets = law.breakpoints, law.axis_offsets
     slopes = np.zeros((6, 18))
-    faces = np.empty((2, 18))
-    p = np.empty(6)
+    slope = np.empty(18)
     for k in range(6):
         b = bp[offsets[k] : offsets[k + 1]]
         xk = x[k]
@@ -269,52 +287,54 @@ def _table_gain_slopes(law, ev, x):
         for c in cells:
             if c < 0 or c >= b.size - 1:
                 continue
-            for side in range(2):
-                p[:] = x
-                p[k] = b[c + side]
-                interp_gains(p, bp, offsets, law.grid_gains, faces[side], ev[1].interp)
+            interp_cell_slope(x, k, c, bp, offsets, law.grid_gains, slope, ev[1].interp)
             for g in range(18):
-                slopes[k, g] += weight * (faces[1, g] - faces[0, g]) / (b[c + 1] - b[c])
+                slopes[k, g] += weight * slope[g]
     return slopes
 
 
-@njit(cache=True, inline="always")
-def _linear_parts(plant, law, ev, x):
-    """``(A, B, K, tau)`` of the loop at the state ``x`` (docs/model.md §M14)."""
-    B = np.zeros((6, 3))
-    B[3:, :] = plant.I_t_inv
+@njit(cache=True)
+def _plain_gain_slopes(law, ev, x):
+    """``dK/dx_k`` (6, 18) of a gain table (:func:`_table_gain_slopes`) or a constant gain (0) at ``x``.
+    At ``x = 0`` they are not needed (:func:`_loop_gain` multiplies them by ``x``): 0."""
+    if law.kind == GAIN_TABLE and np.any(x != 0.0):
+        return _table_gain_slopes(law, ev, x)
+    return np.zeros((6, 18))
+
+
+def _gain_slopes(law, ev, x):
+    """``dK/dx_k`` (6, 18) at ``x``: :func:`_plain_gain_slopes`, and for ``sdre-online`` central
+    differences of the CARE's gain, steps :data:`ONLINE_FD_STEP` and half of it, extrapolated."""
+    if law.kind != ONLINE_SDRE:
+        return _plain_gain_slopes(law, ev, x)
+    slopes = np.empty((6, 18))
+    p = np.empty(6)
+    f = np.empty((4, 18))
+    g = np.empty(18)
     tau = np.empty(3)
     command = np.empty(3)
-    gains = np.empty(18)
-    _law_at(law, ev, x, tau, command, gains)
-    A = np.empty((6, 6))
-    ff = np.empty((3, 6))
-    slopes = np.zeros((6, 18))  # a constant gain's (and its test probe's)
-    if law.kind == GAIN_TABLE:
-        slopes = _table_gain_slopes(law, ev, x)
-    # One differencing site for the three (each inlined copy costs the first compile).
-    for what in range(3):
-        if what == _GAIN and law.kind != ONLINE_SDRE:
-            continue
-        n_out = 6 if what == _PLANT else 3 if what == _FEEDFORWARD else 18
-        h = ONLINE_FD_STEP if what == _GAIN else FD_STEP
-        J = _jacobian(what, plant, law, ev, x, h, n_out)
-        if what == _PLANT:
-            A[:, :] = J
-        elif what == _FEEDFORWARD:
-            ff[:, :] = J
-        else:
-            slopes[:, :] = J.T
-    K = np.empty((3, 6))
-    for i in range(3):
-        for k in range(6):
-            acc = 0.0
-            for j in range(6):
-                acc += slopes[k, 6 * i + j] * x[j]
-            K[i, k] = gains[6 * i + k] + acc - ff[i, k]
-        if abs(command[i]) > law.torque_limit[i]:
-            K[i, :] = 0.0  # saturated: the applied torque does not move with the state
-    return A, B, K, tau
+    h = ONLINE_FD_STEP
+    for k in range(6):
+        for m in range(4):
+            p[:] = x
+            p[k] = x[k] + _OFFSETS[m] * h
+            _law_at(law, ev, p, tau, command, g)
+            f[m, :] = g
+        for i in range(18):
+            d1 = (f[0, i] - f[1, i]) / (2.0 * h)
+            d2 = (f[2, i] - f[3, i]) / h
+            slopes[k, i] = (4.0 * d2 - d1) / 3.0
+    return slopes
+
+
+def _plain_slopes(law, ev, x):
+    return _plain_gain_slopes(law, ev, x)
+
+
+@overload(_gain_slopes, inline="always")
+def _gain_slopes_typed(law, ev, x):
+    # A PlainLaw is never online: its linearisation compiles no second site of the law.
+    return _plain_slopes if plain_law_type(law) else _gain_slopes
 
 
 @njit(cache=True)
@@ -347,14 +367,107 @@ def _solve3(M, r):
     return out
 
 
+_RGEEV = types.ExternalFunction(
+    "numba_ez_rgeev",
+    types.intc(
+        types.char,  # kind: "d"
+        types.char,  # jobvl
+        types.char,  # jobvr
+        types.intp,  # n
+        types.CPointer(types.float64),  # a (Fortran order)
+        types.intp,  # lda
+        types.CPointer(types.float64),  # wr
+        types.CPointer(types.float64),  # wi
+        types.CPointer(types.float64),  # vl
+        types.intp,  # ldvl
+        types.CPointer(types.float64),  # vr
+        types.intp,  # ldvr
+    ),
+)
+"""LAPACK ``dgeev`` on a real matrix, as numba's own ``np.linalg.eigvals`` calls it (its C helper of
+that name, with the workspace query): numba's ``eigvals`` of a real matrix refuses complex
+eigenvalues, and the complex ``zgeev`` it takes instead costs twice as much. A symbol, not an
+address: the compiled function stays cacheable."""
+
+
 @njit(cache=True)
-def linearise_loop(plant, law, interp):
+def real_eigvals(M):
+    """Eigenvalues (complex, shape (n,)) of the real square matrix ``M``: LAPACK ``dgeev``, as numpy's
+    ``np.linalg.eigvals`` of a real matrix; NaN when it fails to converge."""
+    n = M.shape[0]
+    a = np.ascontiguousarray(M.T)  # M in Fortran order
+    wr = np.empty(n)
+    wi = np.empty(n)
+    v = np.empty(1)  # the eigenvectors are not referenced
+    info = _RGEEV(ord("d"), ord("N"), ord("N"), n, a.ctypes, n, wr.ctypes, wi.ctypes, v.ctypes, 1, v.ctypes, 1)
+    w = np.empty(n, np.complex128)
+    for i in range(n):
+        w[i] = complex(wr[i], wi[i]) if info == 0 else complex(np.nan, np.nan)
+    if a.size + v.size == 0:  # keeps a and v alive over the call (.ctypes does not)
+        w[:] = 0.0
+    return w
+
+
+@njit(cache=True, inline="always")
+def _equilibrium(plant, law, ev, x, tau, command, gains):
+    """The chord method from ``x = 0`` (module docstring), ``x`` updated in place; on return
+    ``tau``, ``command`` (N m) and ``gains`` hold the law at the final ``x`` (its last evaluation).
+    Returns ``(status, steps)``."""
+    f = np.empty(6)
+    jac = np.empty((3, 3))
+    steps = 0
+    while True:  # one site of the law (each inlined copy costs the first compile)
+        _law_at(law, ev, x, tau, command, gains)
+        _plant_at(plant, x, (tau[0], tau[1], tau[2]), f)
+        if not np.all(np.isfinite(f)):
+            return LIN_NONFINITE, steps
+        if steps == 0:
+            if np.all(f[3:] == 0.0):  # the origin is x* (a nominal run without disturbance)
+                return LIN_OK, steps
+            jac = _chord_jacobian(plant, law, gains, command)
+        delta = _solve3(jac, -f[3:])
+        if not np.all(np.isfinite(delta)):
+            return LIN_SINGULAR, steps
+        if np.max(np.abs(delta)) <= NEWTON_TOL:
+            return LIN_OK, steps
+        if steps == NEWTON_MAX_ITER:
+            return LIN_NO_CONVERGENCE, steps
+        x[:3] += delta
+        steps += 1
+
+
+LINEAR_OUT_FIELDS = (("x_eq", (6,)), ("tau_eq", (3,)), ("A", (6, 6)), ("B", (6, 3)), ("K", (3, 6)))
+LINEAR_OUT_FIELDS += (("Ad", (6, 6)), ("Bd", (6, 3)), ("poles_real", (6,)), ("poles_imag", (6,)))
+"""What :func:`linearise_loop` writes into its ``out`` buffer, in order, row-major (:func:`linearise_loop`)."""
+
+LINEAR_OUT_SIZE = sum(math.prod(shape) for _, shape in LINEAR_OUT_FIELDS)
+"""Length of :func:`linearise_loop`'s ``out`` buffer (float64)."""
+
+
+@njit(cache=True)
+def _store(out, x, tau, A, B, K, Ad, Bd, poles):
+    """The linearisation into ``out`` in the order of :data:`LINEAR_OUT_FIELDS`."""
+    o = 0
+    for part in (x, tau):
+        out[o : o + part.size] = part
+        o += part.size
+    for mat in (A, B, K, Ad, Bd):
+        out[o : o + mat.size] = mat.ravel()
+        o += mat.size
+    out[o : o + 6] = poles.real
+    out[o + 6 : o + 12] = poles.imag
+
+
+@njit(cache=True)
+def linearise_loop(plant, law, interp, out):
     """The closed loop of ``law`` on ``plant`` linearised at its equilibrium (module docstring), its
     poles and their figures: what the runner stores per run and :mod:`sdre_cli.core.linear` returns.
 
-    The one compiled entry: every helper is inlined into it, so that the kernel's law, which it
-    calls (:func:`sdre_cli.core.engine.sample_torque_at`), is linked and optimised once (numba
-    optimises each compiled function's module with the code of every callee linked in).
+    The one compiled entry: every helper that reaches the law is inlined into it, so that the
+    kernel's law, which it calls (:func:`sdre_cli.core.engine.sample_torque_at`), is linked and
+    optimised once (numba optimises each compiled function's module with the code of every callee
+    linked in). It returns scalars and writes its matrices into one buffer: the runner calls it once
+    per run from Python, where every array returned would cost a conversion (README, Speed).
 
     Parameters
     ----------
@@ -365,22 +478,19 @@ def linearise_loop(plant, law, interp):
         the linearisation is of its continuous law (:func:`continuous_law`).
     interp : InterpWork
         The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
+    out : ndarray, shape (LINEAR_OUT_SIZE,)
+        Receives, in the order of :data:`LINEAR_OUT_FIELDS`: ``x_eq`` (6: ``[sigma*, omega_e*]``,
+        -, rad/s), ``tau_eq`` (3: the applied torque there, N m), ``A``, ``B``, ``K`` ((6, 6),
+        (6, 3), (3, 6): ``dF/dx``, ``dF/dtau`` and ``-dc/dx`` at ``x*``), ``Ad``, ``Bd`` (the plant
+        sampled with the hold, :func:`zero_order_hold`; ``A, B`` when continuous), and the real and
+        imaginary parts of the 6 poles of ``A - B K`` (1/s), or of ``Ad - Bd K`` (``z``) when sampled
+        (:func:`real_eigvals`).
 
     Returns
     -------
     status : int
         ``LIN_OK`` or why the equilibrium was not found (:data:`LIN_STATUS_REASONS`); the poles and
         figures are then NaN.
-    x_eq : ndarray, shape (6,)
-        ``[sigma*, omega_e*]`` (-, rad/s).
-    tau_eq : ndarray, shape (3,)
-        Applied torque there (N m).
-    A, B, K : ndarray, shapes (6, 6), (6, 3), (3, 6)
-        ``dF/dx``, ``dF/dtau`` and ``-dc/dx`` at ``x*``.
-    Ad, Bd : ndarray, shapes (6, 6), (6, 3)
-        The plant sampled with the hold (:func:`zero_order_hold`); ``A, B`` when continuous.
-    poles : ndarray, shape (6,), complex
-        Of ``A - B K`` (1/s), or of ``Ad - Bd K`` (``z``) when sampled.
     slowest_time_constant_s, min_damping : float
         :func:`pole_figures` of the poles as ``s`` (:func:`continuous_poles`).
     steps : int
@@ -390,39 +500,27 @@ def linearise_loop(plant, law, interp):
     law = _continuous(law)
     ev = _scratch(law, interp)
     x = np.zeros(6)
-    f = np.empty(6)
     tau = np.empty(3)
-    status = LIN_OK
-    steps = 0
-    _closed_loop_at(plant, law, ev, x, tau, f)  # the origin's residual
-    if not np.all(np.isfinite(f)):
-        status = LIN_NONFINITE
-    elif np.any(f[3:] != 0.0):  # x* is not the origin (it is in a nominal run without disturbance)
-        jac = _chord_jacobian(plant, law, ev)
-        while True:
-            delta = _solve3(jac, -f[3:])
-            if not np.all(np.isfinite(delta)):
-                status = LIN_SINGULAR
-                break
-            if np.max(np.abs(delta)) <= NEWTON_TOL:
-                break
-            if steps == NEWTON_MAX_ITER:
-                status = LIN_NO_CONVERGENCE
-                break
-            x[:3] += delta
-            steps += 1
-            _closed_loop_at(plant, law, ev, x, tau, f)
-            if not np.all(np.isfinite(f)):
-                status = LIN_NONFINITE
-                break
-    A, B, K, tau = _linear_parts(plant, law, ev, x)
+    command = np.empty(3)
+    gains = np.empty(18)
+    status, steps = _equilibrium(plant, law, ev, x, tau, command, gains)
+    # The loop at x*: the law's own gain there (its last evaluation), the gain's slopes, and the
+    # plant's and the feedforward's Jacobians.
+    J = _state_jacobians(plant, law.I_c, law.n, x, FD_STEP, 6, True)
+    A = J[:6, :].copy()
+    K = _loop_gain(gains, _gain_slopes(law, ev, x), J[6:, :], x, command, law.torque_limit)
+    B = np.zeros((6, 3))
+    B[3:, :] = plant.I_t_inv
     Ad, Bd = _sampled_plant(law, A, B, period)
     M = Ad - Bd @ K
+    slowest = damping = np.nan
     if status != LIN_OK or not np.all(np.isfinite(M)):
-        return status, x, tau, A, B, K, Ad, Bd, np.full(6, np.nan + 0j), np.nan, np.nan, steps
-    poles = np.linalg.eigvals(M.astype(np.complex128))
-    slowest, damping = pole_figures(continuous_poles(poles, period))
-    return status, x, tau, A, B, K, Ad, Bd, poles, slowest, damping, steps
+        poles = np.full(6, np.nan + 0j)
+    else:
+        poles = real_eigvals(M)
+        slowest, damping = pole_figures(continuous_poles(poles, period))
+    _store(out, x, tau, A, B, K, Ad, Bd, poles)
+    return status, slowest, damping, steps
 
 
 # What a PlainLaw (never sampled, never online) leaves out, picked by the pack's numba type as in
@@ -538,4 +636,4 @@ def warm_linearisation(variant: str = "plain") -> None:
     law = constant_gain_law(np.eye(3), 0.001, 1.0, 1.0, 1.0, np.ones((3, 6)))
     if variant == "full":
         law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
-    linearise_loop(make_plant(np.eye(3), 0.001), law, interp_cache(law))
+    linearise_loop(make_plant(np.eye(3), 0.001), law, interp_cache(law), np.empty(LINEAR_OUT_SIZE))

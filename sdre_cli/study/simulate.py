@@ -55,7 +55,7 @@ from sdre_cli.core.engine import (
 )
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
-from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
+from sdre_cli.core.linear_jit import LINEAR_COLUMNS, LINEAR_OUT_SIZE, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
@@ -275,7 +275,7 @@ def simulate_closed_loop(
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
-        linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp)[9:11]))
+        linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp, np.empty(LINEAR_OUT_SIZE))[1:3]))
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
     ok = status == STATUS_OK and int(metrics.acc[ACC_LAST_GOOD]) == len(t) - 1
