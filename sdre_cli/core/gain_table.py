@@ -387,7 +387,15 @@ def _cell_slot(i, n, values: np.ndarray, work: InterpWork) -> int:
     return slot
 
 
-@kernel_jit
+@inner_jit
+def _cell_values(a: np.ndarray, f, out: np.ndarray) -> None:
+    """The 18 values of the cell polynomial ``a`` (:func:`cell_coefficients`) at the fractions ``f`` (a
+    6-tuple, any in [0, 1]) into ``out``: :func:`interp_gains`'s Horner scheme, compiled on its own."""
+    for g in range(N_VALUES):
+        out[g] = fma(f[0], _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
+
+
+@inner_jit
 def interp_cell_slope(
     x,
     k: int,
@@ -396,15 +404,18 @@ def interp_cell_slope(
     axis_offsets: np.ndarray,
     values: np.ndarray,
     out: np.ndarray,
+    scratch: np.ndarray,
     work: InterpWork,
 ) -> None:
     """Slope along axis ``k`` (per unit of ``x[k]``) of the 18 interpolated gains in the cell ``c`` of that
     axis (``0 <= c`` < its breakpoints - 1), the other axes at ``x``'s cell and fraction (clamped as in
-    :func:`interp_gains`): the interpolation is affine along ``k`` in the cell, so this is its value at
-    the cell's upper face less that at its lower one, over the width, both from the cell's own
-    polynomial (the cell's coefficients are kept in ``work`` as :func:`interp_gains` keeps them).
-    Exact to rounding, with one cell's coefficients (the faces, through :func:`interp_gains`, would
-    need the next cell's too). For the linearisation (docs/model.md §M14)."""
+    :func:`interp_gains`), into ``out`` (``scratch``: 18 more). For the linearisation (docs/model.md §M14).
+
+    The interpolation is affine along ``k`` in the cell, so this is the cell polynomial's value at
+    its upper face less that at its lower one, over the width: exact to rounding and from this one
+    cell's coefficients (kept in ``work`` as :func:`interp_gains` keeps them), where the faces through
+    :func:`interp_gains` would need the next cell's too (a set-up of about 2 us each).
+    """
     i0, f0, n0 = _axis_position(x, 0, breakpoints, axis_offsets)
     i1, f1, n1 = _axis_position(x, 1, breakpoints, axis_offsets)
     i2, f2, n2 = _axis_position(x, 2, breakpoints, axis_offsets)
@@ -436,9 +447,9 @@ def interp_cell_slope(
         1.0 if k == 4 else f4,
         1.0 if k == 5 else f5,
     )
+    _cell_values(a, f_lo, scratch)
+    _cell_values(a, f_hi, out)
     lo = axis_offsets[k] + c
     width = breakpoints[lo + 1] - breakpoints[lo]
     for g in range(N_VALUES):
-        hi_value = fma(f_hi[0], _horner_1(a, 32 * N_VALUES, g, f_hi), _horner_1(a, 0, g, f_hi))
-        lo_value = fma(f_lo[0], _horner_1(a, 32 * N_VALUES, g, f_lo), _horner_1(a, 0, g, f_lo))
-        out[g] = (hi_value - lo_value) / width
+        out[g] = (out[g] - scratch[g]) / width

@@ -127,6 +127,10 @@ _PADE13 = (
 )
 _THETA13 = 5.371920351148152
 
+_helper_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+"""A helper that only compiled code calls: numba builds neither of its wrappers (the conversion of
+every argument from Python objects, and the C one), about a fifth of a small function's compile."""
+
 
 @njit(cache=True)
 def continuous_law(law):
@@ -148,7 +152,7 @@ def continuous_law(law):
     )
 
 
-@njit(cache=True)
+@_helper_jit
 def _scratch(law, interp):
     """The buffers the law's compiled functions need: state, workspace, one output sample, metrics."""
     size = ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
@@ -171,7 +175,7 @@ def _law_at(law, ev, x, tau, command, gains):
     gains[:] = work.gains
 
 
-@njit(cache=True)
+@_helper_jit
 def _plant_at(plant, x, tau, out):
     """``[sigma_dot, omegadot_e]`` of the truth plant at ``x`` under the torque ``tau`` (N m, a 3-tuple),
     into ``out``: the kernel's right-hand side (:func:`sdre_cli.core.engine.rhs_inline`) without the law."""
@@ -187,13 +191,14 @@ def _plant_at(plant, x, tau, out):
 _OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the central differences' points, in steps h
 
 
-@njit(cache=True)
-def _state_jacobians(plant, I_c, n, x, h, n_cols, extrapolate):
+@_helper_jit
+def _state_jacobians(plant, I_c, n, x, h, n_cols, n_extrapolated):
     """``d/dx_k`` (9, 6) at ``x`` of the plant at zero torque (rows 0-5, ``A``) and of the feedforward
     (rows 6-8, N m; the torque law's terms but the gain's, :func:`feedforward_torque` with the
     controller's inertia ``I_c``), for ``k < n_cols`` (the other columns 0): central differences of
-    step ``h``; with ``extrapolate``, in the ``sigma`` columns those of ``h`` and ``h/2`` extrapolated
-    (Richardson). Both functions are quadratic in ``omega_e`` (docs/model.md §M2, §M4), so a central
+    step ``h``; for ``k < n_extrapolated`` (the ``sigma`` columns or none) those of ``h`` and ``h/2``
+    extrapolated (Richardson). Called with ``np.int64`` counts: a literal int would compile a
+    specialisation per value. Both functions are quadratic in ``omega_e`` (docs/model.md §M2, §M4), so a central
     difference is exact there but for rounding, and extrapolating it would buy nothing. Neither
     function reaches the law, so this is compiled on its own, once (module docstring)."""
     J = np.zeros((9, 6))
@@ -202,7 +207,7 @@ def _state_jacobians(plant, I_c, n, x, h, n_cols, extrapolate):
     row = np.empty(6)
     zero = (0.0, 0.0, 0.0)
     for k in range(n_cols):
-        richardson = extrapolate and k < 3
+        richardson = k < n_extrapolated
         for m in range(4 if richardson else 2):
             p[:] = x
             p[k] = x[k] + _OFFSETS[m] * h
@@ -222,7 +227,7 @@ def _state_jacobians(plant, I_c, n, x, h, n_cols, extrapolate):
     return J
 
 
-@njit(cache=True)
+@_helper_jit
 def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
     """``K = -dc/dx`` (3x6) of the law at ``x``: its gain ``gains`` (18), the gain's slopes ``slopes``
     (6, 18) times ``x``, less the feedforward's Jacobian ``ff_jac`` (3, 6); a zero row on an axis whose
@@ -239,7 +244,7 @@ def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
     return K
 
 
-@njit(cache=True)
+@_helper_jit
 def _chord_jacobian(plant, law, gains, command):
     """``d omegadot_e / d sigma`` (3x3) of the closed loop at the origin from its parts: the plant's
     and the feedforward's by central differences of step :data:`CHORD_STEP`, and the law's gain
@@ -247,7 +252,7 @@ def _chord_jacobian(plant, law, gains, command):
     does not show, ``K(x) x`` having the slope ``K(0)`` on every side). The chord method's fixed
     Jacobian (any close one converges), with no evaluation of the law."""
     x = np.zeros(6)
-    J = _state_jacobians(plant, law.I_c, law.n, x, CHORD_STEP, 3, False)
+    J = _state_jacobians(plant, law.I_c, law.n, x, CHORD_STEP, np.int64(3), np.int64(0))
     K = _loop_gain(gains, np.zeros((6, 18)), J[6:, :], x, command, law.torque_limit)
     jac = np.empty((3, 3))
     for i in range(3):
@@ -259,13 +264,14 @@ def _chord_jacobian(plant, law, gains, command):
     return jac
 
 
-@njit(cache=True)
+@_helper_jit
 def _table_gain_slopes(law, ev, x):
     """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes (:func:`interp_cell_slope`), their
     mean on a breakpoint, 0 outside the box (docs/model.md §M14)."""
     bp, offsets = law.breakpoints, law.axis_offsets
     slopes = np.zeros((6, 18))
     slope = np.empty(18)
+    scratch = np.empty(18)
     for k in range(6):
         b = bp[offsets[k] : offsets[k + 1]]
         xk = x[k]
@@ -287,13 +293,13 @@ def _table_gain_slopes(law, ev, x):
         for c in cells:
             if c < 0 or c >= b.size - 1:
                 continue
-            interp_cell_slope(x, k, c, bp, offsets, law.grid_gains, slope, ev[1].interp)
+            interp_cell_slope(x, k, c, bp, offsets, law.grid_gains, slope, scratch, ev[1].interp)
             for g in range(18):
                 slopes[k, g] += weight * slope[g]
     return slopes
 
 
-@njit(cache=True)
+@_helper_jit
 def _plain_gain_slopes(law, ev, x):
     """``dK/dx_k`` (6, 18) of a gain table (:func:`_table_gain_slopes`) or a constant gain (0) at ``x``.
     At ``x = 0`` they are not needed (:func:`_loop_gain` multiplies them by ``x``): 0."""
@@ -337,7 +343,7 @@ def _gain_slopes_typed(law, ev, x):
     return _plain_slopes if plain_law_type(law) else _gain_slopes
 
 
-@njit(cache=True)
+@_helper_jit
 def _solve3(M, r):
     """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting); NaN when ``M`` is singular."""
     a = M.copy()
@@ -390,7 +396,7 @@ eigenvalues, and the complex ``zgeev`` it takes instead costs twice as much. A s
 address: the compiled function stays cacheable."""
 
 
-@njit(cache=True)
+@_helper_jit
 def real_eigvals(M):
     """Eigenvalues (complex, shape (n,)) of the real square matrix ``M``: LAPACK ``dgeev``, as numpy's
     ``np.linalg.eigvals`` of a real matrix; NaN when it fails to converge."""
@@ -444,7 +450,7 @@ LINEAR_OUT_SIZE = sum(math.prod(shape) for _, shape in LINEAR_OUT_FIELDS)
 """Length of :func:`linearise_loop`'s ``out`` buffer (float64)."""
 
 
-@njit(cache=True)
+@_helper_jit
 def _store(out, x, tau, A, B, K, Ad, Bd, poles):
     """The linearisation into ``out`` in the order of :data:`LINEAR_OUT_FIELDS`."""
     o = 0
@@ -506,7 +512,7 @@ def linearise_loop(plant, law, interp, out):
     status, steps = _equilibrium(plant, law, ev, x, tau, command, gains)
     # The loop at x*: the law's own gain there (its last evaluation), the gain's slopes, and the
     # plant's and the feedforward's Jacobians.
-    J = _state_jacobians(plant, law.I_c, law.n, x, FD_STEP, 6, True)
+    J = _state_jacobians(plant, law.I_c, law.n, x, FD_STEP, np.int64(6), np.int64(3))
     A = J[:6, :].copy()
     K = _loop_gain(gains, _gain_slopes(law, ev, x), J[6:, :], x, command, law.torque_limit)
     B = np.zeros((6, 3))
