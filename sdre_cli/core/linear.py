@@ -69,6 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sdre_cli.core import linear_jit as _jit
+from sdre_cli.core import poles as _poles
 from sdre_cli.core.controllers import CONSTANT_GAIN, GAIN_TABLE, ONLINE_SDRE, interp_cache
 from sdre_cli.core.linear_jit import FD_STEP, NEWTON_MAX_ITER, NEWTON_TOL, NODE_TOL, ONLINE_FD_STEP
 
@@ -135,7 +136,7 @@ class Linearisation:
 
     def continuous_poles(self) -> np.ndarray:
         """The poles as ``s`` (1/s): a sampled loop's ``z`` mapped by ``s = ln(z) / T`` (principal branch)."""
-        return _jit.continuous_poles(self.poles(), self.period_s or 0.0)
+        return _poles.continuous_poles(self.poles(), self.period_s or 0.0)
 
     def equilibrium_angle_deg(self) -> float:
         """Principal angle of the equilibrium attitude, ``4 atan|sigma*|`` (deg)."""
@@ -148,9 +149,9 @@ def pole_figures(s_poles: np.ndarray) -> tuple[float, float]:
     The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
     loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
     pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
-    The compiled :func:`sdre_cli.core.linear_jit.pole_figures`, which the ``cl_`` columns use.
+    The compiled :func:`sdre_cli.core.poles.pole_figures`, which the ``cl_`` columns use.
     """
-    slowest, zeta = _jit.pole_figures(np.ascontiguousarray(s_poles, dtype=np.complex128).ravel())
+    slowest, zeta = _poles.pole_figures(np.ascontiguousarray(s_poles, dtype=np.complex128).ravel())
     return float(slowest), float(zeta)
 
 
@@ -192,8 +193,8 @@ def zero_order_hold(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.n
     """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
 
     ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), compiled
-    (:func:`sdre_cli.core.linear_jit.zero_order_hold`, a scaled Pade approximant).
+    (:func:`sdre_cli.core.poles.zero_order_hold`, a scaled Pade approximant).
     """
     A = np.ascontiguousarray(A, dtype=float)
     B = np.ascontiguousarray(B, dtype=float)
-    return _jit.zero_order_hold(A, B, float(period_s))
+    return _poles.zero_order_hold(A, B, float(period_s))

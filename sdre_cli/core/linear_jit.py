@@ -32,24 +32,23 @@ matrices in one buffer (every array returned to Python costs a conversion). The 
 (numba's reference counting on).
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
-its callees linked in, so every function compiled on its own whose call tree reaches the kernel's law
-compiles the law's code again (about 3.5 s of CPU each; a first version built of small functions
-added 64 s to the cold compile). The helpers that reach the law (:func:`_law_at` and its callers) are
-therefore ``inline="always"``, each called from one site (loops instead of repeated calls: every
-inlined copy is compiled), and :func:`linearise_loop` is the one compiled function that links the law;
-the helpers that do not (the plant and feedforward Jacobians, the table's slopes, the hold, the
-eigenvalues, the pole figures) are compiled on their own, once each; the online SDRE's gain slopes, a
-second site of the law, are compiled only for the laws that may be online (not a ``PlainLaw``).
-README, Speed, has the cold compile this adds.
+its callees linked in, so every function compiled on its own whose call tree reaches the kernel's
+law compiles the law's code again (about 3.5 s of CPU each; a first version built of small functions
+added 64 s to the cold compile). The helpers that reach the law (:func:`_law_at` and its callers)
+are therefore ``inline="always"``, each called from one site (loops instead of repeated calls: every
+inlined copy is compiled), and :func:`linearise_loop` is the one compiled function that links the
+law; the helpers that do not (the plant and feedforward Jacobians, the table's slopes, and in
+:mod:`sdre_cli.core.poles` the hold, the eigenvalues, the pole figures) are compiled on their own,
+once each; the online SDRE's gain slopes, a second site of the law, are compiled only for the laws
+that may be online (not a ``PlainLaw``). README, Speed, has the cold compile this adds.
 """
 
 from __future__ import annotations
 
-import cmath
 import math
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 from numba.extending import overload
 
 from sdre_cli.core.controllers import (
@@ -67,6 +66,7 @@ from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rat
 from sdre_cli.core.engine import Samples, sample_torque_at
 from sdre_cli.core.gain_table import interp_cell_slope
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
+from sdre_cli.core.poles import continuous_poles, pole_figures, real_eigvals, zero_order_hold
 
 FD_STEP = 1e-3
 """First step of the central differences (``sigma`` dimensionless, ``omega_e`` in rad/s), halved once
@@ -107,25 +107,6 @@ LIN_STATUS_REASONS = {
 
 LINEAR_COLUMNS = ("cl_slowest_time_constant_s", "cl_min_damping")
 """The figures of :func:`linearise_loop` under their ``runs.parquet`` names."""
-
-# Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
-_PADE13 = (
-    64764752532480000.0,
-    32382376266240000.0,
-    7771770303897600.0,
-    1187353796428800.0,
-    129060195264000.0,
-    10559470521600.0,
-    670442572800.0,
-    33522128640.0,
-    1323241920.0,
-    40840800.0,
-    960960.0,
-    16380.0,
-    182.0,
-    1.0,
-)
-_THETA13 = 5.371920351148152
 
 _helper_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 """A helper that only compiled code calls: numba builds neither of its wrappers (the conversion of
@@ -373,47 +354,6 @@ def _solve3(M, r):
     return out
 
 
-_RGEEV = types.ExternalFunction(
-    "numba_ez_rgeev",
-    types.intc(
-        types.char,  # kind: "d"
-        types.char,  # jobvl
-        types.char,  # jobvr
-        types.intp,  # n
-        types.CPointer(types.float64),  # a (Fortran order)
-        types.intp,  # lda
-        types.CPointer(types.float64),  # wr
-        types.CPointer(types.float64),  # wi
-        types.CPointer(types.float64),  # vl
-        types.intp,  # ldvl
-        types.CPointer(types.float64),  # vr
-        types.intp,  # ldvr
-    ),
-)
-"""LAPACK ``dgeev`` on a real matrix, as numba's own ``np.linalg.eigvals`` calls it (its C helper of
-that name, with the workspace query): numba's ``eigvals`` of a real matrix refuses complex
-eigenvalues, and the complex ``zgeev`` it takes instead costs twice as much. A symbol, not an
-address: the compiled function stays cacheable."""
-
-
-@_helper_jit
-def real_eigvals(M):
-    """Eigenvalues (complex, shape (n,)) of the real square matrix ``M``: LAPACK ``dgeev``, as numpy's
-    ``np.linalg.eigvals`` of a real matrix; NaN when it fails to converge."""
-    n = M.shape[0]
-    a = np.ascontiguousarray(M.T)  # M in Fortran order
-    wr = np.empty(n)
-    wi = np.empty(n)
-    v = np.empty(1)  # the eigenvectors are not referenced
-    info = _RGEEV(ord("d"), ord("N"), ord("N"), n, a.ctypes, n, wr.ctypes, wi.ctypes, v.ctypes, 1, v.ctypes, 1)
-    w = np.empty(n, np.complex128)
-    for i in range(n):
-        w[i] = complex(wr[i], wi[i]) if info == 0 else complex(np.nan, np.nan)
-    if a.size + v.size == 0:  # keeps a and v alive over the call (.ctypes does not)
-        w[:] = 0.0
-    return w
-
-
 @njit(cache=True, inline="always")
 def _equilibrium(plant, law, ev, x, tau, command, gains):
     """The chord method from ``x = 0`` (module docstring), ``x`` updated in place; on return
@@ -561,73 +501,6 @@ def _continuous_typed(law):
 @overload(_sampled_plant, inline="always")
 def _sampled_plant_typed(law, A, B, period_s):
     return _continuous_plant if plain_law_type(law) else _sampled_plant
-
-
-@njit(cache=True)
-def zero_order_hold(A, B, period_s):
-    """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
-
-    ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), the exponential by scaling and
-    squaring of the degree-13 Pade approximant (Higham 2005, the method of ``scipy.linalg.expm``
-    without its lower degrees for small norms: backward error at the unit roundoff either way).
-    """
-    n, m = B.shape
-    N = n + m
-    M = np.zeros((N, N))
-    M[:n, :n] = A * period_s
-    M[:n, n:] = B * period_s
-    norm1 = 0.0
-    for j in range(N):
-        norm1 = max(norm1, np.sum(np.abs(M[:, j])))
-    s = 0
-    if norm1 > _THETA13:
-        s = int(math.ceil(math.log2(norm1 / _THETA13)))
-    M = M / 2.0**s
-    b = _PADE13
-    eye = np.eye(N)
-    M2 = M @ M
-    M4 = M2 @ M2
-    M6 = M4 @ M2
-    U = M @ (M6 @ (b[13] * M6 + b[11] * M4 + b[9] * M2) + b[7] * M6 + b[5] * M4 + b[3] * M2 + b[1] * eye)
-    V = M6 @ (b[12] * M6 + b[10] * M4 + b[8] * M2) + b[6] * M6 + b[4] * M4 + b[2] * M2 + b[0] * eye
-    E = np.ascontiguousarray(np.linalg.solve(V - U, V + U))
-    for _ in range(s):
-        E = E @ E
-    return E[:n, :n].copy(), E[:n, n:].copy()
-
-
-@njit(cache=True)
-def continuous_poles(p, period_s):
-    """Poles as ``s`` (1/s): ``p`` itself when ``period_s`` is 0 (continuous), else a sampled loop's
-    ``z`` mapped by ``s = ln(z) / T`` (principal branch; ``z = 0`` gives ``s = -inf``)."""
-    if period_s == 0.0:
-        return p.copy()
-    s = np.empty(p.size, np.complex128)
-    for i in range(p.size):
-        s[i] = cmath.log(p[i]) / period_s
-    return s
-
-
-@njit(cache=True)
-def pole_figures(s):
-    """Slowest time constant (s) and least damping ratio of closed-loop poles ``s`` (1/s, complex).
-
-    The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
-    loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
-    pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
-    """
-    slowest = 0.0
-    zeta = np.inf
-    for i in range(s.size):
-        re = s[i].real
-        if re >= 0.0:
-            slowest = np.inf
-        elif slowest < np.inf:
-            slowest = max(slowest, -1.0 / re)
-        mag = abs(s[i])
-        z = 1.0 if math.isinf(mag) else -re / mag if mag > 0.0 else 0.0
-        zeta = min(zeta, z)
-    return slowest, zeta
 
 
 def warm_linearisation(variant: str = "plain") -> None:

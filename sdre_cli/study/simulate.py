@@ -253,9 +253,10 @@ def simulate_closed_loop(
     """
     sim = scenario.simulation
     law, plant = closed_loop_packs(controller, scenario, true_inertia)
-    ensure_variant(kernel_variant(law))  # compiled once per machine, under the lock, if no one has
+    variant = kernel_variant(law)
+    ensure_variant(variant)  # compiled once per machine, under the lock, if no one has
     if scenario.linearise:
-        ensure_variant(LINEAR_PREFIX + kernel_variant(law))
+        ensure_variant(LINEAR_PREFIX + variant)
     t = sim.output_times()
     samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
     metrics = sample_metrics(
@@ -275,7 +276,8 @@ def simulate_closed_loop(
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
-        linear = dict(zip(LINEAR_COLUMNS, linearise_loop(plant, law, interp, np.empty(LINEAR_OUT_SIZE))[1:3]))
+        _, slowest, damping, _ = linearise_loop(plant, law, interp, np.empty(LINEAR_OUT_SIZE))
+        linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
     ok = status == STATUS_OK and int(metrics.acc[ACC_LAST_GOOD]) == len(t) - 1
