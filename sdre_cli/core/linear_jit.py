@@ -110,7 +110,7 @@ LINEAR_COLUMNS = ("cl_slowest_time_constant_s", "cl_min_damping")
 
 _helper_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 """A helper that only compiled code calls: numba builds neither of its wrappers (the conversion of
-every argument from Python objects, and the C one), about a fifth of a small function's compile."""
+every argument from Python objects, and the C one), code it would otherwise lower and optimise."""
 
 
 @njit(cache=True)
