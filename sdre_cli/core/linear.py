@@ -20,21 +20,23 @@ kernel runs, and the way each one is taken is chosen for its accuracy:
 - ``A``: central differences of the plant at zero torque, the kernel's own
   :func:`sdre_cli.core.dynamics.error_dynamics` with the plant's disturbance
   (:func:`sdre_cli.core.disturbances.disturbance_torque`). The plant is affine in ``tau`` with a
-  coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque. Richardson's
-  extrapolation of steps ``h`` and ``h/2`` (:data:`FD_STEP`) leaves an ``O(h^4)`` truncation error
-  (``F`` is smooth; quadratic, so exact, in ``omega_e``).
+  coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque. In ``sigma``
+  Richardson's extrapolation of steps ``h`` and ``h/2`` (:data:`FD_STEP`) leaves an ``O(h^4)``
+  truncation error (``F`` is smooth); in ``omega_e``, where ``F`` is quadratic, the central
+  difference of step ``h`` is exact but for rounding.
 - ``B``: read from the code, ``error_dynamics`` applies ``I_t^-1`` to the torque: the plant
   pack's own ``I_t_inv``.
 - ``K(x*)``: the gain the law computes at ``x*`` (its ``law_work.gains`` after
   :func:`sdre_cli.core.engine.sample_torque_at`), exact.
-- ``d ff/dx``: central differences, extrapolated as for ``A``, of
+- ``d ff/dx``: central differences, extrapolated as for ``A`` (quadratic in ``omega_e`` too), of
   :func:`sdre_cli.core.dynamics.torque_law` with a zero gain, the feedforward alone.
 - ``dK/dx_k``: for a gain table, exactly: the multilinear interpolation (§M6) is affine along
-  each axis inside a cell, so its slope is the difference of :func:`interp_gains` at the cell's
-  two faces over the cell's width. Where ``x*_k`` lies on a breakpoint (within :data:`NODE_TOL`;
-  ``omega_e* = 0`` always does, at the paper grid's middle node) the interpolant has a kink and
-  no derivative; the linearisation then takes the symmetric one, the mean of the two cells' slopes (what a
-  central difference converges to), and 0 outside the box (clamped). Its weight is ``|x*|``,
+  each axis inside a cell, so its slope is the difference of the cell's polynomial at its two
+  faces over the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slope`). Where ``x*_k``
+  lies on a breakpoint (within :data:`NODE_TOL`; ``omega_e* = 0`` always does, at the paper grid's
+  middle node) the interpolant has a kink and no derivative; the linearisation then takes the
+  symmetric one, the mean of the two cells' slopes (what a central difference converges to), and 0
+  outside the box (clamped). Its weight is ``|x*|``,
   a few 1e-5 at most. For ``sdre-online`` (a smooth ``K(x)``) central differences of the CARE
   solution, extrapolated; 0 for a constant gain.
 - the actuator clip (§M10): an axis saturated at ``x*`` has a zero row in ``dc/dx``.
@@ -53,9 +55,10 @@ The computation is compiled (:mod:`sdre_cli.core.linear_jit`, its only implement
 runner calls it once per run for the ``cl_`` columns of ``runs.parquet``
 (:func:`~sdre_cli.core.linear_jit.linearise_loop`), and :func:`linearise` here for the
 margins. The equilibrium's solve is the chord method: Newton's steps with one Jacobian, the closed
-loop's at the origin (six evaluations of it), within about ``|x*|``, a few 1e-4 relative, of the one
-at ``x*``, so that each step gains four digits and costs one evaluation of the closed loop. The
-linearisation is then taken once, at ``x*``. CPU cost per run: README, Speed.
+loop's at the origin (from its parts: no evaluation of the law but the origin's), within about
+``|x*|``, a few 1e-4 relative, of the one at ``x*``, so that each step gains four digits and costs
+one evaluation of the closed loop. The linearisation is then taken once, at ``x*``. CPU cost per
+run: README, Speed.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sdre_cli.core import linear_jit as _jit
+from sdre_cli.core import poles as _poles
 from sdre_cli.core.controllers import CONSTANT_GAIN, GAIN_TABLE, ONLINE_SDRE, interp_cache
 from sdre_cli.core.linear_jit import FD_STEP, NEWTON_MAX_ITER, NEWTON_TOL, NODE_TOL, ONLINE_FD_STEP
 
@@ -132,7 +136,7 @@ class Linearisation:
 
     def continuous_poles(self) -> np.ndarray:
         """The poles as ``s`` (1/s): a sampled loop's ``z`` mapped by ``s = ln(z) / T`` (principal branch)."""
-        return _jit.continuous_poles(self.poles(), self.period_s or 0.0)
+        return _poles.continuous_poles(self.poles(), self.period_s or 0.0)
 
     def equilibrium_angle_deg(self) -> float:
         """Principal angle of the equilibrium attitude, ``4 atan|sigma*|`` (deg)."""
@@ -145,9 +149,9 @@ def pole_figures(s_poles: np.ndarray) -> tuple[float, float]:
     The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
     loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
     pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
-    The compiled :func:`sdre_cli.core.linear_jit.pole_figures`, which the ``cl_`` columns use.
+    The compiled :func:`sdre_cli.core.poles.pole_figures`, which the ``cl_`` columns use.
     """
-    slowest, zeta = _jit.pole_figures(np.ascontiguousarray(s_poles, dtype=np.complex128).ravel())
+    slowest, zeta = _poles.pole_figures(np.ascontiguousarray(s_poles, dtype=np.complex128).ravel())
     return float(slowest), float(zeta)
 
 
@@ -169,9 +173,17 @@ def linearise(plant, law) -> Linearisation:
     """
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
-    status, x, tau, A, B, K, Ad, Bd, poles, _, _, steps = _jit.linearise_loop(plant, law, interp_cache(law))
+    out = np.empty(_jit.LINEAR_OUT_SIZE)
+    status, _, _, steps = _jit.linearise_loop(plant, law, interp_cache(law), out)
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")
+    parts, o = {}, 0
+    for name, shape in _jit.LINEAR_OUT_FIELDS:
+        size = math.prod(shape)
+        parts[name] = out[o : o + size].reshape(shape).copy()
+        o += size
+    x, tau, A, B, K, Ad, Bd = (parts[n] for n in ("x_eq", "tau_eq", "A", "B", "K", "Ad", "Bd"))
+    poles = parts["poles_real"] + 1j * parts["poles_imag"]
     if law.hold_period > 0.0:
         return Linearisation(x, tau, A, B, K, float(law.hold_period), Ad, Bd, int(steps), poles)
     return Linearisation(x, tau, A, B, K, None, None, None, int(steps), poles)
@@ -181,8 +193,8 @@ def zero_order_hold(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.n
     """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
 
     ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), compiled
-    (:func:`sdre_cli.core.linear_jit.zero_order_hold`, a scaled Pade approximant).
+    (:func:`sdre_cli.core.poles.zero_order_hold`, a scaled Pade approximant).
     """
     A = np.ascontiguousarray(A, dtype=float)
     B = np.ascontiguousarray(B, dtype=float)
-    return _jit.zero_order_hold(A, B, float(period_s))
+    return _poles.zero_order_hold(A, B, float(period_s))
