@@ -303,6 +303,19 @@ def _axis_position(x, k: int, breakpoints: np.ndarray, axis_offsets: np.ndarray)
     return i, (xk - breakpoints[lo + i]) / (breakpoints[lo + i + 1] - breakpoints[lo + i]), n
 
 
+@njit(cache=True, inline="always")
+def _cell_position(x, breakpoints: np.ndarray, axis_offsets: np.ndarray) -> tuple:
+    """:func:`_axis_position` on the six axes: the lower corners, fractions and breakpoint counts, as three
+    6-tuples (unrolled: numba indexes only homogeneous tuples)."""
+    i0, f0, n0 = _axis_position(x, 0, breakpoints, axis_offsets)
+    i1, f1, n1 = _axis_position(x, 1, breakpoints, axis_offsets)
+    i2, f2, n2 = _axis_position(x, 2, breakpoints, axis_offsets)
+    i3, f3, n3 = _axis_position(x, 3, breakpoints, axis_offsets)
+    i4, f4, n4 = _axis_position(x, 4, breakpoints, axis_offsets)
+    i5, f5, n5 = _axis_position(x, 5, breakpoints, axis_offsets)
+    return (i0, i1, i2, i3, i4, i5), (f0, f1, f2, f3, f4, f5), (n0, n1, n2, n3, n4, n5)
+
+
 @kernel_jit
 def interp_gains(
     x,
@@ -338,18 +351,12 @@ def interp_gains(
     kernel and the one loaded from numba's cache differed in the last bit, which
     broke exact reproducibility.
     """
-    i0, f0, n0 = _axis_position(x, 0, breakpoints, axis_offsets)
-    i1, f1, n1 = _axis_position(x, 1, breakpoints, axis_offsets)
-    i2, f2, n2 = _axis_position(x, 2, breakpoints, axis_offsets)
-    i3, f3, n3 = _axis_position(x, 3, breakpoints, axis_offsets)
-    i4, f4, n4 = _axis_position(x, 4, breakpoints, axis_offsets)
-    i5, f5, n5 = _axis_position(x, 5, breakpoints, axis_offsets)
+    i, f, n = _cell_position(x, breakpoints, axis_offsets)
     # A view of the slot, indexed from 0: offsets known to be non-negative compile
     # without numba's wraparound of negative indices, and vectorise.
-    a = work.coeffs[_cell_slot((i0, i1, i2, i3, i4, i5), (n0, n1, n2, n3, n4, n5), values, work)]
-    f = (f0, f1, f2, f3, f4, f5)
+    a = work.coeffs[_cell_slot(i, n, values, work)]
     for g in range(N_VALUES):
-        out[g] = fma(f0, _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
+        out[g] = fma(f[0], _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
 
 
 @njit(cache=True, inline="always")
@@ -395,6 +402,19 @@ def _cell_values(a: np.ndarray, f, out: np.ndarray) -> None:
         out[g] = fma(f[0], _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
 
 
+@njit(cache=True, inline="always")
+def _with_axis(k: int, v, t0, t1, t2, t3, t4, t5):
+    """The 6-tuple ``(t0, ..., t5)`` with entry ``k`` replaced by ``v`` (a homogeneous tuple, as numba indexes)."""
+    return (
+        v if k == 0 else t0,
+        v if k == 1 else t1,
+        v if k == 2 else t2,
+        v if k == 3 else t3,
+        v if k == 4 else t4,
+        v if k == 5 else t5,
+    )
+
+
 @inner_jit
 def interp_cell_slope(
     x,
@@ -416,37 +436,11 @@ def interp_cell_slope(
     cell's coefficients (kept in ``work`` as :func:`interp_gains` keeps them), where the faces through
     :func:`interp_gains` would need the next cell's too (a set-up of about 2 us each).
     """
-    i0, f0, n0 = _axis_position(x, 0, breakpoints, axis_offsets)
-    i1, f1, n1 = _axis_position(x, 1, breakpoints, axis_offsets)
-    i2, f2, n2 = _axis_position(x, 2, breakpoints, axis_offsets)
-    i3, f3, n3 = _axis_position(x, 3, breakpoints, axis_offsets)
-    i4, f4, n4 = _axis_position(x, 4, breakpoints, axis_offsets)
-    i5, f5, n5 = _axis_position(x, 5, breakpoints, axis_offsets)
-    i = (
-        c if k == 0 else i0,
-        c if k == 1 else i1,
-        c if k == 2 else i2,
-        c if k == 3 else i3,
-        c if k == 4 else i4,
-        c if k == 5 else i5,
-    )
-    a = work.coeffs[_cell_slot(i, (n0, n1, n2, n3, n4, n5), values, work)]
-    f_lo = (
-        0.0 if k == 0 else f0,
-        0.0 if k == 1 else f1,
-        0.0 if k == 2 else f2,
-        0.0 if k == 3 else f3,
-        0.0 if k == 4 else f4,
-        0.0 if k == 5 else f5,
-    )
-    f_hi = (
-        1.0 if k == 0 else f0,
-        1.0 if k == 1 else f1,
-        1.0 if k == 2 else f2,
-        1.0 if k == 3 else f3,
-        1.0 if k == 4 else f4,
-        1.0 if k == 5 else f5,
-    )
+    (i0, i1, i2, i3, i4, i5), (f0, f1, f2, f3, f4, f5), n = _cell_position(x, breakpoints, axis_offsets)
+    i = _with_axis(k, c, i0, i1, i2, i3, i4, i5)
+    a = work.coeffs[_cell_slot(i, n, values, work)]
+    f_lo = _with_axis(k, 0.0, f0, f1, f2, f3, f4, f5)
+    f_hi = _with_axis(k, 1.0, f0, f1, f2, f3, f4, f5)
     _cell_values(a, f_lo, scratch)
     _cell_values(a, f_hi, out)
     lo = axis_offsets[k] + c
