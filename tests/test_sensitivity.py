@@ -246,3 +246,29 @@ def test_spearman_is_scipys_on_ties():
             assert np.array_equal(S.average_ranks(a), rankdata(a))
             assert S.spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
     assert math.isnan(S.spearman(np.ones(5), np.arange(5.0))) and math.isnan(S.spearman([1.0], [2.0]))
+
+
+def test_a_large_studys_report_leaves_every_task_to_the_workers_with_the_same_results(report, monkeypatch, tmp_path):
+    # From RS.PARALLEL_FROM sampled runs on, the report's own process (holding the runs table) takes no task
+    # and the pool has a worker per core: the tables and figures are those of the render that helps.
+    import sdre_cli.report.jobs as J
+
+    study, rep = report
+    made = []
+    real_pool = J.pool
+    monkeypatch.setattr(J, "pool", lambda cores, helps=True: made.append((cores, helps)) or real_pool(cores, helps))
+    monkeypatch.setattr(J, "usable_cores", lambda: 2)
+    monkeypatch.setattr(RS, "PARALLEL_FROM", 1)
+    queues = []
+
+    class Running(J.Running):
+        def __init__(self, n, queue, future, done):
+            queues.append(queue)  # None: this process takes none of the tasks
+            super().__init__(n, queue, future, done)
+
+    monkeypatch.setattr(J, "Running", Running)
+    other = build_report(study, tmp_path / "rep", say=lambda m: None)
+    assert made == [(2, False)] and queues == [None]
+    for name in (RS.FILE, RM.FILE, V.FILE):
+        assert (other / name).read_text().splitlines()[1:] == (rep / name).read_text().splitlines()[1:], name
+    assert sorted(p.name for p in other.glob("*.png")) == sorted(p.name for p in rep.glob("*.png"))

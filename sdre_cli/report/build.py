@@ -223,8 +223,11 @@ def render(
         or workers.pools(len(jobs))
         or (sensitivity.runs >= S.PARALLEL_FROM and workers.pools(PARALLEL_FROM))
     )
+    # A large study's runs table already fills this process (about 0.8 GB at 10^6 runs): it then takes no
+    # tasks (their arrays would come on top) and the workers are one per core.
+    helps = sensitivity.runs < S.PARALLEL_FROM
     if pooled:  # they boot while the tables are computed
-        workers.start()
+        workers.start(helps)
     summary = honesty.with_missing(scenario_summary(runs, req), study.lacking)
     actuator = (config.get("actuator") or {}).get("torque_limit_Nm")
     verdict = verdict_table(runs, req, actuator is not None)
@@ -261,7 +264,7 @@ def render(
         margin_tasks = M.tasks(study_dir, meta, present, usable_cores())
         n_margins = len(margin_tasks)
         tasks += [("margins", *t) for t in margin_tasks]
-    running = run_tasks(tasks, counter, workers, pooled)
+    running = run_tasks(tasks, counter, workers, pooled, helps)
     if not pooled:
         margins, margins_note = M.nominal_table(study_dir, meta, present, workers)
     # Tables for other tools, and the verdict's section, while the workers draw.

@@ -198,11 +198,11 @@ class Running:
         return [results[k] for k in range(self._n)]
 
 
-def run_tasks(tasks: list[tuple], counter: Counter, workers: Workers, pooled: bool) -> Running:
+def run_tasks(tasks: list[tuple], counter: Counter, workers: Workers, pooled: bool, helps: bool = True) -> Running:
     """Run ``tasks``, each ``(kind, fn, *args)`` with ``kind`` one of :data:`LONGEST_FIRST`: when ``pooled``,
     in the background on ``workers``, longest kinds first, and in this process too when it waits for them
-    (:meth:`Running.result`); else here and now, in the order given. Tell ``counter`` as each figure task
-    finishes (a task of a figure kind returns a dict with its ``files``)."""
+    (:meth:`Running.result`) if it ``helps``; else here and now, in the order given. Tell ``counter`` as each
+    figure task finishes (a task of a figure kind returns a dict with its ``files``)."""
     group = [0]  # the figure jobs finish out of order: the stage is the latest group any finished job belongs to
 
     def task_done(done: tuple[int, tuple[str, object]]) -> None:
@@ -228,7 +228,8 @@ def run_tasks(tasks: list[tuple], counter: Counter, workers: Workers, pooled: bo
     if first is not None:
         counter.stage(STAGE[first])
     queue = _Shared((k, tasks[k]) for k in order)
-    return Running(len(tasks), queue, workers.submit(_run_indexed, queue, on_done=task_done, pooled=True), task_done)
+    future = workers.submit(_run_indexed, queue, on_done=task_done, pooled=True)
+    return Running(len(tasks), queue if helps else None, future, task_done)
 
 
 def distributions_figure(out: Path, runs: pd.DataFrame, limits: F.Limits) -> dict:
@@ -315,10 +316,11 @@ class Workers:
         """Whether the workers are started (:meth:`start`, or given started)."""
         return self._executor is not None
 
-    def start(self) -> None:
-        """Start the workers now (their imports run while the caller goes on)."""
+    def start(self, helps: bool = True) -> None:
+        """Start the workers now (their imports run while the caller goes on): one per core but one when this
+        process ``helps`` with the tasks (:func:`run_tasks`), else one per core."""
         if self._executor is None:
-            self._adopt(pool(usable_cores()) if usable_cores() > 1 else make_executor(1))
+            self._adopt(pool(usable_cores(), helps) if usable_cores() > 1 else make_executor(1))
 
     @staticmethod
     def pools(tasks: int) -> bool:

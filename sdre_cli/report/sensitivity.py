@@ -154,7 +154,8 @@ def start(runs: pd.DataFrame, config: dict) -> Pending:
     if not perturbed.any():
         return Pending(0, NO_PERTURBED)
     drawn = [c for c in DISPERSION_COLUMNS if c in runs.columns]
-    if not drawn or np.isnan(runs[drawn].to_numpy(dtype=float)[perturbed]).all():
+    # A column at a time: the block of every drawn column would be 150 MB at 10^6 runs.
+    if all(np.isnan(runs[c].to_numpy(dtype=float)[perturbed]).all() for c in drawn):
         return Pending(0, NO_PARAMETERS)
     seed = int((config.get("montecarlo") or {}).get("seed", 0))
     samples = scenario_samples(runs)

@@ -14,11 +14,12 @@ PARALLEL_FROM = 4
 """Tasks from which a map of the report runs on all cores (fewer run in its own process)."""
 
 
-def pool(cores: int) -> Executor:
-    """The report's worker pool on ``cores`` cores (2 or more): one worker fewer than the cores, since the
-    report's own process takes tasks too (:class:`sdre_cli.report.jobs.Running`). On the 2-core machine a
-    second worker cost its boot (1.2-1.5 s of CPU, importing the report) and a third process on two cores."""
-    return LokyExecutor(cores - 1, warm_up=_warm)
+def pool(cores: int, helps: bool = True) -> Executor:
+    """The report's worker pool on ``cores`` cores (2 or more): one worker fewer than the cores when the
+    report's own process takes tasks too (``helps``, :class:`sdre_cli.report.jobs.Running`). On the 2-core
+    machine a second worker cost its boot (1.2-1.5 s of CPU, importing the report) and a third process on two
+    cores. Else (a large study, whose runs table fills the report's process) one per core."""
+    return LokyExecutor(cores - 1 if helps else cores, warm_up=_warm)
 
 
 def _warm() -> None:

@@ -321,18 +321,25 @@ def scenario_samples(runs: pd.DataFrame, metrics: Sequence[str] = METRICS) -> li
     taken by position from one array of the columns the analysis reads, so that no scenario's whole
     rows are copied and a worker is sent only the sample's arrays."""
     ms, ps = _columns(runs, metrics)
-    block = runs[ms + ps].to_numpy(dtype=float)
     run = runs["run"].to_numpy()
     usable = (run >= 1) & (runs["status"] == "ok").to_numpy()
     group = runs.groupby(SCENARIO, sort=False, observed=True).ngroup().to_numpy()  # in order of appearance
     keys = runs[SCENARIO].drop_duplicates().itertuples(index=False, name=None)
     by_group = np.split(np.argsort(group, kind="stable"), np.cumsum(np.bincount(group))[:-1])
-    out = []
-    for key, pos in zip(keys, by_group):
+    picked = []
+    for pos in by_group:
         pos = pos[usable[pos]]
-        pos = pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS]  # by run number, the first
-        out.append(_sample_of(tuple(map(str, key)), block[pos], ms, ps))
-    return out
+        picked.append(pos[np.argsort(run[pos], kind="stable")][:MAX_RUNS])  # by run number, the first
+    # Only the sampled rows, a column at a time: the whole study's block would be 120 MB at 10^6 runs.
+    everywhere = np.concatenate(picked) if picked else np.zeros(0, dtype=np.int64)
+    block = np.empty((everywhere.size, len(ms) + len(ps)))
+    for j, c in enumerate(ms + ps):
+        block[:, j] = runs[c].to_numpy(dtype=float)[everywhere]
+    ends = np.cumsum([p.size for p in picked])
+    return [
+        _sample_of(tuple(map(str, key)), block[end - pos.size : end], ms, ps)
+        for key, pos, end in zip(keys, picked, ends)
+    ]
 
 
 def sensitivity_table(runs: pd.DataFrame, seed: int, metrics: Sequence[str] = METRICS) -> pd.DataFrame:
