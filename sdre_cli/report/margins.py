@@ -103,7 +103,11 @@ def loop_margins(study_dir: Path, meta: dict, pairs: list) -> dict | str:
     loops = _loops(study_dir, meta, pairs)
     if isinstance(loops, str):
         return loops
-    lins, keys, why = loops
+    return _margins_of(pairs, *loops)
+
+
+def _margins_of(pairs: list, lins: dict, keys: dict, why: dict) -> dict:
+    """Per pair of ``pairs``, its loop's margins (computed here unless remembered) or why it has none."""
     for p, key in keys.items():
         if key not in _MEMO:
             _remember(key, _disk(lins[p]))
@@ -158,13 +162,11 @@ def nominal_table(
         return None, loops
     lins, keys, why = loops
     todo = list(dict.fromkeys(k for k in keys.values() if k not in _MEMO))
-    first = {keys[p]: lins[p] for p in reversed(list(keys))}
-    args = [(first[k],) for k in todo]
-    parallel = len(args) >= PARALLEL_FROM
-    disks = parallel_map(_disk, args, workers=workers) if parallel else [_disk(*a) for a in args]
-    for key, disk in zip(todo, disks):
-        _remember(key, disk)
-    return table(present, [{p: _MEMO[keys[p]] if p in keys else why[p] for p in pairs}])
+    if len(todo) >= PARALLEL_FROM:  # on all cores first; fewer are computed by _margins_of, here
+        first = {keys[p]: lins[p] for p in reversed(list(keys))}
+        for key, disk in zip(todo, parallel_map(_disk, [(first[k],) for k in todo], workers=workers)):
+            _remember(key, disk)
+    return table(present, [_margins_of(pairs, lins, keys, why)])
 
 
 def write_csv(out: Path, rows: pd.DataFrame | None, meta: dict) -> None:
