@@ -121,14 +121,18 @@ class Pending:
             parts.update(r["parts"])
             if r["files"]:
                 figs.append((r["case"], r["level"], r["files"][0]))
-        rows = [row for k in sorted(parts) for row in parts[k]]
-        return pd.DataFrame(rows, columns=list(COLUMNS)), "", figs
+        return _frame(parts), "", figs
 
     def result(self) -> tuple[pd.DataFrame | None, str]:
         """The rows of :func:`table` computed here (no figure), or None and the one-line note why there are none."""
         part = scenario_rows({k: s for k, s in enumerate(self.samples) if s.has_rows}, self.seed)
         rows, note, _ = self.collect([part])
         return rows, note
+
+
+def _frame(parts: dict[int, list[dict]]) -> pd.DataFrame:
+    """The rows of ``parts`` (per scenario index) as one table of :data:`COLUMNS`, scenarios in index order."""
+    return pd.DataFrame([r for k in sorted(parts) for r in parts[k]], columns=list(COLUMNS))
 
 
 def scenario_rows(samples: dict[int, Sample], seed: int) -> dict:
@@ -142,8 +146,7 @@ def case_figure(out: Path, samples: dict[int, Sample], seed: int, case: str, lev
     ``level``) and ``fig_sensitivity_<case>.png`` drawn from them into ``out``."""
     parts = {k: sample_rows(s, seed) for k, s in samples.items()}
     name = f"fig_sensitivity_{case}.png"
-    rows = pd.DataFrame([r for k in sorted(parts) for r in parts[k]], columns=list(COLUMNS))
-    save(tornado(rows, case, level, several), out / name)
+    save(tornado(_frame(parts), case, level, several), out / name)
     return {"parts": parts, "files": (name,), "case": case, "level": level}
 
 
