@@ -18,6 +18,7 @@ from collections.abc import Callable
 import typer
 import typer.core
 
+from sdre_cli.console_values import fast_values
 from sdre_cli.report.text import fmt_value, percent, text_table
 
 try:  # typer >= 0.22 parses with its own copy of click
@@ -160,7 +161,12 @@ class OneLineGroup(typer.core.TyperGroup):
 
 class Command(typer.core.TyperCommand):
     """A command whose help reads as the README's command table: ``CONFIG``, not ``{CONFIG}``,
-    and no ``<bool>`` after ``--help``."""
+    and no ``<bool>`` after ``--help``; and whose plain values are converted without pydantic
+    (:mod:`sdre_cli.console_values`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        fast_values(self.params)
 
     def collect_usage_pieces(self, ctx) -> list[str]:
         # typer >= 0.22 writes a required argument as {CONFIG}.
@@ -173,6 +179,7 @@ class Command(typer.core.TyperCommand):
 def _flag_help_option(option):
     if option is not None:
         option.metavar = FLAG
+        fast_values([option])
     return option
 
 

@@ -92,3 +92,15 @@ def test_worstcase_module_imports_no_dataframe_or_optimiser():
         "assert not [m for m in ('scipy.optimize', 'scipy.stats') if m in sys.modules]"
     )
     assert not loaded["pandas"] and not loaded["control"] and not loaded["matplotlib"], loaded
+
+
+def test_simulate_imports_neither_pydantic_nor_pyarrow_compute(tmp_path):
+    # pydantic: typer's coercion of plain values is done without it (sdre_cli.console_values); pyarrow.compute:
+    # only reading a runs table needs it. Together about 0.15 s of a warm simulate's 1 s.
+    loaded, _ = loaded_after(
+        f"import sys\nsys.argv = ['sdre', 'simulate', {str(PAPER)!r}]\nfrom sdre_cli.cli import app\n"
+        "try:\n    app()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
+        "assert 'pydantic' not in sys.modules and 'pyarrow.compute' not in sys.modules, "
+        "[m for m in sys.modules if m.startswith(('pydantic', 'pyarrow.compute'))]",
+        cwd=tmp_path,
+    )

@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.consistency import controller_layout, trajectory_files
@@ -112,6 +111,8 @@ def _upgrade(table: pa.Table, version: int) -> tuple[pa.Table, list[str]]:
         table = table.rename_columns(renamed)
         if "reason" in table.column_names and _is_text(table.column("reason").type):
             # An ok run's reason was "" before version 5: a null, as now.
+            import pyarrow.compute as pc  # here: only an old file needs it (0.04 to 0.08 s to import)
+
             reason = table.column("reason")
             table = table.set_column(
                 table.column_names.index("reason"), "reason", pc.if_else(pc.equal(reason, ""), None, reason)

@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -83,6 +82,8 @@ def check_runs_table(table: pa.Table, path: Path) -> pa.Table:
 
 
 def _check_column(col: pa.ChunkedArray, field: pa.Field, path: Path) -> pa.ChunkedArray:
+    import pyarrow.compute as pc  # here: a command that reads no runs table (simulate) skips its import
+
     name, t = field.name, col.type
 
     def fail(problem: str) -> NoReturn:
@@ -406,6 +407,8 @@ def expected_scenarios(config: dict) -> list[Scenario]:
 
 def _codes(col: pa.ChunkedArray) -> tuple[np.ndarray, list]:
     """A column as codes into its distinct values (in order of first appearance), and those values."""
+    import pyarrow.compute as pc
+
     values = pc.unique(col)
     return pc.index_in(col, value_set=values).to_numpy(zero_copy_only=False), values.to_pylist()
 
