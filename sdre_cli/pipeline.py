@@ -87,8 +87,9 @@ from sdre_cli.study.montecarlo import (
     trajectory_columns,
     warm_up,
 )
+from sdre_cli.study.resources import table_cores
 from sdre_cli.study.simulate import Controller, RunResult, Scenario, make_controller
-from sdre_cli.study.tables import build_case_table
+from sdre_cli.study.tables import build_case_tables
 
 if TYPE_CHECKING:  # annotations only: pandas and pyarrow.dataset load when a DataFrame is made
     import pandas as pd
@@ -125,16 +126,21 @@ def study_tables(
     RiccatiError
         When a table cannot be solved.
     """
+    pairs = [(case, spec) for case, spec in cfg.scenario_pairs() if spec.uses_table]
+    stored = {
+        (case.name, spec.name): load_matching_table(reuse_from, cfg, case, spec) if reuse_from is not None else None
+        for case, spec in pairs
+    }
+    # The tables to solve, side by side on threads where they are small (build_case_tables).
+    built = build_case_tables(cfg, [(c, s) for c, s in pairs if stored[(c.name, s.name)] is None], table_cores())
     tables, reused = {}, {}
-    for case, spec in cfg.scenario_pairs():
-        if not spec.uses_table:
-            continue
+    for case, spec in pairs:
         key = (case.name, spec.name)
-        table = load_matching_table(reuse_from, cfg, case, spec) if reuse_from is not None else None
+        table = stored[key]
         reused[key] = table is not None
         label = f"{case.name}/{spec.name}"
         if table is None:
-            table = build_case_table(cfg, case, spec)
+            table = next(built)
             say(f"{label}: gain table built ({len(table.gains):,} breakpoints)")
         else:
             where = find_table(reuse_from, case.name, spec.name)

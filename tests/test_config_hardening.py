@@ -482,8 +482,11 @@ def test_estimate_of_the_paper_study():
     assert isinstance(est, StudyEstimate)
     assert est.n_runs == 4 * 2 * 101 and est.samples_per_run == 3001 and est.grid_points == 729
     assert est.output_bytes == est.n_runs * (3001 * 11 * 8 + resources.RUN_ROW_DISK_BYTES)
-    # The grid fits one build chunk: the chunk's solver memory plus the finished table's.
-    assert est.table_memory_bytes == 729 * (
+    # The grid fits one build chunk: the chunk's solver memory plus the finished table's, for each of
+    # the tables built at once (one per core, at most the four: study.tables.table_threads).
+    at_once = min(4, resources.table_cores())
+    assert resources.table_threads(729, 4, resources.table_cores()) == at_once
+    assert est.table_memory_bytes == at_once * 729 * (
         resources.TABLE_BUILD_BYTES_PER_POINT + resources.TABLE_BUILT_BYTES_PER_POINT
     )
     assert est.batch_runs == 100

@@ -24,6 +24,7 @@ from sdre_cli.core.gain_table import BUILD_CHUNK_POINTS
 from sdre_cli.errors import ConfigError, SdreError
 from sdre_cli.study.config import StudyConfig, short_repr
 from sdre_cli.study.executors import usable_cores
+from sdre_cli.study.tables import table_threads
 
 TRAJECTORY_COLUMNS = 11
 """Columns of a trajectory part file: run, t, sigma_1..3, omega_1..3, tau_1..3 (storage layer)."""
@@ -128,7 +129,9 @@ class StudyEstimate:
         samples times :data:`ARROW_COPY_FACTOR`, the gain tables and the process itself, times ``jobs``;
         plus the gain tables and every run's row in the main process.
     table_memory_bytes : int
-        Peak memory of building one gain table (``grid_points x`` :data:`TABLE_BUILD_BYTES_PER_POINT`), bytes.
+        Peak memory of building the gain tables that are built at once (one, or one per core for small
+        grids: :func:`~sdre_cli.study.tables.table_threads`), each ``grid_points x``
+        :data:`TABLE_BUILD_BYTES_PER_POINT` (at most a chunk's) plus the table itself, bytes.
     jobs : int
         Worker processes the estimate assumes.
     batch_runs : int
@@ -233,8 +236,8 @@ def estimate_study(cfg: StudyConfig, runs: int | None = None, jobs: int = 1) -> 
         table_output_bytes=sum(table_points) * TABLE_FILE_BYTES_PER_POINT,
         run_memory_bytes=samples * SAMPLE_BYTES * RUN_COPY_FACTOR,
         peak_memory_bytes=jobs * worker + tables_held + n_runs * RUN_ROW_MEMORY_BYTES,
-        table_memory_bytes=min(points, BUILD_CHUNK_POINTS) * TABLE_BUILD_BYTES_PER_POINT
-        + points * TABLE_BUILT_BYTES_PER_POINT,
+        table_memory_bytes=table_threads(points, len(table_points), table_cores())
+        * (min(points, BUILD_CHUNK_POINTS) * TABLE_BUILD_BYTES_PER_POINT + points * TABLE_BUILT_BYTES_PER_POINT),
         jobs=jobs,
         batch_runs=batch,
         tables_held_bytes=tables_held,
@@ -368,6 +371,13 @@ def check_resources(
             f"{format_bytes(available)} available"
         )
     return est
+
+
+def table_cores() -> int:
+    """Cores the gain tables of a command build on at once (:func:`~sdre_cli.study.tables.table_threads`):
+    every usable one, but one under an address-space limit (``ulimit -v``), against which each more
+    thread's stack and malloc arena count (as for a study's threads: :mod:`sdre_cli.study.thread_pool`)."""
+    return 1 if address_space_limit() is not None else usable_cores()
 
 
 def address_space_limit() -> int | None:
