@@ -33,6 +33,7 @@ from sdre_cli.console import (
     guard_std_streams,
     one_job_s,
     preflight_text,
+    preload,
     say,
     summary_text,
     tables_text,
@@ -308,8 +309,10 @@ def montecarlo(
         _load_kernel(cfg)
     else:
         _say_cache_warning()
-    from sdre_cli.study.summary import scenario_summary
-    from sdre_cli.study.verdict import verdict_table
+
+    def on_start(total: int, done: int) -> None:
+        preload("pandas")  # 0.3 s, for the runs table and the summary: loaded while the runs compute
+        progress.start(total, done)
 
     with Progress() as progress:
         runs_df = run_study(
@@ -321,9 +324,12 @@ def montecarlo(
             resume=resume,
             say=_say,
             progress=progress.advance,
-            on_start=progress.start,
+            on_start=on_start,
             executor=executor,
         )
+    from sdre_cli.study.summary import scenario_summary
+    from sdre_cli.study.verdict import verdict_table
+
     summary = scenario_summary(runs_df, cfg.requirements)
     print(summary_text(summary, verdict_table(runs_df, cfg.requirements, cfg.torque_limit_Nm is not None)))
     workers = f"{executor.jobs} job(s)" if scheduler is None else f"the cluster at {scheduler}"

@@ -102,11 +102,19 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table
     if not path.is_file():
         raise StorageError(f"{path}: file not found")
     try:
-        # No pre-buffering (it suits remote stores): on a local file it only holds the compressed
-        # column chunks beside the decoded table, 90 MB more at the peak of a 10^6-run runs.parquet.
-        table = pq.read_table(path, columns=columns, pre_buffer=False)
+        # One file, read as one (pq.read_table would go through pyarrow.dataset, whose import brings
+        # in pandas: 0.3 s before a study's first run, for its stored gain tables). A file of our own
+        # opened by hand, as it is written. No pre-buffering (it suits remote stores): on a local file
+        # it only holds the compressed column chunks beside the decoded table, 90 MB more at the peak
+        # of a 10^6-run runs.parquet.
+        with pa.OSFile(os.fspath(path)) as source:
+            file = pq.ParquetFile(source, pre_buffer=False)
+            missing = [c for c in columns or () if c not in file.schema_arrow.names]
+            table = None if missing else file.read(columns=columns)
     except (pa.ArrowException, OSError) as exc:
         raise StorageError(f"{path}: not a readable Parquet file ({str(exc).splitlines()[0]})") from None
+    if missing:  # ParquetFile.read would leave it out silently
+        raise StorageError(f"{path}: wrong schema: missing column {missing[0]!r}")
     return table, read_meta(table.schema, path)
 
 

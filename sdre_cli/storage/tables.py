@@ -100,7 +100,7 @@ def read_table(path: Path) -> tuple[GainTable, dict]:
     n = int(np.prod([len(b) for b in breakpoints]))
     if arrow.num_rows != n:
         raise StorageError(f"{path}: has {arrow.num_rows} rows, its grid has {n} points")
-    col = {c: arrow.column(c).to_numpy() for c in TABLE_COLUMNS}
+    col = {c: _numbers(arrow.column(c)) for c in TABLE_COLUMNS}
     table = GainTable(
         breakpoints=breakpoints,
         gains=np.stack([col[g] for g in GAIN_COLUMNS], axis=1).reshape(n, 3, 6),
@@ -111,6 +111,17 @@ def read_table(path: Path) -> tuple[GainTable, dict]:
     if content_hash(table) != meta.get("content_hash"):
         raise StorageError(f"{path}: content does not match its recorded hash (modified or corrupt)")
     return table, meta
+
+
+def _numbers(col: pa.ChunkedArray) -> np.ndarray:
+    """A column as a numpy array: a float64 column of one chunk without nulls (every table column
+    sdre writes) viewed as it is, else ``to_numpy``. The same values as ``to_numpy`` (which views it
+    too), without its first call's import of pandas (0.3 s, before a study's first run could start;
+    the runs import it later, on their threads)."""
+    if col.num_chunks == 1 and col.null_count == 0 and col.type == pa.float64():
+        a = col.chunk(0)
+        return np.frombuffer(a.buffers()[1], dtype=np.float64, count=len(a), offset=a.offset * 8)
+    return col.to_numpy()
 
 
 def copy_table(src: Path, dst: Path) -> None:
