@@ -41,6 +41,7 @@ from sdre_cli.console import (
 )
 from sdre_cli.errors import SdreError, UsageError
 from sdre_cli.report.text import fmt_value, text_table
+from sdre_cli.storage.atomic import discard_detached
 
 app = typer.Typer(
     cls=OneLineGroup,
@@ -598,6 +599,7 @@ def schema() -> None:
 def main() -> None:  # pragma: no cover - console-script entry point
     guard_std_streams()
     arrow_allocator_for_rlimit_as()
+    discard_detached()  # a replaced result's old files are deleted after the command has ended
     try:
         app()
         code = 0

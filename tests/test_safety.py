@@ -223,14 +223,16 @@ def test_half_committed_directory_is_described_alike(study, tmp_path):
 
 
 def test_failed_riccati_solve_writes_no_table(tmp_path, monkeypatch):
-    real = pipeline.build_case_table
+    from sdre_cli.study import tables as solving
+
+    real = solving._build  # every table a command solves, one by one or side by side (build_case_tables)
 
     def fail_case2(cfg, case, spec=None):
         if case.name == "case2":
             raise RiccatiError("case case2: breakpoint 7: no stabilising solution")
         return real(cfg, case, spec)
 
-    monkeypatch.setattr(pipeline, "build_case_table", fail_case2)
+    monkeypatch.setattr(solving, "_build", fail_case2)
     out = tmp_path / "s"
     with pytest.raises(RiccatiError):
         build_tables(_cfg(), out, **QUIET)

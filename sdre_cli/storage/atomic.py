@@ -83,3 +83,60 @@ def remove(path: Path) -> None:
     else:
         with contextlib.suppress(FileNotFoundError, NotADirectoryError):
             path.unlink()
+
+
+DISCARD_NAME = ".old-staging-{pid}"
+"""What :func:`discard` renames a directory to before a detached ``rm`` deletes it: a staging name of
+this process (:data:`~sdre_cli.storage.ownership.STAGING_NAME`), so that a kill before the ``rm`` is
+done leaves it to the next command that claims the directory (which deletes the staging directories
+of processes that are gone), and no reader takes it for data."""
+
+_detached = {"enabled": False}
+
+
+def discard_detached(enabled: bool = True) -> None:
+    """Let :func:`discard` hand its deletions to a detached ``rm`` (the ``sdre`` command does: it
+    exits as soon as its result is committed; the API and the tests delete before they return)."""
+    _detached["enabled"] = enabled
+
+
+def discard(path: Path) -> None:
+    """Delete sdre's own directory tree ``path`` whose contents are no longer anyone's (a committed
+    study's staging directory, holding the old result's files), as :func:`remove` does; or, after
+    :func:`discard_detached`, rename it to :data:`DISCARD_NAME` beside itself and leave its deletion
+    (0.2 to 0.5 s for a study's trajectories) to an ``rm -rf`` that outlives the command. Never under
+    a final name while half deleted: the rename is atomic, and the name is a staging one."""
+    path = Path(path)
+    if not _detached["enabled"] or not path.is_dir() or path.is_symlink():
+        remove(path)
+        return
+    wait_discards()
+    trash = path.parent / DISCARD_NAME.format(pid=os.getpid())
+    remove(trash)  # a dead process's of a recycled PID, or this one's (never still being deleted: see below)
+    try:
+        os.rename(path, trash)
+    except OSError:
+        remove(path)
+        return
+    import subprocess
+
+    try:
+        rm = subprocess.Popen(
+            ["rm", "-rf", "--", os.fspath(trash)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # a Ctrl-C at the terminal after the command has ended does not stop it
+        )
+    except OSError:  # no rm here
+        remove(trash)
+        return
+    # One at a time: a second discard of this process waits for the first (so the reused name above is free).
+    _detached["running"] = rm
+
+
+def wait_discards() -> None:
+    """Wait for the detached ``rm`` of this process's last :func:`discard`, if any (before a second one)."""
+    rm = _detached.pop("running", None)
+    if rm is not None:
+        rm.wait()

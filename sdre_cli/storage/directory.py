@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from sdre_cli.errors import StorageError
-from sdre_cli.storage.atomic import atomic_path, fsync_path, remove, temp_name
+from sdre_cli.storage.atomic import atomic_path, discard, fsync_path, remove, temp_name
 from sdre_cli.storage.lock import LOCK, DirectoryLock, pid_alive, signals_held
 from sdre_cli.storage.ownership import (
     JOURNAL,
@@ -536,7 +536,7 @@ def commit_entries(
             raise
         new = set(entries)
         _prune_dirs(target, [r for r in replace if r not in new])
-        remove(staging)
+        discard(staging)  # the old files: maybe deleted after the command has ended (atomic.discard)
         _unlink(target / JOURNAL)
         with contextlib.suppress(OSError):
             fsync_path(target)
