@@ -33,10 +33,10 @@ from sdre_cli.console import (
     guard_std_streams,
     one_job_s,
     preflight_text,
-    preload,
     say,
     summary_text,
     tables_text,
+    then_preload,
     worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
@@ -300,6 +300,8 @@ def montecarlo(
     # The workers boot while the tables load; a scheduler that cannot be reached is refused here,
     # still as the only line printed.
     warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
+    if backend == "threads":  # this process's pandas (0.3 s) loads once the kernel has, while the runs compute
+        warm = functools.partial(then_preload, warm, "pandas")
     executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
     _say(plan)
     if scheduler is not None and jobs is not None:
@@ -311,10 +313,6 @@ def montecarlo(
     else:
         _say_cache_warning()
 
-    def on_start(total: int, done: int) -> None:
-        preload("pandas")  # 0.3 s, for the runs table and the summary: loaded while the runs compute
-        progress.start(total, done)
-
     with Progress() as progress:
         runs_df = run_study(
             stored,
@@ -325,7 +323,7 @@ def montecarlo(
             resume=resume,
             say=_say,
             progress=progress.advance,
-            on_start=on_start,
+            on_start=progress.start,
             executor=executor,
         )
     from sdre_cli.study.summary import scenario_summary

@@ -208,6 +208,14 @@ def preload(module: str) -> threading.Thread:
     return thread
 
 
+def then_preload(first: Callable[[], object], module: str) -> None:
+    """``first()``, then :func:`preload` of ``module``: a study's warm-up on its threads, after which
+    the module (pandas, for the runs table and the summary) loads while the runs compute, not while
+    the kernel loads (both hold the GIL) and the runs wait."""
+    first()
+    preload(module)
+
+
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
