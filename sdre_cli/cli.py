@@ -182,14 +182,17 @@ def simulate(
 ) -> None:
     """Run the nominal closed loop of every case x controller and print its metrics (writes nothing)."""
     from sdre_cli.core.metrics import METRIC_UNITS
-    from sdre_cli.pipeline import simulate_nominal
     from sdre_cli.study.config import load_config
+    from sdre_cli.study.kernel import kernel_variants, load_in_background
 
     cfg = load_config(config)
     _check_resources(cfg, None, 1, "simulate")
     if tables is not None and not tables.is_dir():
         problem = "not a directory" if tables.exists() or tables.is_symlink() else "no such directory"
         raise UsageError(f"--tables: {tables}: {problem} (name a study directory written by sdre)")
+    load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables solve
+    from sdre_cli.pipeline import simulate_nominal
+
     _load_kernel(cfg)
     results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)
     rows = [
@@ -263,7 +266,7 @@ def montecarlo(
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config, validate_runs, with_overrides
     from sdre_cli.study.executors import check_backend, make_executor
-    from sdre_cli.study.kernel import kernel_variants
+    from sdre_cli.study.kernel import kernel_variants, load_in_background
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import address_space_limit, capped_jobs
     from sdre_cli.study.thread_pool import threads_instead
@@ -281,6 +284,11 @@ def montecarlo(
     cfg = with_overrides(stored, runs=runs, trajectories=trajectories)
     out_dir = _study_dir(cfg, out)
     estimate = _check_resources(cfg, out_dir, n_jobs, "montecarlo")
+    one_job = one_job_s(estimate, [s.kind for _, s in cfg.scenario_pairs()])
+    limit = address_space_limit()
+    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, limit)
+    if not dry_run and (in_process is not None or backend in ("threads", "serial")):  # runs in this process
+        load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables load
     from sdre_cli.pipeline import check_study_target, run_study
 
     # A refusal of the directory comes before any worker starts (whose shutdown could add noise).
@@ -289,9 +297,6 @@ def montecarlo(
     check_study_target(cfg, out_dir, overwrite, resume)
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
     plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
-    one_job = one_job_s(estimate, [s.kind for _, s in cfg.scenario_pairs()])
-    limit = address_space_limit()
-    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, limit)
     if in_process is not None:
         backend, plan = "threads", f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts

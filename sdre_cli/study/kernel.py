@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import threading
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -42,6 +43,7 @@ LINEAR_PREFIX = "linear-"
 __all__ = [
     "ensure_kernel",
     "ensure_variant",
+    "load_in_background",
     "compile_estimate_s",
     "kernel_is_cached",
     "kernel_variants",
@@ -142,6 +144,27 @@ def ensure_kernel(variants: Iterable[str] | None = None) -> float | None:
         with contextlib.suppress(OSError):
             (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed / len(cold):.1f}\n")
     return elapsed
+
+
+def load_in_background(variants: Iterable[str]) -> bool:
+    """Start loading the cached kernel ``variants`` into this process on a thread of its own; whether
+    it started (not on a cold cache, whose compile :func:`ensure_kernel` does with the command's status).
+
+    For a command that runs the kernel in this process (``simulate``, a study on threads): about half
+    of a warm load (0.3 to 0.5 s, the first compiled call's set-up included) is LLVM's, through ctypes,
+    which releases the GIL, so it overlaps the command's own preparation (imports, config, tables)
+    instead of following it. Its outcome is not waited for: every run asks :func:`ensure_variant`,
+    which loads (and raises) where the load did not happen; numba's compiler lock orders the two."""
+    variants = tuple(variants)
+    if not kernel_is_cached(variants):
+        return False
+
+    def load() -> None:
+        with contextlib.suppress(Exception):  # raised again where a run asks for the variant
+            ensure_kernel(variants)
+
+    threading.Thread(target=load, name="sdre-kernel-load", daemon=True).start()
+    return True
 
 
 def ensure_variant(variant: str) -> None:
