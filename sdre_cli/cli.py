@@ -191,7 +191,7 @@ def simulate(
         problem = "not a directory" if tables.exists() or tables.is_symlink() else "no such directory"
         raise UsageError(f"--tables: {tables}: {problem} (name a study directory written by sdre)")
     load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables solve
-    from sdre_cli.pipeline import simulate_nominal
+    from sdre_cli.pipeline_nominal import simulate_nominal
 
     _load_kernel(cfg)
     results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)

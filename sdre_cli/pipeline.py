@@ -27,6 +27,7 @@ import pyarrow as pa
 from sdre_cli import __version__
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.errors import ConfigError, StorageError
+from sdre_cli.pipeline_nominal import TableKey, simulate_nominal, study_controllers, study_tables
 from sdre_cli.storage.atomic import remove
 from sdre_cli.storage.consistency import study_table
 from sdre_cli.storage.directory import (
@@ -69,7 +70,6 @@ from sdre_cli.storage.tables import (
     content_hash,
     copy_table,
     find_table,
-    load_matching_table,
     table_path,
     write_table,
 )
@@ -87,9 +87,7 @@ from sdre_cli.study.montecarlo import (
     trajectory_columns,
     warm_up,
 )
-from sdre_cli.study.resources import table_cores
-from sdre_cli.study.simulate import Controller, RunResult, Scenario, make_controller
-from sdre_cli.study.tables import build_case_tables
+from sdre_cli.study.simulate import make_controller
 
 if TYPE_CHECKING:  # annotations only: pandas and pyarrow.dataset load when a DataFrame is made
     import pandas as pd
@@ -105,48 +103,6 @@ __all__ = ["load_config", "run_study", "open_study", "build_tables", "simulate_n
 TABLE_STAGING = ".tables-staging"
 """Prefix of ``build-table``'s staging directory (``<prefix>-<pid>``); a dead one holds only tables,
 which are solved again, so it is removed."""
-
-
-TableKey = tuple[str, str]
-"""(case name, controller name): a scenario's controller, and its gain table's key."""
-
-
-def study_tables(
-    cfg: StudyConfig, reuse_from: Path | None, say: Callable[[str], None] = _quiet
-) -> tuple[dict[TableKey, GainTable], dict[TableKey, bool]]:
-    """The gain table of every (case, table controller) of the study, read from ``reuse_from/tables``
-    when a stored one matches ``cfg`` (same inertia, weights, grid and solver), else solved; and
-    which of them were reused. Writes nothing.
-
-    This is the one place where tables are reused: ``build-table``, ``simulate`` and ``montecarlo``
-    all come here.
-
-    Raises
-    ------
-    RiccatiError
-        When a table cannot be solved.
-    """
-    pairs = [(case, spec) for case, spec in cfg.scenario_pairs() if spec.uses_table]
-    stored = {
-        (case.name, spec.name): load_matching_table(reuse_from, cfg, case, spec) if reuse_from is not None else None
-        for case, spec in pairs
-    }
-    # The tables to solve, side by side on threads where they are small (build_case_tables).
-    built = build_case_tables(cfg, [(c, s) for c, s in pairs if stored[(c.name, s.name)] is None], table_cores())
-    tables, reused = {}, {}
-    for case, spec in pairs:
-        key = (case.name, spec.name)
-        table = stored[key]
-        reused[key] = table is not None
-        label = f"{case.name}/{spec.name}"
-        if table is None:
-            table = next(built)
-            say(f"{label}: gain table built ({len(table.gains):,} breakpoints)")
-        else:
-            where = find_table(reuse_from, case.name, spec.name)
-            say(f"{label}: gain table reused from {where} (it matches the config)")
-        tables[key] = table
-    return tables, reused
 
 
 def obtain_tables(
@@ -173,26 +129,6 @@ def obtain_tables(
         else:
             write_table(dst, tables[key], cfg, case, spec)
     return tables
-
-
-def study_controllers(cfg: StudyConfig, tables: dict[TableKey, GainTable]) -> dict[TableKey, Controller]:
-    """The controller of every (case, controller) of the study, keyed like the tables."""
-    return {
-        (case.name, spec.name): make_controller(spec.kind, tables.get((case.name, spec.name)), cfg.inertia, case)
-        for case, spec in cfg.scenario_pairs()
-    }
-
-
-def simulate_nominal(
-    cfg: StudyConfig, study_dir: Path | None = None, say: Callable[[str], None] = _quiet
-) -> dict[TableKey, RunResult]:
-    """The nominal closed-loop run of every (case, controller) (``sdre simulate``); writes nothing.
-
-    Gain tables are read from ``study_dir`` when stored ones match, else solved.
-    """
-    tables, _ = study_tables(cfg, study_dir, say)
-    scenario = Scenario.from_config(cfg)
-    return {key: c.simulate(scenario, cfg.inertia) for key, c in study_controllers(cfg, tables).items()}
 
 
 def check_study_target(cfg: StudyConfig, out_dir: Path, overwrite: bool = False, resume: bool = False) -> None:

@@ -94,13 +94,14 @@ def test_worstcase_module_imports_no_dataframe_or_optimiser():
     assert not loaded["pandas"] and not loaded["control"] and not loaded["matplotlib"], loaded
 
 
-def test_simulate_imports_neither_pydantic_nor_pyarrow_compute(tmp_path):
-    # pydantic: typer's coercion of plain values is done without it (sdre_cli.console_values); pyarrow.compute:
-    # only reading a runs table needs it. Together about 0.15 s of a warm simulate's 1 s.
+def test_simulate_imports_neither_pydantic_nor_pyarrow(tmp_path):
+    # pydantic: typer's coercion of plain values is done without it (sdre_cli.console_values); pyarrow (and
+    # the storage layer): only stored tables to read need it (sdre_cli.pipeline_nominal), and in an empty
+    # directory there are none. Together about 0.2 s of a warm simulate's 1 s.
     loaded, _ = loaded_after(
         f"import sys\nsys.argv = ['sdre', 'simulate', {str(PAPER)!r}]\nfrom sdre_cli.cli import app\n"
         "try:\n    app()\nexcept SystemExit as exc:\n    assert not exc.code, exc.code\n"
-        "assert 'pydantic' not in sys.modules and 'pyarrow.compute' not in sys.modules, "
-        "[m for m in sys.modules if m.startswith(('pydantic', 'pyarrow.compute'))]",
+        "assert 'pydantic' not in sys.modules and 'pyarrow' not in sys.modules, "
+        "[m for m in sys.modules if m.startswith(('pydantic', 'pyarrow'))]",
         cwd=tmp_path,
     )
