@@ -13,6 +13,7 @@ parse with click's types) nothing changes.
 
 from __future__ import annotations
 
+import functools
 import typing
 from pathlib import Path
 from typing import Any
@@ -77,9 +78,23 @@ class _PlainCoercion:
         return self._full.coerce(value, param=param, ctx=ctx)
 
 
+@functools.cache
+def _typer_has_its_coercion() -> bool:
+    """Whether typer's modules that :class:`_PlainCoercion` calls are where it expects them (found, not
+    imported: one of them imports pydantic). A typer that moves them keeps its own coercion throughout."""
+    from importlib.util import find_spec
+
+    try:
+        return all(find_spec(m) is not None for m in ("typer._coercion", "typer._param_types"))
+    except (ImportError, ValueError):
+        return False
+
+
 def fast_values(params) -> None:
     """Give every plain parameter of ``params`` (a click command's) the coercion of this module,
     when typer coerces through pydantic (its parameters have ``_runtime_param``)."""
+    if not _typer_has_its_coercion():
+        return
     for p in params:
         if getattr(p, "_runtime_param", 0) is None and hasattr(p, "get_runtime_param"):
             base = _plain_type(p)

@@ -158,6 +158,11 @@ def load_in_background(variants: Iterable[str]) -> bool:
     variants = tuple(variants)
     if not kernel_is_cached(variants):
         return False
+    # sdre's modules that the load imports, imported here first: the thread then imports only numba's own
+    # registries, which the command's thread does not, so that no two threads import the same modules at
+    # once (two threads each part-way through importing modules that import each other can deadlock).
+    import sdre_cli.core.engine  # noqa: F401
+    import sdre_cli.core.linear_jit  # noqa: F401
 
     def load() -> None:
         with contextlib.suppress(Exception):  # raised again where a run asks for the variant
