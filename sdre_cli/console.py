@@ -8,6 +8,7 @@ and the text tables of results.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import sys
@@ -18,6 +19,7 @@ from collections.abc import Callable
 import typer
 import typer.core
 
+from sdre_cli.console_values import fast_values
 from sdre_cli.report.text import fmt_value, percent, text_table
 
 try:  # typer >= 0.22 parses with its own copy of click
@@ -160,7 +162,12 @@ class OneLineGroup(typer.core.TyperGroup):
 
 class Command(typer.core.TyperCommand):
     """A command whose help reads as the README's command table: ``CONFIG``, not ``{CONFIG}``,
-    and no ``<bool>`` after ``--help``."""
+    and no ``<bool>`` after ``--help``; and whose plain values are converted without pydantic
+    (:mod:`sdre_cli.console_values`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        fast_values(self.params)
 
     def collect_usage_pieces(self, ctx) -> list[str]:
         # typer >= 0.22 writes a required argument as {CONFIG}.
@@ -173,6 +180,7 @@ class Command(typer.core.TyperCommand):
 def _flag_help_option(option):
     if option is not None:
         option.metavar = FLAG
+        fast_values([option])
     return option
 
 
@@ -181,6 +189,31 @@ FLAG = ""
 
 STUDY_DIR_DEFAULT = "results/<study name>"
 """How ``--help`` shows a default computed from the config (typer puts it in ``[default: ...]``)."""
+
+
+def preload(module: str) -> threading.Thread:
+    """Start importing ``module`` on a thread of its own, for a command to overlap an import it needs
+    later with work that leaves a core free (the runs of a study on threads, which hold the GIL a
+    quarter of the time); the later ``import`` waits for it. An import that fails there is done, and
+    fails, again where the module is used."""
+
+    def run() -> None:
+        import importlib
+
+        with contextlib.suppress(Exception):
+            importlib.import_module(module)
+
+    thread = threading.Thread(target=run, name=f"sdre-import-{module}", daemon=True)
+    thread.start()
+    return thread
+
+
+def then_preload(first: Callable[[], object], module: str) -> None:
+    """``first()``, then :func:`preload` of ``module``: a study's warm-up on its threads, after which
+    the module (pandas, for the runs table and the summary) loads while the runs compute, not while
+    the kernel loads (both hold the GIL) and the runs wait."""
+    first()
+    preload(module)
 
 
 def say(msg: str) -> None:
