@@ -262,6 +262,30 @@ def _in_view(axis, locs: np.ndarray) -> np.ndarray:
     return np.isfinite(at) & (at >= lo - margin) & (at <= hi + margin)
 
 
+LOG_MINOR_MANTISSAS = (2.0, 5.0)
+"""The unlabelled minor ticks a log axis of more than :data:`LOG_MINOR_FROM_DECADES` decades keeps (1-2-5
+steps): matplotlib's eight per decade are a quarter of all the tick objects of a report's figures, each
+made and drawn at every save (about 1 ms), for gridding a reader does not use at that span."""
+
+LOG_MINOR_FROM_DECADES = 2.0
+
+
+def _drawn_minor(axis, locs: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Which minor ``locs`` of ``axis`` are kept: all, but on a log axis spanning more than
+    :data:`LOG_MINOR_FROM_DECADES` decades whose minor ticks carry no label, the 2s and 5s of each decade
+    (:data:`LOG_MINOR_MANTISSAS`)."""
+    locs = np.asarray(locs, float)
+    keep = np.ones(locs.shape, bool)
+    if axis.get_scale() != "log" or not locs.size or any(str(s) for s in labels):
+        return keep
+    lo, hi = sorted(np.asarray(axis.get_view_interval(), float))
+    if not (lo > 0 and np.log10(hi / lo) > LOG_MINOR_FROM_DECADES):
+        return keep
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mantissa = locs / 10.0 ** np.floor(np.log10(locs) + 1e-9)
+    return np.isclose(mantissa[:, None], LOG_MINOR_MANTISSAS, rtol=1e-6).any(axis=1)
+
+
 def freeze_ticks(fig: Figure) -> None:
     """Fix every axis' ticks on its view, and their labels, as its locators and formatters give them now.
 
@@ -282,13 +306,19 @@ def freeze_ticks(fig: Figure) -> None:
             labels = np.array([plain_power(s) for s in axis.major.formatter.format_ticks(major)], dtype=object)
             offset = plain_power(axis.major.formatter.get_offset())
             minor_labels = np.array([plain_power(s) for s in axis.minor.formatter.format_ticks(minor)], dtype=object)
-            on, minor_on = _in_view(axis, major), _in_view(axis, minor)
+            on, minor_on = _in_view(axis, major), _in_view(axis, minor) & _drawn_minor(axis, minor, minor_labels)
             formatter = FixedFormatter(list(labels[on]))
             formatter.set_offset_string(offset)
             axis.set_major_locator(FixedLocator(np.asarray(major)[on]))
             axis.set_major_formatter(formatter)
             axis.set_minor_locator(FixedLocator(np.asarray(minor)[minor_on]))
             axis.set_minor_formatter(FixedFormatter(list(minor_labels[minor_on])))
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            # An empty label has nothing to place: its automatic placement would still measure the tick
+            # labels of the axis and of every axis sharing it, at each draw (4 rows sharing x: 16 times).
+            if not axis.label.get_text():
+                axis.set_label_coords(0.5, 0.5)
 
 
 def _freeze_axis_labels(fig: Figure) -> None:
