@@ -34,7 +34,8 @@ def _runs(n=41, effort="effort_Nms", rms=True, seed=3):
 
 
 def _titles(fig):
-    return [ax.get_title() for ax in fig.axes if ax.get_title()]
+    """Every panel's title, wherever it is placed (the box plots' are on the left)."""
+    return [t for ax in fig.axes for t in (ax.get_title(loc=loc) for loc in ("left", "center", "right")) if t]
 
 
 def test_rms_torque_panel_only_when_the_column_exists_and_effort_under_either_name():

@@ -107,10 +107,12 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
             ax.tick_params(axis="x", labelsize=6, labelrotation=90)
         elif several:
             ax.tick_params(axis="x", labelsize=7)
-        ax.set_title(label.split(" [")[0])
+        ax.set_title(label.split(" [")[0], loc="left")
         if line is not None:
             ax.axhline(line, color=S.NOMINAL_COLOR, ls="--", lw=1, label=line_label.format(line))
-            ax.legend(loc="best", fontsize=8)
+            # Above the panel, beside its title: on no box whatever the study, and without the search of
+            # loc="best" over every box's vertices (a fifth of this figure's save, twice per draw).
+            ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), borderaxespad=0.1, fontsize=8, frameon=False)
         if col == "max_torque_Nm" and _peak_is_flat(data):
             ax.text(
                 0.02,
