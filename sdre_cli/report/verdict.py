@@ -37,37 +37,41 @@ def _pct(x: float) -> str:
     return percent(x).removesuffix(" %")
 
 
-def _cell(r) -> str:
+def _cell(r: dict) -> str:
     """``"97 % [91.5, 99.0] PASS"``: pass percent, 95 % Wilson interval in percent, verdict."""
-    if not r.runs:
+    if not r["runs"]:
         return "no runs"
-    return f"{percent(r.fraction)} [{_pct(r.wilson_low)}, {_pct(r.wilson_high)}] {r.verdict}"
+    return f"{percent(r['fraction'])} [{_pct(r['wilson_low'])}, {_pct(r['wilson_high'])}] {r['verdict']}"
 
 
-def _run0(g: pd.DataFrame) -> str:
-    single = g[g["requirement"] != ALL]
-    if single["run0_passes"].isna().all():
+def _run0(rows: list[dict]) -> str:
+    """What the nominal run 0 does, from the scenario's single-requirement rows."""
+    known = [r for r in rows if not pd.isna(r["run0_passes"])]
+    if not known:
         return "missing"
-    failing = [r.requirement for r in single.itertuples() if not pd.isna(r.run0_passes) and not r.run0_passes]
+    failing = [r["requirement"] for r in known if not r["run0_passes"]]
     return "meets all" if not failing else "fails " + ", ".join(failing)
 
 
 def matrix(table: pd.DataFrame, case: str, several: bool) -> pd.DataFrame:
     """The verdict matrix of one case (see the module docstring)."""
-    mine = table[table["case"] == case]
+    # Plain records, grouped here in their order: pandas' groupby and itertuples per scenario cost 15 ms
+    # each, 0.7 s for a sweep's 44 scenarios.
+    scenarios: dict[tuple, list[dict]] = {}
+    for r in table[table["case"] == case].to_dict("records"):
+        scenarios.setdefault((r["controller"], r["level"]), []).append(r)
     rows = []
-    for (ctrl, level), g in mine.groupby(["controller", "level"], sort=False, observed=True):
-        by = {r.requirement: r for r in g.itertuples()}
-        allr = by[ALL]
+    for (ctrl, level), g in scenarios.items():
+        allr = next(r for r in g if r["requirement"] == ALL)
         row = {"controller": ctrl} if several else {}
-        row |= {"level": level, "runs": allr.runs}
-        for r in g.itertuples():
-            head = ALL if r.requirement == ALL else f"{r.requirement} <= {r.limit:g} {r.unit}"
+        row |= {"level": level, "runs": allr["runs"]}
+        for r in g:
+            head = ALL if r["requirement"] == ALL else f"{r['requirement']} <= {r['limit']:g} {r['unit']}"
             row[head] = _cell(r)
-        row["deciding"] = next((r.requirement for r in g.itertuples() if r.deciding), NONE)
-        row["run 0"] = _run0(g)
-        if not math.isnan(allr.saturated_runs_fraction):
-            row["runs reaching the actuator limit"] = percent(allr.saturated_runs_fraction)
+        row["deciding"] = next((r["requirement"] for r in g if r["deciding"]), NONE)
+        row["run 0"] = _run0([r for r in g if r["requirement"] != ALL])
+        if not math.isnan(allr["saturated_runs_fraction"]):
+            row["runs reaching the actuator limit"] = percent(allr["saturated_runs_fraction"])
         rows.append(row)
     return pd.DataFrame(rows)
 
