@@ -73,3 +73,24 @@ def test_failing_requirement_counts_the_perturbed_runs():
     got = failing_requirement(runs, req)[("case1", "sdre-table", "10pct")]
     name, count = ("settling", slow) if slow >= off else ("final pointing", off)
     assert got == f"{name}: {count} of {len(perturbed)} fail"
+
+
+def test_one_histogram_legend_beside_the_panels_covers_no_bar():
+    """Every (case, controller) draws the same levels: one legend beside the histograms, clear of every
+    panel (no bar under it), and none inside a panel; the box plots' limits stay labelled above theirs."""
+    two = pd.concat([_runs(), _runs(seed=4).assign(case="case2", settling_time_s=lambda d: d["settling_time_s"] * 5)])
+    fig = distributions(two, LIMITS)
+    fig.canvas.draw()
+    legends = [lg for lg in fig.legends + [sf_lg for sf in fig.subfigs for sf_lg in sf.legends]]
+    assert len(legends) == 1
+    labels = [t.get_text() for t in legends[0].get_texts()]
+    assert labels == ["10pct", "settling limit 1000 s"]
+    box = legends[0].get_window_extent()
+    hist_axes = [ax for ax in fig.axes if ax.get_xlabel() == "settling time [s]"]
+    assert len(hist_axes) == 2 and all(ax.get_legend() is None for ax in hist_axes)
+    assert all(not box.overlaps(ax.get_window_extent()) for ax in hist_axes)
+    for ax in fig.axes:
+        lg = ax.get_legend()
+        if lg is not None:  # above its panel, clear of the plotting area
+            assert lg.get_window_extent().y0 >= ax.get_window_extent().y1 - 1
+    plt.close(fig)

@@ -235,7 +235,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
         ax.set_title(f"{case}, {controller}" if several else case, fontsize=10)
         ax.set_xlabel("settling time [s]")
         ax.set_ylabel("runs [-]")
-        ax.legend(loc="upper right", fontsize=7)
+    _histogram_legends(fig, list(axes.flat)[: len(pairs)])
     for ax in list(axes.flat)[len(pairs) :]:
         ax.set_axis_off()
     text = f"Settling times of the ok runs (threshold {limits.threshold_deg:g} deg)."
@@ -243,6 +243,17 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
         text += "\n" + CLUSTER_TEXT.replace("the threshold", f"{limits.threshold_deg:g} deg")
     fig.suptitle(S.wrap(text, fig.figure.get_figwidth() - 0.5, 9), fontsize=9)
     return fig
+
+
+def _histogram_legends(fig, axes: list) -> None:
+    """One legend beside the histograms when every panel draws the same levels and limit (a study's usual
+    case), so that no panel's legend can cover its tallest bars; else one in each panel."""
+    entries = [ax.get_legend_handles_labels() for ax in axes]
+    if entries and all(labels == entries[0][1] for _, labels in entries):
+        fig.legend(*entries[0], loc="outside right upper", fontsize=7)
+        return
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=7)
 
 
 def failing_requirement(runs: pd.DataFrame, req: Requirements) -> dict[tuple[str, str, str], str]:
