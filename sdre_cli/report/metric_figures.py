@@ -250,7 +250,7 @@ def _histogram_legends(fig, axes: list) -> None:
     case), so that no panel's legend can cover its tallest bars; else one in each panel."""
     entries = [ax.get_legend_handles_labels() for ax in axes]
     if entries and all(labels == entries[0][1] for _, labels in entries):
-        fig.legend(*entries[0], loc="outside right upper", fontsize=7)
+        fig.legend(*entries[0], loc="outside right lower", fontsize=7)  # under the title, beside the panels
         return
     for ax in axes:
         ax.legend(loc="upper right", fontsize=7)
