@@ -107,10 +107,12 @@ def distributions(runs: pd.DataFrame, limits: S.Limits) -> Figure:
             ax.tick_params(axis="x", labelsize=6, labelrotation=90)
         elif several:
             ax.tick_params(axis="x", labelsize=7)
-        ax.set_title(label.split(" [")[0])
+        ax.set_title(label.split(" [")[0], loc="left")
         if line is not None:
             ax.axhline(line, color=S.NOMINAL_COLOR, ls="--", lw=1, label=line_label.format(line))
-            ax.legend(loc="best", fontsize=8)
+            # Above the panel, beside its title: on no box whatever the study, and without the search of
+            # loc="best" over every box's vertices (a fifth of this figure's save, twice per draw).
+            ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), borderaxespad=0.1, fontsize=8, frameon=False)
         if col == "max_torque_Nm" and _peak_is_flat(data):
             ax.text(
                 0.02,
@@ -233,7 +235,7 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
         ax.set_title(f"{case}, {controller}" if several else case, fontsize=10)
         ax.set_xlabel("settling time [s]")
         ax.set_ylabel("runs [-]")
-        ax.legend(loc="upper right", fontsize=7)
+    _histogram_legends(fig, list(axes.flat)[: len(pairs)])
     for ax in list(axes.flat)[len(pairs) :]:
         ax.set_axis_off()
     text = f"Settling times of the ok runs (threshold {limits.threshold_deg:g} deg)."
@@ -241,6 +243,17 @@ def settling_histograms(runs: pd.DataFrame, limits: S.Limits, fig=None) -> Figur
         text += "\n" + CLUSTER_TEXT.replace("the threshold", f"{limits.threshold_deg:g} deg")
     fig.suptitle(S.wrap(text, fig.figure.get_figwidth() - 0.5, 9), fontsize=9)
     return fig
+
+
+def _histogram_legends(fig, axes: list) -> None:
+    """One legend beside the histograms when every panel draws the same levels and limit (a study's usual
+    case), so that no panel's legend can cover its tallest bars; else one in each panel."""
+    entries = [ax.get_legend_handles_labels() for ax in axes]
+    if entries and all(labels == entries[0][1] for _, labels in entries):
+        fig.legend(*entries[0], loc="outside right lower", fontsize=7)  # under the title, beside the panels
+        return
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=7)
 
 
 def failing_requirement(runs: pd.DataFrame, req: Requirements) -> dict[tuple[str, str, str], str]:
