@@ -262,18 +262,19 @@ def _in_view(axis, locs: np.ndarray) -> np.ndarray:
     return np.isfinite(at) & (at >= lo - margin) & (at <= hi + margin)
 
 
-LOG_MINOR_MANTISSAS = (2.0, 5.0)
+LOG_MINOR_MANTISSAS = (1.0, 2.0, 5.0)
 """The unlabelled minor ticks a log axis of more than :data:`LOG_MINOR_FROM_DECADES` decades keeps (1-2-5
-steps): matplotlib's eight per decade are a quarter of all the tick objects of a report's figures, each
-made and drawn at every save (about 1 ms), for gridding a reader does not use at that span."""
+steps; a 1 is a decade the major ticks skip, on an axis of many decades): matplotlib's eight per decade
+are a quarter of all the tick objects of a report's figures, each made and drawn at every save (about
+1 ms), for gridding a reader does not use at that span."""
 
 LOG_MINOR_FROM_DECADES = 2.0
 
 
 def _drawn_minor(axis, locs: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Which minor ``locs`` of ``axis`` are kept: all, but on a log axis spanning more than
-    :data:`LOG_MINOR_FROM_DECADES` decades whose minor ticks carry no label, the 2s and 5s of each decade
-    (:data:`LOG_MINOR_MANTISSAS`)."""
+    :data:`LOG_MINOR_FROM_DECADES` decades whose minor ticks carry no label, the 1s, 2s and 5s of each
+    decade (:data:`LOG_MINOR_MANTISSAS`)."""
     locs = np.asarray(locs, float)
     keep = np.ones(locs.shape, bool)
     if axis.get_scale() != "log" or not locs.size or any(str(s) for s in labels):
