@@ -1,6 +1,6 @@
 """The closed loop's poles and their figures, and the sampled plant (docs/model.md §M14), compiled.
 
-:func:`real_eigvals` (the 6x6 eigenvalues, LAPACK ``dgeev``), :func:`continuous_poles` (a sampled
+:func:`real_eigvals` (the 6x6 eigenvalues, Hessenberg QR), :func:`continuous_poles` (a sampled
 loop's ``z`` as ``s``), :func:`pole_figures` (slowest time constant, least damping) and
 :func:`zero_order_hold` (the plant sampled with the hold): the parts of the linearisation
 (:mod:`sdre_cli.core.linear_jit`) that do not reach the law, in a module of their own.
@@ -12,7 +12,7 @@ import cmath
 import math
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 
 # Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
 _PADE13 = (
@@ -33,44 +33,239 @@ _PADE13 = (
 )
 _THETA13 = 5.371920351148152
 
-_RGEEV = types.ExternalFunction(
-    "numba_ez_rgeev",
-    types.intc(
-        types.char,  # kind: "d"
-        types.char,  # jobvl
-        types.char,  # jobvr
-        types.intp,  # n
-        types.CPointer(types.float64),  # a (Fortran order)
-        types.intp,  # lda
-        types.CPointer(types.float64),  # wr
-        types.CPointer(types.float64),  # wi
-        types.CPointer(types.float64),  # vl
-        types.intp,  # ldvl
-        types.CPointer(types.float64),  # vr
-        types.intp,  # ldvr
-    ),
-)
-"""LAPACK ``dgeev`` on a real matrix, as numba's own ``np.linalg.eigvals`` calls it (its C helper of
-that name, with the workspace query): numba's ``eigvals`` of a real matrix refuses complex
-eigenvalues, and the complex ``zgeev`` it takes instead costs twice as much. A symbol, not an
-address: the compiled function stays cacheable."""
+_eig_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, error_model="numpy")
+"""The eigenvalue routines' decorator: called from compiled code only (no wrappers), and IEEE division
+(``error_model="numpy"``: a zero divisor gives inf or NaN, as in LAPACK's Fortran, where numba's
+default would raise ``ZeroDivisionError`` out of the linearisation: such a division, met by a non-finite
+matrix, ends as NaN eigenvalues)."""
+
+HQR_MAX_ITER = 30
+"""Most QR iterations per eigenvalue (or pair) of :func:`real_eigvals` (EISPACK's limit; a 6x6 closed
+loop takes 2 to 4); then it reports no convergence (NaN eigenvalues)."""
 
 
-@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+@_eig_jit
+def _balance(a):
+    """``a`` (n x n) scaled in place by a diagonal similarity of powers of 2 (exact: no rounding) until
+    each row's and column's off-diagonal 1-norms are within a factor 2 of each other (Parlett and
+    Reinsch; the scaling of LAPACK ``dgebal``, without its permutations). The closed loop couples
+    rates and attitudes of very different sizes (entries 1e-12 to 0.25): balanced, its QR iteration
+    takes half the steps, and it is the form ``dgeev`` works on."""
+    n = a.shape[0]
+    done = False
+    while not done:
+        done = True
+        for i in range(n):
+            c = r = 0.0
+            for j in range(n):
+                if j != i:
+                    c += abs(a[j, i])
+                    r += abs(a[i, j])
+            if not (0.0 < c < math.inf and 0.0 < r < math.inf):  # nothing to balance, or not finite
+                continue
+            total = c + r
+            f = 1.0
+            while c < 0.5 * r:
+                f *= 2.0
+                c *= 4.0
+            while c > 2.0 * r:
+                f *= 0.5
+                c *= 0.25
+            if (c + r) / f < 0.95 * total:
+                done = False
+                for j in range(n):
+                    a[i, j] /= f
+                    a[j, i] *= f
+
+
+@_eig_jit
+def _hessenberg(a):
+    """``a`` (n x n) reduced in place to upper Hessenberg form by Householder similarity transforms
+    (LAPACK ``dgehd2``'s method; the reflectors are not kept: only the eigenvalues are wanted)."""
+    n = a.shape[0]
+    v = np.empty(n)
+    for k in range(n - 2):
+        scale = 0.0
+        for i in range(k + 1, n):
+            scale = max(scale, abs(a[i, k]))
+        if scale == 0.0:
+            continue
+        norm = 0.0
+        for i in range(k + 1, n):
+            norm += (a[i, k] / scale) ** 2
+        norm = scale * math.sqrt(norm)  # scaled: no overflow or underflow of the squares
+        alpha = -math.copysign(norm, a[k + 1, k])
+        for i in range(k + 1, n):
+            v[i] = a[i, k]
+        v[k + 1] -= alpha
+        vv = 0.0
+        for i in range(k + 1, n):
+            vv += v[i] * v[i]
+        beta = 2.0 / vv
+        for j in range(k, n):  # a = (I - beta v v^T) a, rows k+1..n-1
+            d = 0.0
+            for i in range(k + 1, n):
+                d += v[i] * a[i, j]
+            d *= beta
+            for i in range(k + 1, n):
+                a[i, j] -= d * v[i]
+        for i in range(n):  # a = a (I - beta v v^T), columns k+1..n-1
+            d = 0.0
+            for j in range(k + 1, n):
+                d += a[i, j] * v[j]
+            d *= beta
+            for j in range(k + 1, n):
+                a[i, j] -= d * v[j]
+        a[k + 1, k] = alpha
+        for i in range(k + 2, n):
+            a[i, k] = 0.0
+
+
+@_eig_jit
+def _hessenberg_qr(a, wr, wi):
+    """Eigenvalues ``wr + i wi`` of the upper Hessenberg ``a`` (overwritten): Francis's double-shift
+    QR with EISPACK's deflation test and exceptional shifts (``hqr``, as in Press et al., Numerical
+    Recipes, 2nd ed., section 11.6). Returns False when an eigenvalue took more than
+    :data:`HQR_MAX_ITER` iterations."""
+    n = a.shape[0]
+    anorm = 0.0
+    for i in range(n):
+        for j in range(max(i - 1, 0), n):
+            anorm += abs(a[i, j])
+    nn = n - 1
+    t = 0.0  # the exceptional shifts' sum
+    x = y = w = p = q = r = z = 0.0
+    while nn >= 0:
+        its = 0
+        while True:
+            l = nn  # noqa: E741 - the textbook's name: the active block's first row
+            while l >= 1:  # a negligible subdiagonal element splits the matrix
+                s = abs(a[l - 1, l - 1]) + abs(a[l, l])
+                if s == 0.0:
+                    s = anorm
+                if abs(a[l, l - 1]) + s == s:
+                    a[l, l - 1] = 0.0
+                    break
+                l -= 1  # noqa: E741
+            x = a[nn, nn]
+            if l == nn:  # one real root
+                wr[nn] = x + t
+                wi[nn] = 0.0
+                nn -= 1
+                break
+            y = a[nn - 1, nn - 1]
+            w = a[nn, nn - 1] * a[nn - 1, nn]
+            if l == nn - 1:  # the 2x2 block's two roots
+                p = 0.5 * (y - x)
+                q = p * p + w
+                z = math.sqrt(abs(q))
+                x += t
+                if q >= 0.0:
+                    z = p + math.copysign(z, p)
+                    wr[nn - 1] = wr[nn] = x + z
+                    if z != 0.0:
+                        wr[nn] = x - w / z
+                    wi[nn - 1] = wi[nn] = 0.0
+                else:
+                    wr[nn - 1] = wr[nn] = x + p
+                    wi[nn - 1] = -z
+                    wi[nn] = z
+                nn -= 2
+                break
+            if its == HQR_MAX_ITER:
+                return False
+            if its == 10 or its == 20:  # exceptional shift
+                t += x
+                for i in range(nn + 1):
+                    a[i, i] -= x
+                s = abs(a[nn, nn - 1]) + abs(a[nn - 1, nn - 2])
+                y = x = 0.75 * s
+                w = -0.4375 * s * s
+            its += 1
+            m = nn - 2
+            while m >= l:  # two consecutive small subdiagonal elements: start the bulge at m
+                z = a[m, m]
+                r = x - z
+                s = y - z
+                p = (r * s - w) / a[m + 1, m] + a[m, m + 1]
+                q = a[m + 1, m + 1] - z - r - s
+                r = a[m + 2, m + 1]
+                s = abs(p) + abs(q) + abs(r)
+                p /= s
+                q /= s
+                r /= s
+                if m == l:
+                    break
+                u = abs(a[m, m - 1]) * (abs(q) + abs(r))
+                v = abs(p) * (abs(a[m - 1, m - 1]) + abs(z) + abs(a[m + 1, m + 1]))
+                if u + v == v:
+                    break
+                m -= 1
+            for i in range(m + 2, nn + 1):
+                a[i, i - 2] = 0.0
+                if i != m + 2:
+                    a[i, i - 3] = 0.0
+            for k in range(m, nn):  # the double-shift QR step on rows and columns l..nn
+                if k != m:
+                    p = a[k, k - 1]
+                    q = a[k + 1, k - 1]
+                    r = a[k + 2, k - 1] if k != nn - 1 else 0.0
+                    x = abs(p) + abs(q) + abs(r)
+                    if x != 0.0:
+                        p /= x
+                        q /= x
+                        r /= x
+                s = math.copysign(math.sqrt(p * p + q * q + r * r), p)
+                if s == 0.0:
+                    continue
+                if k == m:
+                    if l != m:
+                        a[k, k - 1] = -a[k, k - 1]
+                else:
+                    a[k, k - 1] = -s * x
+                p += s
+                x = p / s
+                y = q / s
+                z = r / s
+                q /= p
+                r /= p
+                for j in range(k, nn + 1):
+                    p = a[k, j] + q * a[k + 1, j]
+                    if k != nn - 1:
+                        p += r * a[k + 2, j]
+                        a[k + 2, j] -= p * z
+                    a[k + 1, j] -= p * y
+                    a[k, j] -= p * x
+                for i in range(l, min(nn, k + 3) + 1):
+                    p = x * a[i, k] + y * a[i, k + 1]
+                    if k != nn - 1:
+                        p += z * a[i, k + 2]
+                        a[i, k + 2] -= p * r
+                    a[i, k + 1] -= p * q
+                    a[i, k] -= p
+    return True
+
+
+@_eig_jit
 def real_eigvals(M):
-    """Eigenvalues (complex, shape (n,)) of the real square matrix ``M``: LAPACK ``dgeev``, as numpy's
-    ``np.linalg.eigvals`` of a real matrix; NaN when it fails to converge."""
+    """Eigenvalues (complex, shape (n,), in no particular order) of the real square matrix ``M``:
+    balanced (:func:`_balance`), reduced to Hessenberg form by Householder's reflections
+    (:func:`_hessenberg`) and Francis's double-shift QR (:func:`_hessenberg_qr`): the steps of LAPACK's
+    ``dgeev`` (which ``np.linalg.eigvals`` calls), all backward stable; NaN when the QR iteration does
+    not converge. Compiled here rather than LAPACK's for
+    the small matrices of the per-run linearisation: ``dgeev`` of a 6x6 cost about 5 us, most of
+    it in the general code's overheads (balancing, blocked reflectors, scaled norms)."""
     n = M.shape[0]
-    a = np.ascontiguousarray(M.T)  # M in Fortran order
+    a = np.empty((n, n))
+    a[:, :] = M
+    _balance(a)
+    _hessenberg(a)
     wr = np.empty(n)
     wi = np.empty(n)
-    v = np.empty(1)  # the eigenvectors are not referenced
-    info = _RGEEV(ord("d"), ord("N"), ord("N"), n, a.ctypes, n, wr.ctypes, wi.ctypes, v.ctypes, 1, v.ctypes, 1)
+    ok = _hessenberg_qr(a, wr, wi)
     w = np.empty(n, np.complex128)
     for i in range(n):
-        w[i] = complex(wr[i], wi[i]) if info == 0 else complex(np.nan, np.nan)
-    if a.size + v.size == 0:  # keeps a and v alive over the call (.ctypes does not)
-        w[:] = 0.0
+        w[i] = complex(wr[i], wi[i]) if ok else complex(np.nan, np.nan)
     return w
 
 
