@@ -334,26 +334,30 @@ def law_workspace(law, interp=None) -> LawWork:
 _INTERP_CACHES = threading.local()
 
 
-def interp_cache(law: ControlLaw) -> InterpWork:
+def interp_cache(law: ControlLaw, n_slots: int = CELL_SLOTS) -> InterpWork:
     """The interpolation workspace of ``law``'s gain grid, kept for the later runs of this thread.
 
     The cell coefficients it caches are a function of the grid's values alone
     (:func:`~sdre_cli.core.gain_table.interp_gains`), so a run that finds a cell set up by an
     earlier run gets the same bits as one that sets it up; keeping them spares a table run its
     twenty-odd cell set-ups. Keyed by the grid's array itself (through a weak reference, so a new
-    table gets a new workspace); one per thread, so that concurrent runs never share one.
+    table gets a new workspace) and ``n_slots``, the cells it keeps (a gain table's; one for the
+    other kinds): a user with other cells than the kernel's (the per-run linearisation, at the
+    equilibrium) keeps a workspace of its own, so that neither evicts the other's cells. One per
+    thread, so that concurrent runs never share one.
     """
     store = getattr(_INTERP_CACHES, "store", None)
     if store is None:
         store = _INTERP_CACHES.store = {}
     grid = law.grid_gains
-    hit = store.get(id(grid))
+    key = (id(grid), n_slots)
+    hit = store.get(key)
     if hit is not None and hit[0]() is grid:
         return hit[1]
-    for key in [k for k, (ref, _) in store.items() if ref() is None]:
-        del store[key]
-    work = interp_workspace(grid.shape[0], CELL_SLOTS if law.kind == GAIN_TABLE else 1)
-    store[id(grid)] = (weakref.ref(grid), work)
+    for stale in [k for k, (ref, _) in store.items() if ref() is None]:
+        del store[stale]
+    work = interp_workspace(grid.shape[0], n_slots if law.kind == GAIN_TABLE else 1)
+    store[key] = (weakref.ref(grid), work)
     return work
 
 

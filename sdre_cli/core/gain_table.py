@@ -394,14 +394,6 @@ def _cell_slot(i, n, values: np.ndarray, work: InterpWork) -> int:
     return slot
 
 
-@inner_jit
-def _cell_values(a: np.ndarray, f, out: np.ndarray) -> None:
-    """The 18 values of the cell polynomial ``a`` (:func:`cell_coefficients`) at the fractions ``f`` (a
-    6-tuple, any in [0, 1]) into ``out``: :func:`interp_gains`'s Horner scheme, compiled on its own."""
-    for g in range(N_VALUES):
-        out[g] = fma(f[0], _horner_1(a, 32 * N_VALUES, g, f), _horner_1(a, 0, g, f))
-
-
 @njit(cache=True, inline="always")
 def _with_axis(k: int, v, t0, t1, t2, t3, t4, t5):
     """The 6-tuple ``(t0, ..., t5)`` with entry ``k`` replaced by ``v`` (a homogeneous tuple, as numba indexes)."""
@@ -415,8 +407,23 @@ def _with_axis(k: int, v, t0, t1, t2, t3, t4, t5):
     )
 
 
+@njit(cache=True, inline="always")
+def axis_cell(x, k: int, breakpoints: np.ndarray, axis_offsets: np.ndarray) -> int:
+    """The cell of ``x[k]`` on axis ``k`` (the lower corner's index, clamped as in :func:`interp_gains`)."""
+    return _axis_position(x, k, breakpoints, axis_offsets)[0]
+
+
 @inner_jit
-def interp_cell_slope(
+def _row_values(d: np.ndarray, f, out: np.ndarray) -> None:
+    """The 18 values of the 5-axis polynomial ``d`` (32 coefficient rows, axes 1 to 5 of
+    :func:`cell_coefficients`'s order) at the fractions ``f[1:]`` (a 6-tuple) into ``out``:
+    :func:`interp_gains`'s Horner scheme less its first axis, compiled once, on its own."""
+    for g in range(N_VALUES):
+        out[g] = _horner_1(d, 0, g, f)
+
+
+@inner_jit
+def interp_cell_slopes(
     x,
     k: int,
     c: int,
@@ -424,26 +431,46 @@ def interp_cell_slope(
     axis_offsets: np.ndarray,
     values: np.ndarray,
     out: np.ndarray,
-    scratch: np.ndarray,
+    rows: np.ndarray,
     work: InterpWork,
 ) -> None:
-    """Slope along axis ``k`` (per unit of ``x[k]``) of the 18 interpolated gains in the cell ``c`` of that
-    axis (``0 <= c`` < its breakpoints - 1), the other axes at ``x``'s cell and fraction (clamped as in
-    :func:`interp_gains`), into ``out`` (``scratch``: 18 more). For the linearisation (docs/model.md §M14).
+    """Slopes (per unit of the state) of the 18 interpolated gains inside one cell, the axes but one at
+    ``x``'s cell and fraction (clamped as in :func:`interp_gains`). For the linearisation
+    (docs/model.md §M14).
 
-    The interpolation is affine along ``k`` in the cell, so this is the cell polynomial's value at
-    its upper face less that at its lower one, over the width: exact to rounding and from this one
-    cell's coefficients (kept in ``work`` as :func:`interp_gains` keeps them), where the faces through
-    :func:`interp_gains` would need the next cell's too (a set-up of about 2 us each).
+    ``k >= 0``: along axis ``k`` in the cell ``c`` of that axis (``0 <= c`` < its breakpoints - 1),
+    into ``out[k]``. ``k < 0``: along every axis ``j`` in the cell that holds ``x``, into ``out[j]``
+    (0 on an axis where that cell is the degenerate one at the last breakpoint; ``c`` unused).
+    ``out`` is (6, 18); ``rows`` 32 x 18 floats of scratch.
+
+    The interpolation is multilinear in the cell's fractions: row ``r`` of the cell's coefficients
+    (:func:`cell_coefficients`) multiplies the monomial of the fractions of the axes in ``r``, so the
+    derivative along axis ``j`` is the polynomial in the other five fractions whose coefficients are
+    the 32 rows that hold axis ``j`` (gathered into ``rows``, then Horner's scheme), over the cell's
+    width: exact to rounding and from this one cell's coefficients (kept in ``work`` as
+    :func:`interp_gains` keeps them).
     """
-    (i0, i1, i2, i3, i4, i5), (f0, f1, f2, f3, f4, f5), n = _cell_position(x, breakpoints, axis_offsets)
-    i = _with_axis(k, c, i0, i1, i2, i3, i4, i5)
+    (i0, i1, i2, i3, i4, i5), f, n = _cell_position(x, breakpoints, axis_offsets)
+    i = (i0, i1, i2, i3, i4, i5) if k < 0 else _with_axis(k, c, i0, i1, i2, i3, i4, i5)
     a = work.coeffs[_cell_slot(i, n, values, work)]
-    f_lo = _with_axis(k, 0.0, f0, f1, f2, f3, f4, f5)
-    f_hi = _with_axis(k, 1.0, f0, f1, f2, f3, f4, f5)
-    _cell_values(a, f_lo, scratch)
-    _cell_values(a, f_hi, out)
-    lo = axis_offsets[k] + c
-    width = breakpoints[lo + 1] - breakpoints[lo]
-    for g in range(N_VALUES):
-        out[g] = (out[g] - scratch[g]) / width
+    for j in range(6):
+        if k >= 0 and j != k:
+            continue
+        if i[j] >= n[j] - 1:  # the degenerate cell: its rows along j are 0 (cell_coefficients)
+            out[j, :] = 0.0
+            continue
+        # Axis j is bit b = 5 - j of a row: row q of the 32 (the other axes, in order, as axes 1 to 5)
+        # is the row with bit b set and q's bits from b up moved one higher.
+        b = 5 - j
+        low = (1 << b) - 1
+        for q in range(32):
+            r = ((q & ~low) << 1) | (1 << b) | (q & low)
+            for g in range(N_VALUES):
+                rows[q * N_VALUES + g] = a[r * N_VALUES + g]
+        others = (0.0, f[0] if j > 0 else f[1], f[1] if j > 1 else f[2], f[2] if j > 2 else f[3])
+        others = others + (f[3] if j > 3 else f[4], f[4] if j > 4 else f[5])
+        _row_values(rows, others, out[j])
+        lo = axis_offsets[j] + i[j]
+        width = breakpoints[lo + 1] - breakpoints[lo]
+        for g in range(N_VALUES):
+            out[j, g] /= width

@@ -12,7 +12,7 @@ margins. Every derivative is taken of functions the kernel already runs:
   compiled);
 - the feedforward: :func:`sdre_cli.core.dynamics.feedforward_torque` (the torque law's terms but
   the gain's, inlined);
-- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slope`.
+- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slopes`.
 
 The equilibrium is found by the chord method (Newton's steps with one Jacobian, the closed loop's
 ``d omegadot_e / d sigma`` at the origin, :func:`_chord_jacobian`): ``x*`` is a few 1e-4 from the
@@ -64,7 +64,7 @@ from sdre_cli.core.controllers import (
 from sdre_cli.core.disturbances import disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
 from sdre_cli.core.engine import Samples, sample_torque_at
-from sdre_cli.core.gain_table import interp_cell_slope
+from sdre_cli.core.gain_table import axis_cell, interp_cell_slopes
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
 from sdre_cli.core.poles import continuous_poles, pole_figures, real_eigvals, zero_order_hold
 
@@ -91,6 +91,14 @@ NEWTON_MAX_ITER = 12
 
 NEWTON_TOL = 1e-15
 """The equilibrium's solve stops when a step moves ``sigma`` by less than this (4e-15 rad)."""
+
+LINEAR_CELL_SLOTS = 64
+"""Cells of a gain table kept by the linearisation's own interpolation workspace
+(:func:`~sdre_cli.core.controllers.interp_cache` with this many slots, 0.6 MB): the cells at and
+beside the equilibrium and the chord steps', which move with the signs of ``sigma*`` from run to run
+(the paper's case 2 dispersed: 3.7 set-ups a run with 8 slots, 1.3 with 16, 0.1 with 64, at about
+2 us each). Shared with the kernel's workspace (32 slots, the cells of a run's path), the two sets
+of cells evicted each other: 2.2 more set-ups a run than without the linearisation."""
 
 LIN_OK = 0
 LIN_NO_CONVERGENCE = 1
@@ -247,12 +255,16 @@ def _chord_jacobian(plant, law, gains, command):
 
 @_helper_jit
 def _table_gain_slopes(law, ev, x):
-    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes (:func:`interp_cell_slope`), their
-    mean on a breakpoint, 0 outside the box (docs/model.md §M14)."""
+    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes (:func:`interp_cell_slopes`), their
+    mean on a breakpoint, 0 outside the box (docs/model.md §M14). The slopes of the cell that holds
+    ``x`` come from one pass for all six axes (the cell of every axis not on a breakpoint, and one of
+    the two of each axis on one); the other cell of an axis on a breakpoint, along that axis alone."""
     bp, offsets = law.breakpoints, law.axis_offsets
     slopes = np.zeros((6, 18))
-    slope = np.empty(18)
-    scratch = np.empty(18)
+    own = np.empty((6, 18))  # the slopes in the cell that holds x, along every axis
+    other = np.empty((6, 18))
+    rows = np.empty(32 * 18)  # interp_cell_slopes' scratch
+    have_own = False
     for k in range(6):
         b = bp[offsets[k] : offsets[k + 1]]
         xk = x[k]
@@ -271,12 +283,20 @@ def _table_gain_slopes(law, ev, x):
             cells, weight = (first, -1), 1.0
         else:
             cells, weight = (j - 1, j), 0.5
+        own_cell = axis_cell(x, k, bp, offsets)
         for c in cells:
             if c < 0 or c >= b.size - 1:
                 continue
-            interp_cell_slope(x, k, c, bp, offsets, law.grid_gains, slope, scratch, ev[1].interp)
+            if c == own_cell:
+                if not have_own:
+                    interp_cell_slopes(x, -1, 0, bp, offsets, law.grid_gains, own, rows, ev[1].interp)
+                    have_own = True
+                slope = own
+            else:
+                interp_cell_slopes(x, k, c, bp, offsets, law.grid_gains, other, rows, ev[1].interp)
+                slope = other
             for g in range(18):
-                slopes[k, g] += weight * slope[g]
+                slopes[k, g] += weight * slope[k, g]
     return slopes
 
 
@@ -325,17 +345,19 @@ def _gain_slopes_typed(law, ev, x):
 
 
 @_helper_jit
-def _solve3(M, r):
-    """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting); NaN when ``M`` is singular."""
+def _solve3(M, r, out):
+    """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting) into ``out`` (3); False, and
+    ``out`` undefined, when ``M`` is singular."""
     a = M.copy()
-    v = r.copy()
+    v = out
+    v[:] = r
     for c in range(3):
         p = c
         for i in range(c + 1, 3):
             if abs(a[i, c]) > abs(a[p, c]):
                 p = i
         if not a[p, c] != 0.0:
-            return np.full(3, np.nan)
+            return False
         if p != c:
             for j in range(3):
                 a[c, j], a[p, j] = a[p, j], a[c, j]
@@ -345,13 +367,34 @@ def _solve3(M, r):
             for j in range(c, 3):
                 a[i, j] -= f * a[c, j]
             v[i] -= f * v[c]
-    out = np.empty(3)
-    for i in range(2, -1, -1):
+    for i in range(2, -1, -1):  # in place: out[j > i] are final, v[i] is read before it is overwritten
         acc = v[i]
         for j in range(i + 1, 3):
             acc -= a[i, j] * out[j]
         out[i] = acc / a[i, i]
-    return out
+    return True
+
+
+@_helper_jit
+def _all_finite(v):
+    """Whether every entry of the 1-D or 2-D array ``v`` is finite (no temporary array)."""
+    for e in v.flat:
+        if not math.isfinite(e):
+            return False
+    return True
+
+
+@_helper_jit
+def _closed_loop(Ad, Bd, K):
+    """``Ad - Bd K`` (6x6) in loops: a 6x3 by 3x6 product costs less written out than through BLAS."""
+    M = np.empty(Ad.shape)
+    for i in range(Ad.shape[0]):
+        for j in range(Ad.shape[1]):
+            acc = 0.0
+            for k in range(K.shape[0]):
+                acc += Bd[i, k] * K[k, j]
+            M[i, j] = Ad[i, j] - acc
+    return M
 
 
 @njit(cache=True, inline="always")
@@ -360,19 +403,22 @@ def _equilibrium(plant, law, ev, x, tau, command, gains):
     ``tau``, ``command`` (N m) and ``gains`` hold the law at the final ``x`` (its last evaluation).
     Returns ``(status, steps)``."""
     f = np.empty(6)
+    residual = np.empty(3)
+    delta = np.empty(3)
     jac = np.empty((3, 3))
     steps = 0
     while True:  # one site of the law (each inlined copy costs the first compile)
         _law_at(law, ev, x, tau, command, gains)
         _plant_at(plant, x, (tau[0], tau[1], tau[2]), f)
-        if not np.all(np.isfinite(f)):
+        if not _all_finite(f):
             return LIN_NONFINITE, steps
         if steps == 0:
-            if np.all(f[3:] == 0.0):  # the origin is x* (a nominal run without disturbance)
+            if f[3] == 0.0 and f[4] == 0.0 and f[5] == 0.0:  # the origin is x* (nominal, no disturbance)
                 return LIN_OK, steps
             jac = _chord_jacobian(plant, law, gains, command)
-        delta = _solve3(jac, -f[3:])
-        if not np.all(np.isfinite(delta)):
+        for i in range(3):
+            residual[i] = -f[3 + i]
+        if not _solve3(jac, residual, delta) or not _all_finite(delta):
             return LIN_SINGULAR, steps
         if np.max(np.abs(delta)) <= NEWTON_TOL:
             return LIN_OK, steps
@@ -424,12 +470,13 @@ def linearise_loop(plant, law, interp, out):
         the linearisation is of its continuous law (:func:`continuous_law`).
     interp : InterpWork
         The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
-    out : ndarray, shape (LINEAR_OUT_SIZE,)
-        Receives, in the order of :data:`LINEAR_OUT_FIELDS`: ``x_eq`` (6: ``[sigma*, omega_e*]``,
-        -, rad/s), ``tau_eq`` (3: the applied torque there, N m), ``A``, ``B``, ``K`` ((6, 6),
-        (6, 3), (3, 6): ``dF/dx``, ``dF/dtau`` and ``-dc/dx`` at ``x*``), ``Ad``, ``Bd`` (the plant
-        sampled with the hold, :func:`zero_order_hold`; ``A, B`` when continuous), and the real and
-        imaginary parts of the 6 poles of ``A - B K`` (1/s), or of ``Ad - Bd K`` (``z``) when sampled
+    out : ndarray, shape (LINEAR_OUT_SIZE,) or (0,)
+        Empty: nothing is stored (the runner's call, which wants the figures only). Else receives,
+        in the order of :data:`LINEAR_OUT_FIELDS`: ``x_eq`` (6: ``[sigma*, omega_e*]``, -, rad/s),
+        ``tau_eq`` (3: the applied torque there, N m), ``A``, ``B``, ``K`` ((6, 6), (6, 3), (3, 6):
+        ``dF/dx``, ``dF/dtau`` and ``-dc/dx`` at ``x*``), ``Ad``, ``Bd`` (the plant sampled with the
+        hold, :func:`zero_order_hold`; ``A, B`` when continuous), and the real and imaginary parts of
+        the 6 poles of ``A - B K`` (1/s), or of ``Ad - Bd K`` (``z``) when sampled
         (:func:`real_eigvals`).
 
     Returns
@@ -458,14 +505,15 @@ def linearise_loop(plant, law, interp, out):
     B = np.zeros((6, 3))
     B[3:, :] = plant.I_t_inv
     Ad, Bd = _sampled_plant(law, A, B, period)
-    M = Ad - Bd @ K
+    M = _closed_loop(Ad, Bd, K)
     slowest = damping = np.nan
-    if status != LIN_OK or not np.all(np.isfinite(M)):
+    if status != LIN_OK or not _all_finite(M):
         poles = np.full(6, np.nan + 0j)
     else:
         poles = real_eigvals(M)
         slowest, damping = pole_figures(continuous_poles(poles, period))
-    _store(out, x, tau, A, B, K, Ad, Bd, poles)
+    if out.size:  # an empty buffer: only the figures are wanted (the runner's cl_ columns)
+        _store(out, x, tau, A, B, K, Ad, Bd, poles)
     return status, slowest, damping, steps
 
 
@@ -515,4 +563,5 @@ def warm_linearisation(variant: str = "plain") -> None:
     law = constant_gain_law(np.eye(3), 0.001, 1.0, 1.0, 1.0, np.ones((3, 6)))
     if variant == "full":
         law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
-    linearise_loop(make_plant(np.eye(3), 0.001), law, interp_cache(law), np.empty(LINEAR_OUT_SIZE))
+    plant = make_plant(np.eye(3), 0.001)
+    linearise_loop(plant, law, interp_cache(law, LINEAR_CELL_SLOTS), np.empty(LINEAR_OUT_SIZE))

@@ -55,7 +55,7 @@ from sdre_cli.core.engine import (
 )
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
-from sdre_cli.core.linear_jit import LINEAR_COLUMNS, LINEAR_OUT_SIZE, linearise_loop
+from sdre_cli.core.linear_jit import LINEAR_CELL_SLOTS, LINEAR_COLUMNS, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
@@ -202,6 +202,9 @@ class Controller(Protocol):
 
 _SCRATCH = threading.local()
 
+_NO_MATRICES = np.empty(0)
+"""``linearise_loop``'s buffer when only its figures are wanted (the ``cl_`` columns): it stores nothing."""
+
 
 def _scratch_samples(t: np.ndarray) -> Samples:
     """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the times ``t`` (s) on this thread's
@@ -276,7 +279,8 @@ def simulate_closed_loop(
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
-        _, slowest, damping, _ = linearise_loop(plant, law, interp, np.empty(LINEAR_OUT_SIZE))
+        cells = interp_cache(law, LINEAR_CELL_SLOTS)  # its own: the cells at x*, kept run after run
+        _, slowest, damping, _ = linearise_loop(plant, law, cells, _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
