@@ -413,13 +413,46 @@ def axis_cell(x, k: int, breakpoints: np.ndarray, axis_offsets: np.ndarray) -> i
     return _axis_position(x, k, breakpoints, axis_offsets)[0]
 
 
+# The derivative of a cell's polynomial along one axis j: the polynomial in the other five fractions
+# whose coefficients are the rows that hold axis j (bit 5 - j set), by Horner's scheme over those five
+# axes as _horner_1 to _horner_5 over axes 1 to 5, but with the five axes' fractions ``f`` and row
+# strides ``s`` (elements) given, from the row offset ``o`` of the first such row.
+@njit(cache=True, inline="always")
+def _slope_5(a, o, g, f, s):
+    return fma(f[4], a[o + s[4] + g], a[o + g])
+
+
+@njit(cache=True, inline="always")
+def _slope_4(a, o, g, f, s):
+    return fma(f[3], _slope_5(a, o + s[3], g, f, s), _slope_5(a, o, g, f, s))
+
+
+@njit(cache=True, inline="always")
+def _slope_3(a, o, g, f, s):
+    return fma(f[2], _slope_4(a, o + s[2], g, f, s), _slope_4(a, o, g, f, s))
+
+
+@njit(cache=True, inline="always")
+def _slope_2(a, o, g, f, s):
+    return fma(f[1], _slope_3(a, o + s[1], g, f, s), _slope_3(a, o, g, f, s))
+
+
 @inner_jit
-def _row_values(d: np.ndarray, f, out: np.ndarray) -> None:
-    """The 18 values of the 5-axis polynomial ``d`` (32 coefficient rows, axes 1 to 5 of
-    :func:`cell_coefficients`'s order) at the fractions ``f[1:]`` (a 6-tuple) into ``out``:
-    :func:`interp_gains`'s Horner scheme less its first axis, compiled once, on its own."""
-    for g in range(N_VALUES):
-        out[g] = _horner_1(d, 0, g, f)
+def _axis_slope(a: np.ndarray, j: int, f, width: float, out: np.ndarray) -> None:
+    """``d/df_j`` of the cell polynomial ``a`` (:func:`cell_coefficients`) at the fractions ``f`` (a
+    6-tuple; ``f[j]`` unused) over ``width``, the 18 values into ``out``: compiled once, on its own."""
+    # Axis k is bit 5 - k of a row, its stride 2**(5 - k) rows; the other axes in order.
+    # Unsigned offsets: numba then indexes without its wraparound of negative indices, and the loop
+    # over the values vectorises.
+    m = (0 if j > 0 else 1, 1 if j > 1 else 2, 2 if j > 2 else 3, 3 if j > 3 else 4, 4 if j > 4 else 5)
+    fs = (f[m[0]], f[m[1]], f[m[2]], f[m[3]], f[m[4]])
+    row = np.uint64(N_VALUES)
+    one = np.uint64(1)
+    o = (one << np.uint64(5 - j)) * row
+    s = ((one << np.uint64(5 - m[0])) * row, (one << np.uint64(5 - m[1])) * row, (one << np.uint64(5 - m[2])) * row)
+    s = s + ((one << np.uint64(5 - m[3])) * row, (one << np.uint64(5 - m[4])) * row)
+    for g in range(row):
+        out[g] = fma(fs[0], _slope_2(a, o + s[0], g, fs, s), _slope_2(a, o, g, fs, s)) / width
 
 
 @inner_jit
@@ -431,7 +464,6 @@ def interp_cell_slopes(
     axis_offsets: np.ndarray,
     values: np.ndarray,
     out: np.ndarray,
-    rows: np.ndarray,
     work: InterpWork,
 ) -> None:
     """Slopes (per unit of the state) of the 18 interpolated gains inside one cell, the axes but one at
@@ -441,14 +473,14 @@ def interp_cell_slopes(
     ``k >= 0``: along axis ``k`` in the cell ``c`` of that axis (``0 <= c`` < its breakpoints - 1),
     into ``out[k]``. ``k < 0``: along every axis ``j`` in the cell that holds ``x``, into ``out[j]``
     (0 on an axis where that cell is the degenerate one at the last breakpoint; ``c`` unused).
-    ``out`` is (6, 18); ``rows`` 32 x 18 floats of scratch.
+    ``out`` is (6, 18).
 
     The interpolation is multilinear in the cell's fractions: row ``r`` of the cell's coefficients
     (:func:`cell_coefficients`) multiplies the monomial of the fractions of the axes in ``r``, so the
     derivative along axis ``j`` is the polynomial in the other five fractions whose coefficients are
-    the 32 rows that hold axis ``j`` (gathered into ``rows``, then Horner's scheme), over the cell's
-    width: exact to rounding and from this one cell's coefficients (kept in ``work`` as
-    :func:`interp_gains` keeps them).
+    the 32 rows that hold axis ``j`` (:func:`_axis_slope`, Horner's scheme), over the cell's width:
+    exact to rounding and from this one cell's coefficients (kept in ``work`` as :func:`interp_gains`
+    keeps them), the cell's position found once for all six axes.
     """
     (i0, i1, i2, i3, i4, i5), f, n = _cell_position(x, breakpoints, axis_offsets)
     i = (i0, i1, i2, i3, i4, i5) if k < 0 else _with_axis(k, c, i0, i1, i2, i3, i4, i5)
@@ -459,18 +491,5 @@ def interp_cell_slopes(
         if i[j] >= n[j] - 1:  # the degenerate cell: its rows along j are 0 (cell_coefficients)
             out[j, :] = 0.0
             continue
-        # Axis j is bit b = 5 - j of a row: row q of the 32 (the other axes, in order, as axes 1 to 5)
-        # is the row with bit b set and q's bits from b up moved one higher.
-        b = 5 - j
-        low = (1 << b) - 1
-        for q in range(32):
-            r = ((q & ~low) << 1) | (1 << b) | (q & low)
-            for g in range(N_VALUES):
-                rows[q * N_VALUES + g] = a[r * N_VALUES + g]
-        others = (0.0, f[0] if j > 0 else f[1], f[1] if j > 1 else f[2], f[2] if j > 2 else f[3])
-        others = others + (f[3] if j > 3 else f[4], f[4] if j > 4 else f[5])
-        _row_values(rows, others, out[j])
         lo = axis_offsets[j] + i[j]
-        width = breakpoints[lo + 1] - breakpoints[lo]
-        for g in range(N_VALUES):
-            out[j, g] /= width
+        _axis_slope(a, j, f, breakpoints[lo + 1] - breakpoints[lo], out[j])

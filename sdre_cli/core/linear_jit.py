@@ -263,7 +263,6 @@ def _table_gain_slopes(law, ev, x):
     slopes = np.zeros((6, 18))
     own = np.empty((6, 18))  # the slopes in the cell that holds x, along every axis
     other = np.empty((6, 18))
-    rows = np.empty(32 * 18)  # interp_cell_slopes' scratch
     have_own = False
     for k in range(6):
         b = bp[offsets[k] : offsets[k + 1]]
@@ -289,11 +288,11 @@ def _table_gain_slopes(law, ev, x):
                 continue
             if c == own_cell:
                 if not have_own:
-                    interp_cell_slopes(x, -1, 0, bp, offsets, law.grid_gains, own, rows, ev[1].interp)
+                    interp_cell_slopes(x, -1, 0, bp, offsets, law.grid_gains, own, ev[1].interp)
                     have_own = True
                 slope = own
             else:
-                interp_cell_slopes(x, k, c, bp, offsets, law.grid_gains, other, rows, ev[1].interp)
+                interp_cell_slopes(x, k, c, bp, offsets, law.grid_gains, other, ev[1].interp)
                 slope = other
             for g in range(18):
                 slopes[k, g] += weight * slope[k, g]
