@@ -31,8 +31,8 @@ kernel runs, and the way each one is taken is chosen for its accuracy:
 - ``d ff/dx``: central differences, extrapolated as for ``A`` (quadratic in ``omega_e`` too), of
   :func:`sdre_cli.core.dynamics.torque_law` with a zero gain, the feedforward alone.
 - ``dK/dx_k``: for a gain table, exactly: the multilinear interpolation (§M6) is affine along
-  each axis inside a cell, so its slope is the difference of the cell's polynomial at its two
-  faces over the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slope`). Where ``x*_k``
+  each axis inside a cell, so its slope is the cell polynomial's derivative along that axis over
+  the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slopes`). Where ``x*_k``
   lies on a breakpoint (within :data:`NODE_TOL`; ``omega_e* = 0`` always does, at the paper grid's
   middle node) the interpolant has a kink and no derivative; the linearisation then takes the
   symmetric one, the mean of the two cells' slopes (what a central difference converges to), and 0

@@ -24,12 +24,13 @@ origin's own evaluation, so it costs no evaluation of the law. The loop is then 
 whose origin is exact (a zero residual there), takes no step.
 
 Cost (README, Speed): the runner pays this once per run from Python beside a kernel call about ten
-times as long, so the evaluations of the law are counted (four, typically), the slopes of a table
-use the cell the state is in (:func:`~sdre_cli.core.gain_table.interp_cell_slope`: the faces through
-``interp_gains`` would compute the neighbouring cells' coefficients, about 2 us each), the
-eigenvalues are real ``dgeev`` (:func:`real_eigvals`), and the entry returns scalars with its
-matrices in one buffer (every array returned to Python costs a conversion). The functions allocate
-(numba's reference counting on).
+times as long, so the evaluations of the law are counted (three, typically), the slopes of a table
+use the cell the state is in (:func:`~sdre_cli.core.gain_table.interp_cell_slopes`: the faces through
+``interp_gains`` would compute the neighbouring cells' coefficients, about 2 us each), in a workspace
+of their own (:data:`LINEAR_CELL_SLOTS`), the eigenvalues are compiled (:func:`real_eigvals`: a
+6x6's through LAPACK's ``dgeev`` cost three times as much), and the entry returns scalars, with its
+matrices in one buffer only when asked (every array returned to Python costs a conversion). The
+functions allocate (numba's reference counting on).
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
 its callees linked in, so every function compiled on its own whose call tree reaches the kernel's
@@ -240,15 +241,16 @@ def _chord_jacobian(plant, law, gains, command):
     ``gains`` there (the slope term ``dK/dx_k x`` is 0 at ``x = 0``: at the origin the table's kink
     does not show, ``K(x) x`` having the slope ``K(0)`` on every side). The chord method's fixed
     Jacobian (any close one converges), with no evaluation of the law."""
-    x = np.zeros(6)
-    J = _state_jacobians(plant, law.I_c, law.n, x, CHORD_STEP, np.int64(3), np.int64(0))
-    K = _loop_gain(gains, np.zeros((6, 18)), J[6:, :], x, command, law.torque_limit)
+    J = _state_jacobians(plant, law.I_c, law.n, np.zeros(6), CHORD_STEP, np.int64(3), np.int64(0))
     jac = np.empty((3, 3))
     for i in range(3):
         for k in range(3):
             acc = J[3 + i, k]
             for j in range(3):
-                acc -= plant.I_t_inv[i, j] * K[j, k]
+                # K's column k (:func:`_loop_gain` at x = 0): the gain less the feedforward's
+                # slope, 0 on a saturated axis.
+                K_jk = 0.0 if abs(command[j]) > law.torque_limit[j] else gains[6 * j + k] - J[6 + j, k]
+                acc -= plant.I_t_inv[i, j] * K_jk
             jac[i, k] = acc
     return jac
 
@@ -265,26 +267,23 @@ def _table_gain_slopes(law, ev, x):
     other = np.empty((6, 18))
     have_own = False
     for k in range(6):
-        b = bp[offsets[k] : offsets[k + 1]]
+        lo = offsets[k]
+        size = offsets[k + 1] - lo
         xk = x[k]
-        span = NODE_TOL * (b[-1] - b[0])
-        if xk < b[0] - span or xk > b[-1] + span:
+        span = NODE_TOL * (bp[lo + size - 1] - bp[lo])
+        if xk < bp[lo] - span or xk > bp[lo + size - 1] + span:
             continue  # clamped: K does not move with x_k there
         j = -1
-        for i in range(b.size):
-            if abs(b[i] - xk) <= span:
+        for i in range(size):
+            if abs(bp[lo + i] - xk) <= span:
                 j = i
                 break
-        # The cells whose slope counts: the one holding x_k, or the two beside its breakpoint (a
-        # missing one, at the box's edge, counts as slope 0).
-        if j < 0:
-            first = np.searchsorted(b, xk) - 1  # b[first] < xk < b[first + 1]
-            cells, weight = (first, -1), 1.0
-        else:
-            cells, weight = (j - 1, j), 0.5
         own_cell = axis_cell(x, k, bp, offsets)
+        # The cells whose slope counts: the one holding x_k (b[own_cell] < x_k < b[own_cell + 1]), or
+        # the two beside its breakpoint (a missing one, at the box's edge, counts as slope 0).
+        cells, weight = ((own_cell, -1), 1.0) if j < 0 else ((j - 1, j), 0.5)
         for c in cells:
-            if c < 0 or c >= b.size - 1:
+            if c < 0 or c >= size - 1:
                 continue
             if c == own_cell:
                 if not have_own:
