@@ -287,7 +287,7 @@ def _table_gain_slopes(law, ev, x):
                 continue
             if c == own_cell:
                 if not have_own:
-                    interp_cell_slopes(x, -1, 0, bp, offsets, law.grid_gains, own, ev[1].interp)
+                    interp_cell_slopes(x, np.int64(-1), np.int64(0), bp, offsets, law.grid_gains, own, ev[1].interp)
                     have_own = True
                 slope = own
             else:
@@ -375,8 +375,8 @@ def _solve3(M, r, out):
 
 @_helper_jit
 def _all_finite(v):
-    """Whether every entry of the 1-D or 2-D array ``v`` is finite (no temporary array)."""
-    for e in v.flat:
+    """Whether every entry of the 1-D array ``v`` is finite (no temporary array)."""
+    for e in v:
         if not math.isfinite(e):
             return False
     return True
@@ -505,7 +505,7 @@ def linearise_loop(plant, law, interp, out):
     Ad, Bd = _sampled_plant(law, A, B, period)
     M = _closed_loop(Ad, Bd, K)
     slowest = damping = np.nan
-    if status != LIN_OK or not _all_finite(M):
+    if status != LIN_OK or not _all_finite(M.ravel()):
         poles = np.full(6, np.nan + 0j)
     else:
         poles = real_eigvals(M)

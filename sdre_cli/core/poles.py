@@ -39,12 +39,16 @@ _eig_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, erro
 default would raise ``ZeroDivisionError`` out of the linearisation: such a division, met by a non-finite
 matrix, ends as NaN eigenvalues)."""
 
+_eig_step = njit(inline="always")
+"""The steps of :func:`real_eigvals`, each called once: inlined into it (one compile, about 2 s of
+CPU less than four functions compiled on their own), its error model theirs."""
+
 HQR_MAX_ITER = 30
 """Most QR iterations per eigenvalue (or pair) of :func:`real_eigvals` (EISPACK's limit; a 6x6 closed
 loop takes 2 to 4); then it reports no convergence (NaN eigenvalues)."""
 
 
-@_eig_jit
+@_eig_step
 def _balance(a):
     """``a`` (n x n) scaled in place by a diagonal similarity of powers of 2 (exact: no rounding) until
     each row's and column's off-diagonal 1-norms are within a factor 2 of each other (Parlett and
@@ -78,7 +82,7 @@ def _balance(a):
                     a[j, i] *= f
 
 
-@_eig_jit
+@_eig_step
 def _hessenberg(a):
     """``a`` (n x n) reduced in place to upper Hessenberg form by Householder similarity transforms
     (LAPACK ``dgehd2``'s method; the reflectors are not kept: only the eigenvalues are wanted)."""
@@ -121,7 +125,7 @@ def _hessenberg(a):
             a[i, k] = 0.0
 
 
-@_eig_jit
+@_eig_step
 def _hessenberg_qr(a, wr, wi):
     """Eigenvalues ``wr + i wi`` of the upper Hessenberg ``a`` (overwritten): Francis's double-shift
     QR with EISPACK's deflation test and exceptional shifts (``hqr``, as in Press et al., Numerical
