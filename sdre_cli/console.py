@@ -8,7 +8,6 @@ and the text tables of results.
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import os
 import sys
@@ -191,29 +190,15 @@ STUDY_DIR_DEFAULT = "results/<study name>"
 """How ``--help`` shows a default computed from the config (typer puts it in ``[default: ...]``)."""
 
 
-def preload(module: str) -> threading.Thread:
-    """Start importing ``module`` on a thread of its own, for a command to overlap an import it needs
-    later with work that leaves a core free (the runs of a study on threads, which hold the GIL a
-    quarter of the time); the later ``import`` waits for it. An import that fails there is done, and
-    fails, again where the module is used."""
-
-    def run() -> None:
-        import importlib
-
-        with contextlib.suppress(Exception):
-            importlib.import_module(module)
-
-    thread = threading.Thread(target=run, name=f"sdre-import-{module}", daemon=True)
-    thread.start()
-    return thread
-
-
 def then_preload(first: Callable[[], object], module: str) -> None:
-    """``first()``, then :func:`preload` of ``module``: a study's warm-up on its threads, after which
-    the module (pandas, for the runs table and the summary) loads while the runs compute, not while
-    the kernel loads (both hold the GIL) and the runs wait."""
+    """``first()``, then :func:`~sdre_cli.study.thread_pool.import_in_background` of ``module``: a
+    study's warm-up on its threads, after which the module (pandas, for the runs table and the
+    summary) loads while the runs compute, not while the kernel loads (both hold the GIL) and the
+    runs wait."""
+    from sdre_cli.study.thread_pool import import_in_background
+
     first()
-    preload(module)
+    import_in_background(module)
 
 
 def say(msg: str) -> None:

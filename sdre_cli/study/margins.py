@@ -27,7 +27,6 @@ computes margins, never imports it (the start-up of the first-five-minutes issue
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
 from collections.abc import Mapping
@@ -119,21 +118,16 @@ def frequency_grid(lin: Linearisation, points: int = GRID_POINTS) -> np.ndarray:
 
 
 def import_in_background() -> threading.Thread:
-    """Start importing python-control (about 0.6 s of CPU) on a daemon thread, and return it.
+    """Start importing python-control (about 0.6 s of CPU) on a daemon thread, and return it
+    (:func:`sdre_cli.study.thread_pool.import_in_background`).
 
     For a command that computes margins after a stretch of waiting on its workers (``sdre
-    worstcase``): the import then runs while the workers search instead of after them. Start it
-    once the command's own imports are done (two threads importing modules that import each
-    other can deadlock). A failed import is left for :func:`loop_transfer` to raise.
+    worstcase``): the import then runs while the workers search instead of after them. A failed
+    import is left for :func:`loop_transfer` to raise.
     """
+    from sdre_cli.study.thread_pool import import_in_background as start
 
-    def load() -> None:
-        with contextlib.suppress(Exception):
-            import control  # noqa: F401  (cached in sys.modules for loop_transfer)
-
-    thread = threading.Thread(target=load, name="sdre-import-control", daemon=True)
-    thread.start()
-    return thread
+    return start("control")
 
 
 def loop_transfer(lin: Linearisation):

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from typing import Any
@@ -105,3 +107,19 @@ class ThreadExecutor:
     @contextlib.contextmanager
     def session(self, fn: Callable[[Any], Any]) -> Iterator[Callable[[Iterable[Any]], Iterator[Any]]]:
         yield functools.partial(self.map_unordered, fn)
+
+
+def import_in_background(module: str) -> threading.Thread:
+    """Start importing ``module`` on a daemon thread of its own, and return it: for a command to overlap
+    an import it needs later with work that leaves a core free (the runs of a study on threads, the
+    workers of a search). Start it once the command's own imports are done (two threads each part-way
+    through importing modules that import each other can deadlock). The later ``import`` waits for it;
+    an import that fails here is done, and fails, again where the module is used."""
+
+    def load() -> None:
+        with contextlib.suppress(Exception):
+            importlib.import_module(module)
+
+    thread = threading.Thread(target=load, name=f"sdre-import-{module}", daemon=True)
+    thread.start()
+    return thread
