@@ -7,6 +7,7 @@ Bad input (a :class:`~sdre_cli.errors.SdreError`) prints one line,
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import functools
 import os
 import sys
@@ -362,10 +363,11 @@ def worstcase(
         2000, "--budget", metavar="N", help="Most closed-loop runs of one search (differential evolution and polish)."
     ),
     jobs: Optional[int] = typer.Option(None, "--jobs", metavar="N", show_default="all usable cores", help="Workers."),
-    backend: str = typer.Option(
-        "loky",
+    backend: Optional[str] = typer.Option(
+        None,
         "--backend",
         metavar="serial|threads|loky|dask",
+        show_default="loky, or threads for a search of a few seconds",
         help="Where the runs go: this process, its threads, local processes, Dask.",
     ),
     scheduler: Optional[str] = typer.Option(
@@ -385,12 +387,14 @@ def worstcase(
     """Search each level's uncertainty set for the spacecraft that maximises METRIC; write DIR/worstcase.parquet."""
     from sdre_cli.study.config import load_config
     from sdre_cli.study.executors import check_backend, make_executor
-    from sdre_cli.study.kernel import kernel_variants
+    from sdre_cli.study.kernel import kernel_variants, load_in_background
     from sdre_cli.study.montecarlo import warm_up
-    from sdre_cli.study.resources import capped_jobs
+    from sdre_cli.study.resources import address_space_limit, capped_jobs
+    from sdre_cli.study.thread_pool import threads_instead
     from sdre_cli.study.worstcase import MIN_BUDGET, check_metric
 
     t0 = time.perf_counter()
+    chosen, backend = backend, backend or "loky"
     check_backend(backend)
     check_metric(metric)
     if isinstance(budget, bool) or budget < MIN_BUDGET:
@@ -398,7 +402,13 @@ def worstcase(
     n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     cfg = load_config(config)
     from sdre_cli.pipeline import open_study
-    from sdre_cli.pipeline_worstcase import check_worstcase_target, run_worstcase, stored_levels, worstcase_scenarios
+    from sdre_cli.pipeline_worstcase import (
+        check_worstcase_target,
+        margins_executor,
+        run_worstcase,
+        stored_levels,
+        worstcase_scenarios,
+    )
 
     scenarios = worstcase_scenarios(cfg, case, controller, level)
     out_dir = out if out is not None else Path("results") / cfg.name / "worstcase"
@@ -407,10 +417,21 @@ def worstcase(
         opened = open_study(study)
         runs, study_levels = opened.runs, stored_levels(opened.meta)
     check_worstcase_target(out_dir)
-    _check_resources(cfg, None, n_jobs, "simulate")
-    warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
+    estimate = _check_resources(cfg, None, n_jobs, "simulate")
+    searched = dataclasses.replace(estimate, n_runs=budget * len(scenarios), kept_runs=0)  # metrics-only runs
+    one_job = one_job_s(searched, [s.kind for _, s in cfg.scenario_pairs()])
+    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, address_space_limit())
+    backend = "threads" if in_process is not None else backend
+    margins = margins_executor(cfg, backend, n_jobs)  # it forks: before this process starts any thread
+    if backend in ("threads", "serial"):  # the runs use this process's kernel: it loads while the tables do
+        load_in_background(kernel_variants(cfg))
+    # The workers load what the runs need. On threads, nothing loads beside the runs (an import would
+    # take the GIL from them): pandas and python-control wait until the search is done.
+    warm = functools.partial(warm_up, kernel_variants(cfg))
     executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler)
     _say(f"{len(scenarios)} search(es) of {metric}, at most {budget:,} runs each")
+    if in_process is not None:
+        _say(in_process)
     if warning:
         _say(f"warning: {warning}")
     if scheduler is None:
@@ -429,6 +450,7 @@ def worstcase(
             reuse_from=study,
             say=_say,
             progress=progress.advance,
+            margins=margins,
         )
     levels = {lv.name: lv for lv in cfg.montecarlo.levels}
     print(worstcase_text(found, runs, cfg.requirements, {k: v == levels.get(k) for k, v in study_levels.items()}))

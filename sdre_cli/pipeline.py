@@ -17,7 +17,7 @@ For a notebook (the README has this example; a test runs it)::
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -106,16 +106,21 @@ which are solved again, so it is removed."""
 
 
 def obtain_tables(
-    cfg: StudyConfig, reuse_from: Path | None, into: Path, say: Callable[[str], None] = _quiet
+    cfg: StudyConfig,
+    reuse_from: Path | None,
+    into: Path,
+    say: Callable[[str], None] = _quiet,
+    solve: Collection[TableKey] | None = None,
 ) -> dict[TableKey, GainTable]:
-    """:func:`study_tables`, written under ``into/tables`` once every one is solved.
+    """:func:`study_tables` (``solve``: the pairs whose tables may be solved; None: every one),
+    written under ``into/tables`` once every one is solved.
 
     Raises
     ------
     RiccatiError
         When a table cannot be solved (nothing is written).
     """
-    tables, reused = study_tables(cfg, reuse_from, say)
+    tables, reused = study_tables(cfg, reuse_from, say, solve)
     (Path(into) / "tables").mkdir(exist_ok=True)
     for case, spec in cfg.scenario_pairs():
         key = (case.name, spec.name)

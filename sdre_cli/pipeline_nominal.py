@@ -7,7 +7,7 @@ read: a warm ``simulate`` takes about 1 s, of which they were 0.1 s.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 
 from sdre_cli.core.gain_table import GainTable
@@ -28,11 +28,18 @@ TableKey = tuple[str, str]
 
 
 def study_tables(
-    cfg: StudyConfig, reuse_from: Path | None, say: Callable[[str], None] = _quiet
+    cfg: StudyConfig,
+    reuse_from: Path | None,
+    say: Callable[[str], None] = _quiet,
+    solve: Collection[TableKey] | None = None,
 ) -> tuple[dict[TableKey, GainTable], dict[TableKey, bool]]:
     """The gain table of every (case, table controller) of the study, read from ``reuse_from/tables``
     when a stored one matches ``cfg`` (same inertia, weights, grid and solver), else solved; and
     which of them were reused. Writes nothing.
+
+    ``solve``: the (case, controller) pairs whose table is solved when none is stored (a worst-case
+    search of one case needs only its own); the others are only reused, and left out when no stored
+    one matches. None: every pair.
 
     This is the one place where tables are reused: ``build-table``, ``simulate`` and ``montecarlo``
     all come here.
@@ -51,6 +58,8 @@ def study_tables(
 
         stored = {(case.name, spec.name): load_matching_table(reuse_from, cfg, case, spec) for case, spec in pairs}
     # The tables to solve, side by side on threads where they are small (build_case_tables).
+    if solve is not None:
+        pairs = [(c, s) for c, s in pairs if (c.name, s.name) in solve or stored[(c.name, s.name)] is not None]
     built = build_case_tables(cfg, [(c, s) for c, s in pairs if stored[(c.name, s.name)] is None], table_cores())
     tables, reused = {}, {}
     for case, spec in pairs:
@@ -68,11 +77,14 @@ def study_tables(
     return tables, reused
 
 
-def study_controllers(cfg: StudyConfig, tables: dict[TableKey, GainTable]) -> dict[TableKey, Controller]:
-    """The controller of every (case, controller) of the study, keyed like the tables."""
+def study_controllers(
+    cfg: StudyConfig, tables: dict[TableKey, GainTable], only: Collection[TableKey] | None = None
+) -> dict[TableKey, Controller]:
+    """The controller of every (case, controller) of the study (or of those in ``only``), keyed like the tables."""
     return {
         (case.name, spec.name): make_controller(spec.kind, tables.get((case.name, spec.name)), cfg.inertia, case)
         for case, spec in cfg.scenario_pairs()
+        if only is None or (case.name, spec.name) in only
     }
 
 

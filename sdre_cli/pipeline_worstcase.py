@@ -5,6 +5,7 @@ is :func:`sdre_cli.pipeline.rerun_run`, the one rerun path."""
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,7 +26,7 @@ from sdre_cli.storage.results import study_provenance
 from sdre_cli.storage.tables import content_hash
 from sdre_cli.storage.worstcase import WORSTCASE_FILE, WORSTCASE_KIND, read_worstcase
 from sdre_cli.study.config import Level, StudyConfig, parse_config, short_repr
-from sdre_cli.study.executors import Executor
+from sdre_cli.study.executors import Executor, SerialExecutor, map_ordered, usable_cores
 from sdre_cli.study.montecarlo import make_context
 
 if TYPE_CHECKING:
@@ -87,6 +88,17 @@ def check_worstcase_target(out_dir: Path) -> None:
     check_creatable(Path(out_dir))
 
 
+def _previous(cfg: StudyConfig, out_dir: Path, say: Callable[[str], None]) -> tuple[pd.DataFrame | None, dict]:
+    """The worst cases stored in ``out_dir`` and their provenance, when they are of ``cfg`` (they may
+    be kept beside the new ones); else ``(None, {})``, saying so when some are replaced."""
+    if (out_dir / WORSTCASE_FILE).is_file():
+        old, meta = read_worstcase(out_dir)
+        if meta.get("config_hash") == cfg.config_hash:
+            return old, meta
+        say(f"{out_dir}: its worst cases are of another config: replaced")
+    return None, {}
+
+
 def run_worstcase(
     cfg: StudyConfig,
     out_dir: Path,
@@ -97,26 +109,26 @@ def run_worstcase(
     reuse_from: Path | None = None,
     say: Callable[[str], None] = _quiet,
     progress: Callable[[int], None] | None = None,
+    margins: Executor | None = None,
 ) -> pd.DataFrame:
     """Search every scenario's set for its worst case of ``metric`` and commit ``out_dir/worstcase.parquet``
     with the gain tables (:mod:`sdre_cli.study.worstcase`, :mod:`sdre_cli.storage.worstcase`).
 
     The study context goes to the workers once per search (every generation's batch carries only
     its points). Each worst case gets its loop's figures, disk margins included
-    (:func:`sdre_cli.study.margins.loop_margins` on its inertia, about 0.3-0.4 s each, in this process).
+    (:func:`sdre_cli.study.margins.loop_margins` on its inertia, about 0.2 s each), on ``margins``
+    (:func:`margins_executor`) or else in this process.
     Rows of a previous result in ``out_dir`` of the same config and tables for other
     (case, controller, level, metric) are kept; a result of another config is replaced. Returns the
-    new rows. ``executor`` is closed when the searches end.
+    new rows. ``executor`` and ``margins`` are closed when the searches end.
 
     Raises
     ------
     StorageError
         When ``out_dir`` is not new or sdre's own worst-case directory, is in use, or cannot be written.
     """
-    import pandas as pd
-
     from sdre_cli.storage.worstcase import KEY, WORSTCASE_COLUMNS, write_worstcase
-    from sdre_cli.study.margins import import_in_background, linear_columns, loop_margins, row_inertia
+    from sdre_cli.study.margins import import_in_background, loop_columns, row_inertia
     from sdre_cli.study.worstcase import check_metric, search
 
     check_metric(metric)
@@ -125,16 +137,20 @@ def run_worstcase(
         with claimed(out_dir, (WORSTCASE_KIND,), "worst-case result"), storage_errors(out_dir):
             staging = staging_dir(out_dir)
             try:
-                tables = obtain_tables(cfg, reuse_from if reuse_from is not None else out_dir, staging, say)
+                old, meta = _previous(cfg, out_dir, say)
+                # Only the tables of the pairs searched, and of the worst cases kept, are needed.
+                pairs = {(c, x) for c, x, _ in scenarios}
+                pairs |= set(zip(old["case"], old["controller"])) if old is not None else set()
+                tables = obtain_tables(cfg, reuse_from if reuse_from is not None else out_dir, staging, say, pairs)
                 table_hashes = {f"{c}--{x}": content_hash(t) for (c, x), t in tables.items()}
-                context = make_context(cfg, study_controllers(cfg, tables))
+                context = make_context(cfg, study_controllers(cfg, tables, {(c, x) for c, x, _ in scenarios}))
                 rows = []
                 importing: list = []
 
                 def advance(n: int) -> None:
                     # After the first batch (the search's own imports are done), python-control
-                    # loads for the margins while the workers search.
-                    if not importing:
+                    # loads for the margins here while the workers search.
+                    if not importing and margins is None and not executor.in_process:
                         importing.append(import_in_background())
                     if progress is not None:
                         progress(n)
@@ -145,22 +161,24 @@ def run_worstcase(
                             context, case, controller, level, metric, cfg.requirements, budget, executor, advance
                         )
                         rows.append({**found.row, "metric": metric, "value": found.value, "runs_used": found.runs_used})
+                import pandas as pd
+
                 say(f"disk margins of {len(rows)} worst case(s)")
-                for row in rows:
-                    ctrl = context.controllers[(row["case"], row["controller"])]
-                    row.update(linear_columns(loop_margins(ctrl, context.scenario, row_inertia(row))))
+                ctrl = context.controllers
+                loops = [(ctrl[(r["case"], r["controller"])], context.scenario, row_inertia(r)) for r in rows]
+                for row, columns in zip(rows, map_ordered(margins or SerialExecutor(), loop_columns, loops)):
+                    row.update(columns)
                 new = pd.DataFrame(rows, columns=list(WORSTCASE_COLUMNS))
                 table = new
-                if (out_dir / WORSTCASE_FILE).is_file():
-                    old, meta = read_worstcase(out_dir)
-                    if meta.get("config_hash") == cfg.config_hash and meta.get("table_hashes") == table_hashes:
-                        keys = set(new[list(KEY)].itertuples(index=False, name=None))
-                        kept = old[[k not in keys for k in old[list(KEY)].itertuples(index=False, name=None)]]
-                        table = pd.concat([kept, new], ignore_index=True) if len(kept) else new
-                        if len(kept):
-                            say(f"kept {len(kept)} worst case(s) of other searches stored in {out_dir}")
-                    else:
-                        say(f"{out_dir}: its worst cases are of another config or tables: replaced")
+                stored = meta.get("table_hashes") or {}
+                if old is not None and any(stored.get(k, h) != h for k, h in table_hashes.items()):
+                    say(f"{out_dir}: its worst cases are of other gain tables: replaced")
+                elif old is not None:
+                    keys = set(new[list(KEY)].itertuples(index=False, name=None))
+                    kept = old[[k not in keys for k in old[list(KEY)].itertuples(index=False, name=None)]]
+                    table = pd.concat([kept, new], ignore_index=True) if len(kept) else new
+                    if len(kept):
+                        say(f"kept {len(kept)} worst case(s) of other searches stored in {out_dir}")
                 meta = study_provenance(
                     cfg, table_hashes, WORSTCASE_KIND, document=cfg.document, overrides={}, budget=budget
                 )
@@ -178,4 +196,29 @@ def run_worstcase(
                 remove(staging)
     finally:
         executor.close()
+        if margins is not None:
+            margins.close()
     return new
+
+
+def margins_executor(cfg: StudyConfig, backend: str, jobs: int) -> Executor | None:
+    """Where ``sdre worstcase`` computes its worst cases' margins: a worker forked from this process
+    (:class:`~sdre_cli.study.fork_pool.ForkedExecutor`) when the search's runs take every core on
+    this process's threads (``backend`` threads and ``jobs`` at least the cores, two or more), warmed
+    with python-control and ``cfg``'s linearisation; else
+    None, this process. Call it before this process starts any thread (it forks).
+
+    python-control's import (about 0.8 s of CPU) is most of the margins' cost. Beside worker
+    processes it loads on a thread of this process while they search. Beside runs on this process's
+    threads it cannot: it takes the GIL from them (a generation of 90 runs took 5x as long), and
+    after them it adds its whole time. Forked first, it loads on the core that this process leaves
+    idle while it solves the tables and imports scipy's optimiser."""
+    cores = usable_cores()
+    if backend != "threads" or jobs < cores or cores < 2:
+        return None
+    from sdre_cli.study.fork_pool import ForkedExecutor
+    from sdre_cli.study.kernel import LINEAR_PREFIX, kernel_variants
+    from sdre_cli.study.margins import warm_margins
+
+    linear = tuple(dict.fromkeys(LINEAR_PREFIX + v.removeprefix(LINEAR_PREFIX) for v in kernel_variants(cfg)))
+    return ForkedExecutor(functools.partial(warm_margins, linear))

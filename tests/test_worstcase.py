@@ -417,3 +417,28 @@ def test_an_older_worst_case_file_reads_with_nan_margins(stored, tmp_path):
     assert list(rows.columns) == list(WORSTCASE_COLUMNS)
     assert rows["disk_margin"].isna().all() and rows["cl_min_damping"].isna().all()
     assert rows["disk_phase_margin_deg"].notna().all()
+
+
+def test_a_search_solves_only_its_own_tables_and_keeps_the_others_worst_cases(tmp_path):
+    """Searching case3 solves case3's table alone (the search's cost is its own case's); a later search
+    of case2 in the same directory keeps case3's worst case with its table, which still reruns it."""
+    d = _doc()
+    d["cases"] = [c for c in small_config(runs=4, step=5.0, horizon=150.0)["cases"] if c["name"] in ("case2", "case3")]
+    cfg = parse_config(d, "wc2.yaml")
+    out = tmp_path / "worst"
+    run_worstcase(cfg, out, "cost_J", worstcase_scenarios(cfg, "case3", CONTROLLER, LEVEL), BUDGET, SerialExecutor())
+    assert sorted(p.name for p in (out / "tables").iterdir()) == ["case3--sdre-table.parquet"]
+    first, meta = read_worstcase(out)
+    assert list(meta["table_hashes"]) == ["case3--sdre-table"]
+    said: list[str] = []
+    second = worstcase_scenarios(cfg, "case2", CONTROLLER, LEVEL)
+    run_worstcase(cfg, out, "cost_J", second, BUDGET, SerialExecutor(), say=said.append)
+    rows, meta = read_worstcase(out)
+    assert sorted(rows["case"]) == ["case2", "case3"]
+    assert sorted(meta["table_hashes"]) == ["case2--sdre-table", "case3--sdre-table"]
+    assert "case3/sdre-table: gain table reused from" in " ".join(said)  # not solved again
+    # The kept row is the first search's, and reruns from the stored table to its stored metrics.
+    kept = rows[rows["case"] == "case3"].iloc[0]
+    assert kept["cost_J"] == first["cost_J"].iloc[0]
+    row, _ = rerun_run(out, "case3", LEVEL, None, CONTROLLER, None, metric="cost_J")
+    assert row["cost_J"] == kept["cost_J"] and row["final_angle_deg"] == kept["final_angle_deg"]

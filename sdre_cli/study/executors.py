@@ -85,10 +85,14 @@ class Executor(Protocol):
         Whether its tasks run on this machine, so that a task may write its own files into the
         caller's staging directory (serial, loky) instead of sending its arrays back (Dask, whose
         workers may be elsewhere).
+    in_process : bool
+        Whether its tasks run in this process (serial, threads): then this process's own Python
+        work (an import, say) takes the GIL from the runs, so it waits until they are done.
     """
 
     jobs: int
     shares_files: bool
+    in_process: bool
 
     def __enter__(self) -> Executor: ...
 
@@ -122,6 +126,7 @@ class SerialExecutor:
 
     jobs = 1
     shares_files = True
+    in_process = True
 
     def __enter__(self) -> SerialExecutor:
         return self
@@ -253,6 +258,7 @@ class DaskExecutor:
     """
 
     shares_files = False  # a worker may sit on another machine: its results come back here
+    in_process = False
 
     def __init__(
         self,

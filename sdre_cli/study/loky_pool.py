@@ -106,6 +106,7 @@ class LokyExecutor:
     ahead = 2
 
     shares_files = True  # its workers run on this machine
+    in_process = False
 
     def __init__(self, jobs: int, warm_up: Callable[[], Any] | None = None):
         from joblib.externals.loky import ProcessPoolExecutor

@@ -222,6 +222,25 @@ def loop_margins(controller: Controller, scenario: Scenario, true_inertia: np.nd
     return LoopMargins(slowest, damping, dm, dgm, dpm, w, lin.equilibrium_angle_deg())
 
 
+def warm_margins(linear_variants: tuple[str, ...] = ()) -> None:
+    """The warm-up of a worker that computes margins (:func:`loop_columns`): python-control imported
+    (about 0.8 s of CPU, more than a worst case's margins take), and the linearisation's compiled
+    ``linear_variants`` (:data:`~sdre_cli.study.kernel.LINEAR_PREFIX`) loaded when this machine's
+    cache holds them (else the first margins compile them, as they would anywhere)."""
+    import control  # noqa: F401
+
+    from sdre_cli.study.kernel import ensure_kernel, kernel_is_cached
+
+    if linear_variants and kernel_is_cached(linear_variants):
+        ensure_kernel(linear_variants)
+
+
+def loop_columns(item: tuple[Controller, Scenario, np.ndarray]) -> dict[str, float]:
+    """:func:`linear_columns` of :func:`loop_margins` of ``(controller, scenario, true_inertia)``: one
+    worst case's loop figures, as one task of an executor."""
+    return linear_columns(loop_margins(*item))
+
+
 def row_inertia(row: Mapping[str, Any]) -> np.ndarray:
     """The true inertia (kg m^2) a stored run flew, from its entries ``Ixx Iyy Izz Ixy Ixz Iyz``."""
     inertia = np.empty((3, 3))

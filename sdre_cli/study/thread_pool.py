@@ -66,6 +66,7 @@ class ThreadExecutor:
     """
 
     shares_files = True  # its tasks run in this process
+    in_process = True
 
     def __init__(self, jobs: int, warm_up: Callable[[], Any] | None = None):
         self.jobs = jobs

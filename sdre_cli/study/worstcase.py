@@ -48,9 +48,9 @@ from __future__ import annotations
 import functools
 import math
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -105,7 +105,12 @@ def check_metric(metric: str) -> str:
     return metric
 
 
-def requirement_margin(runs: pd.DataFrame, req: Requirements) -> np.ndarray:
+Columns = Union["pd.DataFrame", Mapping[str, Sequence]]
+"""Runs as columns: a frame of ``runs.parquet`` rows, or a mapping of column name to values (a
+search's, which needs no pandas while its runs compute)."""
+
+
+def requirement_margin(runs: Columns, req: Requirements) -> np.ndarray:
     """The largest requirement violation of each run, normalised by its limit (1; ``+inf`` for a
     run that failed or never settles; above 0: the run misses a requirement)."""
     checks = [(runs["max_torque_Nm"], req.torque_limit_Nm), (runs["settling_time_s"], req.settling_time_max_s)]
@@ -113,16 +118,16 @@ def requirement_margin(runs: pd.DataFrame, req: Requirements) -> np.ndarray:
         checks.append((runs["final_angle_deg"], req.final_angle_max_deg))
     margins = np.column_stack([(np.asarray(v, dtype=float) - limit) / limit for v, limit in checks])
     worst = np.max(np.nan_to_num(margins, nan=np.inf), axis=1)
-    return np.where(runs["status"].to_numpy() == "ok", worst, np.inf)
+    return np.where(np.asarray(runs["status"]) == "ok", worst, np.inf)
 
 
-def metric_values(runs: pd.DataFrame, metric: str, req: Requirements) -> np.ndarray:
+def metric_values(runs: Columns, metric: str, req: Requirements) -> np.ndarray:
     """The value of each run of ``runs`` (rows of ``runs.parquet``) for ``metric`` (module
     docstring): failed runs and NaN count as ``+inf``."""
     if metric == "requirement_margin":
         return requirement_margin(runs, req)
-    values = np.nan_to_num(runs[metric].to_numpy(dtype=float), nan=np.inf)
-    return np.where(runs["status"].to_numpy() == "ok", values, np.inf)
+    values = np.nan_to_num(np.asarray(runs[metric], dtype=float), nan=np.inf)
+    return np.where(np.asarray(runs["status"]) == "ok", values, np.inf)
 
 
 def monte_carlo_max(
@@ -272,10 +277,6 @@ def search(
     progress : callable, optional
         ``progress(n)`` after each batch of ``n`` points.
     """
-    import pandas as pd
-
-    from sdre_cli.study.summary import requirement_flags
-
     check_metric(metric)
     lv = context.levels[level]
     space = SearchSpace.of(lv)
@@ -302,10 +303,9 @@ def search(
         spent["runs"] += len(rows)
         values = np.array([])
         if rows:
-            # Only the columns a value reads: a frame of all of them costs a generation of 90 runs 7 ms.
             read = ("status", "max_torque_Nm", "settling_time_s", "final_angle_deg", metric)
-            frame = pd.DataFrame({c: [r[c] for r in rows] for c in dict.fromkeys(read) if c in rows[0]})
-            values = metric_values(frame, metric, requirements)
+            columns = {c: [r[c] for r in rows] for c in dict.fromkeys(read) if c in rows[0]}
+            values = metric_values(columns, metric, requirements)
         out = np.full(len(xs), PENALTY)
         it = iter(zip(values, rows))
         for k, ok in enumerate(physical):
@@ -328,6 +328,10 @@ def search(
             _polish(space, evaluate, seen, budget, spent)
     if not seen:
         raise ConfigError(f"montecarlo.levels: level {level!r}: no point of its set tried has a physical inertia")
+    import pandas as pd  # once the runs are done: its import would take the GIL from runs on threads
+
+    from sdre_cli.study.summary import requirement_flags
+
     value, row = max(seen, key=lambda vr: vr[0])  # the first of equal values: evaluation order decides
     row = dict(row)
     row["requirement_margin"] = float(requirement_margin(pd.DataFrame([row]), requirements)[0])
