@@ -213,10 +213,11 @@ def margins_executor(cfg: StudyConfig, backend: str, jobs: int) -> Executor | No
     threads it cannot: it takes the GIL from them (a generation of 90 runs took 5x as long), and
     after them it adds its whole time. Forked first, it loads on the core that this process leaves
     idle while it solves the tables and imports scipy's optimiser."""
+    from sdre_cli.study.fork_pool import ForkedExecutor, can_fork
+
     cores = usable_cores()
-    if backend != "threads" or jobs < cores or cores < 2:
+    if backend != "threads" or jobs < cores or cores < 2 or not can_fork():
         return None
-    from sdre_cli.study.fork_pool import ForkedExecutor
     from sdre_cli.study.kernel import LINEAR_PREFIX, kernel_variants
     from sdre_cli.study.margins import warm_margins
 

@@ -27,6 +27,11 @@ from typing import Any
 from sdre_cli.study.executors import BackendError
 
 
+def can_fork() -> bool:
+    """Whether this platform starts processes by forking (Linux does; Windows cannot)."""
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
 def _serve(conn: Any, parent_end: Any, warm_up: Callable[[], Any] | None) -> None:
     """In the worker: ``warm_up()``, then ``fn(item)`` for each ``(fn, item)`` received, until the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
