@@ -149,8 +149,10 @@ def run_worstcase(
 
                 def advance(n: int) -> None:
                     # After the first batch (the search's own imports are done), python-control
-                    # loads for the margins here while the workers search.
-                    if not importing and margins is None and not executor.in_process:
+                    # loads for the margins here while the workers search; not while runs on this
+                    # process's threads take every core (margins_executor: it takes their GIL).
+                    busy = executor.in_process and executor.jobs >= usable_cores()
+                    if not importing and margins is None and not busy:
                         importing.append(import_in_background())
                     if progress is not None:
                         progress(n)
