@@ -270,7 +270,7 @@ def montecarlo(
     from sdre_cli.study.kernel import kernel_variants, load_in_background
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import address_space_limit, capped_jobs
-    from sdre_cli.study.thread_pool import threads_instead
+    from sdre_cli.study.thread_pool import backend_for
 
     t0 = time.perf_counter()
     chosen, backend = backend, backend or "loky"
@@ -285,10 +285,9 @@ def montecarlo(
     cfg = with_overrides(stored, runs=runs, trajectories=trajectories)
     out_dir = _study_dir(cfg, out)
     estimate = _check_resources(cfg, out_dir, n_jobs, "montecarlo")
-    one_job = one_job_s(estimate, [s.kind for _, s in cfg.scenario_pairs()])
-    limit = address_space_limit()
-    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, limit)
-    if not dry_run and (in_process is not None or backend in ("threads", "serial")):  # runs in this process
+    kinds = [s.kind for _, s in cfg.scenario_pairs()]
+    backend, in_process = backend_for(chosen, scheduler, n_jobs, cfg, one_job_s(estimate, kinds), address_space_limit())
+    if not dry_run and backend in ("threads", "serial"):  # runs in this process
         load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables load
     from sdre_cli.pipeline import check_study_target, run_study
 
@@ -299,7 +298,7 @@ def montecarlo(
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
     plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
     if in_process is not None:
-        backend, plan = "threads", f"{plan}\n{in_process}"
+        plan = f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts
         _say(plan)
         return
@@ -390,7 +389,7 @@ def worstcase(
     from sdre_cli.study.kernel import kernel_variants, load_in_background
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import address_space_limit, capped_jobs
-    from sdre_cli.study.thread_pool import threads_instead
+    from sdre_cli.study.thread_pool import backend_for
     from sdre_cli.study.worstcase import MIN_BUDGET, check_metric
 
     t0 = time.perf_counter()
@@ -419,9 +418,8 @@ def worstcase(
     check_worstcase_target(out_dir)
     estimate = _check_resources(cfg, None, n_jobs, "simulate")
     searched = dataclasses.replace(estimate, n_runs=budget * len(scenarios), kept_runs=0)  # metrics-only runs
-    one_job = one_job_s(searched, [s.kind for _, s in cfg.scenario_pairs()])
-    in_process = None if chosen is not None else threads_instead(scheduler, n_jobs, cfg, one_job, address_space_limit())
-    backend = "threads" if in_process is not None else backend
+    kinds = [s.kind for _, s in cfg.scenario_pairs()]
+    backend, in_process = backend_for(chosen, scheduler, n_jobs, cfg, one_job_s(searched, kinds), address_space_limit())
     margins = margins_executor(cfg, backend, n_jobs)  # it forks: before this process starts any thread
     if backend in ("threads", "serial"):  # the runs use this process's kernel: it loads while the tables do
         load_in_background(kernel_variants(cfg))

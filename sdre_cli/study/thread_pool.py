@@ -53,6 +53,18 @@ def threads_instead(scheduler: str | None, jobs: int, cfg, one_job: float, addre
     )
 
 
+def backend_for(
+    chosen: str | None, scheduler: str | None, jobs: int, cfg, one_job: float, address_limit: int | None
+) -> tuple[str, str | None]:
+    """The backend of a command's runs, estimated at ``one_job`` seconds on one job: ``chosen``
+    (``--backend``), else threads by :func:`threads_instead`, else loky; and the line that says so
+    when it picked threads itself (else None)."""
+    if chosen is not None:
+        return chosen, None
+    note = threads_instead(scheduler, jobs, cfg, one_job, address_limit)
+    return ("threads" if note is not None else "loky"), note
+
+
 class ThreadExecutor:
     """``jobs`` threads of this process.
 
