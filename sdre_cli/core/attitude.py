@@ -82,6 +82,31 @@ def mrp_rotate(sigma, v):
     return (v[0] - a * sv[0] + b * ssv[0], v[1] - a * sv[1] + b * ssv[1], v[2] - a * sv[2] + b * ssv[2])
 
 
+@njit(cache=True, inline="always")
+def mrp_rotate_jacobian(sigma, v, out: np.ndarray) -> None:
+    """``d(R(sigma) v) / d sigma`` (3x3) of :func:`mrp_rotate` for a fixed ``v``, into ``out``.
+
+    With ``p = 1 + s's``, ``a = 4 (1 - s's) / p^2`` and ``b = 8 / p^2`` (so ``da/d(s's) = (4 s's - 12) / p^3``
+    and ``db/d(s's) = -16 / p^3``), ``d(s x v)/ds = -S(v)`` and ``d(s x (s x v))/ds = (s'v) I + s v' - 2 v s'``:
+    ``d(Rv)/ds = 2 (db/d(s's) s x (s x v) - da/d(s's) s x v) s' + a S(v) + b ((s'v) I + s v' - 2 v s')``.
+    The linearisation's plant and feedforward Jacobians (:mod:`sdre_cli.core.linear_jit`) are built on it.
+    """
+    s2 = sigma[0] * sigma[0] + sigma[1] * sigma[1] + sigma[2] * sigma[2]
+    p = 1.0 + s2
+    a = 4.0 * (1.0 - s2) / (p * p)
+    b = 8.0 / (p * p)
+    da = (4.0 * s2 - 12.0) / (p * p * p)
+    db = -16.0 / (p * p * p)
+    sv = cross(sigma, v)
+    ssv = cross(sigma, sv)
+    s_v = sigma[0] * v[0] + sigma[1] * v[1] + sigma[2] * v[2]
+    Sv = ((0.0, -v[2], v[1]), (v[2], 0.0, -v[0]), (-v[1], v[0], 0.0))
+    for i in range(3):
+        for k in range(3):
+            d = (s_v if i == k else 0.0) + sigma[i] * v[k] - 2.0 * v[i] * sigma[k]
+            out[i, k] = 2.0 * sigma[k] * (db * ssv[i] - da * sv[i]) + a * Sv[i][k] + b * d
+
+
 @njit(cache=True)
 def _columns(sigma: np.ndarray, rotate: bool) -> np.ndarray:
     """The 3x3 matrix of the linear map ``v -> R(sigma) v`` (rotate) or ``v -> G(sigma) v``."""

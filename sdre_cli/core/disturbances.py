@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
-from sdre_cli.core.attitude import cross, mrp_rotate
-from sdre_cli.core.dynamics import mat_vec
+from sdre_cli.core.attitude import cross, mrp_rotate, mrp_rotate_jacobian
+from sdre_cli.core.dynamics import gyroscopic_jacobian, mat_vec
 
 NO_DISTURBANCE = 0
 GRAVITY_GRADIENT = 1
@@ -79,3 +80,28 @@ def gravity_gradient_torque(sigma, I_t, n: float):
     c = cross(z_b, mat_vec(I_t, z_b))
     k = 3.0 * n * n
     return (k * c[0], k * c[1], k * c[2])
+
+
+@njit(cache=True, inline="always")
+def disturbance_jacobian(plant, sigma, out: np.ndarray) -> None:
+    """``d tau_dist / d sigma`` (3x3, N m) of :func:`disturbance_torque` at ``sigma``, into ``out``: for the
+    linearisation (:mod:`sdre_cli.core.linear_jit`). Neither model depends on ``omega_e`` or ``t``; NaN
+    for an unknown code, as the torque.
+
+    The gravity gradient's: ``3 n^2 (S(z_b) I_t - S(I_t z_b)) d z_b / d sigma``
+    (:func:`~sdre_cli.core.dynamics.gyroscopic_jacobian`, :func:`~sdre_cli.core.attitude.mrp_rotate_jacobian`).
+    """
+    if plant.disturbance_kind == NO_DISTURBANCE:
+        out[:, :] = 0.0
+    elif plant.disturbance_kind == GRAVITY_GRADIENT:
+        e3 = (0.0, 0.0, 1.0)
+        dz = np.empty((3, 3))
+        mrp_rotate_jacobian(sigma, e3, dz)
+        gyro = np.empty((3, 3))
+        gyroscopic_jacobian(plant.I_t, mrp_rotate(sigma, e3), gyro)
+        k = 3.0 * plant.n * plant.n
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = k * (gyro[i, 0] * dz[0, j] + gyro[i, 1] * dz[1, j] + gyro[i, 2] * dz[2, j])
+    else:
+        out[:, :] = np.nan

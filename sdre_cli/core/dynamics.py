@@ -116,6 +116,18 @@ def feedforward_torque(omega_e, w, I: np.ndarray):
     return (a[0] + b[0] + c[0] - d[0], a[1] + b[1] + c[1] - d[1], a[2] + b[2] + c[2] - d[2])
 
 
+@njit(cache=True, inline="always")
+def gyroscopic_jacobian(I: np.ndarray, u, out: np.ndarray) -> None:
+    """``d(u x I u) / du = S(u) I - S(I u)`` (3x3) into ``out``: the gyroscopic term's Jacobian, of the
+    plant (``I_t``, ``u = omega_ib``) and of the feedforward's ``S(w) I w`` (``I``, ``u = w``)."""
+    Iu = mat_vec(I, u)
+    Su = ((0.0, -u[2], u[1]), (u[2], 0.0, -u[0]), (-u[1], u[0], 0.0))
+    SIu = ((0.0, -Iu[2], Iu[1]), (Iu[2], 0.0, -Iu[0]), (-Iu[1], Iu[0], 0.0))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = Su[i][0] * I[0, j] + Su[i][1] * I[1, j] + Su[i][2] * I[2, j] - SIu[i][j]
+
+
 @njit(cache=True)
 def torque_law(K: np.ndarray, sigma: np.ndarray, omega_e: np.ndarray, I: np.ndarray, n: float) -> np.ndarray:
     """Torque ``tau`` (N m) of the control law for the gain ``K`` (3x6) at ``x = [sigma, omega_e]``.

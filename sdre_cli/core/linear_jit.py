@@ -52,6 +52,7 @@ import numpy as np
 from numba import njit
 from numba.extending import overload
 
+from sdre_cli.core.attitude import mrp_kinematics, mrp_rotate_jacobian
 from sdre_cli.core.controllers import (
     ADVANCE_PROBE,
     GAIN_TABLE,
@@ -62,8 +63,8 @@ from sdre_cli.core.controllers import (
     law_workspace,
     plain_law_type,
 )
-from sdre_cli.core.disturbances import disturbance_torque
-from sdre_cli.core.dynamics import error_dynamics, feedforward_torque, orbit_rate_body
+from sdre_cli.core.disturbances import disturbance_jacobian, disturbance_torque
+from sdre_cli.core.dynamics import error_dynamics, gyroscopic_jacobian, mat_vec, orbit_rate_body
 from sdre_cli.core.engine import Samples, sample_torque_at
 from sdre_cli.core.gain_table import axis_cell, interp_cell_slopes
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
@@ -178,42 +179,67 @@ def _plant_at(plant, x, tau, out):
         out[3 + i] = wd[i]
 
 
-_OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the central differences' points, in steps h
+_OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the online gain's central differences' points, in steps h
 
 
 @_helper_jit
-def _state_jacobians(plant, I_c, n, x, h, n_cols, n_extrapolated):
-    """``d/dx_k`` (9, 6) at ``x`` of the plant at zero torque (rows 0-5, ``A``) and of the feedforward
-    (rows 6-8, N m; the torque law's terms but the gain's, :func:`feedforward_torque` with the
-    controller's inertia ``I_c``), for ``k < n_cols`` (the other columns 0): central differences of
-    step ``h``; for ``k < n_extrapolated`` (the ``sigma`` columns or none) those of ``h`` and ``h/2``
-    extrapolated (Richardson). Called with ``np.int64`` counts: a literal int would compile a
-    specialisation per value. Both functions are quadratic in ``omega_e`` (docs/model.md §M2, §M4), so a central
-    difference is exact there but for rounding, and extrapolating it would buy nothing. Neither
-    function reaches the law, so this is compiled on its own, once (module docstring)."""
+def _state_jacobians(plant, I_c, n, x):
+    """``d/dx`` (9, 6) at ``x = [sigma, 0]`` (``omega_e = 0``, as at every equilibrium) of the plant at
+    zero torque (rows 0-5, ``A``) and of the feedforward (rows 6-8, N m; the torque law's terms but
+    the gain's, :func:`feedforward_torque` with the controller's inertia ``I_c`` and mean motion ``n``),
+    analytic (docs/model.md §M14): with ``w = R(sigma) [0, -n, 0]``, ``W = dw/dsigma``
+    (:func:`mrp_rotate_jacobian`), ``Gam(I, u) = d(u x I u)/du`` (:func:`gyroscopic_jacobian`) and
+    ``T = dtau_dist/dsigma`` (:func:`disturbance_jacobian`),
+
+    - ``d sigma_dot/dsigma = 0``, ``d sigma_dot/domega_e = G(sigma)`` (``sigma_dot = G omega_e``);
+    - ``d omegadot_e/dsigma = I_t^-1 (T - Gam(I_t, w) W)``,
+      ``d omegadot_e/domega_e = -I_t^-1 Gam(I_t, w) - S(w)``;
+    - ``d ff/dsigma = Gam(I_c, w) W`` (the one term without ``omega_e``, ``S(w) I_c w``),
+      ``d ff/domega_e = -S(I_c w) + S(w) I_c + I_c S(w)``.
+
+    Neither function reaches the law, so this is compiled on its own, once (module docstring)."""
     J = np.zeros((9, 6))
-    p = np.empty(6)
-    f = np.empty((4, 9))
-    row = np.empty(6)
-    zero = (0.0, 0.0, 0.0)
-    for k in range(n_cols):
-        richardson = k < n_extrapolated
-        for m in range(4 if richardson else 2):
-            p[:] = x
-            p[k] = x[k] + _OFFSETS[m] * h
-            _plant_at(plant, p, zero, row)
-            ff = feedforward_torque((p[3], p[4], p[5]), orbit_rate_body((p[0], p[1], p[2]), n), I_c)
-            for i in range(6):
-                f[m, i] = row[i]
-            for i in range(3):
-                f[m, 6 + i] = ff[i]
-        for i in range(9):
-            d1 = (f[0, i] - f[1, i]) / (2.0 * h)
-            if richardson:
-                d2 = (f[2, i] - f[3, i]) / h
-                J[i, k] = (4.0 * d2 - d1) / 3.0
-            else:
-                J[i, k] = d1
+    sigma = (x[0], x[1], x[2])
+    W = np.empty((3, 3))
+    gam = np.empty((3, 3))
+    T = np.empty((3, 3))
+    # The plant, with its own mean motion.
+    w = orbit_rate_body(sigma, plant.n)
+    mrp_rotate_jacobian(sigma, (0.0, -plant.n, 0.0), W)
+    gyroscopic_jacobian(plant.I_t, w, gam)
+    disturbance_jacobian(plant, sigma, T)
+    Ti = plant.I_t_inv
+    for j in range(3):
+        g = mrp_kinematics(sigma, (1.0 if j == 0 else 0.0, 1.0 if j == 1 else 0.0, 1.0 if j == 2 else 0.0))
+        for i in range(3):
+            J[i, 3 + j] = g[i]
+    for i in range(3):
+        for j in range(3):
+            P = (
+                T[0, j] - gam[0, 0] * W[0, j] - gam[0, 1] * W[1, j] - gam[0, 2] * W[2, j],
+                T[1, j] - gam[1, 0] * W[0, j] - gam[1, 1] * W[1, j] - gam[1, 2] * W[2, j],
+                T[2, j] - gam[2, 0] * W[0, j] - gam[2, 1] * W[1, j] - gam[2, 2] * W[2, j],
+            )
+            J[3 + i, j] = Ti[i, 0] * P[0] + Ti[i, 1] * P[1] + Ti[i, 2] * P[2]
+            J[3 + i, 3 + j] = -(Ti[i, 0] * gam[0, j] + Ti[i, 1] * gam[1, j] + Ti[i, 2] * gam[2, j])
+    Sw = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
+    for i in range(3):
+        for j in range(3):
+            J[3 + i, 3 + j] -= Sw[i][j]
+    # The feedforward, with the law's.
+    w = orbit_rate_body(sigma, n)
+    mrp_rotate_jacobian(sigma, (0.0, -n, 0.0), W)
+    gyroscopic_jacobian(I_c, w, gam)
+    Iw = mat_vec(I_c, w)
+    Sw = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
+    SIw = ((0.0, -Iw[2], Iw[1]), (Iw[2], 0.0, -Iw[0]), (-Iw[1], Iw[0], 0.0))
+    for i in range(3):
+        for j in range(3):
+            J[6 + i, j] = gam[i, 0] * W[0, j] + gam[i, 1] * W[1, j] + gam[i, 2] * W[2, j]
+            acc = -SIw[i][j]
+            for k in range(3):
+                acc += Sw[i][k] * I_c[k, j] + I_c[i, k] * Sw[k][j]
+            J[6 + i, 3 + j] = acc
     return J
 
 
@@ -241,7 +267,7 @@ def _chord_jacobian(plant, law, gains, command):
     ``gains`` there (the slope term ``dK/dx_k x`` is 0 at ``x = 0``: at the origin the table's kink
     does not show, ``K(x) x`` having the slope ``K(0)`` on every side). The chord method's fixed
     Jacobian (any close one converges), with no evaluation of the law."""
-    J = _state_jacobians(plant, law.I_c, law.n, np.zeros(6), CHORD_STEP, np.int64(3), np.int64(0))
+    J = _state_jacobians(plant, law.I_c, law.n, np.zeros(6))
     jac = np.empty((3, 3))
     for i in range(3):
         for k in range(3):
@@ -396,17 +422,22 @@ def _closed_loop(Ad, Bd, K):
 
 
 @njit(cache=True, inline="always")
-def _equilibrium(plant, law, ev, x, tau, command, gains):
+def _equilibrium(plant, law, ev, x, tau, command, gains, unevaluated):
     """The chord method from ``x = 0`` (module docstring), ``x`` updated in place; on return
-    ``tau``, ``command`` (N m) and ``gains`` hold the law at the final ``x`` (its last evaluation).
-    Returns ``(status, steps)``."""
+    ``tau``, ``command`` (N m) and ``gains`` hold the law's last evaluation, at ``x - unevaluated``:
+    the last step (``unevaluated``, 3, else 0) is taken without one when the step after it is
+    predicted below :data:`NEWTON_TOL` (the chord method converges linearly, each step the last
+    times the rate ``|delta_k| / |delta_k-1|``). Returns ``(status, steps)``."""
     f = np.empty(6)
     residual = np.empty(3)
-    delta = np.empty(3)
+    delta = unevaluated
+    step = np.empty(3)
     jac = np.empty((3, 3))
     steps = 0
+    last = 0.0
     while True:  # one site of the law (each inlined copy costs the first compile)
         _law_at(law, ev, x, tau, command, gains)
+        delta[:] = 0.0  # the law is evaluated at x
         _plant_at(plant, x, (tau[0], tau[1], tau[2]), f)
         if not _all_finite(f):
             return LIN_NONFINITE, steps
@@ -416,14 +447,22 @@ def _equilibrium(plant, law, ev, x, tau, command, gains):
             jac = _chord_jacobian(plant, law, gains, command)
         for i in range(3):
             residual[i] = -f[3 + i]
-        if not _solve3(jac, residual, delta) or not _all_finite(delta):
+        if not _solve3(jac, residual, step) or not _all_finite(step):
             return LIN_SINGULAR, steps
-        if np.max(np.abs(delta)) <= NEWTON_TOL:
+        size = max(abs(step[0]), abs(step[1]), abs(step[2]))
+        if size <= NEWTON_TOL:
             return LIN_OK, steps
         if steps == NEWTON_MAX_ITER:
             return LIN_NO_CONVERGENCE, steps
+        delta[:] = step
         x[:3] += delta
         steps += 1
+        # The next step, size * (size / last), below the tolerance: x is converged. The rate is taken
+        # from the second and third steps on: the first one's error (the origin's Jacobian misses the
+        # gain's slopes) shrinks at another rate than the later ones'.
+        if steps >= 3 and size * size <= NEWTON_TOL * last:
+            return LIN_OK, steps
+        last = size
 
 
 LINEAR_OUT_FIELDS = (("x_eq", (6,)), ("tau_eq", (3,)), ("A", (6, 6)), ("B", (6, 3)), ("K", (3, 6)))
@@ -494,12 +533,19 @@ def linearise_loop(plant, law, interp, out):
     tau = np.empty(3)
     command = np.empty(3)
     gains = np.empty(18)
-    status, steps = _equilibrium(plant, law, ev, x, tau, command, gains)
-    # The loop at x*: the law's own gain there (its last evaluation), the gain's slopes, and the
-    # plant's and the feedforward's Jacobians.
-    J = _state_jacobians(plant, law.I_c, law.n, x, FD_STEP, np.int64(6), np.int64(3))
+    step = np.empty(3)
+    status, steps = _equilibrium(plant, law, ev, x, tau, command, gains, step)
+    # The loop at x*: the law's own gain there (its last evaluation, moved along the gain's slopes
+    # by the solve's unevaluated last step), the gain's slopes, and the plant's and the feedforward's
+    # Jacobians.
+    J = _state_jacobians(plant, law.I_c, law.n, x)
     A = J[:6, :].copy()
-    K = _loop_gain(gains, _gain_slopes(law, ev, x), J[6:, :], x, command, law.torque_limit)
+    slopes = _gain_slopes(law, ev, x)
+    for g in range(18):
+        gains[g] += slopes[0, g] * step[0] + slopes[1, g] * step[1] + slopes[2, g] * step[2]
+    K = _loop_gain(gains, slopes, J[6:, :], x, command, law.torque_limit)
+    for i in range(3):  # the applied torque moved by that step, dtau = -K dx (0 on a saturated axis)
+        tau[i] -= K[i, 0] * step[0] + K[i, 1] * step[1] + K[i, 2] * step[2]
     B = np.zeros((6, 3))
     B[3:, :] = plant.I_t_inv
     Ad, Bd = _sampled_plant(law, A, B, period)
