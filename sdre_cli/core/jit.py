@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from llvmlite import ir
 from numba import njit, types
+from numba._dispatcher import compute_fingerprint
 from numba.extending import intrinsic
 
 kernel_jit = njit(cache=True, _nrt=False)
@@ -42,3 +43,36 @@ def fma(typingctx, a, b, c):
         return builder.call(fn, args)
 
     return sig, codegen
+
+
+class CompiledEntry:
+    """A compiled function called from Python through its compiled entry, past numba's dispatch.
+
+    A call of a numba dispatcher types every argument first, and a ``namedtuple`` pack is typed from
+    its fingerprint with every field's name: about 2 us for a control law's pack, 1 us for the plant's,
+    and some 6 us a call in all for :func:`sdre_cli.core.linear_jit.linearise_loop` right after a
+    kernel run (cold caches), a quarter of the per-run linearisation (README, Speed). This keys the
+    compiled entry (``overloads[signature].entry_point``, the wrapper that converts the arguments)
+    by each argument's class and the fingerprint of the arguments with every pack as a plain tuple:
+    numba's own fingerprint, which encodes every field's type (an array's dtype, dimensions, layout,
+    writability), so the same key means the same signature. An argument numba cannot fingerprint
+    (or a first call of a signature) goes through the dispatcher, which compiles or loads as usual.
+    """
+
+    def __init__(self, dispatcher):
+        self.dispatcher = dispatcher
+        self._entries = {}
+
+    def __call__(self, *args):
+        try:
+            plain = tuple([tuple(a) if isinstance(a, tuple) else a for a in args])  # packs as plain tuples
+            key = (*map(type, args), compute_fingerprint(plain))
+        except (TypeError, ValueError, NotImplementedError):
+            return self.dispatcher(*args)
+        entry = self._entries.get(key)
+        if entry is None:
+            result = self.dispatcher(*args)  # compiles or loads the signature
+            signature = tuple(self.dispatcher.typeof_pyval(a) for a in args)
+            self._entries[key] = self.dispatcher.overloads[signature].entry_point
+            return result
+        return entry(*args)

@@ -55,6 +55,7 @@ from sdre_cli.core.engine import (
 )
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
+from sdre_cli.core.jit import CompiledEntry
 from sdre_cli.core.linear_jit import LINEAR_CELL_SLOTS, LINEAR_COLUMNS, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
@@ -205,6 +206,10 @@ _SCRATCH = threading.local()
 _NO_MATRICES = np.empty(0)
 """``linearise_loop``'s buffer when only its figures are wanted (the ``cl_`` columns): it stores nothing."""
 
+_linearise_loop = CompiledEntry(linearise_loop)
+""":func:`~sdre_cli.core.linear_jit.linearise_loop` past numba's typing of its packs, a quarter of its
+cost per run (:class:`~sdre_cli.core.jit.CompiledEntry`)."""
+
 
 def _scratch_samples(t: np.ndarray) -> Samples:
     """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the times ``t`` (s) on this thread's
@@ -280,7 +285,7 @@ def simulate_closed_loop(
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
         cells = interp_cache(law, LINEAR_CELL_SLOTS)  # its own: the cells at x*, kept run after run
-        _, slowest, damping, _ = linearise_loop(plant, law, cells, _NO_MATRICES)
+        _, slowest, damping, _ = _linearise_loop(plant, law, cells, _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
