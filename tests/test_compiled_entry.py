@@ -1,0 +1,46 @@
+"""``core.jit.CompiledEntry``: a compiled function called past numba's dispatch gives what the
+dispatcher gives, with one compiled entry per signature."""
+
+from collections import namedtuple
+
+import numpy as np
+from numba import njit
+
+from sdre_cli.core.jit import CompiledEntry
+
+Pack = namedtuple("Pack", ["M", "scale", "count"])
+Other = namedtuple("Other", ["M", "scale", "count"])  # the same fields: another numba type
+
+
+@njit
+def _weighted(pack, v):
+    return pack.scale * (pack.M[0, 1] + 2.0 * pack.M[1, 0]) + pack.count * v[1]
+
+
+@njit
+def _length(text, v):
+    return len(text) + v[0]
+
+
+def test_the_entry_gives_the_dispatchers_result_per_signature():
+    fast = CompiledEntry(_weighted)
+    M = np.arange(4.0).reshape(2, 2)
+    v = np.array([1.0, 3.0])
+    cases = [
+        (Pack(M, 2.0, 3), v),
+        (Pack(M, 2.0, 3), v),  # the entry found
+        (Pack(np.asfortranarray(M), 0.5, 1), v),  # an F-ordered array: another signature
+        (Pack(M, 2.0, 3.5), v),  # a float count: another
+        (Other(M, 2.0, 3), v),  # another pack class: another
+        (Pack(M[:, ::-1], 2.0, 3), v[::-1]),  # strided views: another
+    ]
+    for pack, w in cases:
+        assert fast(pack, w) == _weighted.py_func(pack, w)
+    assert len(fast._entries) == 5
+    assert len(_weighted.overloads) == 5
+
+
+def test_an_argument_numba_cannot_fingerprint_goes_through_the_dispatcher():
+    fast = CompiledEntry(_length)
+    assert fast("abc", np.array([0.5])) == 3.5
+    assert fast._entries == {}  # a str has no fingerprint: nothing cached, the dispatcher called
