@@ -14,22 +14,21 @@ So ``tau = c(x*) - K dx``, the closed loop is ``A - B K`` and the loop broken at
 is ``L(s) = K (sI - A)^-1 B``; with a zero-order hold of period ``T`` (§M11) it is the sampled
 loop ``L(z) = K (zI - Ad)^-1 Bd`` with ``[Ad, Bd] = [I, 0] expm([[A, B], [0, 0]] T)``.
 
-No equation of the model is written again here: every derivative is taken of the functions the
-kernel runs, and the way each one is taken is chosen for its accuracy:
+The law's derivatives are taken of the functions the kernel runs; the plant's and the
+feedforward's, simple at an equilibrium, are written out:
 
-- ``A``: central differences of the plant at zero torque, the kernel's own
-  :func:`sdre_cli.core.dynamics.error_dynamics` with the plant's disturbance
-  (:func:`sdre_cli.core.disturbances.disturbance_torque`). The plant is affine in ``tau`` with a
-  coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque. In ``sigma``
-  Richardson's extrapolation of steps ``h`` and ``h/2`` (:data:`FD_STEP`) leaves an ``O(h^4)``
-  truncation error (``F`` is smooth); in ``omega_e``, where ``F`` is quadratic, the central
-  difference of step ``h`` is exact but for rounding.
+- ``A``: analytic at ``omega_e* = 0`` (where every equilibrium is), from the derivatives of the
+  orbit rate ``w = R(sigma) [0, -n, 0]`` (:func:`sdre_cli.core.attitude.mrp_rotate_jacobian`), the
+  gyroscopic term (:func:`sdre_cli.core.dynamics.gyroscopic_jacobian`) and the disturbance
+  (:func:`sdre_cli.core.disturbances.disturbance_jacobian`); ``tests/test_state_jacobians.py`` holds
+  them to finite differences of the model written again in numpy. The plant is affine in ``tau``
+  with a coefficient that does not depend on ``x``, so that is ``dF/dx`` at every torque.
 - ``B``: read from the code, ``error_dynamics`` applies ``I_t^-1`` to the torque: the plant
   pack's own ``I_t_inv``.
 - ``K(x*)``: the gain the law computes at ``x*`` (its ``law_work.gains`` after
   :func:`sdre_cli.core.engine.sample_torque_at`), exact.
-- ``d ff/dx``: central differences, extrapolated as for ``A`` (quadratic in ``omega_e`` too), of
-  :func:`sdre_cli.core.dynamics.torque_law` with a zero gain, the feedforward alone.
+- ``d ff/dx``: analytic as ``A``, of :func:`sdre_cli.core.dynamics.feedforward_torque` (the torque
+  law's terms but the gain's, the controller's inertia).
 - ``dK/dx_k``: for a gain table, exactly: the multilinear interpolation (§M6) is affine along
   each axis inside a cell, so its slope is the cell polynomial's derivative along that axis over
   the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slopes`). Where ``x*_k``
@@ -41,13 +40,13 @@ kernel runs, and the way each one is taken is chosen for its accuracy:
   solution, extrapolated; 0 for a constant gain.
 - the actuator clip (§M10): an axis saturated at ``x*`` has a zero row in ``dc/dx``.
 
-The truncation errors are below 1e-11 relative to the largest entry of each block, and
-rounding adds about ``1e-16 |F| / h``; the tests hold the result to an independent finite
-difference of a separately written right-hand side (``tests/test_margins.py``).
+The online SDRE's slopes have truncation errors below 1e-11 relative; everything else is exact
+to rounding. The tests hold the result to an independent finite difference of a separately
+written right-hand side (``tests/test_margins.py``).
 
 The equilibrium: ``sigma_dot = G(sigma) omega_e`` with ``G`` never singular gives
 ``omega_e* = 0`` exactly, so the three equations ``omegadot_e(sigma, 0) = 0`` are solved from
-``sigma = 0`` (the chord method, below). In a nominal run
+``sigma = 0`` (from a settled run's final attitude for the runner; the chord method, below). In a nominal run
 without gravity gradient the origin is exact (the feedforward cancels the plant's terms there);
 otherwise ``x*`` is within a fraction of a degree (§M4's ``K_s sigma* = tau_dist - S(w*) dI w*``).
 
@@ -55,9 +54,11 @@ The computation is compiled (:mod:`sdre_cli.core.linear_jit`, its only implement
 runner calls it once per run for the ``cl_`` columns of ``runs.parquet``
 (:func:`~sdre_cli.core.linear_jit.linearise_loop`), and :func:`linearise` here for the
 margins. The equilibrium's solve is the chord method: Newton's steps with one Jacobian, the closed
-loop's at the origin (from its parts: no evaluation of the law but the origin's), within about
-``|x*|``, a few 1e-4 relative, of the one at ``x*``, so that each step gains four digits and costs
-one evaluation of the closed loop. The linearisation is then taken once, at ``x*``. CPU cost per
+loop's at the start (the origin, or a settled run's final attitude; from its parts: no evaluation
+of the law but the start's), within about ``|x*|``, a few 1e-4 relative, of the one at ``x*``, so
+that each step gains four digits and costs one evaluation of the closed loop, but for the last
+one, whose successor is predicted below the tolerance. The linearisation is then taken once, at
+``x*``. CPU cost per
 run: README, Speed.
 """
 
@@ -71,10 +72,9 @@ import numpy as np
 from sdre_cli.core import linear_jit as _jit
 from sdre_cli.core import poles as _poles
 from sdre_cli.core.controllers import CONSTANT_GAIN, GAIN_TABLE, ONLINE_SDRE, interp_cache
-from sdre_cli.core.linear_jit import FD_STEP, NEWTON_MAX_ITER, NEWTON_TOL, NODE_TOL, ONLINE_FD_STEP
+from sdre_cli.core.linear_jit import NEWTON_MAX_ITER, NEWTON_TOL, NODE_TOL, ONLINE_FD_STEP
 
 __all__ = [
-    "FD_STEP",
     "NEWTON_MAX_ITER",
     "NEWTON_TOL",
     "NODE_TOL",
@@ -174,7 +174,8 @@ def linearise(plant, law) -> Linearisation:
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
     out = np.empty(_jit.LINEAR_OUT_SIZE)
-    status, _, _, steps = _jit.linearise_loop(plant, law, interp_cache(law, _jit.LINEAR_CELL_SLOTS), out)
+    cells = interp_cache(law, _jit.LINEAR_CELL_SLOTS)
+    status, _, _, steps = _jit.linearise_loop(plant, law, cells, np.zeros(3), out)  # from the origin
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")
     parts, o = {}, 0

@@ -3,33 +3,45 @@
 :mod:`sdre_cli.core.linear` describes the method; this module is its only implementation:
 :func:`linearise_loop`, which the runner calls once per run for the ``cl_`` columns of
 ``runs.parquet`` (:data:`LINEAR_COLUMNS`) and :func:`sdre_cli.core.linear.linearise` for the
-margins. Every derivative is taken of functions the kernel already runs:
+margins. The law's part is taken of the functions the kernel runs, the plant's and the
+feedforward's are written out as derivatives:
 
-- the plant: :func:`sdre_cli.core.dynamics.error_dynamics` with the plant's
-  :func:`sdre_cli.core.disturbances.disturbance_torque` (both inlined, a few lines);
 - the law (torque, command, gain): the kernel's compiled sample path,
   :func:`sdre_cli.core.engine.sample_torque_at` (called, not inlined: no second copy of the law is
   compiled);
-- the feedforward: :func:`sdre_cli.core.dynamics.feedforward_torque` (the torque law's terms but
-  the gain's, inlined);
-- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slopes`.
+- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slopes`;
+- the plant (:func:`sdre_cli.core.dynamics.error_dynamics` with the plant's
+  :func:`sdre_cli.core.disturbances.disturbance_torque`) and the feedforward
+  (:func:`sdre_cli.core.dynamics.feedforward_torque`): their Jacobians at ``omega_e = 0``, where
+  every equilibrium is, analytic (:func:`_state_jacobians`: the MRP rotation's, the gyroscopic
+  term's and the gravity gradient's derivatives, :func:`~sdre_cli.core.attitude.mrp_rotate_jacobian`,
+  :func:`~sdre_cli.core.dynamics.gyroscopic_jacobian`,
+  :func:`~sdre_cli.core.disturbances.disturbance_jacobian`; ``tests/test_state_jacobians.py`` holds
+  them to finite differences of the model written again in numpy). Central differences of the
+  plant took 18 evaluations, about 3 us a run.
 
 The equilibrium is found by the chord method (Newton's steps with one Jacobian, the closed loop's
-``d omegadot_e / d sigma`` at the origin, :func:`_chord_jacobian`): ``x*`` is a few 1e-4 from the
-origin at most, so that Jacobian is within about 1e-4 relative of the one at ``x*`` and each step
-gains about four digits (2 to 4 steps, one evaluation of the closed loop each). The Jacobian is
-built from its parts, the plant's and the feedforward's by differences and the law's gain from the
-origin's own evaluation, so it costs no evaluation of the law. The loop is then linearised once, at
-``x*``, with the gain of the solve's last evaluation (there); a nominal run without disturbance,
-whose origin is exact (a zero residual there), takes no step.
+``d omegadot_e / d sigma`` at the start without the gain's slope term, :func:`_chord_jacobian`),
+from the origin or, for a run, from its final attitude when that is within :data:`START_RADIUS`
+(settled: a few 1e-10 from ``x*``). ``x*`` is a few 1e-4 from the origin at most, so that Jacobian is
+within about 1e-4 relative of the one at ``x*`` and each step gains about four digits (one
+evaluation of the closed loop each). The Jacobian is built from its parts and the law's gain from
+the start's own evaluation, so it costs no evaluation of the law. Once the steps are small the
+chord method converges at a steady rate, and a step whose successor is predicted below the
+tolerance ends the solve without an evaluation at its end (:func:`_equilibrium`): from the origin
+2 or 3 evaluations of the law, from a settled run's end 1 or 2. The loop is then linearised once,
+at ``x*``, with the gain of the solve's last evaluation moved along the gain's slopes by that last
+step (about 1e-12: an error of its square); a nominal run without disturbance, whose origin is
+exact (a zero residual there), takes no step from the origin.
 
 Cost (README, Speed): the runner pays this once per run from Python beside a kernel call about ten
-times as long, so the evaluations of the law are counted (three, typically), the slopes of a table
+times as long, so the evaluations of the law are counted, the slopes of a table
 use the cell the state is in (:func:`~sdre_cli.core.gain_table.interp_cell_slopes`: the faces through
 ``interp_gains`` would compute the neighbouring cells' coefficients, about 2 us each), in a workspace
 of their own (:data:`LINEAR_CELL_SLOTS`), the eigenvalues are compiled (:func:`real_eigvals`: a
-6x6's through LAPACK's ``dgeev`` cost three times as much), and the entry returns scalars, with its
-matrices in one buffer only when asked (every array returned to Python costs a conversion). The
+6x6's through LAPACK's ``dgeev`` cost three times as much), the entry returns scalars, with its
+matrices in one buffer only when asked (every array returned to Python costs a conversion), and
+the runner calls it past numba's dispatch (:class:`~sdre_cli.core.jit.CompiledEntry`). The
 functions allocate (numba's reference counting on).
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
@@ -70,12 +82,6 @@ from sdre_cli.core.gain_table import axis_cell, interp_cell_slopes
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
 from sdre_cli.core.poles import continuous_poles, pole_figures, real_eigvals, zero_order_hold
 
-FD_STEP = 1e-3
-"""First step of the central differences (``sigma`` dimensionless, ``omega_e`` in rad/s), halved once
-for Richardson's extrapolation. ``F`` and the feedforward vary on the scale 1 of ``sigma`` and are
-quadratic in ``omega_e``, so the truncation error is about ``h^4 = 1e-12`` relative, and rounding
-``1e-16 |F| / h``."""
-
 ONLINE_FD_STEP = 1e-4
 """First step of the central differences of the ``sdre-online`` gain ``K(x)`` (CARE solved to
 1e-13 relative residual: a noise of 1e-9 relative in the slope, which ``|x*|`` then multiplies)."""
@@ -85,14 +91,12 @@ NODE_TOL = 1e-9
 (:func:`_table_gain_slopes`): the kink is then closer than any perturbation the linearisation
 stands for, and the symmetric slope is the one a central difference sees."""
 
-CHORD_STEP = 1e-6
-"""Step of the central differences of the chord method's Jacobian (``sigma``, dimensionless)."""
-
 NEWTON_MAX_ITER = 12
-"""Most chord steps of the equilibrium solve (it takes 2 to 4)."""
+"""Most chord steps of the equilibrium solve (it takes 1 to 4)."""
 
 NEWTON_TOL = 1e-15
-"""The equilibrium's solve stops when a step moves ``sigma`` by less than this (4e-15 rad)."""
+"""The equilibrium's solve stops when a step moves ``sigma`` by less than this (4e-15 rad), or is
+predicted to (:func:`_equilibrium`)."""
 
 LINEAR_CELL_SLOTS = 64
 """Cells of a gain table kept by the linearisation's own interpolation workspace
@@ -101,6 +105,11 @@ beside the equilibrium and the chord steps', which move with the signs of ``sigm
 (the paper's case 2 dispersed: 3.7 set-ups a run with 8 slots, 1.3 with 16, 0.1 with 64, at about
 2 us each). Shared with the kernel's workspace (32 slots, the cells of a run's path), the two sets
 of cells evicted each other: 2.2 more set-ups a run than without the linearisation."""
+
+START_RADIUS = 1e-3
+"""A start of the equilibrium's solve (:func:`linearise_loop`, a run's final ``sigma``) is taken when
+every coordinate is within this of the origin (about 0.23 deg), else the origin is: ``x*`` is within a
+fraction of a degree (docs/model.md §M14), and a run that ends farther has not settled there."""
 
 LIN_OK = 0
 LIN_NO_CONVERGENCE = 1
@@ -261,13 +270,14 @@ def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
 
 
 @_helper_jit
-def _chord_jacobian(plant, law, gains, command):
-    """``d omegadot_e / d sigma`` (3x3) of the closed loop at the origin from its parts: the plant's
-    and the feedforward's by central differences of step :data:`CHORD_STEP`, and the law's gain
-    ``gains`` there (the slope term ``dK/dx_k x`` is 0 at ``x = 0``: at the origin the table's kink
-    does not show, ``K(x) x`` having the slope ``K(0)`` on every side). The chord method's fixed
-    Jacobian (any close one converges), with no evaluation of the law."""
-    J = _state_jacobians(plant, law.I_c, law.n, np.zeros(6))
+def _chord_jacobian(plant, law, gains, command, x):
+    """``d omegadot_e / d sigma`` (3x3) of the closed loop at the solve's start ``x = [sigma, 0]`` from
+    its parts: the plant's and the feedforward's (:func:`_state_jacobians`) and the law's gain
+    ``gains`` there, without the slope term ``dK/dx_k x`` (0 at the origin, where the table's kink
+    does not show, ``K(x) x`` having the slope ``K(0)`` on every side; about ``|x|`` relative
+    elsewhere). The chord method's fixed Jacobian (any close one converges), with no evaluation of
+    the law."""
+    J = _state_jacobians(plant, law.I_c, law.n, x)
     jac = np.empty((3, 3))
     for i in range(3):
         for k in range(3):
@@ -423,11 +433,14 @@ def _closed_loop(Ad, Bd, K):
 
 @njit(cache=True, inline="always")
 def _equilibrium(plant, law, ev, x, tau, command, gains, unevaluated):
-    """The chord method from ``x = 0`` (module docstring), ``x`` updated in place; on return
-    ``tau``, ``command`` (N m) and ``gains`` hold the law's last evaluation, at ``x - unevaluated``:
-    the last step (``unevaluated``, 3, else 0) is taken without one when the step after it is
-    predicted below :data:`NEWTON_TOL` (the chord method converges linearly, each step the last
-    times the rate ``|delta_k| / |delta_k-1|``). Returns ``(status, steps)``."""
+    """The chord method from ``x`` (module docstring), updated in place; on return ``tau``,
+    ``command`` (N m) and ``gains`` hold the law's last evaluation, at ``x - unevaluated``: the last
+    step (``unevaluated``, 3, else 0) is taken without one when the step after it is predicted below
+    :data:`NEWTON_TOL`. The chord method converges linearly, each step the last one times the rate
+    ``|delta_k| / |delta_k-1|``, once the steps are small enough that their quadratic part (the
+    closed loop's curvature, of order 1 in ``sigma``) is below the tolerance: ``|delta_k-1|^2 <=``
+    :data:`NEWTON_TOL` (from the origin, the second step's rate; from a settled run's final state,
+    the first's). Returns ``(status, steps)``."""
     f = np.empty(6)
     residual = np.empty(3)
     delta = unevaluated
@@ -444,7 +457,7 @@ def _equilibrium(plant, law, ev, x, tau, command, gains, unevaluated):
         if steps == 0:
             if f[3] == 0.0 and f[4] == 0.0 and f[5] == 0.0:  # the origin is x* (nominal, no disturbance)
                 return LIN_OK, steps
-            jac = _chord_jacobian(plant, law, gains, command)
+            jac = _chord_jacobian(plant, law, gains, command, x)
         for i in range(3):
             residual[i] = -f[3 + i]
         if not _solve3(jac, residual, step) or not _all_finite(step):
@@ -457,10 +470,8 @@ def _equilibrium(plant, law, ev, x, tau, command, gains, unevaluated):
         delta[:] = step
         x[:3] += delta
         steps += 1
-        # The next step, size * (size / last), below the tolerance: x is converged. The rate is taken
-        # from the second and third steps on: the first one's error (the origin's Jacobian misses the
-        # gain's slopes) shrinks at another rate than the later ones'.
-        if steps >= 3 and size * size <= NEWTON_TOL * last:
+        # The next step, size * (size / last), below the tolerance: x is converged (docstring).
+        if last * last <= NEWTON_TOL and size * size <= NEWTON_TOL * last:
             return LIN_OK, steps
         last = size
 
@@ -488,7 +499,7 @@ def _store(out, x, tau, A, B, K, Ad, Bd, poles):
 
 
 @njit(cache=True)
-def linearise_loop(plant, law, interp, out):
+def linearise_loop(plant, law, interp, start, out):
     """The closed loop of ``law`` on ``plant`` linearised at its equilibrium (module docstring), its
     poles and their figures: what the runner stores per run and :mod:`sdre_cli.core.linear` returns.
 
@@ -507,6 +518,11 @@ def linearise_loop(plant, law, interp, out):
         the linearisation is of its continuous law (:func:`continuous_law`).
     interp : InterpWork
         The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
+    start : ndarray, shape (3,)
+        The ``sigma`` the equilibrium's solve starts from when every coordinate is within
+        :data:`START_RADIUS` of 0, else the origin: 0, or the run's final attitude (the runner's), a
+        few 1e-10 from ``x*`` once settled, which spares the solve an evaluation of the law. The same
+        ``x*`` to the solve's tolerance either way.
     out : ndarray, shape (LINEAR_OUT_SIZE,) or (0,)
         Empty: nothing is stored (the runner's call, which wants the figures only). Else receives,
         in the order of :data:`LINEAR_OUT_FIELDS`: ``x_eq`` (6: ``[sigma*, omega_e*]``, -, rad/s),
@@ -530,6 +546,8 @@ def linearise_loop(plant, law, interp, out):
     law = _continuous(law)
     ev = _scratch(law, interp)
     x = np.zeros(6)
+    if abs(start[0]) <= START_RADIUS and abs(start[1]) <= START_RADIUS and abs(start[2]) <= START_RADIUS:
+        x[:3] = start  # else (farther, or not finite) the origin
     tau = np.empty(3)
     command = np.empty(3)
     gains = np.empty(18)
@@ -608,4 +626,4 @@ def warm_linearisation(variant: str = "plain") -> None:
     if variant == "full":
         law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
     plant = make_plant(np.eye(3), 0.001)
-    linearise_loop(plant, law, interp_cache(law, LINEAR_CELL_SLOTS), np.empty(LINEAR_OUT_SIZE))
+    linearise_loop(plant, law, interp_cache(law, LINEAR_CELL_SLOTS), np.zeros(3), np.empty(LINEAR_OUT_SIZE))

@@ -206,6 +206,8 @@ _SCRATCH = threading.local()
 _NO_MATRICES = np.empty(0)
 """``linearise_loop``'s buffer when only its figures are wanted (the ``cl_`` columns): it stores nothing."""
 
+_ORIGIN = np.zeros(3)
+
 _linearise_loop = CompiledEntry(linearise_loop)
 """:func:`~sdre_cli.core.linear_jit.linearise_loop` past numba's typing of its packs, a quarter of its
 cost per run (:class:`~sdre_cli.core.jit.CompiledEntry`)."""
@@ -222,6 +224,14 @@ def _scratch_samples(t: np.ndarray) -> Samples:
         samples = store[len(t)] = make_samples(t, keep_torque=False)
     samples.t[:] = t
     return samples
+
+
+def _solve_start(status: int, samples: Samples) -> np.ndarray:
+    """Where the equilibrium's solve of a run may start (:func:`~sdre_cli.core.linear_jit.linearise_loop`,
+    which takes it only within :data:`~sdre_cli.core.linear_jit.START_RADIUS` of the origin): the
+    run's final ``sigma`` when the kernel finished, else the origin (a metrics-only run's scratch rows
+    after a failure hold an earlier run's samples)."""
+    return samples.sigma[-1] if status == STATUS_OK else _ORIGIN
 
 
 def closed_loop_packs(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> tuple[ControlLaw, Plant]:
@@ -285,7 +295,7 @@ def simulate_closed_loop(
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
         cells = interp_cache(law, LINEAR_CELL_SLOTS)  # its own: the cells at x*, kept run after run
-        _, slowest, damping, _ = _linearise_loop(plant, law, cells, _NO_MATRICES)
+        _, slowest, damping, _ = _linearise_loop(plant, law, cells, _solve_start(status, samples), _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
