@@ -1,7 +1,7 @@
 """The linearisation's analytic plant and feedforward Jacobians (docs/model.md §M14) against finite
 differences of the model written again in numpy (``reference.py``).
 
-``linear_jit._state_jacobians`` writes ``d/dx`` of the truth plant at zero torque (rows 0-5) and of
+``plant_jacobians.state_jacobians`` writes ``d/dx`` of the truth plant at zero torque (rows 0-5) and of
 the feedforward (rows 6-8) at ``x = [sigma, 0]`` (every equilibrium has ``omega_e = 0``) from the
 derivatives of the MRP rotation, the gyroscopic term and the gravity gradient. The reference here is
 central differences of steps ``h`` and ``h/2``, extrapolated (an ``O(h^4)`` error), of
@@ -15,12 +15,12 @@ from numba import njit
 
 from sdre_cli.core.disturbances import GRAVITY_GRADIENT, NO_DISTURBANCE
 from sdre_cli.core.engine import make_plant
-from sdre_cli.core.linear_jit import _state_jacobians
+from sdre_cli.core.plant_jacobians import state_jacobians
 
 
 @njit
 def _jacobians(plant, I_c, n, x):
-    return _state_jacobians(plant, I_c, n, x)  # a helper without a Python wrapper of its own
+    return state_jacobians(plant, I_c, n, x)  # a helper without a Python wrapper of its own
 
 
 def _reference(x, I_c, I_t, n, gg):

@@ -13,12 +13,8 @@ feedforward's are written out as derivatives:
 - the plant (:func:`sdre_cli.core.dynamics.error_dynamics` with the plant's
   :func:`sdre_cli.core.disturbances.disturbance_torque`) and the feedforward
   (:func:`sdre_cli.core.dynamics.feedforward_torque`): their Jacobians at ``omega_e = 0``, where
-  every equilibrium is, analytic (:func:`_state_jacobians`: the MRP rotation's, the gyroscopic
-  term's and the gravity gradient's derivatives, :func:`~sdre_cli.core.attitude.mrp_rotate_jacobian`,
-  :func:`~sdre_cli.core.dynamics.gyroscopic_jacobian`,
-  :func:`~sdre_cli.core.disturbances.disturbance_jacobian`; ``tests/test_state_jacobians.py`` holds
-  them to finite differences of the model written again in numpy). Central differences of the
-  plant took 18 evaluations, about 3 us a run.
+  every equilibrium is, analytic (:func:`sdre_cli.core.plant_jacobians.state_jacobians`). Central
+  differences of the plant took 18 evaluations, about 3 us a run.
 
 The equilibrium is found by the chord method (Newton's steps with one Jacobian, the closed loop's
 ``d omegadot_e / d sigma`` at the start without the gain's slope term, :func:`_chord_jacobian`),
@@ -64,7 +60,6 @@ import numpy as np
 from numba import njit
 from numba.extending import overload
 
-from sdre_cli.core.attitude import mrp_kinematics, mrp_rotate_jacobian
 from sdre_cli.core.controllers import (
     ADVANCE_PROBE,
     GAIN_TABLE,
@@ -75,11 +70,12 @@ from sdre_cli.core.controllers import (
     law_workspace,
     plain_law_type,
 )
-from sdre_cli.core.disturbances import disturbance_jacobian, disturbance_torque
-from sdre_cli.core.dynamics import error_dynamics, gyroscopic_jacobian, mat_vec, orbit_rate_body
+from sdre_cli.core.disturbances import disturbance_torque
+from sdre_cli.core.dynamics import error_dynamics
 from sdre_cli.core.engine import Samples, sample_torque_at
 from sdre_cli.core.gain_table import axis_cell, interp_cell_slopes
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
+from sdre_cli.core.plant_jacobians import state_jacobians
 from sdre_cli.core.poles import continuous_poles, pole_figures, real_eigvals, zero_order_hold
 
 ONLINE_FD_STEP = 1e-4
@@ -192,67 +188,6 @@ _OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the online gain's central differences' poin
 
 
 @_helper_jit
-def _state_jacobians(plant, I_c, n, x):
-    """``d/dx`` (9, 6) at ``x = [sigma, 0]`` (``omega_e = 0``, as at every equilibrium) of the plant at
-    zero torque (rows 0-5, ``A``) and of the feedforward (rows 6-8, N m; the torque law's terms but
-    the gain's, :func:`feedforward_torque` with the controller's inertia ``I_c`` and mean motion ``n``),
-    analytic (docs/model.md §M14): with ``w = R(sigma) [0, -n, 0]``, ``W = dw/dsigma``
-    (:func:`mrp_rotate_jacobian`), ``Gam(I, u) = d(u x I u)/du`` (:func:`gyroscopic_jacobian`) and
-    ``T = dtau_dist/dsigma`` (:func:`disturbance_jacobian`),
-
-    - ``d sigma_dot/dsigma = 0``, ``d sigma_dot/domega_e = G(sigma)`` (``sigma_dot = G omega_e``);
-    - ``d omegadot_e/dsigma = I_t^-1 (T - Gam(I_t, w) W)``,
-      ``d omegadot_e/domega_e = -I_t^-1 Gam(I_t, w) - S(w)``;
-    - ``d ff/dsigma = Gam(I_c, w) W`` (the one term without ``omega_e``, ``S(w) I_c w``),
-      ``d ff/domega_e = -S(I_c w) + S(w) I_c + I_c S(w)``.
-
-    Neither function reaches the law, so this is compiled on its own, once (module docstring)."""
-    J = np.zeros((9, 6))
-    sigma = (x[0], x[1], x[2])
-    W = np.empty((3, 3))
-    gam = np.empty((3, 3))
-    T = np.empty((3, 3))
-    # The plant, with its own mean motion.
-    w = orbit_rate_body(sigma, plant.n)
-    mrp_rotate_jacobian(sigma, (0.0, -plant.n, 0.0), W)
-    gyroscopic_jacobian(plant.I_t, w, gam)
-    disturbance_jacobian(plant, sigma, T)
-    Ti = plant.I_t_inv
-    for j in range(3):
-        g = mrp_kinematics(sigma, (1.0 if j == 0 else 0.0, 1.0 if j == 1 else 0.0, 1.0 if j == 2 else 0.0))
-        for i in range(3):
-            J[i, 3 + j] = g[i]
-    for i in range(3):
-        for j in range(3):
-            P = (
-                T[0, j] - gam[0, 0] * W[0, j] - gam[0, 1] * W[1, j] - gam[0, 2] * W[2, j],
-                T[1, j] - gam[1, 0] * W[0, j] - gam[1, 1] * W[1, j] - gam[1, 2] * W[2, j],
-                T[2, j] - gam[2, 0] * W[0, j] - gam[2, 1] * W[1, j] - gam[2, 2] * W[2, j],
-            )
-            J[3 + i, j] = Ti[i, 0] * P[0] + Ti[i, 1] * P[1] + Ti[i, 2] * P[2]
-            J[3 + i, 3 + j] = -(Ti[i, 0] * gam[0, j] + Ti[i, 1] * gam[1, j] + Ti[i, 2] * gam[2, j])
-    Sw = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
-    for i in range(3):
-        for j in range(3):
-            J[3 + i, 3 + j] -= Sw[i][j]
-    # The feedforward, with the law's.
-    w = orbit_rate_body(sigma, n)
-    mrp_rotate_jacobian(sigma, (0.0, -n, 0.0), W)
-    gyroscopic_jacobian(I_c, w, gam)
-    Iw = mat_vec(I_c, w)
-    Sw = ((0.0, -w[2], w[1]), (w[2], 0.0, -w[0]), (-w[1], w[0], 0.0))
-    SIw = ((0.0, -Iw[2], Iw[1]), (Iw[2], 0.0, -Iw[0]), (-Iw[1], Iw[0], 0.0))
-    for i in range(3):
-        for j in range(3):
-            J[6 + i, j] = gam[i, 0] * W[0, j] + gam[i, 1] * W[1, j] + gam[i, 2] * W[2, j]
-            acc = -SIw[i][j]
-            for k in range(3):
-                acc += Sw[i][k] * I_c[k, j] + I_c[i, k] * Sw[k][j]
-            J[6 + i, 3 + j] = acc
-    return J
-
-
-@_helper_jit
 def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
     """``K = -dc/dx`` (3x6) of the law at ``x``: its gain ``gains`` (18), the gain's slopes ``slopes``
     (6, 18) times ``x``, less the feedforward's Jacobian ``ff_jac`` (3, 6); a zero row on an axis whose
@@ -272,12 +207,12 @@ def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
 @_helper_jit
 def _chord_jacobian(plant, law, gains, command, x):
     """``d omegadot_e / d sigma`` (3x3) of the closed loop at the solve's start ``x = [sigma, 0]`` from
-    its parts: the plant's and the feedforward's (:func:`_state_jacobians`) and the law's gain
-    ``gains`` there, without the slope term ``dK/dx_k x`` (0 at the origin, where the table's kink
+    its parts: the plant's and the feedforward's (:func:`state_jacobians`) and the law's gain ``gains``
+    there, without the slope term ``dK/dx_k x`` (0 at the origin, where the table's kink
     does not show, ``K(x) x`` having the slope ``K(0)`` on every side; about ``|x|`` relative
     elsewhere). The chord method's fixed Jacobian (any close one converges), with no evaluation of
     the law."""
-    J = _state_jacobians(plant, law.I_c, law.n, x)
+    J = state_jacobians(plant, law.I_c, law.n, x)
     jac = np.empty((3, 3))
     for i in range(3):
         for k in range(3):
@@ -556,7 +491,7 @@ def linearise_loop(plant, law, interp, start, out):
     # The loop at x*: the law's own gain there (its last evaluation, moved along the gain's slopes
     # by the solve's unevaluated last step), the gain's slopes, and the plant's and the feedforward's
     # Jacobians.
-    J = _state_jacobians(plant, law.I_c, law.n, x)
+    J = state_jacobians(plant, law.I_c, law.n, x)
     A = J[:6, :].copy()
     slopes = _gain_slopes(law, ev, x)
     for g in range(18):
