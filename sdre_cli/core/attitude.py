@@ -82,7 +82,7 @@ def mrp_rotate(sigma, v):
     return (v[0] - a * sv[0] + b * ssv[0], v[1] - a * sv[1] + b * ssv[1], v[2] - a * sv[2] + b * ssv[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def mrp_rotate_jacobian(sigma, v, out: np.ndarray) -> None:
     """``d(R(sigma) v) / d sigma`` (3x3) of :func:`mrp_rotate` for a fixed ``v``, into ``out``.
 

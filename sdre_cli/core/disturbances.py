@@ -82,7 +82,7 @@ def gravity_gradient_torque(sigma, I_t, n: float):
     return (k * c[0], k * c[1], k * c[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def disturbance_jacobian(plant, sigma, out: np.ndarray) -> None:
     """``d tau_dist / d sigma`` (3x3, N m) of :func:`disturbance_torque` at ``sigma``, into ``out``: for the
     linearisation (:mod:`sdre_cli.core.linear_jit`). Neither model depends on ``omega_e`` or ``t``; NaN

@@ -116,7 +116,7 @@ def feedforward_torque(omega_e, w, I: np.ndarray):
     return (a[0] + b[0] + c[0] - d[0], a[1] + b[1] + c[1] - d[1], a[2] + b[2] + c[2] - d[2])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def gyroscopic_jacobian(I: np.ndarray, u, out: np.ndarray) -> None:
     """``d(u x I u) / du = S(u) I - S(I u)`` (3x3) into ``out``: the gyroscopic term's Jacobian, of the
     plant (``I_t``, ``u = omega_ib``) and of the feedforward's ``S(w) I w`` (``I``, ``u = w``)."""

@@ -6,7 +6,9 @@ of :func:`sdre_cli.core.dynamics.error_dynamics` (with the plant's disturbance) 
 written from those of the MRP rotation (:func:`~sdre_cli.core.attitude.mrp_rotate_jacobian`), the
 gyroscopic term (:func:`~sdre_cli.core.dynamics.gyroscopic_jacobian`) and the disturbance
 (:func:`~sdre_cli.core.disturbances.disturbance_jacobian`). ``tests/test_state_jacobians.py`` holds
-them to finite differences of the model written again in numpy.
+them to finite differences of the model written again in numpy. Those three parts are compiled on
+their own (called, not ``inline="always"``): numba's inlining of their seven call sites cost the
+cold compile 2 s of CPU more than compiling each once (LLVM still inlines them).
 """
 
 from __future__ import annotations
