@@ -44,3 +44,14 @@ def test_an_argument_numba_cannot_fingerprint_goes_through_the_dispatcher():
     fast = CompiledEntry(_length)
     assert fast("abc", np.array([0.5])) == 3.5
     assert fast._entries == {}  # a str has no fingerprint: nothing cached, the dispatcher called
+
+
+def test_a_numba_without_the_private_fingerprint_goes_through_the_dispatcher(monkeypatch):
+    import sdre_cli.core.jit as jit
+
+    monkeypatch.setattr(jit, "compute_fingerprint", None)
+    fast = CompiledEntry(_weighted)
+    M = np.arange(4.0).reshape(2, 2)
+    v = np.array([1.0, 3.0])
+    assert fast(Pack(M, 2.0, 3), v) == _weighted.py_func(Pack(M, 2.0, 3), v)
+    assert fast._entries == {}  # nothing keyed: every call is the dispatcher's

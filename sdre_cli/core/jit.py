@@ -16,8 +16,12 @@ from __future__ import annotations
 
 from llvmlite import ir
 from numba import njit, types
-from numba._dispatcher import compute_fingerprint
 from numba.extending import intrinsic
+
+try:  # numba's private fingerprint: a numba without it only loses CompiledEntry's shortcut
+    from numba._dispatcher import compute_fingerprint
+except ImportError:  # pragma: no cover - another numba
+    compute_fingerprint = None
 
 kernel_jit = njit(cache=True, _nrt=False)
 """Decorator of a hot kernel function: compiled, cached, no reference counting, no allocation."""
@@ -56,7 +60,8 @@ class CompiledEntry:
     by each argument's class and the fingerprint of the arguments with every pack as a plain tuple:
     numba's own fingerprint, which encodes every field's type (an array's dtype, dimensions, layout,
     writability), so the same key means the same signature. An argument numba cannot fingerprint
-    (or a first call of a signature) goes through the dispatcher, which compiles or loads as usual.
+    (or a first call of a signature) goes through the dispatcher, which compiles or loads as usual;
+    so does every call under a numba whose internals are not where this expects them.
     """
 
     def __init__(self, dispatcher):
@@ -64,6 +69,8 @@ class CompiledEntry:
         self._entries = {}
 
     def __call__(self, *args):
+        if compute_fingerprint is None:
+            return self.dispatcher(*args)
         try:
             plain = tuple([tuple(a) if isinstance(a, tuple) else a for a in args])  # packs as plain tuples
             key = (*map(type, args), compute_fingerprint(plain))
@@ -72,7 +79,10 @@ class CompiledEntry:
         entry = self._entries.get(key)
         if entry is None:
             result = self.dispatcher(*args)  # compiles or loads the signature
-            signature = tuple(self.dispatcher.typeof_pyval(a) for a in args)
-            self._entries[key] = self.dispatcher.overloads[signature].entry_point
+            try:
+                signature = tuple(self.dispatcher.typeof_pyval(a) for a in args)
+                self._entries[key] = self.dispatcher.overloads[signature].entry_point
+            except (AttributeError, KeyError, TypeError):  # another numba: the dispatcher, always
+                self._entries[key] = self.dispatcher
             return result
         return entry(*args)
