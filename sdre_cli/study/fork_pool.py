@@ -19,12 +19,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import multiprocessing
+import os
 import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from sdre_cli.study.executors import BackendError
+
+NICENESS = 10
+"""How much the worker's priority is lowered (``os.nice``): it warms up beside this process's runs,
+which need every core, while its own result is wanted only after them."""
 
 
 def can_fork() -> bool:
@@ -35,6 +40,8 @@ def can_fork() -> bool:
 def _serve(conn: Any, parent_end: Any, warm_up: Callable[[], Any] | None) -> None:
     """In the worker: ``warm_up()``, then ``fn(item)`` for each ``(fn, item)`` received, until the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with contextlib.suppress(OSError):  # its work is wanted last: the cores go to this process's runs first
+        os.nice(NICENESS)
     parent_end.close()  # the fork's copy: else the pipe would not close when the parent is gone
     try:
         if warm_up is not None:
