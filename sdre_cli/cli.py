@@ -296,7 +296,7 @@ def montecarlo(
         raise UsageError(f"{out_dir}: --resume: no killed study to resume here (no such directory)")
     check_study_target(cfg, out_dir, overwrite, resume)
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
-    plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
+    plan = preflight_text(estimate, plan_jobs, kinds)
     if in_process is not None:
         plan = f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts
