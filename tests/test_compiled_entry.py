@@ -55,3 +55,28 @@ def test_a_numba_without_the_private_fingerprint_goes_through_the_dispatcher(mon
     v = np.array([1.0, 3.0])
     assert fast(Pack(M, 2.0, 3), v) == _weighted.py_func(Pack(M, 2.0, 3), v)
     assert fast._entries == {}  # nothing keyed: every call is the dispatcher's
+
+
+def test_a_pack_passed_again_reuses_its_fingerprint_and_a_new_one_is_fingerprinted(monkeypatch):
+    import sdre_cli.core.jit as jit
+
+    seen = []
+
+    def counting(arg):
+        seen.append(type(arg))
+        return jit_fingerprint(arg)
+
+    jit_fingerprint = jit.compute_fingerprint
+    monkeypatch.setattr(jit, "compute_fingerprint", counting)
+    fast = CompiledEntry(_weighted)
+    M = np.arange(4.0).reshape(2, 2)
+    v = np.array([1.0, 3.0])
+    pack = Pack(M, 2.0, 3)
+    for _ in range(3):
+        assert fast(pack, v) == _weighted.py_func(pack, v)
+    assert seen.count(tuple) == 1  # the pack's fields once; the array each call (it may be another)
+    assert seen.count(np.ndarray) == 3
+    other = Pack(M, 2.0, 3.5)  # a float count at the same position: another signature, found as such
+    assert fast(other, v) == _weighted.py_func(other, v)
+    assert seen.count(tuple) == 2
+    assert len(fast._entries) == 2

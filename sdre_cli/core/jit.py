@@ -67,13 +67,27 @@ class CompiledEntry:
     def __init__(self, dispatcher):
         self.dispatcher = dispatcher
         self._entries = {}
+        self._last_packs = {}  # argument position -> (the pack last passed there, its key part)
+
+    def _key_part(self, position: int, arg):
+        """``arg``'s part of the key: its class and numba's fingerprint. A pack (a tuple) passed again
+        at the same position, the very object (a runner's law, run after run), reuses its part: a
+        tuple's fields cannot be replaced, and an array's dtype, dimensions and layout do not change
+        (its writability is taken not to change either). Raises what ``compute_fingerprint`` raises."""
+        if not isinstance(arg, tuple):
+            return type(arg), compute_fingerprint(arg)
+        last = self._last_packs.get(position)
+        if last is not None and last[0] is arg:
+            return last[1]
+        part = type(arg), compute_fingerprint(tuple(arg))  # a pack as a plain tuple
+        self._last_packs[position] = (arg, part)
+        return part
 
     def __call__(self, *args):
         if compute_fingerprint is None:
             return self.dispatcher(*args)
         try:
-            plain = tuple([tuple(a) if isinstance(a, tuple) else a for a in args])  # packs as plain tuples
-            key = (*map(type, args), compute_fingerprint(plain))
+            key = tuple([self._key_part(i, a) for i, a in enumerate(args)])
         except (TypeError, ValueError, NotImplementedError):
             return self.dispatcher(*args)
         entry = self._entries.get(key)
