@@ -35,6 +35,10 @@ N_VALUES = 18
 """Values interpolated at each grid point: the gains of :data:`GAIN_COLUMNS`. A constant,
 so that the compiled interpolation unrolls and vectorises over them."""
 
+SLOPE_TERMS = 3
+"""Values of :func:`interp_cell_slope_terms` per axis: the gain's slope along it times the state,
+one per row of ``K``."""
+
 
 @dataclass(frozen=True)
 class GainTable:
@@ -439,14 +443,15 @@ def _slope_2(a, o, g, f, s):
 
 @inner_jit
 def _axis_slope(a: np.ndarray, j: int, f, width: float, out: np.ndarray) -> None:
-    """``d/df_j`` of the cell polynomial ``a`` (:func:`cell_coefficients`) at the fractions ``f`` (a
-    6-tuple; ``f[j]`` unused) over ``width``, the 18 values into ``out``: compiled once, on its own."""
+    """``d/df_j`` of the cell polynomial ``a`` (:func:`cell_coefficients`, here with
+    :data:`SLOPE_TERMS` values a row: the contracted rows of :func:`interp_cell_slope_terms`) at the
+    fractions ``f`` (a 6-tuple; ``f[j]`` unused) over ``width``, into ``out``: compiled once, on its own."""
     # Axis k is bit 5 - k of a row, its stride 2**(5 - k) rows; the other axes in order.
     # Unsigned offsets: numba then indexes without its wraparound of negative indices, and the loop
     # over the values vectorises.
     m = (0 if j > 0 else 1, 1 if j > 1 else 2, 2 if j > 2 else 3, 3 if j > 3 else 4, 4 if j > 4 else 5)
     fs = (f[m[0]], f[m[1]], f[m[2]], f[m[3]], f[m[4]])
-    row = np.uint64(N_VALUES)
+    row = np.uint64(SLOPE_TERMS)
     one = np.uint64(1)
     o = (one << np.uint64(5 - j)) * row
     s = ((one << np.uint64(5 - m[0])) * row, (one << np.uint64(5 - m[1])) * row, (one << np.uint64(5 - m[2])) * row)
@@ -456,7 +461,7 @@ def _axis_slope(a: np.ndarray, j: int, f, width: float, out: np.ndarray) -> None
 
 
 @inner_jit
-def interp_cell_slopes(
+def interp_cell_slope_terms(
     x,
     k: int,
     c: int,
@@ -465,26 +470,40 @@ def interp_cell_slopes(
     values: np.ndarray,
     out: np.ndarray,
     work: InterpWork,
+    rows: np.ndarray,
 ) -> None:
-    """Slopes (per unit of the state) of the 18 interpolated gains inside one cell, the axes but one at
-    ``x``'s cell and fraction (clamped as in :func:`interp_gains`). For the linearisation
-    (docs/model.md §M14).
+    """The slope terms ``(dK/dx_j) x`` of the interpolated gain inside one cell, the axes but one at
+    ``x``'s cell and fraction (clamped as in :func:`interp_gains`): ``out[j, i] = sum_m x_m
+    dK_im/dx_j``, what the linearisation's ``K_lin`` adds to ``K(x)`` (docs/model.md §M14).
 
     ``k >= 0``: along axis ``k`` in the cell ``c`` of that axis (``0 <= c`` < its breakpoints - 1),
     into ``out[k]``. ``k < 0``: along every axis ``j`` in the cell that holds ``x``, into ``out[j]``
     (0 on an axis where that cell is the degenerate one at the last breakpoint; ``c`` unused).
-    ``out`` is (6, 18).
+    ``out`` is (6, :data:`SLOPE_TERMS`); ``rows`` (64 * :data:`SLOPE_TERMS`) is scratch.
 
     The interpolation is multilinear in the cell's fractions: row ``r`` of the cell's coefficients
-    (:func:`cell_coefficients`) multiplies the monomial of the fractions of the axes in ``r``, so the
-    derivative along axis ``j`` is the polynomial in the other five fractions whose coefficients are
-    the 32 rows that hold axis ``j`` (:func:`_axis_slope`, Horner's scheme), over the cell's width:
-    exact to rounding and from this one cell's coefficients (kept in ``work`` as :func:`interp_gains`
-    keeps them), the cell's position found once for all six axes.
+    (:func:`cell_coefficients`) multiplies the monomial of the fractions of the axes in ``r``, and so
+    does that row contracted with ``x`` (``sum_m a_r[6 i + m] x_m``, into ``rows``) in the polynomial
+    of ``K(y) x`` at a fixed ``x``. Its derivative along axis ``j`` is the polynomial in the other five
+    fractions whose coefficients are the 32 rows that hold axis ``j`` (:func:`_axis_slope`, Horner's
+    scheme), over the cell's width: exact to rounding and from this one cell's coefficients (kept in
+    ``work`` as :func:`interp_gains` keeps them), the cell's position found once for all six axes.
+    Contracted first, the slopes cost about a third of those of the 18 gains.
     """
     (i0, i1, i2, i3, i4, i5), f, n = _cell_position(x, breakpoints, axis_offsets)
     i = (i0, i1, i2, i3, i4, i5) if k < 0 else _with_axis(k, c, i0, i1, i2, i3, i4, i5)
     a = work.coeffs[_cell_slot(i, n, values, work)]
+    x0, x1, x2, x3, x4, x5 = x[0], x[1], x[2], x[3], x[4], x[5]
+    for r in range(64):
+        if k >= 0 and not (r >> (5 - k)) & 1:
+            continue  # only the rows that hold axis k enter its slope
+        for o in range(SLOPE_TERMS):
+            e = r * N_VALUES + 6 * o
+            acc = fma(a[e + 1], x1, a[e] * x0)
+            acc = fma(a[e + 2], x2, acc)
+            acc = fma(a[e + 3], x3, acc)
+            acc = fma(a[e + 4], x4, acc)
+            rows[r * SLOPE_TERMS + o] = fma(a[e + 5], x5, acc)
     for j in range(6):
         if k >= 0 and j != k:
             continue
@@ -492,4 +511,4 @@ def interp_cell_slopes(
             out[j, :] = 0.0
             continue
         lo = axis_offsets[j] + i[j]
-        _axis_slope(a, j, f, breakpoints[lo + 1] - breakpoints[lo], out[j])
+        _axis_slope(rows, j, f, breakpoints[lo + 1] - breakpoints[lo], out[j])

@@ -31,7 +31,8 @@ feedforward's, simple at an equilibrium, are written out:
   law's terms but the gain's, the controller's inertia).
 - ``dK/dx_k``: for a gain table, exactly: the multilinear interpolation (§M6) is affine along
   each axis inside a cell, so its slope is the cell polynomial's derivative along that axis over
-  the cell's width (:func:`sdre_cli.core.gain_table.interp_cell_slopes`). Where ``x*_k``
+  the cell's width, taken only as ``K_lin`` needs it, times ``x*``
+  (:func:`sdre_cli.core.gain_table.interp_cell_slope_terms`). Where ``x*_k``
   lies on a breakpoint (within :data:`NODE_TOL`; ``omega_e* = 0`` always does, at the paper grid's
   middle node) the interpolant has a kink and no derivative; the linearisation then takes the
   symmetric one, the mean of the two cells' slopes (what a central difference converges to), and 0

@@ -9,7 +9,7 @@ feedforward's are written out as derivatives:
 - the law (torque, command, gain): the kernel's compiled sample path,
   :func:`sdre_cli.core.engine.sample_torque_at` (called, not inlined: no second copy of the law is
   compiled);
-- a gain table's cell slopes: :func:`sdre_cli.core.gain_table.interp_cell_slopes`;
+- a gain table's cell slopes, contracted with the state: :func:`sdre_cli.core.gain_table.interp_cell_slope_terms`;
 - the plant (:func:`sdre_cli.core.dynamics.error_dynamics` with the plant's
   :func:`sdre_cli.core.disturbances.disturbance_torque`) and the feedforward
   (:func:`sdre_cli.core.dynamics.feedforward_torque`): their Jacobians at ``omega_e = 0``, where
@@ -26,14 +26,18 @@ the start's own evaluation, so it costs no evaluation of the law. Once the steps
 chord method converges at a steady rate, and a step whose successor is predicted below the
 tolerance ends the solve without an evaluation at its end (:func:`_equilibrium`): from the origin
 2 or 3 evaluations of the law, from a settled run's end 1 or 2. The loop is then linearised once,
-at ``x*``, with the gain of the solve's last evaluation moved along the gain's slopes by that last
-step (about 1e-12: an error of its square); a nominal run without disturbance, whose origin is
-exact (a zero residual there), takes no step from the origin.
+at ``x*``, with the law's gain there: a table's interpolated at ``x*`` again when the last step was
+not evaluated (one pass over a cell already set up), the online SDRE's that of the last evaluation
+moved along its slopes by that step (about 1e-12: an error of its square), a constant gain's
+itself; a nominal run without disturbance, whose origin is exact (a zero residual there), takes no
+step from the origin.
 
 Cost (README, Speed): the runner pays this once per run from Python beside a kernel call about ten
 times as long, so the evaluations of the law are counted, the slopes of a table
-use the cell the state is in (:func:`~sdre_cli.core.gain_table.interp_cell_slopes`: the faces through
-``interp_gains`` would compute the neighbouring cells' coefficients, about 2 us each), in a workspace
+use the cell the state is in, and only as the loop gain needs them, contracted with the state
+(:func:`~sdre_cli.core.gain_table.interp_cell_slope_terms`: 3 terms an axis instead of the 18 gains'
+slopes; the faces through ``interp_gains`` would compute the neighbouring cells' coefficients, about
+2 us each), in a workspace
 of their own (:data:`LINEAR_CELL_SLOTS`), the eigenvalues are compiled (:func:`real_eigvals`: a
 6x6's through LAPACK's ``dgeev`` cost three times as much), the entry returns scalars, with its
 matrices in one buffer only when asked (every array returned to Python costs a conversion), and
@@ -73,7 +77,7 @@ from sdre_cli.core.controllers import (
 from sdre_cli.core.disturbances import disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics
 from sdre_cli.core.engine import Samples, sample_torque_at
-from sdre_cli.core.gain_table import axis_cell, interp_cell_slopes
+from sdre_cli.core.gain_table import SLOPE_TERMS, axis_cell, interp_cell_slope_terms, interp_gains
 from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
 from sdre_cli.core.plant_jacobians import state_jacobians
 from sdre_cli.core.poles import continuous_poles, pole_figures, real_eigvals, zero_order_hold
@@ -84,7 +88,7 @@ ONLINE_FD_STEP = 1e-4
 
 NODE_TOL = 1e-9
 """A state coordinate within this fraction of its axis's span from a breakpoint counts as on it
-(:func:`_table_gain_slopes`): the kink is then closer than any perturbation the linearisation
+(:func:`_table_slope_terms`): the kink is then closer than any perturbation the linearisation
 stands for, and the symmetric slope is the one a central difference sees."""
 
 NEWTON_MAX_ITER = 12
@@ -188,17 +192,15 @@ _OFFSETS = (1.0, -1.0, 0.5, -0.5)  # the online gain's central differences' poin
 
 
 @_helper_jit
-def _loop_gain(gains, slopes, ff_jac, x, command, torque_limit):
-    """``K = -dc/dx`` (3x6) of the law at ``x``: its gain ``gains`` (18), the gain's slopes ``slopes``
-    (6, 18) times ``x``, less the feedforward's Jacobian ``ff_jac`` (3, 6); a zero row on an axis whose
-    ``command`` (N m) exceeds ``torque_limit`` (saturated: the applied torque does not move)."""
+def _loop_gain(gains, terms, ff_jac, command, torque_limit):
+    """``K_lin = -dc/dx`` (3x6) of the law at ``x``: its gain ``gains`` (18, row-major) plus the slope terms
+    ``terms`` (6, 3: ``terms[k, i] = sum_j dK_ij/dx_k x_j``, :func:`_gain_and_slope_terms`) less the
+    feedforward's Jacobian ``ff_jac`` (3, 6); a zero row on an axis whose ``command`` (N m) exceeds
+    ``torque_limit`` (saturated: the applied torque does not move)."""
     K = np.empty((3, 6))
     for i in range(3):
         for k in range(6):
-            acc = 0.0
-            for j in range(6):
-                acc += slopes[k, 6 * i + j] * x[j]
-            K[i, k] = gains[6 * i + k] + acc - ff_jac[i, k]
+            K[i, k] = gains[6 * i + k] + terms[k, i] - ff_jac[i, k]
         if abs(command[i]) > torque_limit[i]:
             K[i, :] = 0.0
     return K
@@ -227,15 +229,17 @@ def _chord_jacobian(plant, law, gains, command, x):
 
 
 @_helper_jit
-def _table_gain_slopes(law, ev, x):
-    """``dK/dx_k`` (6, 18) of a gain table at ``x``: exact cell slopes (:func:`interp_cell_slopes`), their
-    mean on a breakpoint, 0 outside the box (docs/model.md §M14). The slopes of the cell that holds
-    ``x`` come from one pass for all six axes (the cell of every axis not on a breakpoint, and one of
-    the two of each axis on one); the other cell of an axis on a breakpoint, along that axis alone."""
+def _table_slope_terms(law, ev, x):
+    """The slope terms ``(dK/dx_k) x`` (6, 3: ``[k, i] = sum_j dK_ij/dx_k x_j``) of a gain table at
+    ``x``: exact cell slopes (:func:`interp_cell_slope_terms`), their mean on a breakpoint, 0 outside the
+    box (docs/model.md §M14). The cell that holds ``x`` gives them along all six axes in one pass (the
+    cell of every axis not on a breakpoint, and one of the two of each axis on one); the other cell
+    of an axis on a breakpoint, along that axis alone."""
     bp, offsets = law.breakpoints, law.axis_offsets
-    slopes = np.zeros((6, 18))
-    own = np.empty((6, 18))  # the slopes in the cell that holds x, along every axis
-    other = np.empty((6, 18))
+    terms = np.zeros((6, SLOPE_TERMS))
+    own = np.empty((6, SLOPE_TERMS))  # the terms in the cell that holds x, along every axis
+    other = np.empty((6, SLOPE_TERMS))
+    rows = np.empty(64 * SLOPE_TERMS)
     have_own = False
     for k in range(6):
         lo = offsets[k]
@@ -258,31 +262,40 @@ def _table_gain_slopes(law, ev, x):
                 continue
             if c == own_cell:
                 if not have_own:
-                    interp_cell_slopes(x, np.int64(-1), np.int64(0), bp, offsets, law.grid_gains, own, ev[1].interp)
+                    interp_cell_slope_terms(
+                        x, np.int64(-1), np.int64(0), bp, offsets, law.grid_gains, own, ev[1].interp, rows
+                    )
                     have_own = True
-                slope = own
+                t = own
             else:
-                interp_cell_slopes(x, k, c, bp, offsets, law.grid_gains, other, ev[1].interp)
-                slope = other
-            for g in range(18):
-                slopes[k, g] += weight * slope[k, g]
-    return slopes
+                interp_cell_slope_terms(x, k, c, bp, offsets, law.grid_gains, other, ev[1].interp, rows)
+                t = other
+            for i in range(SLOPE_TERMS):
+                terms[k, i] += weight * t[k, i]
+    return terms
 
 
 @_helper_jit
-def _plain_gain_slopes(law, ev, x):
-    """``dK/dx_k`` (6, 18) of a gain table (:func:`_table_gain_slopes`) or a constant gain (0) at ``x``.
-    At ``x = 0`` they are not needed (:func:`_loop_gain` multiplies them by ``x``): 0."""
-    if law.kind == GAIN_TABLE and np.any(x != 0.0):
-        return _table_gain_slopes(law, ev, x)
-    return np.zeros((6, 18))
+def _plain_gain_and_slope_terms(law, ev, x, step, gains):
+    """The law's gain at ``x`` into ``gains`` (18; it holds the gain at ``x - step``, the solve's last
+    evaluation) and the slope terms ``(dK/dx_k) x`` (6, 3) there, for a gain table
+    (:func:`interp_gains` at ``x`` when ``step`` is not 0, :func:`_table_slope_terms`) or a constant
+    gain (the same gain, terms 0). At ``x = 0`` the terms are 0."""
+    if law.kind != GAIN_TABLE:
+        return np.zeros((6, SLOPE_TERMS))
+    if step[0] != 0.0 or step[1] != 0.0 or step[2] != 0.0:
+        interp_gains(x, law.breakpoints, law.axis_offsets, law.grid_gains, gains, ev[1].interp)
+    if not np.any(x != 0.0):
+        return np.zeros((6, SLOPE_TERMS))
+    return _table_slope_terms(law, ev, x)
 
 
-def _gain_slopes(law, ev, x):
-    """``dK/dx_k`` (6, 18) at ``x``: :func:`_plain_gain_slopes`, and for ``sdre-online`` central
-    differences of the CARE's gain, steps :data:`ONLINE_FD_STEP` and half of it, extrapolated."""
+def _gain_and_slope_terms(law, ev, x, step, gains):
+    """:func:`_plain_gain_and_slope_terms`, and for ``sdre-online`` the slopes by central differences
+    of the CARE's gain, steps :data:`ONLINE_FD_STEP` and half of it, extrapolated: the gain moved along
+    them by ``step`` (an error of its square), and their terms."""
     if law.kind != ONLINE_SDRE:
-        return _plain_gain_slopes(law, ev, x)
+        return _plain_gain_and_slope_terms(law, ev, x, step, gains)
     slopes = np.empty((6, 18))
     p = np.empty(6)
     f = np.empty((4, 18))
@@ -300,17 +313,24 @@ def _gain_slopes(law, ev, x):
             d1 = (f[0, i] - f[1, i]) / (2.0 * h)
             d2 = (f[2, i] - f[3, i]) / h
             slopes[k, i] = (4.0 * d2 - d1) / 3.0
-    return slopes
+    terms = np.zeros((6, SLOPE_TERMS))
+    for k in range(6):
+        for i in range(SLOPE_TERMS):
+            for j in range(6):
+                terms[k, i] += slopes[k, 6 * i + j] * x[j]
+    for i in range(18):
+        gains[i] += slopes[0, i] * step[0] + slopes[1, i] * step[1] + slopes[2, i] * step[2]
+    return terms
 
 
-def _plain_slopes(law, ev, x):
-    return _plain_gain_slopes(law, ev, x)
+def _plain_terms(law, ev, x, step, gains):
+    return _plain_gain_and_slope_terms(law, ev, x, step, gains)
 
 
-@overload(_gain_slopes, inline="always")
-def _gain_slopes_typed(law, ev, x):
+@overload(_gain_and_slope_terms, inline="always")
+def _gain_and_slope_terms_typed(law, ev, x, step, gains):
     # A PlainLaw is never online: its linearisation compiles no second site of the law.
-    return _plain_slopes if plain_law_type(law) else _gain_slopes
+    return _plain_terms if plain_law_type(law) else _gain_and_slope_terms
 
 
 @_helper_jit
@@ -488,15 +508,12 @@ def linearise_loop(plant, law, interp, start, out):
     gains = np.empty(18)
     step = np.empty(3)
     status, steps = _equilibrium(plant, law, ev, x, tau, command, gains, step)
-    # The loop at x*: the law's own gain there (its last evaluation, moved along the gain's slopes
-    # by the solve's unevaluated last step), the gain's slopes, and the plant's and the feedforward's
-    # Jacobians.
+    # The loop at x*: the law's own gain there (the solve's last evaluation was at x - step), its
+    # slope terms, and the plant's and the feedforward's Jacobians.
     J = state_jacobians(plant, law.I_c, law.n, x)
     A = J[:6, :].copy()
-    slopes = _gain_slopes(law, ev, x)
-    for g in range(18):
-        gains[g] += slopes[0, g] * step[0] + slopes[1, g] * step[1] + slopes[2, g] * step[2]
-    K = _loop_gain(gains, slopes, J[6:, :], x, command, law.torque_limit)
+    terms = _gain_and_slope_terms(law, ev, x, step, gains)
+    K = _loop_gain(gains, terms, J[6:, :], command, law.torque_limit)
     for i in range(3):  # the applied torque moved by that step, dtau = -K dx (0 on a saturated axis)
         tau[i] -= K[i, 0] * step[0] + K[i, 1] * step[1] + K[i, 2] * step[2]
     B = np.zeros((6, 3))
