@@ -23,7 +23,11 @@ first alternates), so that load from elsewhere hits both alike. Each tree runs o
 first (a cold kernel cache compiles there). The numba cache is the default one, which is keyed
 by the core's source: two trees with the same core share it.
 
-Run: ``python benchmarks/bench_startup.py [--rounds 5] [--against /tmp/sdre-main]``; prints medians.
+``--bytecode`` keeps the compiled bytecode of sdre's modules between runs (Python's default; this
+machine's environment sets ``PYTHONDONTWRITEBYTECODE=1``, under which every start compiles them).
+
+Run: ``python benchmarks/bench_startup.py [--rounds 5] [--against /tmp/sdre-main] [--bytecode]``;
+prints medians.
 """
 
 from __future__ import annotations
@@ -44,8 +48,18 @@ MODULES = ("sdre_cli.cli", "sdre_cli.pipeline", "sdre_cli.study.config")
 _LINE = re.compile(r"^import time:\s+(\d+) \|\s+(\d+) \| ( *)(\S+)$")
 
 
+BYTECODE = False
+"""``--bytecode``: the commands run as Python does by default, writing and reading the compiled
+bytecode of sdre's modules in ``__pycache__`` (the untimed first round writes it), instead of as this
+machine's environment sets them up (``PYTHONDONTWRITEBYTECODE=1``: sdre's 22,000 lines compiled again
+at every start, which a user's installation does not do)."""
+
+
 def _env(tree: Path) -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(tree)}
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    if BYTECODE:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
 
 
 def _top_level(stderr: str) -> dict[str, int]:
@@ -117,7 +131,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--against", type=Path, help="another checkout of sdre to time side by side")
+    ap.add_argument("--bytecode", action="store_true", help="keep sdre's compiled bytecode (__pycache__) between runs")
     args = ap.parse_args()
+    global BYTECODE
+    BYTECODE = args.bytecode
     trees = {"this": ROOT}
     if args.against is not None:
         trees["against"] = args.against.resolve()
@@ -136,7 +153,12 @@ def main() -> None:
                     seen[label].setdefault(name, []).append(value)
             base.append(scipy_run())
     b = statistics.median(base)
-    print(f"medians of {args.rounds} rounds (wall s; imports by -X importtime); load average {os.getloadavg()[0]:.1f}")
+    setting = os.environ.get("PYTHONDONTWRITEBYTECODE", "")
+    cached = "kept in __pycache__" if BYTECODE else f"PYTHONDONTWRITEBYTECODE={setting!r}"
+    print(
+        f"medians of {args.rounds} rounds (wall s; imports by -X importtime); load average "
+        f"{os.getloadavg()[0]:.1f}; bytecode: {cached}"
+    )
     print(f"plain scipy run (RK45 rtol 1e-6 + RegularGridInterpolator, case 2): {b:.3f} s")
     labels = list(trees)
     head = f"{'':34s}" + "".join(f"{label + ' [s]':>14s}{'x scipy':>9s}" for label in labels)
