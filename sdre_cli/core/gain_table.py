@@ -199,10 +199,12 @@ next_fill : ndarray of int64, shape (1,)
     Count of slots filled so far: the next fill takes slot ``next_fill % S`` (round robin).
 """
 
-CELL_SLOTS = 32
-"""Cells whose coefficients a run's workspace keeps. A run near the equilibrium
-(the grid's middle node, where 64 cells meet) moves among a few dozen cells, back
-and forth; the cache computes each of them once instead of at every crossing."""
+CELL_SLOTS = 64
+"""Cells whose coefficients a run's workspace keeps (0.6 MB a thread and table). A run near the
+equilibrium (the grid's middle node, where 64 cells meet) moves among a few dozen cells, back and
+forth; the cache computes each of them once instead of at every crossing. The paper's case 2
+dispersed, run after run on one thread: 2.7 set-ups a metrics-only run (4.3 keeping its trajectory)
+with 32 slots, 0.5 (1.0) with 48, none with 64, at about 2 us each (README, Speed)."""
 
 
 @njit(cache=True)

@@ -103,8 +103,13 @@ LINEAR_CELL_SLOTS = 64
 (:func:`~sdre_cli.core.controllers.interp_cache` with this many slots, 0.6 MB): the cells at and
 beside the equilibrium and the chord steps', which move with the signs of ``sigma*`` from run to run
 (the paper's case 2 dispersed: 3.7 set-ups a run with 8 slots, 1.3 with 16, 0.1 with 64, at about
-2 us each). Shared with the kernel's workspace (32 slots, the cells of a run's path), the two sets
+2 us each). Shared with the kernel's workspace (then 32 slots, the cells of a run's path), the two sets
 of cells evicted each other: 2.2 more set-ups a run than without the linearisation."""
+
+LINEAR_CELLS_USER = "linearisation"
+"""The ``user`` of that workspace (:func:`~sdre_cli.core.controllers.interp_cache`): its own, whatever
+the number of slots the kernel's runs keep. Shared at 64 slots each, the linearisation cost 19 to 26 us
+a run instead of 16."""
 
 START_RADIUS = 1e-3
 """A start of the equilibrium's solve (:func:`linearise_loop`, a run's final ``sigma``) is taken when
@@ -578,4 +583,5 @@ def warm_linearisation(variant: str = "plain") -> None:
     if variant == "full":
         law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
     plant = make_plant(np.eye(3), 0.001)
-    linearise_loop(plant, law, interp_cache(law, LINEAR_CELL_SLOTS), np.zeros(3), np.empty(LINEAR_OUT_SIZE))
+    cells = interp_cache(law, LINEAR_CELL_SLOTS, LINEAR_CELLS_USER)
+    linearise_loop(plant, law, cells, np.zeros(3), np.empty(LINEAR_OUT_SIZE))
