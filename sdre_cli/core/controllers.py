@@ -334,23 +334,22 @@ def law_workspace(law, interp=None) -> LawWork:
 _INTERP_CACHES = threading.local()
 
 
-def interp_cache(law: ControlLaw, n_slots: int = CELL_SLOTS, user: str = "runs") -> InterpWork:
+def interp_cache(law: ControlLaw, n_slots: int = CELL_SLOTS) -> InterpWork:
     """The interpolation workspace of ``law``'s gain grid, kept for the later runs of this thread.
 
     The cell coefficients it caches are a function of the grid's values alone
     (:func:`~sdre_cli.core.gain_table.interp_gains`), so a run that finds a cell set up by an
     earlier run gets the same bits as one that sets it up; keeping them spares a table run its
     twenty-odd cell set-ups. Keyed by the grid's array itself (through a weak reference, so a new
-    table gets a new workspace), ``n_slots``, the cells it keeps (a gain table's; one for the other
-    kinds), and ``user``: a user with other cells than the kernel's runs (the per-run
-    linearisation, at the equilibrium) keeps a workspace of its own, so that neither evicts the
-    other's cells. One per thread, so that concurrent runs never share one.
+    table gets a new workspace) and ``n_slots``, the cells it keeps (a gain table's; one for the
+    other kinds). The per-run linearisation reads the runs' own (its cells, at the equilibrium, are
+    among those a settled run last used). One per thread, so that concurrent runs never share one.
     """
     store = getattr(_INTERP_CACHES, "store", None)
     if store is None:
         store = _INTERP_CACHES.store = {}
     grid = law.grid_gains
-    key = (id(grid), n_slots, user)
+    key = (id(grid), n_slots)
     hit = store.get(key)
     if hit is not None and hit[0]() is grid:
         return hit[1]

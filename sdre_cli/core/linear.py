@@ -175,7 +175,7 @@ def linearise(plant, law) -> Linearisation:
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
     out = np.empty(_jit.LINEAR_OUT_SIZE)
-    cells = interp_cache(law, _jit.LINEAR_CELL_SLOTS, _jit.LINEAR_CELLS_USER)
+    cells = interp_cache(law)  # the runs' own: the cells of a settled run's end
     status, _, _, steps = _jit.linearise_loop(plant, law, cells, np.zeros(3), out)  # from the origin
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")

@@ -37,8 +37,10 @@ times as long, so the evaluations of the law are counted, the slopes of a table
 use the cell the state is in, and only as the loop gain needs them, contracted with the state
 (:func:`~sdre_cli.core.gain_table.interp_cell_slope_terms`: 3 terms an axis instead of the 18 gains'
 slopes; the faces through ``interp_gains`` would compute the neighbouring cells' coefficients, about
-2 us each), in a workspace
-of their own (:data:`LINEAR_CELL_SLOTS`), the eigenvalues are compiled (:func:`real_eigvals`: a
+2 us each), in the runs' own interpolation workspace (64 cells,
+:data:`~sdre_cli.core.gain_table.CELL_SLOTS`: a settled run ends among its equilibrium's cells;
+beside a workspace of 32 for the runs, one of 64 of its own spared 2.2 set-ups a run, beside one of
+64 sharing it is 1 to 3 us a run cheaper), the eigenvalues are compiled (:func:`real_eigvals`: a
 6x6's through LAPACK's ``dgeev`` cost three times as much), the entry returns scalars, with its
 matrices in one buffer only when asked (every array returned to Python costs a conversion), and
 the runner calls it past numba's dispatch (:class:`~sdre_cli.core.jit.CompiledEntry`). The
@@ -97,19 +99,6 @@ NEWTON_MAX_ITER = 12
 NEWTON_TOL = 1e-15
 """The equilibrium's solve stops when a step moves ``sigma`` by less than this (4e-15 rad), or is
 predicted to (:func:`_equilibrium`)."""
-
-LINEAR_CELL_SLOTS = 64
-"""Cells of a gain table kept by the linearisation's own interpolation workspace
-(:func:`~sdre_cli.core.controllers.interp_cache` with this many slots, 0.6 MB): the cells at and
-beside the equilibrium and the chord steps', which move with the signs of ``sigma*`` from run to run
-(the paper's case 2 dispersed: 3.7 set-ups a run with 8 slots, 1.3 with 16, 0.1 with 64, at about
-2 us each). Shared with the kernel's workspace (then 32 slots, the cells of a run's path), the two sets
-of cells evicted each other: 2.2 more set-ups a run than without the linearisation."""
-
-LINEAR_CELLS_USER = "linearisation"
-"""The ``user`` of that workspace (:func:`~sdre_cli.core.controllers.interp_cache`): its own, whatever
-the number of slots the kernel's runs keep. Shared at 64 slots each, the linearisation cost 19 to 26 us
-a run instead of 16."""
 
 START_RADIUS = 1e-3
 """A start of the equilibrium's solve (:func:`linearise_loop`, a run's final ``sigma``) is taken when
@@ -583,5 +572,4 @@ def warm_linearisation(variant: str = "plain") -> None:
     if variant == "full":
         law = ControlLaw(*law)  # as in warm_kernel: any law that is not a PlainLaw has that numba type
     plant = make_plant(np.eye(3), 0.001)
-    cells = interp_cache(law, LINEAR_CELL_SLOTS, LINEAR_CELLS_USER)
-    linearise_loop(plant, law, cells, np.zeros(3), np.empty(LINEAR_OUT_SIZE))
+    linearise_loop(plant, law, interp_cache(law), np.zeros(3), np.empty(LINEAR_OUT_SIZE))

@@ -56,7 +56,7 @@ from sdre_cli.core.engine import (
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.jit import CompiledEntry
-from sdre_cli.core.linear_jit import LINEAR_CELL_SLOTS, LINEAR_CELLS_USER, LINEAR_COLUMNS, linearise_loop
+from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
@@ -294,8 +294,8 @@ def simulate_closed_loop(
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
-        cells = interp_cache(law, LINEAR_CELL_SLOTS, LINEAR_CELLS_USER)  # its own: the cells at x*, run after run
-        _, slowest, damping, _ = _linearise_loop(plant, law, cells, _solve_start(status, samples), _NO_MATRICES)
+        # The run's own cells: a settled run ends among those of its equilibrium.
+        _, slowest, damping, _ = _linearise_loop(plant, law, interp, _solve_start(status, samples), _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
