@@ -139,11 +139,11 @@ def run_worstcase(
             try:
                 old, meta = _previous(cfg, out_dir, say)
                 # Only the tables of the pairs searched, and of the worst cases kept, are needed.
-                pairs = {(c, x) for c, x, _ in scenarios}
-                pairs |= set(zip(old["case"], old["controller"])) if old is not None else set()
+                searched = {(c, x) for c, x, _ in scenarios}
+                pairs = searched | (set(zip(old["case"], old["controller"])) if old is not None else set())
                 tables = obtain_tables(cfg, reuse_from if reuse_from is not None else out_dir, staging, say, pairs)
                 table_hashes = {f"{c}--{x}": content_hash(t) for (c, x), t in tables.items()}
-                context = make_context(cfg, study_controllers(cfg, tables, {(c, x) for c, x, _ in scenarios}))
+                context = make_context(cfg, study_controllers(cfg, tables, searched))
                 rows = []
                 importing: list = []
 

@@ -52,16 +52,16 @@ def fma(typingctx, a, b, c):
 class CompiledEntry:
     """A compiled function called from Python through its compiled entry, past numba's dispatch.
 
-    A call of a numba dispatcher types every argument first, and a ``namedtuple`` pack is typed from
-    its fingerprint with every field's name: about 2 us for a control law's pack, 1 us for the plant's,
-    and some 6 us a call in all for :func:`sdre_cli.core.linear_jit.linearise_loop` right after a
-    kernel run (cold caches), a quarter of the per-run linearisation (README, Speed). This keys the
-    compiled entry (``overloads[signature].entry_point``, the wrapper that converts the arguments)
-    by each argument's class and the fingerprint of the arguments with every pack as a plain tuple:
-    numba's own fingerprint, which encodes every field's type (an array's dtype, dimensions, layout,
-    writability), so the same key means the same signature. An argument numba cannot fingerprint
-    (or a first call of a signature) goes through the dispatcher, which compiles or loads as usual;
-    so does every call under a numba whose internals are not where this expects them.
+    A call of a numba dispatcher types every argument first, and a ``namedtuple`` pack is typed from its
+    fingerprint with every field's name: about 2 us for a control law's pack, 1 us for the plant's, and
+    some 6 us a call in all for :func:`sdre_cli.core.linear_jit.linearise_loop` right after a kernel run
+    (cold caches), a quarter of the per-run linearisation (README, Speed). This keys the compiled entry
+    (``overloads[signature].entry_point``, the wrapper that converts the arguments) by each argument's
+    class and numba's fingerprint of it (a pack as a plain tuple, kept while the same pack comes back,
+    :meth:`_key_part`): numba's own fingerprint, which encodes every field's type (an array's dtype,
+    dimensions, layout, writability), so the same key means the same signature. An argument numba cannot
+    fingerprint (or a first call of a signature) goes through the dispatcher, which compiles or loads as
+    usual; so does every call under a numba whose internals are not where this expects them.
     """
 
     def __init__(self, dispatcher):
