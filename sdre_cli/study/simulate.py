@@ -212,6 +212,10 @@ _linearise_loop = CompiledEntry(linearise_loop)
 """:func:`~sdre_cli.core.linear_jit.linearise_loop` past numba's typing of its packs, a quarter of its
 cost per run (:class:`~sdre_cli.core.jit.CompiledEntry`)."""
 
+_simulate_kernel = CompiledEntry(simulate_kernel)
+""":func:`~sdre_cli.core.engine.simulate_kernel` past numba's typing of its packs: 2 to 3 us a run less,
+about 1 % of a metrics-only run (README, Speed)."""
+
 
 def _scratch_samples(t: np.ndarray) -> Samples:
     """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the times ``t`` (s) on this thread's
@@ -282,7 +286,7 @@ def simulate_closed_loop(
     )
     law_state = initial_law_state(law)
     interp = interp_cache(law)
-    status, t_end, cost, effort, torque_square, n_steps, n_rej = simulate_kernel(
+    status, t_end, cost, effort, torque_square, n_steps, n_rej = _simulate_kernel(
         np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
         plant,
         law,
