@@ -55,7 +55,8 @@ class CompiledEntry:
     A call of a numba dispatcher types every argument first, and a ``namedtuple`` pack is typed from its
     fingerprint with every field's name: about 2 us for a control law's pack, 1 us for the plant's, and
     some 6 us a call in all for :func:`sdre_cli.core.linear_jit.linearise_loop` right after a kernel run
-    (cold caches), a quarter of the per-run linearisation (README, Speed). This keys the compiled entry
+    (cold caches), a quarter of the per-run linearisation, and 2 to 3 us of the kernel's own call
+    (:func:`sdre_cli.core.engine.simulate_kernel`, the runner's; README, Speed). This keys the compiled entry
     (``overloads[signature].entry_point``, the wrapper that converts the arguments) by each argument's
     class and numba's fingerprint of it (a pack as a plain tuple, kept while the same pack comes back,
     :meth:`_key_part`): numba's own fingerprint, which encodes every field's type (an array's dtype,
