@@ -98,6 +98,18 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table
     StorageError
         When the file is missing, does not parse, or lacks sdre metadata.
     """
+    table = read_table_file(path, columns)
+    return table, read_meta(table.schema, path)
+
+
+def read_table_file(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """Read one Parquet file of sdre's (``columns``: those only), without its provenance.
+
+    Raises
+    ------
+    StorageError
+        When the file is missing, does not parse, or lacks one of ``columns``.
+    """
     path = Path(path)
     if not path.is_file():
         raise StorageError(f"{path}: file not found")
@@ -115,7 +127,7 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table
         raise StorageError(f"{path}: not a readable Parquet file ({str(exc).splitlines()[0]})") from None
     if missing:  # ParquetFile.read would leave it out silently
         raise StorageError(f"{path}: wrong schema: missing column {missing[0]!r}")
-    return table, read_meta(table.schema, path)
+    return table
 
 
 def require_columns(table: pa.Table, columns: list[str] | tuple[str, ...], path: Path) -> None:

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
 from sdre_cli.storage.ownership import STUDY_STAGING
-from sdre_cli.storage.parquet import stage_parquet
+from sdre_cli.storage.parquet import read_table_file, stage_parquet
 from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA, TRAJECTORY_COLUMNS, with_units
 from sdre_cli.study.montecarlo import Task, TaskResult
 
@@ -212,7 +212,8 @@ class StudyStaging:
             import pandas as pd  # loaded when the rows are, not by every command
 
             return pd.DataFrame({c: [] for c in RUN_COLUMNS})
-        frame = pa.concat_tables([pq.read_table(f) for f in files], promote_options="permissive").to_pandas()
+        # Each file read as one (read_table_file): through pyarrow.dataset, 16 batches' rows took twice as long.
+        frame = pa.concat_tables([read_table_file(f) for f in files], promote_options="permissive").to_pandas()
         keys = [frame[c].map(order[c]) for c in ("case", "controller", "level")]
         frame = frame.assign(_k0=keys[0], _k1=keys[1], _k2=keys[2])
         frame = frame.sort_values(["_k0", "_k1", "_k2", "run"], kind="stable").drop(columns=["_k0", "_k1", "_k2"])
