@@ -59,7 +59,7 @@ def breakdown(out: Path, jobs: int) -> dict[str, float]:
         staging = StudyStaging.open(Path(tmp), {"config_hash": cfg.config_hash})
         t0 = time.perf_counter()
         # As run_study stores them: a worker writes the batches that keep trajectories, this process the rest.
-        with LokyExecutor(jobs, warm_up) as ex, BatchWriter(staging.stage) as writer:
+        with LokyExecutor(jobs, warm_up) as ex, BatchWriter(staging.stage, staging.stage_rows) as writer:
 
             def store(result) -> None:
                 if isinstance(result, StagedBatch):

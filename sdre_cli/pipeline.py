@@ -241,7 +241,10 @@ def run_study(
                 # parallel, and no arrays come back through the pipe); this process commits them.
                 local = getattr(executor, "shares_files", False)
                 try:
-                    with BatchWriter(staging.stage) as writer, executor:  # leaving it ends the workers
+                    with (
+                        BatchWriter(staging.stage, staging.stage_rows) as writer,
+                        executor,
+                    ):  # leaving it ends the workers
 
                         def store(result: TaskResult | StagedBatch) -> None:
                             if isinstance(result, StagedBatch):

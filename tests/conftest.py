@@ -31,12 +31,13 @@ def rng():
 
 
 def interrupt_on_write(monkeypatch, nth: int) -> dict:
-    """Make the ``nth`` batch write (its staging, on the study's thread) raise KeyboardInterrupt (as a
-    Ctrl-C mid-study); returns the call counter."""
+    """Make the ``nth`` batch write raise KeyboardInterrupt (as a Ctrl-C mid-study): the write of its
+    rows, which every batch makes (on the study's thread, or on the batch writer's when a worker wrote
+    the batch's trajectories) and which marks it done; returns the call counter."""
     from sdre_cli.storage.staging import StudyStaging
 
     calls = {"n": 0}
-    original = StudyStaging.stage
+    original = StudyStaging.stage_rows
 
     def flaky(self, *a, **k):
         calls["n"] += 1
@@ -44,7 +45,7 @@ def interrupt_on_write(monkeypatch, nth: int) -> dict:
             raise KeyboardInterrupt
         return original(self, *a, **k)
 
-    monkeypatch.setattr(StudyStaging, "stage", flaky)
+    monkeypatch.setattr(StudyStaging, "stage_rows", flaky)
     return calls
 
 

@@ -105,3 +105,29 @@ def test_simulate_imports_neither_pydantic_nor_pyarrow(tmp_path):
         "[m for m in sys.modules if m.startswith(('pydantic', 'pyarrow'))]",
         cwd=tmp_path,
     )
+
+
+def test_a_batch_trajectory_part_is_written_without_pandas(tmp_path):
+    """A run thread writes its batch's trajectory part without pyarrow's conversion, whose first call
+    imports pandas (a study on threads loads pandas beside the runs: the run thread would wait for that
+    import); the part holds the arrays as they were, with their units."""
+    _, run = loaded_after(
+        "import sys\n"
+        "import numpy as np\n"
+        "from pathlib import Path\n"
+        "from sdre_cli.storage.staging import StudyStaging\n"
+        "from sdre_cli.study.montecarlo import Task, TaskResult\n"
+        f"staging = StudyStaging.open(Path({str(tmp_path / 's')!r}), {{'config_hash': 'h'}})\n"
+        "rng = np.random.default_rng(1)\n"
+        "cols = {'run': np.repeat(np.arange(3, dtype=np.int32), 4), 't': np.tile(np.arange(4.0), 3)}\n"
+        "cols |= {f'{p}_{i}': rng.normal(size=12) for p in ('sigma', 'omega', 'tau') for i in (1, 2, 3)}\n"
+        "task = Task('case1', 'sdre-table', '10pct', 0, 0, 3)\n"
+        "[(tmp, final)] = staging.stage_trajectories(TaskResult(task, [], cols))\n"
+        "print('pandas loaded by the write:', 'pandas' in sys.modules)\n"
+        "import pyarrow.parquet as pq\n"
+        "table = pq.read_table(tmp)\n"
+        "assert final.name == 'part-00000.parquet' and table.column_names == list(cols)\n"
+        "assert all(np.array_equal(table[c].to_numpy(), v) for c, v in cols.items())\n"
+        "assert table.schema.field('omega_1').metadata[b'unit'] == b'rad/s'",
+    )
+    assert "pandas loaded by the write: False" in run.stdout

@@ -130,25 +130,32 @@ def test_thread_executor_yields_every_result_and_raises_a_task_or_warm_up_error(
 
 
 def test_loky_workers_store_the_batches_that_keep_trajectories_themselves(tmp_path, monkeypatch):
-    """A batch that keeps trajectories is written by the loky worker that ran it (this process never
-    stages it); one that keeps none hands its rows back and is staged here; the study is the serial one."""
+    """A batch that keeps trajectories has its trajectory part written by the loky worker that ran it
+    (this process stages only its rows); one that keeps none hands its rows back and is staged here;
+    the study is the serial one."""
     from sdre_cli.storage.staging import StudyStaging
 
     cfg = parse_config(small_config(runs=6), "small.yaml")  # batches of 4: runs 0-3 and 4-6
     serial = tmp_path / "serial"
     run_study(cfg, serial, jobs=1, trajectories=2, say=lambda m: None)
-    staged_here = []
-    original = StudyStaging.stage
+    staged_here, rows_here = [], []
+    original, original_rows = StudyStaging.stage, StudyStaging.stage_rows
 
     def recording(self, result):
         staged_here.append(result.task.key)
         return original(self, result)
 
+    def recording_rows(self, task, rows):
+        rows_here.append(task.key)
+        return original_rows(self, task, rows)
+
     monkeypatch.setattr(StudyStaging, "stage", recording)  # this process only: the workers are fresh ones
+    monkeypatch.setattr(StudyStaging, "stage_rows", recording_rows)
     loky = tmp_path / "loky"
     run_study(cfg, loky, jobs=2, trajectories=2, say=lambda m: None)
     scenarios = [(c.name, s.name, lv.name) for c, s in cfg.scenario_pairs() for lv in cfg.montecarlo.levels]
     assert sorted(staged_here) == sorted((*sc, 1) for sc in scenarios)  # batch 1 kept none: staged here
+    assert sorted(rows_here) == sorted((*sc, b) for sc in scenarios for b in (0, 1))  # every batch's rows here
     assert len(list((loky / "trajectories").rglob("part-*.parquet"))) == len(scenarios)  # batch 0's, by workers
     (ra, ta), (rb, tb) = _data(serial), _data(loky)
     pd.testing.assert_frame_equal(ra, rb, check_exact=True)

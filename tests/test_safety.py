@@ -23,7 +23,7 @@ from sdre_cli.report.build import build_report
 from sdre_cli.storage import tables
 from sdre_cli.storage.directory import LOCK, MARKER, DirectoryLock, owner_kind, read_marker
 from sdre_cli.storage.results import INCOMPLETE, read_runs
-from sdre_cli.storage.staging import STUDY_STAGING, StudyStaging
+from sdre_cli.storage.staging import STUDY_STAGING
 from sdre_cli.study.config import parse_config
 
 QUIET = {"say": lambda m: None}
@@ -366,12 +366,12 @@ def _raise(code):
 
 @pytest.mark.parametrize("where", ["stage", "commit"])
 def test_full_disk_in_montecarlo_leaves_nothing(tmp_path, monkeypatch, where):
-    """A full disk while a batch's files are written (the study's thread) or fsynced and renamed (the
-    writer's thread)."""
+    """A full disk while a batch's files are written (its trajectory part where the batch ran, its rows
+    on the study's thread or the writer's) or fsynced and renamed (the writer's thread)."""
     from sdre_cli.storage import staging
 
     if where == "stage":
-        monkeypatch.setattr(StudyStaging, "stage", _raise(errno.ENOSPC))
+        monkeypatch.setattr(staging, "stage_parquet", _raise(errno.ENOSPC))
     else:
         monkeypatch.setattr(staging, "commit_files", _raise(errno.ENOSPC))
     out = tmp_path / "s"

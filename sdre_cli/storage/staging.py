@@ -39,7 +39,7 @@ from sdre_cli.errors import StorageError
 from sdre_cli.storage.atomic import atomic_path, commit_file, make_durable_dirs, remove, remove_temporaries
 from sdre_cli.storage.ownership import STUDY_STAGING
 from sdre_cli.storage.parquet import read_table_file, stage_parquet
-from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA, TRAJECTORY_COLUMNS, with_units
+from sdre_cli.storage.schema import RUN_COLUMNS, RUN_SCHEMA, trajectory_table
 from sdre_cli.study.montecarlo import Task, TaskResult
 
 STAGING_INFO = "study.json"
@@ -66,11 +66,13 @@ def killed_staging(out_dir: Path) -> list[Path]:
 
 @dataclass(frozen=True)
 class StagedBatch:
-    """A finished task whose files are written under temporary names (:meth:`StudyStaging.stage_batch`):
-    the task and the (temporary, final) pairs for :func:`commit_files`."""
+    """A finished task whose trajectory part is written under its temporary name
+    (:meth:`StudyStaging.stage_batch`): the task, the (temporary, final) pair for :func:`commit_files`,
+    and the task's rows, which the :class:`BatchWriter`'s thread stages after it."""
 
     task: Task
     staged: list[tuple[Path, Path]]
+    rows: list[dict]
 
 
 class StudyStaging:
@@ -168,41 +170,45 @@ class StudyStaging:
         """Write one finished task's files under temporary names; returns the (temporary, final)
         pairs for :func:`commit_files`, in order: its trajectory part, then its rows (which mark the
         batch done)."""
-        task = result.task
-        name = f"{task.batch:05d}.parquet"
-        staged = []
+        staged = self.stage_trajectories(result)
         try:
-            if result.trajectories is not None:
-                part_dir = scenario_dir(self.path / TRAJ_DIR, task.case, task.controller, task.level)
-                make_durable_dirs(part_dir)
-                final = part_dir / f"part-{name}"
-                staged.append(
-                    (
-                        stage_parquet(
-                            final, with_units(pa.table(result.trajectories), TRAJECTORY_COLUMNS), self.trajectory_meta
-                        ),
-                        final,
-                    )
-                )
-            rows_dir = scenario_dir(self.path / BATCH_DIR, task.case, task.controller, task.level)
-            make_durable_dirs(rows_dir)
-            final = rows_dir / f"rows-{name}"
-            staged.append((stage_parquet(final, pa.Table.from_pylist(result.rows, schema=RUN_SCHEMA)), final))
+            staged.append(self.stage_rows(result.task, result.rows))
         except BaseException:
             for tmp, _ in staged:
                 remove(tmp)
             raise
         return staged
 
+    def stage_trajectories(self, result: TaskResult) -> list[tuple[Path, Path]]:
+        """The task's trajectory part written under its temporary name: its (temporary, final) pair,
+        or none when the task kept no trajectory."""
+        if result.trajectories is None:
+            return []
+        task = result.task
+        part_dir = scenario_dir(self.path / TRAJ_DIR, task.case, task.controller, task.level)
+        make_durable_dirs(part_dir)
+        final = part_dir / f"part-{task.batch:05d}.parquet"
+        return [(stage_parquet(final, trajectory_table(result.trajectories), self.trajectory_meta), final)]
+
+    def stage_rows(self, task: Task, rows: list[dict]) -> tuple[Path, Path]:
+        """The task's rows written under their temporary name: the (temporary, final) pair."""
+        rows_dir = scenario_dir(self.path / BATCH_DIR, task.case, task.controller, task.level)
+        make_durable_dirs(rows_dir)
+        final = rows_dir / f"rows-{task.batch:05d}.parquet"
+        return stage_parquet(final, pa.Table.from_pylist(rows, schema=RUN_SCHEMA)), final
+
     def stage_batch(self, result: TaskResult) -> StagedBatch | TaskResult:
-        """:meth:`stage` as the last step of a task that kept trajectories, where the task ran: a
-        worker on this machine writes its own batch's Parquet (the workers in parallel) and hands
-        back only the file names, not the arrays (a kept trajectory is 240 kB a run); the caller
-        commits them. A task that kept none returns its result as it is: its rows are small, and
-        a worker that writes no file never imports pyarrow (0.3 s of CPU)."""
+        """:meth:`stage_trajectories` as the last step of a task that kept trajectories, where the
+        task ran: a worker on this machine writes its own batch's trajectory part (the workers in
+        parallel) and hands back only its file name and the rows, not the arrays (a kept trajectory
+        is 240 kB a run); the :class:`BatchWriter` stages the rows and commits. The rows are not
+        written here: pyarrow's first conversion of a list imports pandas, which a study on threads
+        loads on a thread of its own while the runs compute, and a run thread would wait for it. A
+        task that kept none returns its result as it is: its rows are small, and a worker that
+        writes no file never imports pyarrow (0.3 s of CPU)."""
         if result.trajectories is None:
             return result
-        return StagedBatch(result.task, self.stage(result))
+        return StagedBatch(result.task, self.stage_trajectories(result), result.rows)
 
     def rows(self, order: dict[str, dict[str, int]]) -> pd.DataFrame:
         """Every finished batch's rows, sorted by case, controller, level (each in ``order[column]``,
@@ -237,8 +243,14 @@ class BatchWriter:
     queued, then re-raises the first error, if any.
     """
 
-    def __init__(self, stage: Callable[[TaskResult], list[tuple[Path, Path]]], depth: int = 4):
+    def __init__(
+        self,
+        stage: Callable[[TaskResult], list[tuple[Path, Path]]],
+        stage_rows: Callable[[Task, list[dict]], tuple[Path, Path]],
+        depth: int = 4,
+    ):
         self._stage = stage
+        self._stage_rows = stage_rows
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="sdre-batch-writer", daemon=True)
@@ -248,12 +260,18 @@ class BatchWriter:
         return self
 
     def _run(self) -> None:
-        while (staged := self._queue.get()) is not None:
-            if self._error is None:
-                try:
-                    commit_files(staged)
-                except BaseException as exc:  # handed to the caller's thread
-                    self._error = exc
+        while (item := self._queue.get()) is not None:
+            staged = item.staged if isinstance(item, StagedBatch) else item
+            try:
+                if self._error is not None:
+                    raise self._error
+                if isinstance(item, StagedBatch):
+                    staged = [*staged, self._stage_rows(item.task, item.rows)]
+                commit_files(staged)
+            except BaseException as exc:  # handed to the caller's thread
+                self._error = self._error or exc
+                for tmp, _ in staged:  # what was not renamed yet
+                    remove(tmp)
 
     def put(self, result: TaskResult) -> None:
         """Stage one finished task and queue its files; raises the error of an earlier write, if any."""
@@ -262,11 +280,11 @@ class BatchWriter:
         self._queue.put(self._stage(result))
 
     def put_staged(self, batch: StagedBatch) -> None:
-        """Queue the files of a task staged elsewhere (:meth:`StudyStaging.stage_batch`); raises the
-        error of an earlier write, if any."""
+        """Queue a task staged elsewhere (:meth:`StudyStaging.stage_batch`): this writer's thread stages
+        its rows and commits; raises the error of an earlier write, if any."""
         if self._error is not None:
             raise self._error
-        self._queue.put(batch.staged)
+        self._queue.put(batch)
 
     def __exit__(self, *exc: object) -> None:
         self._queue.put(None)
