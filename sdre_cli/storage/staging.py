@@ -236,11 +236,13 @@ class BatchWriter:
     """Stores finished batches: ``stage`` writes a batch's files on the caller's thread, a thread of
     its own fsyncs and renames them (:func:`commit_files`), so that the fsyncs overlap the next runs.
 
-    The Parquet writing stays on the caller's thread: on the writer's it held the GIL in pieces
-    that the runs, which hold it too, waited for in whole switch intervals (a fifth of a
-    metrics-only run's time). ``put`` stages a result and hands its files over (waiting while
-    ``depth`` are queued, so memory stays bounded); leaving the ``with`` block commits whatever is
-    queued, then re-raises the first error, if any.
+    The Parquet writing of a batch that comes back whole stays on the caller's thread: on the
+    writer's it held the GIL in pieces that the runs, which hold it too, waited for in whole switch
+    intervals (a fifth of a metrics-only run's time). ``put`` stages a result and hands its files
+    over (waiting while ``depth`` are queued, so memory stays bounded). ``put_staged`` hands over a
+    batch whose trajectory part a worker wrote: only its rows, a few kB, are written on the writer's
+    thread (a run thread would wait for pyarrow's import of pandas, :meth:`StudyStaging.stage_batch`).
+    Leaving the ``with`` block commits whatever is queued, then re-raises the first error, if any.
     """
 
     def __init__(
