@@ -529,10 +529,17 @@ def report(
 
     t0 = time.perf_counter()
     executor = early_executor(study_dir)  # first: the workers boot while the report's own imports run
+    from sdre_cli.pipeline import margin_variants
     from sdre_cli.report import verdict
     from sdre_cli.report.build import build_report
     from sdre_cli.report.jobs import Workers
     from sdre_cli.study.verdict import failure_line
+
+    # The margins' linearisation, compiled here with a live status on a cold cache (else a worker did,
+    # silently, 24 s after the figures' progress had said "ETA 1.6 s"); the workers then load it.
+    variants = margin_variants(study_dir)
+    if variants:
+        compile_kernel(_say, variants, "the loop's linearisation for the margins")
 
     with Workers(executor) as workers, ReportProgress() as progress:
         path = build_report(

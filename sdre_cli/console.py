@@ -205,13 +205,16 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def compile_kernel(say: Callable[[str], None], variants: tuple[str, ...] | None = None) -> None:
+def compile_kernel(
+    say: Callable[[str], None], variants: tuple[str, ...] | None = None, name: str = "the simulation kernel"
+) -> None:
     """Load the simulation kernel, compiling it first when this machine's cache lacks it, with a live
     status (the seconds elapsed against the measured estimate) instead of a progress bar stuck at 0.
 
     One process compiles (:func:`~sdre_cli.study.kernel.ensure_kernel`): the workers started after
     this load what it compiled. ``variants``: the kernel variants the command's runs need
-    (:func:`~sdre_cli.study.kernel.kernel_variants`); None: the default one.
+    (:func:`~sdre_cli.study.kernel.kernel_variants`); None: the default one. ``name``: what the
+    status calls them.
     """
     from sdre_cli.study.kernel import DEFAULT_VARIANTS, compile_estimate_s, ensure_kernel, kernel_is_cached
 
@@ -219,7 +222,7 @@ def compile_kernel(say: Callable[[str], None], variants: tuple[str, ...] | None 
     if kernel_is_cached(variants):
         return
     estimate = compile_estimate_s() * sum(not kernel_is_cached((v,)) for v in variants)
-    what = f"compiling the simulation kernel (once per machine; about {estimate:.0f} s)"
+    what = f"compiling {name} (once per machine; about {estimate:.0f} s)"
     t0 = time.perf_counter()
     done = threading.Event()
     if sys.stderr.isatty():
@@ -249,7 +252,7 @@ def compile_kernel(say: Callable[[str], None], variants: tuple[str, ...] | None 
         ticker.join()
         if status is not None:
             status.stop()
-    say(f"compiled the simulation kernel in {time.perf_counter() - t0:.0f} s (cached: the next runs load it)")
+    say(f"compiled {name} in {time.perf_counter() - t0:.0f} s (cached: the next runs load it)")
 
 
 def differences_text(diffs, max_rows: int) -> str:

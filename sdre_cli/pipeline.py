@@ -46,7 +46,7 @@ from sdre_cli.storage.directory import (
     staging_dir,
     storage_errors,
 )
-from sdre_cli.storage.parquet import provenance, write_parquet, write_parquet_to
+from sdre_cli.storage.parquet import provenance, read_file_meta, write_parquet, write_parquet_to
 from sdre_cli.storage.results import (
     INCOMPLETE,
     RUNS_FILE,
@@ -77,6 +77,7 @@ from sdre_cli.storage.validate import missing_runs
 from sdre_cli.storage.worstcase import WORSTCASE_FILE, WORSTCASE_KIND, read_worstcase
 from sdre_cli.study.config import StudyConfig, load_config, parse_config, short_repr, with_overrides
 from sdre_cli.study.executors import Executor, make_executor
+from sdre_cli.study.kernel import linear_variants
 from sdre_cli.study.montecarlo import (
     TaskResult,
     count_runs,
@@ -382,6 +383,17 @@ def _stored_config(study_dir: Path) -> tuple[StudyConfig, dict, Path, pd.DataFra
         _, meta = read_runs(study_dir)
         source = study_dir / RUNS_FILE
     return stored_config(meta, source), meta, source, worst
+
+
+def margin_variants(study_dir: Path) -> tuple[str, ...]:
+    """The compiled linearisation variants that the margins of ``study_dir``'s report need
+    (:func:`~sdre_cli.study.kernel.linear_variants` of its stored config, read from the footer of its
+    ``runs.parquet``); none when that cannot be read (the report says why)."""
+    source = Path(study_dir) / RUNS_FILE
+    try:
+        return linear_variants(stored_config(read_file_meta(source), source))
+    except (StorageError, ConfigError):
+        return ()
 
 
 def stored_config(meta: dict, source: Path) -> StudyConfig:

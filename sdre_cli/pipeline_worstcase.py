@@ -220,8 +220,7 @@ def margins_executor(cfg: StudyConfig, backend: str, jobs: int) -> Executor | No
     cores = usable_cores()
     if backend != "threads" or jobs < cores or cores < 2 or not can_fork():
         return None
-    from sdre_cli.study.kernel import LINEAR_PREFIX, kernel_variants
+    from sdre_cli.study.kernel import linear_variants
     from sdre_cli.study.margins import warm_margins
 
-    linear = tuple(dict.fromkeys(LINEAR_PREFIX + v.removeprefix(LINEAR_PREFIX) for v in kernel_variants(cfg)))
-    return ForkedExecutor(functools.partial(warm_margins, linear))
+    return ForkedExecutor(functools.partial(warm_margins, linear_variants(cfg)))

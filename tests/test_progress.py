@@ -235,3 +235,42 @@ def test_report_figure_count_covers_overlays_and_refinement_figures(tmp_path):
     assert all(t == total for _, _, t in calls[1:])  # planned whole before the first figure
     assert [d for _, d, _ in calls] == sorted(d for _, d, _ in calls)
     assert "controller overlays" in {s for s, _, _ in calls}
+
+
+def test_first_report_compiles_the_margins_linearisation_first_with_a_status(study, tmp_path, monkeypatch):
+    """On a cache without the linearisation that the report's margins need, ``sdre report`` compiles it
+    (one process, under the compile lock) before the figures start, with a status line and an estimate,
+    instead of a worker compiling it silently after the figures' progress said they were done."""
+    from typer.testing import CliRunner
+
+    import sdre_cli.study.kernel as kernel
+    from sdre_cli.cli import app
+    from sdre_cli.pipeline import margin_variants
+
+    assert margin_variants(study) == ("linear-plain",)
+    cached = kernel.kernel_is_cached
+    asked = []
+    monkeypatch.setattr(
+        kernel, "kernel_is_cached", lambda v=kernel.DEFAULT_VARIANTS: cached(v) and "linear-plain" not in v
+    )
+    monkeypatch.setattr(kernel, "ensure_kernel", lambda variants=None: asked.append(tuple(variants)))
+    r = CliRunner().invoke(app, ["report", str(study), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    assert asked == [("linear-plain",)]
+    lines = r.output.splitlines()
+    start = next(i for i, x in enumerate(lines) if x.startswith("compiling the loop's linearisation for the margins"))
+    done = next(i for i, x in enumerate(lines) if x.startswith("compiled the loop's linearisation for the margins"))
+    first_figure = next(i for i, x in enumerate(lines) if x.startswith("report:"))
+    assert start < done < first_figure
+    assert re.search(r"once per machine; about \d+ s", lines[start])
+
+
+def test_margin_variants_of_an_unreadable_study_are_none(study, tmp_path):
+    """A study whose runs table cannot be read asks for no compile: the report then says what is wrong."""
+    from sdre_cli.pipeline import margin_variants
+
+    assert margin_variants(tmp_path / "nowhere") == ()
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "runs.parquet").write_bytes((study / "runs.parquet").read_bytes()[:200])
+    assert margin_variants(damaged) == ()

@@ -90,6 +90,25 @@ def read_meta(schema: pa.Schema, path: Path) -> dict[str, Any]:
     return meta
 
 
+def read_file_meta(path: Path) -> dict[str, Any]:
+    """The provenance record of the Parquet file ``path``, read from its footer (none of its data).
+
+    Raises
+    ------
+    StorageError
+        When the file is missing, does not parse, or lacks sdre metadata.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"{path}: file not found")
+    try:
+        with pa.OSFile(os.fspath(path)) as source:
+            schema = pq.read_schema(source)
+    except (pa.ArrowException, OSError) as exc:
+        raise StorageError(f"{path}: not a readable Parquet file ({str(exc).splitlines()[0]})") from None
+    return read_meta(schema, path)
+
+
 def read_parquet(path: Path, columns: list[str] | None = None) -> tuple[pa.Table, dict[str, Any]]:
     """Read a Parquet file and its provenance record.
 

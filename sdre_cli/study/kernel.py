@@ -48,6 +48,7 @@ __all__ = [
     "kernel_is_cached",
     "kernel_variants",
     "known_variants",
+    "linear_variants",
 ]
 
 MIN_MEASURED_COMPILE_S = 5.0
@@ -69,6 +70,13 @@ def kernel_variants(cfg) -> tuple[str, ...]:
     if cfg.poles == "all":  # the per-run linearisation is compiled for the same law types, only when asked
         kernels += tuple(LINEAR_PREFIX + v for v in kernels)
     return kernels
+
+
+def linear_variants(cfg) -> tuple[str, ...]:
+    """The linearisation variants (:data:`LINEAR_PREFIX`) that the loops of the study config ``cfg``
+    need for their margins (``sdre report``'s nominal ones, ``sdre worstcase``'s): one for each kernel
+    variant of its runs (:func:`kernel_variants`)."""
+    return tuple(dict.fromkeys(LINEAR_PREFIX + v.removeprefix(LINEAR_PREFIX) for v in kernel_variants(cfg)))
 
 
 def _marker(variant: str) -> Path:
