@@ -537,9 +537,7 @@ def report(
 
     # The margins' linearisation, compiled here with a live status on a cold cache (else a worker did,
     # silently, 24 s after the figures' progress had said "ETA 1.6 s"); the workers then load it.
-    variants = margin_variants(study_dir)
-    if variants:
-        compile_kernel(_say, variants, "the loop's linearisation for the margins")
+    compile_kernel(_say, margin_variants(study_dir), "the loop's linearisation for the margins")
 
     with Workers(executor) as workers, ReportProgress() as progress:
         path = build_report(

@@ -213,13 +213,13 @@ def compile_kernel(
 
     One process compiles (:func:`~sdre_cli.study.kernel.ensure_kernel`): the workers started after
     this load what it compiled. ``variants``: the kernel variants the command's runs need
-    (:func:`~sdre_cli.study.kernel.kernel_variants`); None: the default one. ``name``: what the
-    status calls them.
+    (:func:`~sdre_cli.study.kernel.kernel_variants`); None: the default one; empty: nothing to do.
+    ``name``: what the status calls them.
     """
     from sdre_cli.study.kernel import DEFAULT_VARIANTS, compile_estimate_s, ensure_kernel, kernel_is_cached
 
     variants = DEFAULT_VARIANTS if variants is None else variants
-    if kernel_is_cached(variants):
+    if not variants or kernel_is_cached(variants):
         return
     estimate = compile_estimate_s() * sum(not kernel_is_cached((v,)) for v in variants)
     what = f"compiling {name} (once per machine; about {estimate:.0f} s)"
