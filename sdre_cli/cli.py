@@ -22,6 +22,7 @@ from sdre_cli.console import (
     EXIT_OUTPUT_GONE,
     EXIT_VERDICT_FAILS,
     FLAG,
+    MARGINS_LINEARISATION,
     STUDY_DIR_DEFAULT,
     Command,
     OneLineGroup,
@@ -386,7 +387,7 @@ def worstcase(
     """Search each level's uncertainty set for the spacecraft that maximises METRIC; write DIR/worstcase.parquet."""
     from sdre_cli.study.config import load_config
     from sdre_cli.study.executors import check_backend, make_executor
-    from sdre_cli.study.kernel import kernel_variants, load_in_background
+    from sdre_cli.study.kernel import kernel_variants, linear_variants, load_in_background
     from sdre_cli.study.montecarlo import warm_up
     from sdre_cli.study.resources import address_space_limit, capped_jobs
     from sdre_cli.study.thread_pool import backend_for
@@ -436,6 +437,7 @@ def worstcase(
         _load_kernel(cfg)
     else:
         _say_cache_warning()
+    compile_kernel(_say, linear_variants(cfg), MARGINS_LINEARISATION)  # the worst cases' margins, here
     with Progress() as progress:
         progress.start(len(scenarios) * budget, 0)
         found = run_worstcase(
@@ -537,7 +539,7 @@ def report(
 
     # The margins' linearisation, compiled here with a live status on a cold cache (else a worker did,
     # silently, 24 s after the figures' progress had said "ETA 1.6 s"); the workers then load it.
-    compile_kernel(_say, margin_variants(study_dir), "the loop's linearisation for the margins")
+    compile_kernel(_say, margin_variants(study_dir), MARGINS_LINEARISATION)
 
     with Workers(executor) as workers, ReportProgress() as progress:
         path = build_report(

@@ -205,6 +205,10 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+MARGINS_LINEARISATION = "the loop's linearisation for the margins"
+"""What :func:`compile_kernel`'s status calls the linearisation variants (``sdre report``, ``sdre worstcase``)."""
+
+
 def compile_kernel(
     say: Callable[[str], None], variants: tuple[str, ...] | None = None, name: str = "the simulation kernel"
 ) -> None:
@@ -221,7 +225,7 @@ def compile_kernel(
     variants = DEFAULT_VARIANTS if variants is None else variants
     if not variants or kernel_is_cached(variants):
         return
-    estimate = compile_estimate_s() * sum(not kernel_is_cached((v,)) for v in variants)
+    estimate = compile_estimate_s([v for v in variants if not kernel_is_cached((v,))])
     what = f"compiling {name} (once per machine; about {estimate:.0f} s)"
     t0 = time.perf_counter()
     done = threading.Event()

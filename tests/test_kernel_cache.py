@@ -186,3 +186,28 @@ def test_fresh_compile_and_cache_give_the_same_bits(request, tmp_path):
     assert np.isfinite(fresh["online_tau"]).all()
     assert np.abs(fresh["table_sigma"][-1]).max() < np.abs(fresh["table_sigma"][0]).max()
     assert np.isclose(np.abs(fresh["held_tau"]).max(), 0.002, rtol=0, atol=1e-15)
+
+
+def test_compile_estimates_are_per_variant_and_written_whole(tmp_path, monkeypatch):
+    """The estimate of a cold compile is the sum of each variant's last measured compile (the kernel's and
+    the linearisation's differ), else the typical figure; a compile too short to be one (a load of what
+    another process had just written) is not kept; each is written whole (renamed over the old)."""
+    import sdre_cli.study.kernel as kernel
+
+    cache = tmp_path / "machine" / "cache"
+    cache.mkdir(parents=True)
+    monkeypatch.setattr(kernel, "cache_dir", lambda: cache)
+    assert kernel.compile_estimate_s(("plain",)) == kernel.TYPICAL_COMPILE_S
+    kernel._record_compile("plain", 19.04)
+    kernel._record_compile("linear-plain", 28.2)
+    kernel._record_compile("full", kernel.MIN_MEASURED_COMPILE_S / 2)  # a load, not a compile
+    assert kernel.compile_estimate_s(("plain", "linear-plain")) == 19.0 + 28.2
+    assert kernel.compile_estimate_s(("full",)) == kernel.TYPICAL_COMPILE_S
+    assert kernel.compile_estimate_s(()) == 0.0
+    (cache.parent / kernel.LAST_COMPILE.format("plain")).write_text("not a number")
+    assert kernel.compile_estimate_s(("plain",)) == kernel.TYPICAL_COMPILE_S
+    assert sorted(p.name for p in cache.parent.iterdir()) == [
+        ".sdre-compile-seconds-linear-plain",
+        ".sdre-compile-seconds-plain",
+        "cache",
+    ]

@@ -27,8 +27,9 @@ from sdre_cli import core as _core
 from sdre_cli.core import cache_dir
 
 COMPILE_LOCK = ".sdre-compile.lock"
-LAST_COMPILE = ".sdre-compile-seconds"
-"""Where the last measured compile time is kept (beside the cache directories), for the next estimate."""
+LAST_COMPILE = ".sdre-compile-seconds-{}"
+"""Where the last measured compile time of a variant (its name in the braces) is kept, beside the cache
+directories, for the next estimate (:func:`compile_estimate_s`)."""
 VARIANT_MARKER = ".sdre-kernel-{}"
 """The marker file of a compiled variant in the cache directory (the variant's name in the braces)."""
 TYPICAL_COMPILE_S = 40.0
@@ -115,11 +116,31 @@ def _lock_path() -> Path:
     return cache_dir() / COMPILE_LOCK
 
 
-def compile_estimate_s() -> float:
-    """The expected wall time of a cold compile here (s): the last one measured, else :data:`TYPICAL_COMPILE_S`."""
-    with contextlib.suppress(OSError, ValueError):
-        return float((cache_dir().parent / LAST_COMPILE).read_text())
-    return TYPICAL_COMPILE_S
+def compile_estimate_s(variants: Iterable[str] = DEFAULT_VARIANTS) -> float:
+    """The expected wall time (s) of a cold compile here of ``variants``: for each, its last compile
+    measured on this machine, else :data:`TYPICAL_COMPILE_S` (the kernel's variants and the
+    linearisation's differ: 18 to 25 s and 28 to 34 s on the 2-core machine, README, Speed)."""
+    total = 0.0
+    for v in variants:
+        try:
+            total += float((cache_dir().parent / LAST_COMPILE.format(v)).read_text())
+        except (OSError, ValueError):
+            total += TYPICAL_COMPILE_S
+    return total
+
+
+def _record_compile(variant: str, seconds: float) -> None:
+    """Keep ``seconds``, a compile of ``variant`` just measured, for :func:`compile_estimate_s`; written
+    whole (a new file renamed over the old), since another thread or process may read it at once."""
+    if seconds < MIN_MEASURED_COMPILE_S:
+        return
+    path = cache_dir().parent / LAST_COMPILE.format(variant)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    with contextlib.suppress(OSError):  # an unwritable place: the next estimate is the typical one
+        tmp.write_text(f"{seconds:.1f}\n")
+        os.replace(tmp, path)
+    with contextlib.suppress(OSError):
+        tmp.unlink(missing_ok=True)
 
 
 def ensure_kernel(variants: Iterable[str] | None = None) -> float | None:
@@ -140,18 +161,15 @@ def ensure_kernel(variants: Iterable[str] | None = None) -> float | None:
         # Another process may have compiled some while we waited.
         cold = [v for v in wanted if not kernel_is_cached((v,))]
         for v in wanted:
+            started = time.perf_counter()
             _warm(v)
+            if v in cold:
+                _record_compile(v, time.perf_counter() - started)
         for v in cold:
             with contextlib.suppress(OSError):  # an unwritable cache: the next command compiles again
                 _marker(v).touch()
     _LOADED.update(wanted)
-    if not cold:
-        return None
-    elapsed = time.perf_counter() - t0
-    if elapsed >= MIN_MEASURED_COMPILE_S:
-        with contextlib.suppress(OSError):
-            (cache_dir().parent / LAST_COMPILE).write_text(f"{elapsed / len(cold):.1f}\n")
-    return elapsed
+    return time.perf_counter() - t0 if cold else None
 
 
 def load_in_background(variants: Iterable[str]) -> bool:
