@@ -242,10 +242,8 @@ def run_study(
                 # parallel, and no arrays come back through the pipe); this process commits them.
                 local = getattr(executor, "shares_files", False)
                 try:
-                    with (
-                        BatchWriter(staging.stage, staging.stage_rows) as writer,
-                        executor,
-                    ):  # leaving it ends the workers
+                    # Leaving the block ends the workers, then commits what the writer holds.
+                    with BatchWriter(staging.stage, staging.stage_rows) as writer, executor:
 
                         def store(result: TaskResult | StagedBatch) -> None:
                             if isinstance(result, StagedBatch):
