@@ -38,7 +38,6 @@ from sdre_cli.console import (
     say,
     summary_text,
     tables_text,
-    then_preload,
     worstcase_text,
 )
 from sdre_cli.errors import SdreError, UsageError
@@ -306,8 +305,6 @@ def montecarlo(
     # The workers boot while the tables load; a scheduler that cannot be reached is refused here,
     # still as the only line printed.
     warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
-    if backend == "threads":  # this process's pandas (0.3 s) loads once the kernel has, while the runs compute
-        warm = functools.partial(then_preload, warm, "pandas")
     executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
     _say(plan)
     if scheduler is not None and jobs is not None:

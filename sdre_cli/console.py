@@ -190,17 +190,6 @@ STUDY_DIR_DEFAULT = "results/<study name>"
 """How ``--help`` shows a default computed from the config (typer puts it in ``[default: ...]``)."""
 
 
-def then_preload(first: Callable[[], object], module: str) -> None:
-    """``first()``, then :func:`~sdre_cli.study.thread_pool.import_in_background` of ``module``: a
-    study's warm-up on its threads, after which the module (pandas, for the runs table and the
-    summary) loads while the runs compute, not while the kernel loads (both hold the GIL) and the
-    runs wait."""
-    from sdre_cli.study.thread_pool import import_in_background
-
-    first()
-    import_in_background(module)
-
-
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 

@@ -17,6 +17,7 @@ For a notebook (the README has this example; a test runs it)::
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +90,7 @@ from sdre_cli.study.montecarlo import (
     warm_up,
 )
 from sdre_cli.study.simulate import make_controller
+from sdre_cli.study.thread_pool import import_in_background
 
 if TYPE_CHECKING:  # annotations only: pandas and pyarrow.dataset load when a DataFrame is made
     import pandas as pd
@@ -227,6 +229,13 @@ def run_study(
                 overwrite=overwrite,
             )
             keep_staging = False
+            # pandas loads on a thread of its own while the tables load and the runs compute. pyarrow
+            # imports it at its first conversion (a table's columns, a batch's rows); on this thread, a
+            # Ctrl-C during the import of its C extensions came back as an ImportError, which pyarrow
+            # takes for "no pandas": the Ctrl-C was lost, and the study failed at its end. Waiting for
+            # another thread's import, this thread gets a KeyboardInterrupt as anywhere.
+            if "pandas" not in sys.modules:
+                import_in_background("pandas")
             try:
                 tables = obtain_tables(cfg, staging.path if resume else out_dir, staging.path, say)
                 table_hashes = {f"{c}--{x}": content_hash(t) for (c, x), t in tables.items()}

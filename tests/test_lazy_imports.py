@@ -131,3 +131,37 @@ def test_a_batch_trajectory_part_is_written_without_pandas(tmp_path):
         "assert table.schema.field('omega_1').metadata[b'unit'] == b'rad/s'",
     )
     assert "pandas loaded by the write: False" in run.stdout
+
+
+def test_a_study_imports_pandas_off_its_main_thread(tmp_path):
+    """A study's process imports pandas (the runs table's) on a thread of its own while the runs compute,
+    never on its main thread: there a Ctrl-C during the import of pandas' C extensions came back as an
+    ImportError that pyarrow took for "no pandas" (the Ctrl-C lost, the study failing at its end)."""
+    config = tmp_path / "small.yaml"
+    config.write_text(
+        "name: small\nspacecraft: {inertia_kg_m2: [[10, 0, 0], [0, 9, 0], [0, 0, 8]]}\n"
+        "orbit: {altitude_km: 686}\ninitial_state: {sigma: [0.3, -0.3, -0.3], omega_deg_s: [0, 0, 0]}\n"
+        "simulation: {horizon_s: 50, output_step_s: 5}\n"
+        "breakpoints: {sigma: [-1, 0, 1], omega_deg_s: [-5, 0, 5]}\n"
+        "cases: [{name: case1, q1: 0.1, q2: 1.0e-6, r: 1000}]\n"
+        "requirements: {torque_limit_Nm: 0.02, settle_threshold_deg: 1, settling_time_max_s: 1000}\n"
+        "montecarlo: {runs: 3, seed: 1, levels: [{name: 10pct, mode: principal, percent: 10, axis_angle_deg: 5}]}\n"
+    )
+    _, run = loaded_after(
+        "import sys, threading\n"
+        "first = []\n"
+        "class Watch:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'pandas' and not first:\n"
+        "            first.append(threading.current_thread().name)\n"
+        "        return None\n"
+        "sys.meta_path.insert(0, Watch())\n"
+        "from pathlib import Path\n"
+        "from sdre_cli.pipeline import run_study\n"
+        "from sdre_cli.study.config import load_config\n"
+        f"run_study(load_config({str(config)!r}), Path({str(tmp_path / 'out')!r}), jobs=1)\n"
+        "print('pandas first imported on:', first)",
+        cwd=tmp_path,
+    )
+    line = next(x for x in run.stdout.splitlines() if x.startswith("pandas first imported on:"))
+    assert "MainThread" not in line and "sdre-import-pandas" in line, line
