@@ -18,6 +18,18 @@ from typing import Optional
 import typer
 import typer.core
 
+from sdre_cli.cli_workers import (
+    backend_option,
+    check_resources_for,
+    choose_backend,
+    jobs_option,
+    kernel_ready,
+    load_kernel,
+    say_cache_warning,
+    scheduler_option,
+    start_workers,
+    workers_wanted,
+)
 from sdre_cli.console import (
     EXIT_OUTPUT_GONE,
     EXIT_VERDICT_FAILS,
@@ -33,7 +45,6 @@ from sdre_cli.console import (
     compile_kernel,
     differences_text,
     guard_std_streams,
-    one_job_s,
     preflight_text,
     say,
     summary_text,
@@ -115,29 +126,6 @@ def _study_dir(cfg, out: Optional[Path]) -> Path:
     return out if out is not None else Path("results") / cfg.name
 
 
-def _check_resources(cfg, out_dir: Optional[Path], jobs: int, what: str, runs: Optional[int] = None):
-    """Refuse, before anything is written, work that the memory or the disk cannot hold; else its estimate."""
-    from sdre_cli.study.resources import check_resources
-
-    return check_resources(cfg, out_dir, jobs=jobs, runs=runs, what=what)
-
-
-def _say_cache_warning() -> None:
-    from sdre_cli.core import cache_warning
-
-    if cache_warning() is not None:  # a command says it once: it calls this once, after validation
-        _say(f"warning: {cache_warning()}")
-
-
-def _load_kernel(cfg) -> None:
-    """The cache warning, then the kernel variants ``cfg``'s runs need loaded, or compiled with a live
-    status on a cold cache (one process compiles: the workers wait for it and load what it wrote)."""
-    from sdre_cli.study.kernel import kernel_variants
-
-    _say_cache_warning()
-    compile_kernel(_say, kernel_variants(cfg))
-
-
 @app.command("build-table", cls=Command)
 @_guarded
 def build_table(
@@ -160,8 +148,8 @@ def build_table(
     t0 = time.perf_counter()
     cfg = load_config(config)
     out_dir = _study_dir(cfg, out)
-    _check_resources(cfg, out_dir, 1, "table")
-    _say_cache_warning()
+    check_resources_for(cfg, out_dir, 1, "table")
+    say_cache_warning()
     tables = build_tables(cfg, out_dir, rebuild=rebuild, say=_say)
     tables_dir = out_dir / "tables"
     text, n = tables_text(cfg, tables)
@@ -187,14 +175,14 @@ def simulate(
     from sdre_cli.study.kernel import kernel_variants, load_in_background
 
     cfg = load_config(config)
-    _check_resources(cfg, None, 1, "simulate")
+    check_resources_for(cfg, None, 1, "simulate")
     if tables is not None and not tables.is_dir():
         problem = "not a directory" if tables.exists() or tables.is_symlink() else "no such directory"
         raise UsageError(f"--tables: {tables}: {problem} (name a study directory written by sdre)")
     load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables solve
     from sdre_cli.pipeline_nominal import simulate_nominal
 
-    _load_kernel(cfg)
+    load_kernel(cfg)
     results = simulate_nominal(cfg, _study_dir(cfg, tables), say=_say)
     rows = [
         [case, controller, res.status] + [f"{res.metrics[m]:.6g}" for m in METRIC_UNITS]
@@ -210,13 +198,7 @@ def montecarlo(
     out: Optional[Path] = typer.Option(
         None, "--out", metavar="DIR", show_default=STUDY_DIR_DEFAULT, help="Study directory."
     ),
-    jobs: Optional[int] = typer.Option(
-        None,
-        "--jobs",
-        metavar="N",
-        show_default="all usable cores",
-        help="Workers: processes (threads with --backend threads; with --backend dask, the local cluster's).",
-    ),
+    jobs: Optional[int] = jobs_option(),
     runs: Optional[int] = typer.Option(
         None,
         "--runs",
@@ -237,20 +219,8 @@ def montecarlo(
         show_default="the config's montecarlo.trajectories, else all",
         help="Keep the trajectories of all runs, none, or runs 0..N-1 of each scenario.",
     ),
-    backend: Optional[str] = typer.Option(
-        None,
-        "--backend",
-        metavar="serial|threads|loky|dask",
-        show_default="loky, or threads for a study of a few seconds",
-        help="Where the runs go: this process, its threads, local processes, Dask.",
-    ),
-    scheduler: Optional[str] = typer.Option(
-        None,
-        "--scheduler",
-        metavar="ADDR",
-        show_default="a local cluster",
-        help="Dask scheduler address, e.g. tcp://host:8786.",
-    ),
+    backend: Optional[str] = backend_option("study"),
+    scheduler: Optional[str] = scheduler_option(),
     scheduler_wait: float = typer.Option(
         60.0,
         "--scheduler-wait",
@@ -266,27 +236,20 @@ def montecarlo(
 ) -> None:
     """Run every case x controller x level: the nominal run 0 plus N perturbed-inertia runs; write Parquet."""
     from sdre_cli.study.config import load_config, validate_runs, with_overrides
-    from sdre_cli.study.executors import check_backend, make_executor
     from sdre_cli.study.kernel import kernel_variants, load_in_background
-    from sdre_cli.study.montecarlo import warm_up
-    from sdre_cli.study.resources import address_space_limit, capped_jobs
-    from sdre_cli.study.thread_pool import backend_for
 
     t0 = time.perf_counter()
-    chosen, backend = backend, backend or "loky"
-    check_backend(backend)
+    chosen, n_jobs, warning = workers_wanted(jobs, backend, scheduler)
     if resume and overwrite:
         raise UsageError("--resume and --overwrite: choose one (continue the killed study, or discard it)")
-    n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     if runs is not None:
         validate_runs(runs)
     stored = load_config(config)
     # The study applies the overrides itself, so that its provenance records them (sdre rerun needs them).
     cfg = with_overrides(stored, runs=runs, trajectories=trajectories)
     out_dir = _study_dir(cfg, out)
-    estimate = _check_resources(cfg, out_dir, n_jobs, "montecarlo")
-    kinds = [s.kind for _, s in cfg.scenario_pairs()]
-    backend, in_process = backend_for(chosen, scheduler, n_jobs, cfg, one_job_s(estimate, kinds), address_space_limit())
+    estimate = check_resources_for(cfg, out_dir, n_jobs, "montecarlo")
+    backend, in_process = choose_backend(cfg, chosen, scheduler, n_jobs, estimate)
     if not dry_run and backend in ("threads", "serial"):  # runs in this process
         load_in_background(kernel_variants(cfg))  # while the pipeline imports and the tables load
     from sdre_cli.pipeline import check_study_target, run_study
@@ -296,7 +259,7 @@ def montecarlo(
         raise UsageError(f"{out_dir}: --resume: no killed study to resume here (no such directory)")
     check_study_target(cfg, out_dir, overwrite, resume)
     plan_jobs = None if scheduler is not None else 1 if backend == "serial" else n_jobs
-    plan = preflight_text(estimate, plan_jobs, kinds)
+    plan = preflight_text(estimate, plan_jobs, [s.kind for _, s in cfg.scenario_pairs()])
     if in_process is not None:
         plan = f"{plan}\n{in_process}"
     if dry_run:  # every check is done, and no worker starts
@@ -304,17 +267,11 @@ def montecarlo(
         return
     # The workers boot while the tables load; a scheduler that cannot be reached is refused here,
     # still as the only line printed.
-    warm = functools.partial(warm_up, kernel_variants(cfg))  # the workers load what the runs need
-    executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler, scheduler_wait_s=scheduler_wait)
+    executor = start_workers(cfg, n_jobs, backend, scheduler, scheduler_wait_s=scheduler_wait)
     _say(plan)
     if scheduler is not None and jobs is not None:
         _say("note: --jobs is ignored with --scheduler (the cluster's workers do the work)")
-    if warning:
-        _say(f"warning: {warning}")
-    if scheduler is None:  # the workers share this machine's cache: they wait for this compile, then load
-        _load_kernel(cfg)
-    else:
-        _say_cache_warning()
+    kernel_ready(cfg, scheduler, warning)
 
     with Progress() as progress:
         runs_df = run_study(
@@ -359,17 +316,9 @@ def worstcase(
     budget: int = typer.Option(
         2000, "--budget", metavar="N", help="Most closed-loop runs of one search (differential evolution and polish)."
     ),
-    jobs: Optional[int] = typer.Option(None, "--jobs", metavar="N", show_default="all usable cores", help="Workers."),
-    backend: Optional[str] = typer.Option(
-        None,
-        "--backend",
-        metavar="serial|threads|loky|dask",
-        show_default="loky, or threads for a search of a few seconds",
-        help="Where the runs go: this process, its threads, local processes, Dask.",
-    ),
-    scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", metavar="ADDR", show_default="a local cluster", help="Dask scheduler address."
-    ),
+    jobs: Optional[int] = jobs_option(),
+    backend: Optional[str] = backend_option("search"),
+    scheduler: Optional[str] = scheduler_option(),
     out: Optional[Path] = typer.Option(
         None, "--out", metavar="DIR", show_default="results/<study name>/worstcase", help="Worst-case directory."
     ),
@@ -383,20 +332,14 @@ def worstcase(
 ) -> None:
     """Search each level's uncertainty set for the spacecraft that maximises METRIC; write DIR/worstcase.parquet."""
     from sdre_cli.study.config import load_config
-    from sdre_cli.study.executors import check_backend, make_executor
     from sdre_cli.study.kernel import kernel_variants, linear_variants, load_in_background
-    from sdre_cli.study.montecarlo import warm_up
-    from sdre_cli.study.resources import address_space_limit, capped_jobs
-    from sdre_cli.study.thread_pool import backend_for
     from sdre_cli.study.worstcase import MIN_BUDGET, check_metric
 
     t0 = time.perf_counter()
-    chosen, backend = backend, backend or "loky"
-    check_backend(backend)
+    chosen, n_jobs, warning = workers_wanted(jobs, backend, scheduler)
     check_metric(metric)
     if isinstance(budget, bool) or budget < MIN_BUDGET:
         raise UsageError(f"--budget: must be at least {MIN_BUDGET}, got {budget}")
-    n_jobs, warning = capped_jobs(jobs) if scheduler is None else (1, None)
     cfg = load_config(config)
     from sdre_cli.pipeline import open_study
     from sdre_cli.pipeline_worstcase import (
@@ -414,26 +357,19 @@ def worstcase(
         opened = open_study(study)
         runs, study_levels = opened.runs, stored_levels(opened.meta)
     check_worstcase_target(out_dir)
-    estimate = _check_resources(cfg, None, n_jobs, "simulate")
+    estimate = check_resources_for(cfg, None, n_jobs, "simulate")
     searched = dataclasses.replace(estimate, n_runs=budget * len(scenarios), kept_runs=0)  # metrics-only runs
-    kinds = [s.kind for _, s in cfg.scenario_pairs()]
-    backend, in_process = backend_for(chosen, scheduler, n_jobs, cfg, one_job_s(searched, kinds), address_space_limit())
+    backend, in_process = choose_backend(cfg, chosen, scheduler, n_jobs, searched)
     margins = margins_executor(cfg, backend, n_jobs)  # it forks: before this process starts any thread
     if backend in ("threads", "serial"):  # the runs use this process's kernel: it loads while the tables do
         load_in_background(kernel_variants(cfg))
     # The workers load what the runs need. On threads, nothing loads beside the runs (an import would
     # take the GIL from them): pandas and python-control wait until the search is done.
-    warm = functools.partial(warm_up, kernel_variants(cfg))
-    executor = make_executor(n_jobs, warm, backend=backend, scheduler=scheduler)
+    executor = start_workers(cfg, n_jobs, backend, scheduler)
     _say(f"{len(scenarios)} search(es) of {metric}, at most {budget:,} runs each")
     if in_process is not None:
         _say(in_process)
-    if warning:
-        _say(f"warning: {warning}")
-    if scheduler is None:
-        _load_kernel(cfg)
-    else:
-        _say_cache_warning()
+    kernel_ready(cfg, scheduler, warning)
     compile_kernel(_say, linear_variants(cfg), MARGINS_LINEARISATION)  # the worst cases' margins, here
     with Progress() as progress:
         progress.start(len(scenarios) * budget, 0)
