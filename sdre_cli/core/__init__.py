@@ -1,8 +1,8 @@
 """Pure numeric core: kinematics, dynamics, Riccati, interpolation, the integrator.
 
 Nothing here does I/O or knows of YAML, Parquet or the CLI, but for choosing where numba
-caches the compiled code, and loading scipy's LAPACK bindings for it (:mod:`sdre_cli.core.lapack`),
-at import.
+caches the compiled code, loading scipy's LAPACK bindings for it (:mod:`sdre_cli.core.lapack`),
+and loading it without numba's compiler registries (:mod:`sdre_cli.core.cached_load`), at import.
 
 Numba caches compiled kernels on disk, but it invalidates a cached function
 only when its *own* source file changes, not when a callee in another file
@@ -46,9 +46,11 @@ import llvmlite
 import numba
 from numba.core import config as _numba_config
 
+from sdre_cli.core import cached_load as _cached_load
 from sdre_cli.core import lapack as _lapack
 
 _lapack.preload()  # before numba's first cached function: it would import all of scipy.linalg
+_cached_load.install()  # before it too: that load would import and install numba's registries
 
 
 @functools.cache

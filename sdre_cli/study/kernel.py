@@ -177,7 +177,7 @@ def load_in_background(variants: Iterable[str]) -> bool:
     it started (not on a cold cache, whose compile :func:`ensure_kernel` does with the command's status).
 
     For a command that runs the kernel in this process (``simulate``, a study on threads): about half
-    of a warm load (0.3 to 0.5 s, the first compiled call's set-up included) is LLVM's, through ctypes,
+    of a warm load (0.15 to 0.25 s, the first compiled call's set-up included) is LLVM's, through ctypes,
     which releases the GIL, so it overlaps the command's own preparation (imports, config, tables)
     instead of following it. Its outcome is not waited for: every run asks :func:`ensure_variant`,
     which loads (and raises) where the load did not happen; numba's compiler lock orders the two."""
@@ -185,8 +185,9 @@ def load_in_background(variants: Iterable[str]) -> bool:
     if not kernel_is_cached(variants):
         return False
     # sdre's modules that the load imports, imported here first: the thread then imports only numba's own
-    # registries, which the command's thread does not, so that no two threads import the same modules at
-    # once (two threads each part-way through importing modules that import each other can deadlock).
+    # (its LAPACK bindings, numba.np.linalg; not its registries: sdre_cli.core.cached_load), which the
+    # command's thread does not, so that no two threads import the same modules at once (two threads
+    # each part-way through importing modules that import each other can deadlock).
     import sdre_cli.core.engine  # noqa: F401
     import sdre_cli.core.linear_jit  # noqa: F401
 
