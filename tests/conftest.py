@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -23,6 +24,17 @@ def paper_tables(paper_cfg):
     from sdre_cli.study.tables import build_case_table
 
     return {c.name: build_case_table(paper_cfg, c) for c in paper_cfg.cases}
+
+
+@pytest.fixture
+def sigint_delivered():
+    """A Ctrl-C raises KeyboardInterrupt in this process, and a process it starts gets Python's own
+    handler (a caught signal is reset to its default at exec; an ignored one stays ignored): what a
+    test of sdre's Ctrl-C needs, also when the suite runs in a background job of a shell without
+    job control, where SIGINT is ignored in every process (POSIX), so that sdre, rightly, ignores it."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
 
 
 @pytest.fixture

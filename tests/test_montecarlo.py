@@ -246,7 +246,7 @@ def test_interrupt_leaves_no_partial_result(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("backend", [[], ["--backend", "threads"]])
-def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path, backend):
+def test_sigint_during_parallel_run_exits_nonzero_and_cleans_up(tmp_path, backend, sigint_delivered):
     cfg_path = tmp_path / "big.yaml"
     d = small_config(runs=400, step=1.0, horizon=3000.0)
     cfg_path.write_text(yaml.safe_dump(d))

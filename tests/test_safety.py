@@ -434,7 +434,7 @@ def test_killed_reports_staging_is_cleaned_by_the_next_report(study):
 # ---------------------------------------------------------------- the commit itself
 
 
-def test_ctrl_c_during_the_commit_waits_for_it(study, monkeypatch):
+def test_ctrl_c_during_the_commit_waits_for_it(study, monkeypatch, sigint_delivered):
     """A SIGINT that arrives mid-commit is delivered after it: the new result is whole."""
     from sdre_cli.storage import directory
 
