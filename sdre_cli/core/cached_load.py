@@ -9,15 +9,20 @@ compiler refreshes the target itself at every compile, so a compile later in the
 finds them). Every warm command paid it on its critical path before the first run: the paper study
 started its runs about 0.3 s later, and each loky or Dask worker paid it at its start as well.
 
-What a cached library does need at load is what it links against:
+What a cached library does need at load is what its object code links against (72 symbols over
+sdre's 64 cached functions): numba's runtime (NRT), whose functions numba compiles and registers with
+LLVM at its first use (``rtsys.initialize``, which the refresh would have called first:
+:func:`_load_overload` calls it), numba's C helpers (LAPACK's wrappers among them), the CPython API
+and the math library, registered when numba's target is made, before any load. An unresolved symbol
+would not fail the load: LLVM binds it to address 0, and the process dies where the code uses it; so
+``tests/test_cached_load.py`` checks that every undefined symbol of every cached object resolves in a
+process that has done no more than the shortcut does. What a function's code imports comes with its
+load anyway: numba rebuilds the environment of every function linked into it, importing each one's
+module (``numba.np.arraymath``, which binds BLAS and LAPACK, ``numba.cpython.hashing``, ...); the
+function pointers of LAPACK are fetched at their first call (:mod:`sdre_cli.core.lapack`).
 
-- numba's runtime (NRT), whose functions numba compiles and registers with LLVM at its first use
-  (``rtsys.initialize``, which the refresh would have called first): :func:`_load_overload` calls it;
-- numba's C helpers and the math library, registered when numba's target is made, before any load;
-- LAPACK and BLAS (``np.linalg`` in compiled code), bound by the library's own ``reload_init``
-  hooks, which the load runs in any case (:mod:`sdre_cli.core.lapack`).
-
-The shortcut is taken only for functions of sdre's own modules (another package's cached functions
+The shortcut is taken only for the compiled functions (numba's ``FunctionCache``, not the caches of
+ufunc wrappers or cfuncs) of sdre's own modules, on the CPU target (another package's cached functions
 in the same process load as numba loads them), and only under the numba versions it was verified
 with (:data:`VERIFIED_NUMBA`: the whole test suite, whose command-line tests run in processes that
 compile nothing, so that every one of their loads goes this way). Under another numba, or when the
@@ -35,18 +40,22 @@ SHORTCUT_PACKAGE = "sdre_cli."
 """The modules whose compiled functions load without the registries' refresh."""
 
 try:  # numba's private parts this uses; without any of them, numba's own load
-    from numba.core.caching import Cache
+    from numba.core.caching import Cache, FunctionCache
+    from numba.core.cpu import CPUContext
     from numba.core.runtime import rtsys
 
     _NUMBA_LOAD = Cache.load_overload
     _PARTS = all(hasattr(Cache, name) for name in ("_guard_against_spurious_io_errors", "_load_overload"))
 except (ImportError, AttributeError):  # pragma: no cover - another numba
-    Cache = rtsys = _NUMBA_LOAD = None
+    Cache = FunctionCache = CPUContext = rtsys = _NUMBA_LOAD = None
     _PARTS = False
 
 
 def _ours(cache) -> bool:
-    """Whether ``cache`` (a numba ``Cache``) is that of a function of sdre's own modules."""
+    """Whether ``cache`` (a numba ``Cache``) is the ``FunctionCache`` of a compiled function of sdre's
+    own modules."""
+    if FunctionCache is None or not isinstance(cache, FunctionCache):
+        return False
     module = getattr(getattr(cache, "_py_func", None), "__module__", None)
     return isinstance(module, str) and module.startswith(SHORTCUT_PACKAGE)
 
@@ -55,7 +64,7 @@ def _load_overload(self, sig, target_context):
     """``Cache.load_overload`` without ``target_context.refresh()`` for sdre's functions: the runtime
     initialised (as the refresh would have done first), then numba's own load of the cached object code
     (which returns None on a miss: the dispatcher then compiles, and its compiler refreshes the target)."""
-    if not _ours(self):
+    if not (_ours(self) and isinstance(target_context, CPUContext)):
         return _NUMBA_LOAD(self, sig, target_context)
     rtsys.initialize(target_context)
     with self._guard_against_spurious_io_errors():
