@@ -185,9 +185,10 @@ def load_in_background(variants: Iterable[str]) -> bool:
     if not kernel_is_cached(variants):
         return False
     # sdre's modules that the load imports, imported here first: the thread then imports only numba's own
-    # (its LAPACK bindings, numba.np.linalg; not its registries: sdre_cli.core.cached_load), which the
-    # command's thread does not, so that no two threads import the same modules at once (two threads
-    # each part-way through importing modules that import each other can deadlock).
+    # (the modules the loaded functions' environments name, numba.np.arraymath and numba.np.linalg among
+    # them; not its registries: sdre_cli.core.cached_load), which the command's thread does not, so that
+    # no two threads import the same modules at once (two threads each part-way through importing
+    # modules that import each other can deadlock).
     import sdre_cli.core.engine  # noqa: F401
     import sdre_cli.core.linear_jit  # noqa: F401
 
