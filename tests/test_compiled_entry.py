@@ -72,11 +72,51 @@ def test_a_pack_passed_again_reuses_its_fingerprint_and_a_new_one_is_fingerprint
     M = np.arange(4.0).reshape(2, 2)
     v = np.array([1.0, 3.0])
     pack = Pack(M, 2.0, 3)
-    for _ in range(3):
-        assert fast(pack, v) == _weighted.py_func(pack, v)
-    assert seen.count(tuple) == 1  # the pack's fields once; the array each call (it may be another)
+    for w in (v, v.copy(), v.copy()):  # a new array each call: it may be another type
+        assert fast(pack, w) == _weighted.py_func(pack, w)
+    assert seen.count(tuple) == 1  # the pack's fields once; the array each call
     assert seen.count(np.ndarray) == 3
     other = Pack(M, 2.0, 3.5)  # a float count at the same position: another signature, found as such
     assert fast(other, v) == _weighted.py_func(other, v)
     assert seen.count(tuple) == 2
     assert len(fast._entries) == 2
+
+
+def test_the_very_objects_of_the_last_call_take_no_fingerprint_and_give_the_same_result(monkeypatch):
+    import sdre_cli.core.jit as jit
+
+    seen = []
+    jit_fingerprint = jit.compute_fingerprint
+    monkeypatch.setattr(jit, "compute_fingerprint", lambda arg: seen.append(arg) or jit_fingerprint(arg))
+    fast = CompiledEntry(_weighted)
+    M = np.arange(4.0).reshape(2, 2)
+    pack, v = Pack(M, 2.0, 3), np.array([1.0, 3.0])
+    assert fast(pack, v) == _weighted.py_func(pack, v)  # the first call: through the dispatcher
+    assert fast(pack, v) == _weighted.py_func(pack, v)  # keyed: the array fingerprinted again
+    keyed = len(seen)
+    for k in range(3):  # the same objects, their contents changed: no key, the new contents' result
+        M[0, 1] = k
+        v[1] = 10.0 + k
+        assert fast(pack, v) == _weighted.py_func(pack, v)
+    assert len(seen) == keyed
+    other = Pack(np.asfortranarray(M), 2.0, 3)  # another object of another type: keyed, its own entry
+    assert fast(other, v) == _weighted.py_func(other, v)
+    assert len(seen) > keyed
+    assert len(_weighted.overloads) >= 2
+
+
+def test_the_last_call_is_this_threads_own():
+    import threading
+
+    fast = CompiledEntry(_weighted)
+    M = np.arange(4.0).reshape(2, 2)
+    mine, v = Pack(M, 2.0, 3), np.array([1.0, 3.0])
+    theirs = Pack(np.asfortranarray(M), 0.5, 1)
+    fast(mine, v), fast(mine, v)
+    results = []
+    worker = threading.Thread(target=lambda: results.extend([fast(theirs, v), fast(theirs, v)]))
+    worker.start()
+    worker.join()
+    assert results == [_weighted.py_func(theirs, v)] * 2
+    assert fast(mine, v) == _weighted.py_func(mine, v)  # this thread's last call is still its own
+    assert fast._last_call.args[0] is mine

@@ -187,6 +187,13 @@ def make_plant(
     return Plant(I_t, _inverse(I_t), float(n), int(disturbance_kind), params)
 
 
+def set_plant_inertia(plant: Plant, I_t: np.ndarray) -> None:
+    """Write the true inertia ``I_t`` (kg m^2) and its inverse into ``plant`` (a :func:`make_plant`
+    pack) in place, as :func:`make_plant` computes them: for a runner that passes one pack run after run."""
+    plant.I_t[:] = I_t
+    plant.I_t_inv[:] = _inverse(plant.I_t)
+
+
 def make_step_control(
     rtol: float, atol_sigma: float, atol_omega: float, max_steps: int, omega_limit: float
 ) -> StepControl:

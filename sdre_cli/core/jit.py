@@ -14,6 +14,9 @@ switch for this; it changes no floating-point operation.
 
 from __future__ import annotations
 
+import threading
+from operator import is_
+
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
@@ -63,12 +66,19 @@ class CompiledEntry:
     dimensions, layout, writability), so the same key means the same signature. An argument numba cannot
     fingerprint (or a first call of a signature) goes through the dispatcher, which compiles or loads as
     usual; so does every call under a numba whose internals are not where this expects them.
+
+    A call with the very objects of this thread's last call through an entry takes that entry without
+    a key: the same assumption as for a pack passed again, for every argument. A runner that passes
+    the same packs and buffers run after run (:mod:`sdre_cli.study.simulate`) spares each call the
+    key's Python, about 7 us of a kernel call beside the runs. The last call's arguments stay
+    referenced, per thread, until its next call.
     """
 
     def __init__(self, dispatcher):
         self.dispatcher = dispatcher
         self._entries = {}
         self._last_packs = {}  # argument position -> (the pack last passed there, its key part)
+        self._last_call = threading.local()  # .args, .entry: this thread's last call through an entry
 
     def _key_part(self, position: int, arg):
         """``arg``'s part of the key: its class and numba's fingerprint. A pack (a tuple) passed again
@@ -85,6 +95,14 @@ class CompiledEntry:
         return part
 
     def __call__(self, *args):
+        # The very objects of this thread's last call (a runner's packs and buffers, reused run after
+        # run: sdre_cli.study.simulate): the same signature, whose entry is called without a key, as
+        # for a pack passed again (:meth:`_key_part`). The test is one C-level pass; building the key
+        # in Python cost a kernel call about 7 us beside the runs (2.5 % of a metrics-only run).
+        last = self._last_call
+        previous = getattr(last, "args", None)
+        if previous is not None and len(previous) == len(args) and all(map(is_, args, previous)):
+            return last.entry(*args)
         if compute_fingerprint is None:
             return self.dispatcher(*args)
         try:
@@ -100,4 +118,5 @@ class CompiledEntry:
             except (AttributeError, KeyError, TypeError):  # another numba: the dispatcher, always
                 self._entries[key] = self.dispatcher
             return result
+        last.args, last.entry = args, entry
         return entry(*args)

@@ -51,6 +51,7 @@ from sdre_cli.core.engine import (
     make_plant,
     make_samples,
     make_step_control,
+    set_plant_inertia,
     simulate_kernel,
 )
 from sdre_cli.core.gain_table import GainTable
@@ -217,25 +218,49 @@ _simulate_kernel = CompiledEntry(simulate_kernel)
 about 1 % of a metrics-only run (README, Speed)."""
 
 
-def _scratch_samples(t: np.ndarray) -> Samples:
-    """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the times ``t`` (s) on this thread's
-    scratch arrays, allocated once per sample count: fresh ones cost a run 50 us of page faults."""
+def _scratch_samples(sim: Simulation) -> Samples:
+    """Metrics-only :class:`~sdre_cli.core.engine.Samples` at the output times of ``sim`` on this
+    thread's scratch arrays, allocated once per sample count (fresh ones cost a run 50 us of page
+    faults), their times written when another simulation's were there."""
     store = getattr(_SCRATCH, "samples", None)
     if store is None:
         store = _SCRATCH.samples = {}
-    samples = store.get(len(t))
-    if samples is None:
-        samples = store[len(t)] = make_samples(t, keep_torque=False)
-    samples.t[:] = t
-    return samples
+    n = sim.n_samples
+    held = store.get(n)
+    if held is None or (held[0] is not sim and held[0] != sim):
+        t = sim.output_times()
+        held = store[n] = (sim, held[1] if held is not None else make_samples(t, keep_torque=False))
+        held[1].t[:] = t
+    return held[1]
 
 
-def _solve_start(status: int, samples: Samples) -> np.ndarray:
+def _solve_start(status: int, samples: Samples, into: np.ndarray) -> np.ndarray:
     """Where the equilibrium's solve of a run may start (:func:`~sdre_cli.core.linear_jit.linearise_loop`,
-    which takes it only within :data:`~sdre_cli.core.linear_jit.START_RADIUS` of the origin): the
-    run's final ``sigma`` when the kernel finished, else the origin (a metrics-only run's scratch rows
-    after a failure hold an earlier run's samples)."""
-    return samples.sigma[-1] if status == STATUS_OK else _ORIGIN
+    which takes it only within :data:`~sdre_cli.core.linear_jit.START_RADIUS` of the origin), written
+    into ``into`` (3): the run's final ``sigma`` when the kernel finished, else the origin (a
+    metrics-only run's scratch rows after a failure hold an earlier run's samples)."""
+    into[:] = samples.sigma[-1] if status == STATUS_OK else _ORIGIN
+    return into
+
+
+def _actuated_law(controller: Controller, scenario: Scenario) -> ControlLaw:
+    """The controller's law with the scenario's actuator (limit, zero-order hold; docs/model.md §M10,
+    §M11), which wraps whatever law the controller builds: built once per controller and actuator,
+    as the law itself is (:func:`_cached_law`), so that a run passes the very pack of the last."""
+    law = controller.control_law(float(scenario.mean_motion_rad_s))
+    limit, period = scenario.torque_limit_Nm, scenario.hold_period_s
+    if limit is None and period is None:
+        return law
+    key = (id(law), None if limit is None else tuple(np.asarray(limit, dtype=float).ravel()), period)
+    laws = controller.__dict__.setdefault("_actuated", {})  # not a field: a frozen dataclass's cache
+    held = laws.get(key)
+    if held is None or held[0] is not law:
+        held = laws[key] = (law, with_actuator(law, limit, period))
+    return held[1]
+
+
+def _disturbance(scenario: Scenario) -> int:
+    return GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE  # the plant's (§M2a)
 
 
 def closed_loop_packs(controller: Controller, scenario: Scenario, true_inertia: np.ndarray) -> tuple[ControlLaw, Plant]:
@@ -247,13 +272,55 @@ def closed_loop_packs(controller: Controller, scenario: Scenario, true_inertia: 
         When ``true_inertia`` is not physical.
     """
     I_t = check_inertia(true_inertia, "true inertia")
-    # The actuator (limit, zero-order hold) wraps whatever law the controller
-    # builds (docs/model.md §M10, §M11); the disturbance is the plant's (§M2a).
-    law = with_actuator(
-        controller.control_law(float(scenario.mean_motion_rad_s)), scenario.torque_limit_Nm, scenario.hold_period_s
+    return _actuated_law(controller, scenario), make_plant(I_t, scenario.mean_motion_rad_s, _disturbance(scenario))
+
+
+@dataclass(frozen=True)
+class _RunPacks:
+    """What the kernel and the linearisation are given run after run of one law on one thread, built
+    once per law and simulation: the very same objects each run, so that their compiled entries are
+    called without a key (:class:`~sdre_cli.core.jit.CompiledEntry`). ``x0`` and ``plant``'s inertia
+    and its inverse are written for each run; ``metrics``' accumulators are reset by the kernel
+    (``start_sample_metrics``); ``start`` receives the linearisation's start."""
+
+    law: ControlLaw
+    x0: np.ndarray
+    plant: Plant
+    steps: tuple
+    metrics: tuple
+    law_state: np.ndarray | None  # a stateless law's (empty, never written); None: a fresh one each run
+    start: np.ndarray
+
+
+def _run_packs(law: ControlLaw, scenario: Scenario) -> _RunPacks:
+    """This thread's :class:`_RunPacks` of ``law`` (the very object: a runner's) in ``scenario``."""
+    last = getattr(_SCRATCH, "last_packs", None)  # (law, scenario, packs): a runner's same two objects
+    if last is not None and last[0] is law and last[1] is scenario:
+        return last[2]
+    store = getattr(_SCRATCH, "packs", None)
+    if store is None:
+        store = _SCRATCH.packs = {}
+    sim = scenario.simulation
+    n, threshold = float(scenario.mean_motion_rad_s), float(scenario.settle_threshold_deg)
+    key = (id(law), sim, threshold, n, _disturbance(scenario))
+    packs = store.get(key)
+    if packs is not None and packs.law is law:
+        _SCRATCH.last_packs = (law, scenario, packs)
+        return packs
+    if len(store) >= 16:  # a long process of many laws (searches, tests) keeps the latest only
+        store.clear()
+    state = initial_law_state(law)
+    packs = store[key] = _RunPacks(
+        law,
+        np.zeros(6),
+        make_plant(np.eye(3), n, _disturbance(scenario)),
+        make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
+        sample_metrics(threshold, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None),
+        state if state.size == 0 else None,
+        np.zeros(3),
     )
-    disturbance = GRAVITY_GRADIENT if scenario.gravity_gradient else NO_DISTURBANCE
-    return law, make_plant(I_t, scenario.mean_motion_rad_s, disturbance)
+    _SCRATCH.last_packs = (law, scenario, packs)
+    return packs
 
 
 def simulate_closed_loop(
@@ -273,33 +340,32 @@ def simulate_closed_loop(
     InertiaError
         When ``true_inertia`` is not physical (checked before integrating).
     """
-    sim = scenario.simulation
-    law, plant = closed_loop_packs(controller, scenario, true_inertia)
+    I_t = check_inertia(true_inertia, "true inertia")
+    law = _actuated_law(controller, scenario)
     variant = kernel_variant(law)
     ensure_variant(variant)  # compiled once per machine, under the lock, if no one has
     if scenario.linearise:
         ensure_variant(LINEAR_PREFIX + variant)
-    t = sim.output_times()
-    samples = make_samples(t) if keep_trajectory else _scratch_samples(t)
-    metrics = sample_metrics(
-        scenario.settle_threshold_deg, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None
+    packs = _run_packs(law, scenario)
+    plant, x0 = packs.plant, packs.x0
+    set_plant_inertia(plant, I_t)
+    x0[:3] = scenario.sigma0
+    x0[3:] = scenario.omega0_rad_s
+    samples = (
+        make_samples(scenario.simulation.output_times()) if keep_trajectory else _scratch_samples(scenario.simulation)
     )
-    law_state = initial_law_state(law)
+    t = samples.t
+    metrics = packs.metrics
+    law_state = initial_law_state(law) if packs.law_state is None else packs.law_state
     interp = interp_cache(law)
     status, t_end, cost, effort, torque_square, n_steps, n_rej = _simulate_kernel(
-        np.concatenate([np.asarray(scenario.sigma0, dtype=float), np.asarray(scenario.omega0_rad_s, dtype=float)]),
-        plant,
-        law,
-        law_state,
-        make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
-        samples,
-        metrics,
-        interp,
+        x0, plant, law, law_state, packs.steps, samples, metrics, interp
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
         # The run's own cells: a settled run ends among those of its equilibrium.
-        _, slowest, damping, _ = _linearise_loop(plant, law, interp, _solve_start(status, samples), _NO_MATRICES)
+        start = _solve_start(status, samples, packs.start)
+        _, slowest, damping, _ = _linearise_loop(plant, law, interp, start, _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).

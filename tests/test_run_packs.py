@@ -1,0 +1,86 @@
+"""The runner's packs (``study.simulate._RunPacks``): a thread passes the kernel and the linearisation
+the very same objects run after run, rewriting the inertia and the initial state in place. A run must
+then be the same, bit for bit, whatever ran before it on its thread, and its second run must reach the
+compiled code without numba's fingerprints (what the packs are for)."""
+
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sdre_cli.study.simulate import Scenario, make_controller
+
+SCENARIOS = {
+    "plain": {},
+    "saturated and held": {"torque_limit_Nm": np.array([0.02, 0.015, 0.02]), "control_period_s": 2.5},
+    "gravity gradient": {"gravity_gradient": True},
+    "large error": {"sigma0": np.array([0.6, -0.5, 0.4]), "omega0_rad_s": np.radians([0.3, -0.2, 0.25])},
+    "short horizon": {},  # another simulation: other scratch samples
+}
+
+
+def _scenarios(cfg) -> dict[str, Scenario]:
+    base = Scenario.from_config(cfg)
+    out = {name: replace(base, linearise=True, **changes) for name, changes in SCENARIOS.items()}
+    out["short horizon"] = replace(out["short horizon"], simulation=replace(base.simulation, horizon_s=700.0))
+    return out
+
+
+def _inertias(cfg) -> list[np.ndarray]:
+    out = []
+    for factors in ([1.08, 0.93, 1.02], [0.9, 1.1, 0.97]):
+        S = np.diag(np.sqrt(factors))
+        out.append(S @ cfg.inertia @ S)
+    return out
+
+
+def _fingerprint(res) -> tuple:
+    arrays = tuple(None if a is None else a.tobytes() for a in (res.t, res.sigma, res.omega_e, res.tau))
+    return (res.status, res.reason, res.n_steps, res.n_rejected, repr(res.metrics), repr(res.linear), arrays)
+
+
+def _in_fresh_thread(fn):
+    out = []
+    worker = threading.Thread(target=lambda: out.append(fn()))
+    worker.start()
+    worker.join()
+    return out[0]
+
+
+@pytest.mark.parametrize("controller", ["sdre-table", "lqr"])
+def test_a_run_is_the_same_whatever_ran_before_it_on_its_thread(paper_cfg, paper_tables, controller):
+    case = paper_cfg.case("case1")
+    ctl = make_controller(controller, paper_tables["case1"], paper_cfg.inertia, case)
+    other = make_controller(controller, paper_tables["case3"], paper_cfg.inertia, paper_cfg.case("case3"))
+    scenarios = _scenarios(paper_cfg)
+    inertias = _inertias(paper_cfg)
+    runs = [(name, k, keep) for name in scenarios for k in range(len(inertias)) for keep in (False, True)]
+    # Each run on a thread of its own: packs, scratch samples and interpolation cells all new.
+    alone = {
+        r: _in_fresh_thread(lambda r=r: _fingerprint(ctl.simulate(scenarios[r[0]], inertias[r[1]], r[2]))) for r in runs
+    }
+    # The same runs on one thread, in another order, each after runs of other scenarios, inertias and
+    # of another controller's law.
+    for r in reversed(runs):
+        other.simulate(scenarios["plain"], inertias[1 - r[1]], keep_trajectory=False)
+        assert _fingerprint(ctl.simulate(scenarios[r[0]], inertias[r[1]], r[2])) == alone[r], r
+    assert alone[("plain", 0, False)] != alone[("plain", 1, False)]  # the inertia was rewritten
+    assert alone[("plain", 0, False)] != alone[("large error", 0, False)]  # and the initial state
+
+
+def test_a_runners_second_run_reaches_the_compiled_code_without_fingerprints(paper_cfg, paper_tables, monkeypatch):
+    import sdre_cli.core.jit as jit
+
+    ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, paper_cfg.case("case2"))
+    scenario = replace(Scenario.from_config(paper_cfg), linearise=True)
+    first, second = _inertias(paper_cfg)
+    ctl.simulate(scenario, first, keep_trajectory=False)  # loads the code, builds the packs
+    seen = []
+    fingerprint = jit.compute_fingerprint
+    monkeypatch.setattr(jit, "compute_fingerprint", lambda arg: seen.append(type(arg)) or fingerprint(arg))
+    res = ctl.simulate(scenario, second, keep_trajectory=False)
+    assert res.status == "ok" and np.isfinite(res.linear["cl_slowest_time_constant_s"])
+    assert seen == []  # neither the kernel's call nor the linearisation's built a key
+    ctl.simulate(scenario, second, keep_trajectory=True)  # a kept trajectory's samples are new each run
+    assert np.ndarray in seen
