@@ -92,7 +92,6 @@ def test_the_very_objects_of_the_last_call_take_no_fingerprint_and_give_the_same
     M = np.arange(4.0).reshape(2, 2)
     pack, v = Pack(M, 2.0, 3), np.array([1.0, 3.0])
     assert fast(pack, v) == _weighted.py_func(pack, v)  # the first call: through the dispatcher
-    assert fast(pack, v) == _weighted.py_func(pack, v)  # keyed: the array fingerprinted again
     keyed = len(seen)
     for k in range(3):  # the same objects, their contents changed: no key, the new contents' result
         M[0, 1] = k
@@ -118,5 +117,5 @@ def test_the_last_call_is_this_threads_own():
     worker.start()
     worker.join()
     assert results == [_weighted.py_func(theirs, v)] * 2
-    assert fast(mine, v) == _weighted.py_func(mine, v)  # this thread's last call is still its own
-    assert fast._last_call.args[0] is mine
+    assert fast._last_call.args[0] is mine  # the other thread's calls left this thread's last call alone
+    assert fast(mine, v) == _weighted.py_func(mine, v)

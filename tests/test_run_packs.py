@@ -17,6 +17,7 @@ SCENARIOS = {
     "gravity gradient": {"gravity_gradient": True},
     "large error": {"sigma0": np.array([0.6, -0.5, 0.4]), "omega0_rad_s": np.radians([0.3, -0.2, 0.25])},
     "short horizon": {},  # another simulation: other scratch samples
+    "finer output": {},  # another simulation of as many samples: the same scratch samples, other times
 }
 
 
@@ -24,6 +25,11 @@ def _scenarios(cfg) -> dict[str, Scenario]:
     base = Scenario.from_config(cfg)
     out = {name: replace(base, linearise=True, **changes) for name, changes in SCENARIOS.items()}
     out["short horizon"] = replace(out["short horizon"], simulation=replace(base.simulation, horizon_s=700.0))
+    finer = replace(
+        base.simulation, horizon_s=base.simulation.horizon_s / 2, output_step_s=base.simulation.output_step_s / 2
+    )
+    assert finer.n_samples == base.simulation.n_samples
+    out["finer output"] = replace(out["finer output"], simulation=finer)
     return out
 
 
@@ -41,11 +47,20 @@ def _fingerprint(res) -> tuple:
 
 
 def _in_fresh_thread(fn):
-    out = []
-    worker = threading.Thread(target=lambda: out.append(fn()))
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # raised again in the test's thread
+            out["error"] = exc
+
+    worker = threading.Thread(target=run)
     worker.start()
     worker.join()
-    return out[0]
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
 
 
 @pytest.mark.parametrize("controller", ["sdre-table", "lqr"])
@@ -67,20 +82,28 @@ def test_a_run_is_the_same_whatever_ran_before_it_on_its_thread(paper_cfg, paper
         assert _fingerprint(ctl.simulate(scenarios[r[0]], inertias[r[1]], r[2])) == alone[r], r
     assert alone[("plain", 0, False)] != alone[("plain", 1, False)]  # the inertia was rewritten
     assert alone[("plain", 0, False)] != alone[("large error", 0, False)]  # and the initial state
+    assert alone[("plain", 0, False)] != alone[("finer output", 0, False)]  # and the sample times
 
 
 def test_a_runners_second_run_reaches_the_compiled_code_without_fingerprints(paper_cfg, paper_tables, monkeypatch):
-    import sdre_cli.core.jit as jit
-
     ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, paper_cfg.case("case2"))
     scenario = replace(Scenario.from_config(paper_cfg), linearise=True)
     first, second = _inertias(paper_cfg)
-    ctl.simulate(scenario, first, keep_trajectory=False)  # loads the code, builds the packs
+    # A fresh thread: its first run builds the packs (and may be the process's first call of the
+    # signatures), the second must reach the compiled code without a key.
+    assert _in_fresh_thread(lambda: _second_run_keys(ctl, scenario, first, second, monkeypatch)) == []
+
+
+def _second_run_keys(ctl, scenario, first, second, monkeypatch) -> list:
+    import sdre_cli.core.jit as jit
+
+    ctl.simulate(scenario, first, keep_trajectory=False)
     seen = []
     fingerprint = jit.compute_fingerprint
     monkeypatch.setattr(jit, "compute_fingerprint", lambda arg: seen.append(type(arg)) or fingerprint(arg))
     res = ctl.simulate(scenario, second, keep_trajectory=False)
     assert res.status == "ok" and np.isfinite(res.linear["cl_slowest_time_constant_s"])
-    assert seen == []  # neither the kernel's call nor the linearisation's built a key
+    keys = list(seen)  # none: neither the kernel's call nor the linearisation's built a key
     ctl.simulate(scenario, second, keep_trajectory=True)  # a kept trajectory's samples are new each run
     assert np.ndarray in seen
+    return keys

@@ -67,11 +67,13 @@ class CompiledEntry:
     fingerprint (or a first call of a signature) goes through the dispatcher, which compiles or loads as
     usual; so does every call under a numba whose internals are not where this expects them.
 
-    A call with the very objects of this thread's last call through an entry takes that entry without
-    a key: the same assumption as for a pack passed again, for every argument. A runner that passes
-    the same packs and buffers run after run (:mod:`sdre_cli.study.simulate`) spares each call the
-    key's Python, about 7 us of a kernel call beside the runs. The last call's arguments stay
-    referenced, per thread, until its next call.
+    A call with the very objects of this thread's last call takes that call's entry without a key: the
+    same assumption as for a pack passed again, made of every argument, a bare array too (a caller
+    must not change an array's ``flags.writeable``, ``shape`` or ``dtype`` in place between calls:
+    the entry would convert it as the type it had). A runner that passes the same packs and buffers
+    run after run (:mod:`sdre_cli.study.simulate`, its own per thread) spares each call the key's
+    Python, about 7 us of a kernel call beside the runs. The last call's arguments stay referenced,
+    per thread, until its next call.
     """
 
     def __init__(self, dispatcher):
@@ -117,6 +119,7 @@ class CompiledEntry:
                 self._entries[key] = self.dispatcher.overloads[signature].entry_point
             except (AttributeError, KeyError, TypeError):  # another numba: the dispatcher, always
                 self._entries[key] = self.dispatcher
+            last.args, last.entry = args, self._entries[key]
             return result
         last.args, last.entry = args, entry
         return entry(*args)

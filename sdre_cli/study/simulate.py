@@ -20,6 +20,7 @@ kernel with it and is the one run logic every controller's ``simulate`` uses.
 from __future__ import annotations
 
 import threading
+import weakref
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol, runtime_checkable
 
@@ -255,6 +256,8 @@ def _actuated_law(controller: Controller, scenario: Scenario) -> ControlLaw:
     laws = controller.__dict__.setdefault("_actuated", {})  # not a field: a frozen dataclass's cache
     held = laws.get(key)
     if held is None or held[0] is not law:
+        if len(laws) >= _MAX_PACKS:  # a controller that builds a new law per call: keep the latest only
+            laws.clear()
         held = laws[key] = (law, with_actuator(law, limit, period))
     return held[1]
 
@@ -281,9 +284,15 @@ class _RunPacks:
     once per law and simulation: the very same objects each run, so that their compiled entries are
     called without a key (:class:`~sdre_cli.core.jit.CompiledEntry`). ``x0`` and ``plant``'s inertia
     and its inverse are written for each run; ``metrics``' accumulators are reset by the kernel
-    (``start_sample_metrics``); ``start`` receives the linearisation's start."""
+    (``start_sample_metrics``); ``start`` receives the linearisation's start.
 
-    law: ControlLaw
+    They hold no reference to their law (its table may be large, and a long-lived worker thread
+    serves study after study): ``grid`` is a weak one to its gains, which with its kind and hold
+    tell the law they were built for (what they depend on: the grid's box and the law state)."""
+
+    grid: weakref.ref
+    kind: int
+    hold_period: float
     x0: np.ndarray
     plant: Plant
     steps: tuple
@@ -291,10 +300,18 @@ class _RunPacks:
     law_state: np.ndarray | None  # a stateless law's (empty, never written); None: a fresh one each run
     start: np.ndarray
 
+    def fit(self, law: ControlLaw) -> bool:
+        return self.grid() is law.grid_gains and self.kind == law.kind and self.hold_period == law.hold_period
+
+
+_MAX_PACKS = 16
+"""Sets of :class:`_RunPacks` a thread keeps (a study has one per law; more, and it starts again)."""
+
 
 def _run_packs(law: ControlLaw, scenario: Scenario) -> _RunPacks:
-    """This thread's :class:`_RunPacks` of ``law`` (the very object: a runner's) in ``scenario``."""
-    last = getattr(_SCRATCH, "last_packs", None)  # (law, scenario, packs): a runner's same two objects
+    """This thread's :class:`_RunPacks` of ``law`` in ``scenario``."""
+    # The last call's law and scenario, the very objects (a runner's), held until the next call.
+    last = getattr(_SCRATCH, "last_packs", None)
     if last is not None and last[0] is law and last[1] is scenario:
         return last[2]
     store = getattr(_SCRATCH, "packs", None)
@@ -302,23 +319,23 @@ def _run_packs(law: ControlLaw, scenario: Scenario) -> _RunPacks:
         store = _SCRATCH.packs = {}
     sim = scenario.simulation
     n, threshold = float(scenario.mean_motion_rad_s), float(scenario.settle_threshold_deg)
-    key = (id(law), sim, threshold, n, _disturbance(scenario))
+    key = (id(law.grid_gains), law.kind, law.hold_period, sim, threshold, n, _disturbance(scenario))
     packs = store.get(key)
-    if packs is not None and packs.law is law:
-        _SCRATCH.last_packs = (law, scenario, packs)
-        return packs
-    if len(store) >= 16:  # a long process of many laws (searches, tests) keeps the latest only
-        store.clear()
-    state = initial_law_state(law)
-    packs = store[key] = _RunPacks(
-        law,
-        np.zeros(6),
-        make_plant(np.eye(3), n, _disturbance(scenario)),
-        make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
-        sample_metrics(threshold, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None),
-        state if state.size == 0 else None,
-        np.zeros(3),
-    )
+    if packs is None or not packs.fit(law):
+        if len(store) >= _MAX_PACKS:
+            store.clear()
+        state = initial_law_state(law)
+        packs = store[key] = _RunPacks(
+            weakref.ref(law.grid_gains),
+            law.kind,
+            law.hold_period,
+            np.zeros(6),
+            make_plant(np.eye(3), n, _disturbance(scenario)),
+            make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
+            sample_metrics(threshold, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None),
+            state if state.size == 0 else None,
+            np.zeros(3),
+        )
     _SCRATCH.last_packs = (law, scenario, packs)
     return packs
 
