@@ -119,3 +119,23 @@ def test_the_last_call_is_this_threads_own():
     assert results == [_weighted.py_func(theirs, v)] * 2
     assert fast._last_call.args[0] is mine  # the other thread's calls left this thread's last call alone
     assert fast(mine, v) == _weighted.py_func(mine, v)
+
+
+def test_a_structref_is_keyed_by_its_numba_type_and_its_entry_reused():
+    """numba cannot fingerprint a structref (the linearisation's pack is one): it is keyed by the numba
+    type it carries, so that a new structref of the same type finds the entry of the first, another
+    type gets its own, and the result is the dispatcher's each time."""
+    from sdre_cli.core.linear_pack import LinearPack
+
+    make = njit(lambda M, scale: LinearPack(M, scale, 0, 0, 0, 0.0))
+    fast = CompiledEntry(_first_and_scale)
+    M = np.arange(4.0).reshape(2, 2)
+    for pack in (make(M, 2.0), make(M, 3.0), make(M, 3)):  # the third: an int scale, another type
+        assert fast(pack, np.array([0.5])) == _first_and_scale(pack, np.array([0.5]))
+    assert len(fast._entries) == 2
+    assert all(isinstance(part[0], type) for key in fast._entries for part in key)
+
+
+@njit
+def _first_and_scale(pack, v):
+    return pack.plant[0, 1] * pack.law + v[0]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from sdre_cli.core.poles import real_eigvals
+from sdre_cli.core.poles import real_eigvals, zero_order_hold
 
 eigvals = njit(lambda M: real_eigvals(M))  # real_eigvals has no Python wrapper: called from compiled code
 
@@ -66,3 +66,32 @@ def test_a_nonfinite_matrix_gives_nan_not_a_hang(bad):
     M = np.eye(6) + 0.1
     M[2, 3] = bad
     assert np.all(np.isnan(eigvals(M)))
+
+
+def test_zero_order_hold_matches_scipy_expm_of_the_van_loan_block():
+    """``zero_order_hold`` (a Pade approximant with scaling and squaring, compiled without allocation:
+    its own elimination and products) against ``scipy.linalg.expm([[A, B], [0, 0]] T)``, over norms
+    from 1e-6 to 1e4 (no squaring to about 10 squarings) and the sizes it is used at and others."""
+    from scipy.linalg import expm
+
+    rng = np.random.default_rng(20261225)
+    for trial in range(300):
+        n, m = (6, 3) if trial % 2 else (int(rng.integers(1, 7)), int(rng.integers(1, 4)))
+        A = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-3.0, 1.0)
+        B = rng.standard_normal((n, m)) * 10.0 ** rng.uniform(-3.0, 1.0)
+        T = 10.0 ** rng.uniform(-3.0, 2.0)
+        block = np.zeros((n + m, n + m))
+        block[:n, :n], block[:n, n:] = A * T, B * T
+        E = expm(block)
+        Ad, Bd = zero_order_hold(A, B, T)
+        scale = max(np.abs(E).max(), 1.0)
+        assert np.abs(Ad - E[:n, :n]).max() <= 1e-12 * scale * max(1.0, np.linalg.norm(block, 1)), trial
+        assert np.abs(Bd - E[:n, n:]).max() <= 1e-12 * scale * max(1.0, np.linalg.norm(block, 1)), trial
+
+
+def test_zero_order_hold_of_a_pure_integrator_is_exact():
+    """``A = 0``: ``Ad = I`` and ``Bd = B T`` exactly (the Pade approximant of a nilpotent block)."""
+    B = np.array([[0.0], [0.0], [2.0]])
+    Ad, Bd = zero_order_hold(np.zeros((3, 3)), B, 0.5)
+    np.testing.assert_array_equal(Ad, np.eye(3))
+    np.testing.assert_allclose(Bd, B * 0.5, rtol=1e-15, atol=0)

@@ -107,3 +107,35 @@ def _second_run_keys(ctl, scenario, first, second, monkeypatch) -> list:
     ctl.simulate(scenario, second, keep_trajectory=True)  # a kept trajectory's samples are new each run
     assert np.ndarray in seen
     return keys
+
+
+def test_the_linearisations_pack_reads_the_inertia_rewritten_in_place(paper_cfg, paper_tables):
+    """The runner's :class:`~sdre_cli.core.linear_pack.LinearPack` holds its plant's very arrays, built
+    once: after ``set_plant_inertia`` rewrites them for another spacecraft, the same pack linearises
+    that spacecraft's loop, bit for bit as a pack built for it, and its buffers carry nothing over."""
+    from sdre_cli.core.controllers import interp_cache
+    from sdre_cli.core.engine import make_plant, set_plant_inertia
+    from sdre_cli.core.linear_jit import LINEAR_OUT_SIZE, linear_pack, linearise_loop
+    from sdre_cli.study.simulate import closed_loop_packs
+
+    ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, paper_cfg.case("case2"))
+    scenario = replace(Scenario.from_config(paper_cfg), gravity_gradient=True)
+    first, second = _inertias(paper_cfg)
+    law, plant = closed_loop_packs(ctl, scenario, first.copy())  # a copy: the plant holds the array given
+    pack = linear_pack(plant, law, interp_cache(law))
+    start = np.full((1, 3), 2e-4)  # off the equilibrium: the solve takes steps
+
+    def linearised(p) -> np.ndarray:
+        out = np.empty(LINEAR_OUT_SIZE)
+        status, slowest, damping, steps = linearise_loop(p, start, out)
+        assert status == 0 and steps >= 1
+        return np.concatenate([out, [slowest, damping, steps]])
+
+    before = linearised(pack)
+    set_plant_inertia(plant, second)
+    after = linearised(pack)
+    fresh = linearised(linear_pack(make_plant(second, plant.n, plant.disturbance_kind), law, interp_cache(law)))
+    np.testing.assert_array_equal(after, fresh)
+    assert np.abs(after - before).max() > 1e-6  # another spacecraft: another loop
+    set_plant_inertia(plant, first)
+    np.testing.assert_array_equal(linearised(pack), before)

@@ -83,10 +83,10 @@ def gravity_gradient_torque(sigma, I_t, n: float):
 
 
 @njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-def disturbance_jacobian(plant, sigma, out: np.ndarray) -> None:
+def disturbance_jacobian(plant, sigma, out: np.ndarray, dz: np.ndarray, gyro: np.ndarray) -> None:
     """``d tau_dist / d sigma`` (3x3, N m) of :func:`disturbance_torque` at ``sigma``, into ``out``: for the
-    linearisation (:mod:`sdre_cli.core.linear_jit`). Neither model depends on ``omega_e`` or ``t``; NaN
-    for an unknown code, as the torque.
+    linearisation (:mod:`sdre_cli.core.linear_jit`), which allocates nothing (``dz`` and ``gyro``, 3x3,
+    are scratch). Neither model depends on ``omega_e`` or ``t``; NaN for an unknown code, as the torque.
 
     The gravity gradient's: ``3 n^2 (S(z_b) I_t - S(I_t z_b)) d z_b / d sigma``
     (:func:`~sdre_cli.core.dynamics.gyroscopic_jacobian`, :func:`~sdre_cli.core.attitude.mrp_rotate_jacobian`).
@@ -95,9 +95,7 @@ def disturbance_jacobian(plant, sigma, out: np.ndarray) -> None:
         out[:, :] = 0.0
     elif plant.disturbance_kind == GRAVITY_GRADIENT:
         e3 = (0.0, 0.0, 1.0)
-        dz = np.empty((3, 3))
         mrp_rotate_jacobian(sigma, e3, dz)
-        gyro = np.empty((3, 3))
         gyroscopic_jacobian(plant.I_t, mrp_rotate(sigma, e3), gyro)
         k = 3.0 * plant.n * plant.n
         for i in range(3):

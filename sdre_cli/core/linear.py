@@ -175,8 +175,8 @@ def linearise(plant, law) -> Linearisation:
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
     out = np.empty(_jit.LINEAR_OUT_SIZE)
-    cells = interp_cache(law)  # the runs' own: the cells of a settled run's end
-    status, _, _, steps = _jit.linearise_loop(plant, law, cells, np.zeros(3), out)  # from the origin
+    pack = _jit.linear_pack(plant, law, interp_cache(law))  # the runs' cells: those of a settled run's end
+    status, _, _, steps = _jit.linearise_loop(pack, np.zeros((1, 3)), out)  # from the origin
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")
     parts, o = {}, 0

@@ -19,14 +19,20 @@ from numba import njit
 from sdre_cli.core.attitude import mrp_kinematics, mrp_rotate_jacobian
 from sdre_cli.core.disturbances import disturbance_jacobian
 from sdre_cli.core.dynamics import gyroscopic_jacobian, mat_vec, orbit_rate_body
-
-_helper_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-"""Only compiled code calls it: numba builds neither of its wrappers."""
+from sdre_cli.core.jit import inner_jit
 
 
-@_helper_jit
+@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 def state_jacobians(plant, I_c, n, x):
-    """``d/dx`` (9, 6) at ``x = [sigma, 0]`` (``omega_e = 0``, as at every equilibrium) of the plant at
+    """:func:`state_jacobians_into` into a new array (9, 6)."""
+    J = np.empty((9, 6))
+    state_jacobians_into(plant, I_c, n, x, J, np.empty((5, 3, 3)))
+    return J
+
+
+@inner_jit
+def state_jacobians_into(plant, I_c, n, x, J, work):
+    """``d/dx`` (9, 6, into ``J``) at ``x = [sigma, 0]`` (``omega_e = 0``, as at every equilibrium) of the plant at
     zero torque (rows 0-5, ``A``) and of the feedforward (rows 6-8, N m; the torque law's terms but
     the gain's, :func:`feedforward_torque` with the controller's inertia ``I_c`` and mean motion ``n``),
     analytic (docs/model.md §M14): with ``w = R(sigma) [0, -n, 0]``, ``W = dw/dsigma``
@@ -39,18 +45,16 @@ def state_jacobians(plant, I_c, n, x):
     - ``d ff/dsigma = Gam(I_c, w) W`` (the one term without ``omega_e``, ``S(w) I_c w``),
       ``d ff/domega_e = -S(I_c w) + S(w) I_c + I_c S(w)``.
 
-    Neither function reaches the law, so this is compiled on its own, once
-    (:mod:`sdre_cli.core.linear_jit`)."""
-    J = np.zeros((9, 6))
+    ``work`` (5, 3, 3) is scratch: the per-run linearisation allocates nothing here. Neither function
+    reaches the law, so this is compiled on its own, once (:mod:`sdre_cli.core.linear_jit`)."""
+    J[:, :] = 0.0
     sigma = (x[0], x[1], x[2])
-    W = np.empty((3, 3))
-    gam = np.empty((3, 3))
-    T = np.empty((3, 3))
+    W, gam, T = work[0], work[1], work[2]
     # The plant, with its own mean motion.
     w = orbit_rate_body(sigma, plant.n)
     mrp_rotate_jacobian(sigma, (0.0, -plant.n, 0.0), W)
     gyroscopic_jacobian(plant.I_t, w, gam)
-    disturbance_jacobian(plant, sigma, T)
+    disturbance_jacobian(plant, sigma, T, work[3], work[4])
     Ti = plant.I_t_inv
     for j in range(3):
         g = mrp_kinematics(sigma, (1.0 if j == 0 else 0.0, 1.0 if j == 1 else 0.0, 1.0 if j == 2 else 0.0))
@@ -83,4 +87,3 @@ def state_jacobians(plant, I_c, n, x):
             for k in range(3):
                 acc += Sw[i][k] * I_c[k, j] + I_c[i, k] * Sw[k][j]
             J[6 + i, 3 + j] = acc
-    return J

@@ -1,6 +1,6 @@
 """The closed loop's poles and their figures, and the sampled plant (docs/model.md §M14), compiled.
 
-:func:`real_eigvals` (the 6x6 eigenvalues, Hessenberg QR), :func:`continuous_poles` (a sampled
+:func:`eigvals_into` (the 6x6 eigenvalues, Hessenberg QR), :func:`continuous_poles_into` (a sampled
 loop's ``z`` as ``s``), :func:`pole_figures` (slowest time constant, least damping) and
 :func:`zero_order_hold` (the plant sampled with the hold): the parts of the linearisation
 (:mod:`sdre_cli.core.linear_jit`) that do not reach the law, in a module of their own.
@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from sdre_cli.core.jit import inner_jit, kernel_jit
 
 # Pade approximant of degree 13 of exp (Higham 2005, Table 2.3 and eq. 2.3), with its scaling bound.
 _PADE13 = (
@@ -39,12 +41,16 @@ _eig_jit = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, erro
 default would raise ``ZeroDivisionError`` out of the linearisation: such a division, met by a non-finite
 matrix, ends as NaN eigenvalues)."""
 
+_eig_into_jit = njit(cache=True, _nrt=False, no_cpython_wrapper=True, no_cfunc_wrapper=True, error_model="numpy")
+""":data:`_eig_jit` without reference counting (:data:`sdre_cli.core.jit.inner_jit`), for
+:func:`eigvals_into`, which allocates nothing."""
+
 _eig_step = njit(inline="always")
-"""The steps of :func:`real_eigvals`, each called once: inlined into it (one compile, about 2 s of
+"""The steps of :func:`eigvals_into`, each called once: inlined into it (one compile, about 2 s of
 CPU less than four functions compiled on their own), its error model theirs."""
 
 HQR_MAX_ITER = 30
-"""Most QR iterations per eigenvalue (or pair) of :func:`real_eigvals` (EISPACK's limit; a 6x6 closed
+"""Most QR iterations per eigenvalue (or pair) of :func:`eigvals_into` (EISPACK's limit; a 6x6 closed
 loop takes 2 to 4); then it reports no convergence (NaN eigenvalues)."""
 
 
@@ -83,11 +89,11 @@ def _balance(a):
 
 
 @_eig_step
-def _hessenberg(a):
+def _hessenberg(a, v):
     """``a`` (n x n) reduced in place to upper Hessenberg form by Householder similarity transforms
-    (LAPACK ``dgehd2``'s method; the reflectors are not kept: only the eigenvalues are wanted)."""
+    (LAPACK ``dgehd2``'s method; the reflectors are not kept: only the eigenvalues are wanted);
+    ``v`` (n) is scratch."""
     n = a.shape[0]
-    v = np.empty(n)
     for k in range(n - 2):
         scale = 0.0
         for i in range(k + 1, n):
@@ -250,32 +256,107 @@ def _hessenberg_qr(a, wr, wi):
     return True
 
 
-@_eig_jit
-def real_eigvals(M):
-    """Eigenvalues (complex, shape (n,), in no particular order) of the real square matrix ``M``:
-    balanced (:func:`_balance`), reduced to Hessenberg form by Householder's reflections
-    (:func:`_hessenberg`) and Francis's double-shift QR (:func:`_hessenberg_qr`): the steps of LAPACK's
-    ``dgeev`` (which ``np.linalg.eigvals`` calls), all backward stable; NaN when the QR iteration does
-    not converge. Compiled here rather than LAPACK's for
-    the small matrices of the per-run linearisation: ``dgeev`` of a 6x6 cost about 5 us, most of
-    it in the general code's overheads (balancing, blocked reflectors, scaled norms)."""
+@_eig_into_jit
+def eigvals_into(M, a, v, wr, wi, w):
+    """Eigenvalues (complex, in no particular order) of the real square matrix ``M`` (n x n) into
+    ``w`` (n, complex): balanced (:func:`_balance`), reduced to Hessenberg form by Householder's
+    reflections (:func:`_hessenberg`) and Francis's double-shift QR (:func:`_hessenberg_qr`): the steps
+    of LAPACK's ``dgeev`` (which ``np.linalg.eigvals`` calls), all backward stable; NaN when the QR
+    iteration does not converge. ``a`` (n x n), ``v``, ``wr`` and ``wi`` (n) are scratch, so that the
+    per-run linearisation allocates nothing here (:func:`real_eigvals` allocates them).
+
+    Compiled here rather than LAPACK's for the small matrices of the per-run linearisation:
+    ``dgeev`` of a 6x6 cost about 5 us, most of it in the general code's overheads (balancing,
+    blocked reflectors, scaled norms)."""
     n = M.shape[0]
-    a = np.empty((n, n))
-    a[:, :] = M
+    for i in range(n):  # a loop: an array assigned to a slice is copied first (an allocation)
+        for j in range(n):
+            a[i, j] = M[i, j]
     _balance(a)
-    _hessenberg(a)
-    wr = np.empty(n)
-    wi = np.empty(n)
+    _hessenberg(a, v)
     ok = _hessenberg_qr(a, wr, wi)
-    w = np.empty(n, np.complex128)
     for i in range(n):
         w[i] = complex(wr[i], wi[i]) if ok else complex(np.nan, np.nan)
+
+
+@_eig_jit
+def real_eigvals(M):
+    """Eigenvalues (complex, shape (n,), in no particular order) of the real square matrix ``M``
+    (:func:`eigvals_into`, its buffers allocated)."""
+    n = M.shape[0]
+    w = np.empty(n, np.complex128)
+    eigvals_into(M, np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n), w)
     return w
+
+
+ZOH_WORK = 8
+"""Matrices of :func:`zero_order_hold_into`'s scratch ``work``, each ``(n + m) x (n + m)``."""
 
 
 @njit(cache=True)
 def zero_order_hold(A, B, period_s):
-    """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``.
+    """The plant ``(A, B)`` sampled with a zero-order hold of ``period_s`` (s): ``(Ad, Bd)``
+    (:func:`zero_order_hold_into`, its buffers allocated)."""
+    n, m = B.shape
+    Ad, Bd = np.empty((n, n)), np.empty((n, m))
+    zero_order_hold_into(A, B, period_s, Ad, Bd, np.empty((ZOH_WORK, n + m, n + m)))
+    return Ad, Bd
+
+
+@inner_jit
+def _matmul(a, b, out):
+    """``a @ b`` into ``out`` (square, all the same size; ``out`` neither of them)."""
+    N = a.shape[0]
+    for i in range(N):
+        for j in range(N):
+            acc = 0.0
+            for k in range(N):
+                acc += a[i, k] * b[k, j]
+            out[i, j] = acc
+
+
+@inner_jit
+def _combine(out, c2, M2, c4, M4, c6, M6, c0):
+    """``out += c2 M2 + c4 M4 + c6 M6 + c0 I`` (a term of the Pade approximant)."""
+    N = out.shape[0]
+    for i in range(N):
+        for j in range(N):
+            out[i, j] += c2 * M2[i, j] + c4 * M4[i, j] + c6 * M6[i, j] + (c0 if i == j else 0.0)
+
+
+@inner_jit
+def _solve_square(P, Q, X):
+    """``P^-1 Q`` into ``X`` (square, all the same size) by Gaussian elimination with partial pivoting
+    (LAPACK ``dgesv``'s method), ``P`` and ``Q`` overwritten; a singular ``P`` gives inf or NaN."""
+    N = P.shape[0]
+    for c in range(N):
+        p = c
+        for i in range(c + 1, N):
+            if abs(P[i, c]) > abs(P[p, c]):
+                p = i
+        if p != c:
+            for j in range(N):
+                P[c, j], P[p, j] = P[p, j], P[c, j]
+                Q[c, j], Q[p, j] = Q[p, j], Q[c, j]
+        for i in range(c + 1, N):
+            f = P[i, c] / P[c, c]
+            for j in range(c + 1, N):
+                P[i, j] -= f * P[c, j]
+            for j in range(N):
+                Q[i, j] -= f * Q[c, j]
+    for j in range(N):
+        for i in range(N - 1, -1, -1):
+            acc = Q[i, j]
+            for k in range(i + 1, N):
+                acc -= P[i, k] * X[k, j]
+            X[i, j] = acc / P[i, i]
+
+
+@inner_jit
+def zero_order_hold_into(A, B, period_s, Ad, Bd, work):
+    """The plant ``(A, B)`` (n x n, n x m) sampled with a zero-order hold of ``period_s`` (s), into
+    ``Ad`` and ``Bd``; ``work`` (:data:`ZOH_WORK`, n + m, n + m) is scratch, so that the per-run
+    linearisation allocates nothing here.
 
     ``expm([[A, B], [0, 0]] T) = [[Ad, Bd], [0, I]]`` (Van Loan), the exponential by scaling and
     squaring of the degree-13 Pade approximant (Higham 2005, the method of ``scipy.linalg.expm``
@@ -283,42 +364,73 @@ def zero_order_hold(A, B, period_s):
     """
     n, m = B.shape
     N = n + m
-    M = np.zeros((N, N))
-    M[:n, :n] = A * period_s
-    M[:n, n:] = B * period_s
+    M, M2, M4, M6, U, V, T, E = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
+    for i in range(N):
+        for j in range(N):
+            M[i, j] = 0.0 if i >= n else A[i, j] * period_s if j < n else B[i, j - n] * period_s
     norm1 = 0.0
     for j in range(N):
-        norm1 = max(norm1, np.sum(np.abs(M[:, j])))
+        col = 0.0
+        for i in range(N):
+            col += abs(M[i, j])
+        norm1 = max(norm1, col)
     s = 0
     if norm1 > _THETA13:
         s = int(math.ceil(math.log2(norm1 / _THETA13)))
-    M = M / 2.0**s
+    scale = 2.0**s
+    for i in range(N):
+        for j in range(N):
+            M[i, j] /= scale
     b = _PADE13
-    eye = np.eye(N)
-    M2 = M @ M
-    M4 = M2 @ M2
-    M6 = M4 @ M2
-    U = M @ (M6 @ (b[13] * M6 + b[11] * M4 + b[9] * M2) + b[7] * M6 + b[5] * M4 + b[3] * M2 + b[1] * eye)
-    V = M6 @ (b[12] * M6 + b[10] * M4 + b[8] * M2) + b[6] * M6 + b[4] * M4 + b[2] * M2 + b[0] * eye
-    E = np.ascontiguousarray(np.linalg.solve(V - U, V + U))
-    for _ in range(s):
-        E = E @ E
-    return E[:n, :n].copy(), E[:n, n:].copy()
+    _matmul(M, M, M2)
+    _matmul(M2, M2, M4)
+    _matmul(M4, M2, M6)
+    # U = M (M6 (b13 M6 + b11 M4 + b9 M2) + b7 M6 + b5 M4 + b3 M2 + b1 I), into T
+    E[:, :] = 0.0
+    _combine(E, b[9], M2, b[11], M4, b[13], M6, 0.0)
+    _matmul(M6, E, V)
+    _combine(V, b[3], M2, b[5], M4, b[7], M6, b[1])
+    _matmul(M, V, T)
+    # V = M6 (b12 M6 + b10 M4 + b8 M2) + b6 M6 + b4 M4 + b2 M2 + b0 I
+    E[:, :] = 0.0
+    _combine(E, b[8], M2, b[10], M4, b[12], M6, 0.0)
+    _matmul(M6, E, V)
+    _combine(V, b[2], M2, b[4], M4, b[6], M6, b[0])
+    for i in range(N):  # (V - U) E = V + U, in M2 and M4 (no longer needed)
+        for j in range(N):
+            M2[i, j] = V[i, j] - T[i, j]
+            M4[i, j] = V[i, j] + T[i, j]
+    _solve_square(M2, M4, E)
+    for _ in range(s):  # squaring: E = E E
+        _matmul(E, E, U)
+        for i in range(N):
+            for j in range(N):
+                E[i, j] = U[i, j]
+    for i in range(n):
+        for j in range(n):
+            Ad[i, j] = E[i, j]
+        for j in range(m):
+            Bd[i, j] = E[i, n + j]
+
+
+@kernel_jit
+def continuous_poles_into(p, period_s, s):
+    """Poles as ``s`` (1/s), into ``s`` (complex, the size of ``p``): ``p`` itself when ``period_s`` is 0
+    (continuous), else a sampled loop's ``z`` mapped by ``s = ln(z) / T`` (principal branch; ``z = 0``
+    gives ``s = -inf``)."""
+    for i in range(p.size):
+        s[i] = p[i] if period_s == 0.0 else cmath.log(p[i]) / period_s
 
 
 @njit(cache=True)
 def continuous_poles(p, period_s):
-    """Poles as ``s`` (1/s): ``p`` itself when ``period_s`` is 0 (continuous), else a sampled loop's
-    ``z`` mapped by ``s = ln(z) / T`` (principal branch; ``z = 0`` gives ``s = -inf``)."""
-    if period_s == 0.0:
-        return p.copy()
+    """:func:`continuous_poles_into` into a new array."""
     s = np.empty(p.size, np.complex128)
-    for i in range(p.size):
-        s[i] = cmath.log(p[i]) / period_s
+    continuous_poles_into(p, period_s, s)
     return s
 
 
-@njit(cache=True)
+@kernel_jit
 def pole_figures(s):
     """Slowest time constant (s) and least damping ratio of closed-loop poles ``s`` (1/s, complex).
 

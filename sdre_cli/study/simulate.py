@@ -58,7 +58,8 @@ from sdre_cli.core.engine import (
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.jit import CompiledEntry
-from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
+from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linear_pack, linearise_loop
+from sdre_cli.core.linear_pack import LinearPack
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
@@ -208,11 +209,13 @@ _SCRATCH = threading.local()
 _NO_MATRICES = np.empty(0)
 """``linearise_loop``'s buffer when only its figures are wanted (the ``cl_`` columns): it stores nothing."""
 
-_ORIGIN = np.zeros(3)
+_FROM_ORIGIN = np.zeros((1, 3))
+"""``linearise_loop``'s start after a run that did not finish: the origin (a metrics-only run's
+scratch rows after a failure hold an earlier run's samples)."""
 
 _linearise_loop = CompiledEntry(linearise_loop)
-""":func:`~sdre_cli.core.linear_jit.linearise_loop` past numba's typing of its packs, a quarter of its
-cost per run (:class:`~sdre_cli.core.jit.CompiledEntry`)."""
+""":func:`~sdre_cli.core.linear_jit.linearise_loop` past numba's typing of its arguments
+(:class:`~sdre_cli.core.jit.CompiledEntry`)."""
 
 _simulate_kernel = CompiledEntry(simulate_kernel)
 """:func:`~sdre_cli.core.engine.simulate_kernel` past numba's typing of its packs: 2 to 3 us a run less,
@@ -235,13 +238,15 @@ def _scratch_samples(sim: Simulation) -> Samples:
     return held[1]
 
 
-def _solve_start(status: int, samples: Samples, into: np.ndarray) -> np.ndarray:
-    """Where the equilibrium's solve of a run may start (:func:`~sdre_cli.core.linear_jit.linearise_loop`,
-    which takes it only within :data:`~sdre_cli.core.linear_jit.START_RADIUS` of the origin), written
-    into ``into`` (3): the run's final ``sigma`` when the kernel finished, else the origin (a
-    metrics-only run's scratch rows after a failure hold an earlier run's samples)."""
-    into[:] = samples.sigma[-1] if status == STATUS_OK else _ORIGIN
-    return into
+def _linear_pack(law: ControlLaw, packs: _RunPacks, interp) -> LinearPack:
+    """This thread's :class:`~sdre_cli.core.linear_pack.LinearPack` of ``law`` on ``packs``' plant
+    with ``interp``, the workspace of its runs: one, built when any of them is another object than
+    the last call's (a task's runs share them). It holds the law, as the last call's packs do
+    (:func:`_run_packs`): the one of this thread's latest run, never an older study's table."""
+    held = getattr(_SCRATCH, "linear", None)
+    if held is None or held[0] is not packs or held[1] is not law or held[2] is not interp:
+        held = _SCRATCH.linear = (packs, law, interp, linear_pack(packs.plant, law, interp))
+    return held[3]
 
 
 def _actuated_law(controller: Controller, scenario: Scenario) -> ControlLaw:
@@ -284,7 +289,7 @@ class _RunPacks:
     once per law and simulation: the very same objects each run, so that their compiled entries are
     called without a key (:class:`~sdre_cli.core.jit.CompiledEntry`). ``x0`` and ``plant``'s inertia
     and its inverse are written for each run; ``metrics``' accumulators are reset by the kernel
-    (``start_sample_metrics``); ``start`` receives the linearisation's start.
+    (``start_sample_metrics``).
 
     They hold no reference to their law (its table may be large, and a long-lived worker thread
     serves study after study): ``grid`` is a weak one to its gains, which with its kind and hold
@@ -298,7 +303,6 @@ class _RunPacks:
     steps: tuple
     metrics: tuple
     law_state: np.ndarray | None  # a stateless law's (empty, never written); None: a fresh one each run
-    start: np.ndarray
 
     def fit(self, law: ControlLaw) -> bool:
         return self.grid() is law.grid_gains and self.kind == law.kind and self.hold_period == law.hold_period
@@ -334,7 +338,6 @@ def _run_packs(law: ControlLaw, scenario: Scenario) -> _RunPacks:
             make_step_control(sim.rtol, sim.atol_sigma, sim.atol_omega_rad_s, sim.max_steps, sim.omega_limit_rad_s),
             sample_metrics(threshold, (law.breakpoints, law.axis_offsets) if law.kind == GAIN_TABLE else None),
             state if state.size == 0 else None,
-            np.zeros(3),
         )
     _SCRATCH.last_packs = (law, scenario, packs)
     return packs
@@ -380,9 +383,9 @@ def simulate_closed_loop(
     )
     linear = {}  # the cl_ columns: null unless asked for (analysis.poles; README, Speed)
     if scenario.linearise:
-        # The run's own cells: a settled run ends among those of its equilibrium.
-        start = _solve_start(status, samples, packs.start)
-        _, slowest, damping, _ = _linearise_loop(plant, law, interp, start, _NO_MATRICES)
+        # The run's own cells: a settled run ends among those of its equilibrium, where the solve starts.
+        rows = samples.sigma if status == STATUS_OK else _FROM_ORIGIN
+        _, slowest, damping, _ = _linearise_loop(_linear_pack(law, packs, interp), rows, _NO_MATRICES)
         linear = {LINEAR_COLUMNS[0]: slowest, LINEAR_COLUMNS[1]: damping}
     _, sigma, omega, tau, tau_cmd, _ = samples
     # OK when the kernel finished and the last sample is good (finite MRP and torque).
