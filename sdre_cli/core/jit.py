@@ -19,7 +19,6 @@ from operator import is_
 
 from llvmlite import ir
 from numba import njit, types
-from numba.experimental.structref import StructRefProxy
 from numba.extending import intrinsic
 
 try:  # numba's private fingerprint: a numba without it only loses CompiledEntry's shortcut
@@ -87,10 +86,12 @@ class CompiledEntry:
         """``arg``'s part of the key: its class and numba's fingerprint. A pack (a tuple) passed again
         at the same position, the very object (a runner's law, run after run), reuses its part: a
         tuple's fields cannot be replaced, and an array's dtype, dimensions and layout do not change
-        (its writability is taken not to change either). A structref (numba cannot fingerprint one)
-        is keyed by its numba type, which it carries. Raises what ``compute_fingerprint`` raises."""
-        if isinstance(arg, StructRefProxy):
-            return type(arg), arg._numba_type_
+        (its writability is taken not to change either). An object that carries its numba type
+        (``_numba_type_``, numba's own protocol: a structref, which numba cannot fingerprint) is keyed by
+        it. Raises what ``compute_fingerprint`` raises."""
+        numba_type = getattr(arg, "_numba_type_", None)
+        if numba_type is not None:
+            return type(arg), numba_type
         if not isinstance(arg, tuple):
             return type(arg), compute_fingerprint(arg)
         last = self._last_packs.get(position)

@@ -279,7 +279,7 @@ KEYS: tuple[Key, ...] = (
     Key("analysis.margins", "choice", "disk margins of every run into runs.parquet (all; about 0.15 s a run) or none "
         "there (nominal: the report's)", "", "nominal", choices=MARGIN_MODES),
     Key("analysis.poles", "choice", "every run's closed-loop slowest time constant and least damping into "
-        "runs.parquet (all; about 7 % more per metrics-only run) or none", "", "none", choices=POLE_MODES),
+        "runs.parquet (all; about 4.5 % more per metrics-only run) or none", "", "none", choices=POLE_MODES),
     Key("montecarlo", "section", "the Monte Carlo study: levels or sweep", "", UNSET),
     Key("montecarlo.runs", "integer", "perturbed runs per scenario, plus the nominal run 0", "", ge=0, le=MAX_RUNS),
     Key("montecarlo.seed", "integer", "the master seed (128 bits)", "", ge=0, le=MAX_SEED),
