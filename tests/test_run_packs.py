@@ -115,7 +115,8 @@ def test_the_linearisations_pack_reads_the_inertia_rewritten_in_place(paper_cfg,
     that spacecraft's loop, bit for bit as a pack built for it, and its buffers carry nothing over."""
     from sdre_cli.core.controllers import interp_cache
     from sdre_cli.core.engine import make_plant, set_plant_inertia
-    from sdre_cli.core.linear_jit import LINEAR_OUT_SIZE, linear_pack, linearise_loop
+    from sdre_cli.core.linear_jit import LINEAR_OUT_SIZE, linearise_loop
+    from sdre_cli.core.linear_pack import linear_pack
     from sdre_cli.study.simulate import closed_loop_packs
 
     ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, paper_cfg.case("case2"))

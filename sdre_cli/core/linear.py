@@ -74,6 +74,7 @@ from sdre_cli.core import linear_jit as _jit
 from sdre_cli.core import poles as _poles
 from sdre_cli.core.controllers import CONSTANT_GAIN, GAIN_TABLE, ONLINE_SDRE, interp_cache
 from sdre_cli.core.linear_jit import NEWTON_MAX_ITER, NEWTON_TOL, NODE_TOL, ONLINE_FD_STEP
+from sdre_cli.core.linear_pack import linear_pack
 
 __all__ = [
     "NEWTON_MAX_ITER",
@@ -175,7 +176,7 @@ def linearise(plant, law) -> Linearisation:
     if law.kind not in (GAIN_TABLE, CONSTANT_GAIN, ONLINE_SDRE):
         raise ValueError(f"linearise: law kind {law.kind} has no linearisation")
     out = np.empty(_jit.LINEAR_OUT_SIZE)
-    pack = _jit.linear_pack(plant, law, interp_cache(law))  # the runs' cells: those of a settled run's end
+    pack = linear_pack(plant, law, interp_cache(law))  # the runs' cells: those of a settled run's end
     status, _, _, steps = _jit.linearise_loop(pack, np.zeros((1, 3)), out)  # from the origin
     if status != _jit.LIN_OK:
         raise ArithmeticError(f"the closed loop's equilibrium: {_jit.LIN_STATUS_REASONS[status]}")

@@ -45,13 +45,13 @@ beside a workspace of 32 for the runs, one of 64 of its own spared 2.2 set-ups a
 much), the entry returns scalars, with its matrices in one buffer only when asked (every array
 returned to Python costs a conversion), and the runner calls it past numba's dispatch
 (:class:`~sdre_cli.core.jit.CompiledEntry`). What it is given is one structref
-(:class:`~sdre_cli.core.linear_pack.LinearPack`, :func:`linear_pack`), built once per runner: its
-conversion from Python reads one pointer, where the plant's, the law's and the workspace's packs cost
-1.4 us a call. It holds every buffer (:class:`~sdre_cli.core.linear_pack.LinearWork`), so the
-computation allocates nothing and runs without reference counting, as the kernel does
-(:data:`~sdre_cli.core.jit.inner_jit`): its thirty-odd arrays, allocated and freed, and the atomic
-counts of every array a helper bound (a helper given the buffers' pack bound all of them) were
-about 40 % of its time.
+(:class:`~sdre_cli.core.linear_pack.LinearPack`, :func:`~sdre_cli.core.linear_pack.linear_pack`),
+built once per runner: its conversion from Python reads one pointer, where the plant's, the law's
+and the workspace's packs cost 1.4 us a call. It holds every buffer
+(:class:`~sdre_cli.core.linear_pack.LinearWork`), so the computation allocates nothing and runs
+without reference counting, as the kernel does (:data:`~sdre_cli.core.jit.inner_jit`): its
+thirty-odd arrays, allocated and freed, and the atomic counts of every array a helper bound (a
+helper given the buffers' pack bound all of them) were about 40 % of its time.
 
 Compile time: numba optimises and emits the module of every compiled function with the code of all
 its callees linked in, so every function compiled on its own whose call tree reaches the kernel's
@@ -76,22 +76,17 @@ from numba import njit
 from numba.extending import overload
 
 from sdre_cli.core.controllers import (
-    ADVANCE_PROBE,
     GAIN_TABLE,
     ONLINE_SDRE,
-    ONLINE_STATE_SIZE,
-    PROBE_STATE_SIZE,
     ControlLaw,
-    law_workspace,
     plain_law_type,
 )
 from sdre_cli.core.disturbances import disturbance_torque
 from sdre_cli.core.dynamics import error_dynamics
-from sdre_cli.core.engine import Samples, sample_torque_at
+from sdre_cli.core.engine import sample_torque_at
 from sdre_cli.core.gain_table import SLOPE_TERMS, axis_cell, interp_cell_slope_terms, interp_gains
 from sdre_cli.core.jit import inner_jit
-from sdre_cli.core.linear_pack import LinearPack, linear_work
-from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
+from sdre_cli.core.linear_pack import linear_pack
 from sdre_cli.core.plant_jacobians import state_jacobians_into
 from sdre_cli.core.poles import continuous_poles_into, eigvals_into, pole_figures, zero_order_hold_into
 
@@ -138,43 +133,13 @@ numba builds neither of its wrappers, and it allocates nothing, so it needs no r
 (every array it binds would cost two atomic operations: a call passing the buffers' pack, about 1 us)."""
 
 
-@njit(cache=True)
-def continuous_law(law):
-    """``law`` without its hold (``hold_period`` 0): the sampled law computes its command with the
-    continuous one (docs/model.md §M11), and the hold is the discretisation's business."""
-    return ControlLaw(
-        law.kind,
-        law.I_c,
-        law.n,
-        law.weights_q1_q2_r,
-        law.breakpoints,
-        law.axis_offsets,
-        law.grid_gains,
-        law.K,
-        law.torque_limit,
-        0.0,
-        law.gain_bound,
-        law.feedforward_scale,
-    )
-
-
-@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-def _scratch(law, interp):
-    """The buffers the law's compiled functions need: state, workspace, one output sample, metrics."""
-    size = ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
-    keep = law.hold_period == 0.0  # True (a continuous law), typed as the runtime bool the kernel's packs hold
-    samples = Samples(np.zeros(1), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), keep)
-    metrics = SampleMetrics(np.zeros(2), np.full(6, -np.inf), np.full(6, np.inf), np.zeros(ACC_SIZE))
-    return np.zeros(size), law_workspace(law, interp), samples, metrics
-
-
 @njit(cache=True, inline="always")
 def _law_at(law, ev, x, tau, command, gains):
     """Applied torque, command (N m) and gain (18, row-major) of the law at ``x`` (``|sigma| <= 1``):
     the kernel's compiled sample path (a continuous law's keeps its torque: ``samples.keep_torque``)."""
     state, work, samples, metrics = ev
     # A fresh state (the online SDRE's: a cold solve), whatever was evaluated before, in this call
-    # or an earlier one of the same pack (:func:`linear_pack`).
+    # or an earlier one of the same pack (:func:`~sdre_cli.core.linear_pack.linear_pack`).
     state[:] = 0.0
     sample_torque_at(np.int64(0), (x[0], x[1], x[2]), (x[3], x[4], x[5]), law, state, work, samples, metrics)
     for i in range(3):  # loops: an array assigned to a slice is copied first (an allocation)
@@ -468,27 +433,6 @@ def _store(out, x, tau, A, B, K, Ad, Bd, poles):
 
 
 @njit(cache=True)
-def linear_pack(plant, law, interp):
-    """The :class:`~sdre_cli.core.linear_pack.LinearPack` of ``law``'s loop on ``plant``: what
-    :func:`linearise_loop` reads, the very arrays given (``plant``'s inertia may be rewritten in place
-    between calls), with the law without its hold (:func:`continuous_law`) and the buffers of its
-    compiled sample path and of the linearisation, allocated here once.
-
-    Parameters
-    ----------
-    plant : Plant
-        The truth plant's pack (:func:`sdre_cli.core.engine.make_plant`).
-    law : ControlLaw
-        The law with its actuator; with a hold (``hold_period > 0``) the loop is sampled.
-    interp : InterpWork
-        The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
-    """
-    period = law.hold_period
-    continuous = _continuous(law)
-    return LinearPack(plant, continuous, interp, _scratch(continuous, interp), linear_work(), period)
-
-
-@njit(cache=True)
 def linearise_loop(pack, sigma_rows, out):
     """The closed loop of ``law`` on ``plant`` linearised at its equilibrium (module docstring), its
     poles and their figures: what the runner stores per run and :mod:`sdre_cli.core.linear` returns.
@@ -503,8 +447,9 @@ def linearise_loop(pack, sigma_rows, out):
     ----------
     pack : LinearPack
         The loop: the truth plant, the law with its actuator and its interpolation workspace
-        (:func:`linear_pack`); with a hold (``hold_period > 0``) the loop is sampled, and the
-        linearisation is of its continuous law (:func:`continuous_law`).
+        (:func:`~sdre_cli.core.linear_pack.linear_pack`); with a hold (``hold_period > 0``) the loop
+        is sampled, and the linearisation is of its continuous law
+        (:func:`~sdre_cli.core.linear_pack.continuous_law`).
     sigma_rows : ndarray, shape (n, 3)
         Its last row is the ``sigma`` the equilibrium's solve starts from when every coordinate is
         within :data:`START_RADIUS` of 0, else the origin: 0, or the run's final attitude (the
@@ -573,18 +518,9 @@ def _linearise(plant, law, ev, lw, period, sigma_rows, out):
 
 
 # What a PlainLaw (never sampled, never online) leaves out, picked by the pack's numba type as in
-# sdre_cli.core.controllers: a PlainLaw's linearisation compiles neither the hold's discretisation
-# nor, through a ControlLaw copy of the pack, the online CARE and the hold of the "full" law path
-# (about half of its cold compile).
-def _continuous(law):
-    """:func:`continuous_law`; a :class:`~sdre_cli.core.controllers.PlainLaw` itself."""
-    return continuous_law(law)
-
-
-def _same_law(law):
-    return law
-
-
+# sdre_cli.core.controllers: a PlainLaw's linearisation compiles no hold's discretisation (nor, its
+# pack holding no ControlLaw copy, sdre_cli.core.linear_pack.linear_pack, the online CARE and the
+# hold of the "full" law path: about half of its cold compile).
 def _sampled_plant(law, A, B, period_s, lw):
     """``(A, B)`` sampled with the hold (:func:`~sdre_cli.core.poles.zero_order_hold_into`, into
     ``lw.Ad``, ``lw.Bd``) when ``period_s > 0``, else ``(A, B)``."""
@@ -598,11 +534,6 @@ def _continuous_plant(law, A, B, period_s, lw):
     return A, B
 
 
-@overload(_continuous, inline="always")
-def _continuous_typed(law):
-    return _same_law if plain_law_type(law) else _continuous
-
-
 @overload(_sampled_plant, inline="always")
 def _sampled_plant_typed(law, A, B, period_s, lw):
     return _continuous_plant if plain_law_type(law) else _sampled_plant
@@ -612,7 +543,7 @@ def warm_linearisation(variant: str = "plain") -> None:
     """Load (or compile) :func:`linearise_loop` for the laws of a kernel ``variant``
     (:data:`~sdre_cli.core.controllers.KERNEL_VARIANTS`) on dummy packs: for worker start-up,
     beside :func:`sdre_cli.core.engine.warm_kernel` (a cold compile costs about as much again)."""
-    from sdre_cli.core.controllers import KERNEL_VARIANTS, ControlLaw, constant_gain_law, interp_cache
+    from sdre_cli.core.controllers import KERNEL_VARIANTS, constant_gain_law, interp_cache
     from sdre_cli.core.engine import make_plant
 
     if variant not in KERNEL_VARIANTS:

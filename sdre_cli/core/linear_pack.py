@@ -3,15 +3,16 @@ as one numba structref.
 
 A call from Python converts each argument into its native form, field by field for a ``namedtuple``
 pack: the plant, the control law and the interpolation workspace hold some twenty arrays, about
-1.4 us a call in a loop of it and 4 us right after a kernel run (README, Speed), beside the
-linearisation's own 10 to 13 us. A structref is converted by reading one pointer, so
+1.4 us a call in a loop of it (README, Speed), beside the linearisation's own 6.5 us. A
+structref is converted by reading one pointer (0.2 us a call with two arrays), so
 :class:`LinearPack` holds those packs, built once per runner (a thread's law, plant and workspace:
 :mod:`sdre_cli.study.simulate`), with the scratch buffers the law's compiled path writes into.
 The pack holds the arrays themselves, not copies: the plant's inertia, rewritten in place for each
 run (:func:`sdre_cli.core.engine.set_plant_inertia`), is the one the next call reads.
 
-:func:`sdre_cli.core.linear_jit.linear_pack` builds it; this module defines its type (importable on
-its own: numba pickles the type into its cache by reference) and its buffers, :class:`LinearWork`.
+:func:`linear_pack` builds it. This module holds its type (numba pickles the type into its cache by
+reference), its buffers (:class:`LinearWork`) and its constructor; :mod:`sdre_cli.core.linear_jit`
+the computation.
 """
 
 from __future__ import annotations
@@ -22,13 +23,25 @@ import numpy as np
 from numba import njit
 from numba.core import types
 from numba.experimental import structref
+from numba.extending import overload
 
+from sdre_cli.core.controllers import (
+    ADVANCE_PROBE,
+    ONLINE_SDRE,
+    ONLINE_STATE_SIZE,
+    PROBE_STATE_SIZE,
+    ControlLaw,
+    law_workspace,
+    plain_law_type,
+)
+from sdre_cli.core.engine import Samples
 from sdre_cli.core.gain_table import SLOPE_TERMS
+from sdre_cli.core.metrics import ACC_SIZE, SampleMetrics
 from sdre_cli.core.poles import ZOH_WORK
 
 LINEAR_PACK_FIELDS = ("plant", "law", "interp", "scratch", "work", "hold_period")
 """The fields of :class:`LinearPack`: the truth plant (``Plant``), the law without its hold
-(:func:`sdre_cli.core.linear_jit.continuous_law`), its interpolation workspace (``InterpWork``), the
+(:func:`continuous_law`), its interpolation workspace (``InterpWork``), the
 buffers of its compiled sample path and of the linearisation (:class:`LinearWork`), and the hold's
 period (s; 0 when continuous)."""
 
@@ -44,7 +57,7 @@ class LinearPackType(types.StructRef):
 
 class LinearPack(structref.StructRefProxy):
     """What the per-run linearisation reads (:data:`LINEAR_PACK_FIELDS`), from Python an opaque handle:
-    build it with :func:`sdre_cli.core.linear_jit.linear_pack`."""
+    build it with :func:`linear_pack`."""
 
     __slots__ = ()
 
@@ -136,3 +149,71 @@ def linear_work() -> LinearWork:
         np.empty(6, np.complex128),
         np.empty(6, np.complex128),
     )
+
+
+@njit(cache=True)
+def continuous_law(law):
+    """``law`` without its hold (``hold_period`` 0): the sampled law computes its command with the
+    continuous one (docs/model.md §M11), and the hold is the discretisation's business."""
+    return ControlLaw(
+        law.kind,
+        law.I_c,
+        law.n,
+        law.weights_q1_q2_r,
+        law.breakpoints,
+        law.axis_offsets,
+        law.grid_gains,
+        law.K,
+        law.torque_limit,
+        0.0,
+        law.gain_bound,
+        law.feedforward_scale,
+    )
+
+
+@njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+def _scratch(law, interp):
+    """The buffers the law's compiled functions need: state, workspace, one output sample, metrics."""
+    size = ONLINE_STATE_SIZE if law.kind == ONLINE_SDRE else PROBE_STATE_SIZE if law.kind == ADVANCE_PROBE else 0
+    keep = law.hold_period == 0.0  # True (a continuous law), typed as the runtime bool the kernel's packs hold
+    samples = Samples(np.zeros(1), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 3)), keep)
+    metrics = SampleMetrics(np.zeros(2), np.full(6, -np.inf), np.full(6, np.inf), np.zeros(ACC_SIZE))
+    return np.zeros(size), law_workspace(law, interp), samples, metrics
+
+
+def _continuous(law):
+    """:func:`continuous_law`; a :class:`~sdre_cli.core.controllers.PlainLaw` itself (never sampled, never
+    online: picked by the pack's numba type as in :mod:`sdre_cli.core.controllers`, so that its pack
+    holds no ``ControlLaw`` copy, whose linearisation would compile the online CARE and the hold of
+    the "full" law path, about half of its cold compile)."""
+    return continuous_law(law)
+
+
+def _same_law(law):
+    return law
+
+
+@overload(_continuous, inline="always")
+def _continuous_typed(law):
+    return _same_law if plain_law_type(law) else _continuous
+
+
+@njit(cache=True)
+def linear_pack(plant, law, interp):
+    """The :class:`LinearPack` of ``law``'s loop on ``plant``: what
+    :func:`~sdre_cli.core.linear_jit.linearise_loop` reads, the very arrays given (``plant``'s inertia
+    may be rewritten in place between calls), with the law without its hold (:func:`continuous_law`)
+    and the buffers of its compiled sample path and of the linearisation, allocated here once.
+
+    Parameters
+    ----------
+    plant : Plant
+        The truth plant's pack (:func:`sdre_cli.core.engine.make_plant`).
+    law : ControlLaw
+        The law with its actuator; with a hold (``hold_period > 0``) the loop is sampled.
+    interp : InterpWork
+        The law's interpolation workspace (:func:`sdre_cli.core.controllers.interp_cache`).
+    """
+    period = law.hold_period
+    continuous = _continuous(law)
+    return LinearPack(plant, continuous, interp, _scratch(continuous, interp), linear_work(), period)

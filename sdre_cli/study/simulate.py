@@ -58,8 +58,8 @@ from sdre_cli.core.engine import (
 from sdre_cli.core.gain_table import GainTable
 from sdre_cli.core.inertia import check_inertia
 from sdre_cli.core.jit import CompiledEntry
-from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linear_pack, linearise_loop
-from sdre_cli.core.linear_pack import LinearPack
+from sdre_cli.core.linear_jit import LINEAR_COLUMNS, linearise_loop
+from sdre_cli.core.linear_pack import LinearPack, linear_pack
 from sdre_cli.core.metrics import ACC_LAST_GOOD, run_metrics, sample_metrics
 from sdre_cli.study.config import Case, Simulation, StudyConfig
 from sdre_cli.study.kernel import LINEAR_PREFIX, ensure_variant
