@@ -470,13 +470,22 @@ def report(
     from sdre_cli.report.jobs import Workers
     from sdre_cli.study.verdict import failure_line
 
-    # The margins' linearisation, compiled here with a live status on a cold cache (else a worker did,
-    # silently, 24 s after the figures' progress had said "ETA 1.6 s"); the workers then load it.
-    compile_kernel(_say, margin_variants(study_dir), MARGINS_LINEARISATION)
+    def prepare() -> None:
+        # The margins' linearisation, compiled with a live status on a cold cache (else a worker did,
+        # silently, 24 s after the figures' progress had said "ETA 1.6 s"), once the study is accepted
+        # (a refusal is its one line); the workers then load it.
+        compile_kernel(_say, margin_variants(study_dir), MARGINS_LINEARISATION)
 
     with Workers(executor) as workers, ReportProgress() as progress:
         path = build_report(
-            study_dir, out, _say, progress, worstcase_dir=worstcase, all_levels=all_levels, workers=workers
+            study_dir,
+            out,
+            _say,
+            progress,
+            worstcase_dir=worstcase,
+            all_levels=all_levels,
+            workers=workers,
+            prepare=prepare,
         )
     _say(f"wrote report to {path / 'index.html'} in {time.perf_counter() - t0:.1f} s")
     if fail_on_verdict:

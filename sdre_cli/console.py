@@ -391,11 +391,7 @@ class ReportProgress:
         self.total = 0
         self.last = 0.0
         self.rate = Rate()
-        self.bar = None
-        if sys.stderr.isatty():
-            self.bar = _rich_progress("figures")
-            self.bar.start()
-            self.task = self.bar.add_task("report", total=None)
+        self.bar = None  # started at the first stage: a compile's status may come before it (one live display)
 
     def __enter__(self) -> ReportProgress:
         return self
@@ -405,6 +401,10 @@ class ReportProgress:
         if done > self.done:
             self.rate.update(done, now)
         new_stage, self.stage, self.done, self.total = stage != self.stage, stage, done, total
+        if self.bar is None and sys.stderr.isatty():
+            self.bar = _rich_progress("figures")
+            self.bar.start()
+            self.task = self.bar.add_task("report", total=None)
         if self.bar is not None:
             self.bar.update(self.task, description=stage, completed=done, total=total or None)
             return

@@ -297,3 +297,48 @@ def test_marker_nested_past_json_s_limit_is_no_marker(study):
     (study / MARKER).write_bytes(b"[" * 10**5 + b"]" * 10**5)
     assert read_marker(study) is None
     assert len(open_study(study).runs) == len(pd.read_parquet(study / "runs.parquet"))
+
+
+def test_report_of_a_damaged_study_on_a_cold_cache_refuses_before_compiling(study, monkeypatch):
+    """The margins' linearisation compiles (with its status lines) only once the study is accepted:
+    a study without its tables gets its one-line refusal, exit 2, and no compile even when this
+    machine's cache lacks the linearisation (the CLI's compile stands in for a cold cache)."""
+    from typer.testing import CliRunner
+
+    import sdre_cli.cli as cli
+
+    compiled = []
+
+    def cold_compile(say, variants=None, name="the simulation kernel"):
+        compiled.append(variants)
+        say(f"compiling {name} (once per machine; about 23 s)")
+
+    monkeypatch.setattr(cli, "compile_kernel", cold_compile)
+    shutil.rmtree(study / "tables")
+    result = CliRunner().invoke(cli.app, ["report", str(study), "--out", str(study.parent / "rep")])
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: {study / TABLE}: missing; rerun `sdre build-table` or `sdre montecarlo` with the study's config "
+        "to restore it"
+    ]
+    assert compiled == []
+
+
+def test_report_prepares_once_the_study_is_accepted_and_before_staging(study, tmp_path):
+    """``build_report``'s ``prepare`` runs after the checks and before the staging directory exists:
+    a failure there (a Ctrl-C during the compile) leaves nothing behind, not even the new report
+    directory it had claimed."""
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def prepare():
+        calls.append(sorted(p.name for p in (tmp_path / "rep").iterdir()) if (tmp_path / "rep").exists() else None)
+        raise Stop
+
+    with pytest.raises(Stop):
+        build_report(study, tmp_path / "rep", say=lambda m: None, prepare=prepare)
+    assert len(calls) == 1 and not any(".staging" in name for name in calls[0] or [])
+    assert not (tmp_path / "rep").exists()

@@ -86,6 +86,7 @@ def build_report(
     worstcase_dir: Path | None = None,
     all_levels: bool = False,
     workers: Workers | None = None,
+    prepare: Callable[[], None] | None = None,
 ) -> Path:
     """Render the report of ``study_dir`` into ``out_dir`` (default ``study_dir/report``), with the worst
     cases of ``worstcase_dir`` (default ``study_dir/worstcase`` when it holds some;
@@ -97,6 +98,10 @@ def build_report(
 
     ``workers``: the render's worker pool (:class:`~sdre_cli.report.workers.Workers`; by default one of its
     own), perhaps started already (:meth:`~sdre_cli.report.workers.Workers.start_for`).
+
+    ``prepare()``, when given, is called once the study and the report directory are accepted and
+    before anything is staged or rendered: the CLI compiles the margins' linearisation there, with
+    its status, so that a damaged study on a cold cache gets its one-line refusal and no compile.
 
     ``progress(stage, done, total)`` is called at each stage (once the study is read and checked,
     then each group of figures as they are written, the tables and pages, the commit) with the PNG
@@ -144,6 +149,8 @@ def build_report(
             # Older versions staged a report beside its directory; a killed one's staging is ours.
             remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
             old = owned_entries(out_dir)
+            if prepare is not None:
+                prepare()
             staging = staging_dir(out_dir)
             # Only now, the study and the report directory accepted: a refusal is the one line printed.
             progress("read and checked the study", 0, 0)
