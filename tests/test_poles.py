@@ -95,3 +95,11 @@ def test_zero_order_hold_of_a_pure_integrator_is_exact():
     Ad, Bd = zero_order_hold(np.zeros((3, 3)), B, 0.5)
     np.testing.assert_array_equal(Ad, np.eye(3))
     np.testing.assert_allclose(Bd, B * 0.5, rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_zero_order_hold_of_a_nonfinite_plant_is_nan_not_a_hang(bad):
+    A = -np.eye(6)
+    A[1, 4] = bad
+    Ad, Bd = zero_order_hold(A, np.ones((6, 3)), 2.0)
+    assert np.all(np.isnan(Ad)) and np.all(np.isnan(Bd))

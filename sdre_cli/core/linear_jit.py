@@ -278,7 +278,7 @@ def _gain_and_slope_terms(law, ev, x, step, gains, lw):
     for k in range(6):
         for m in range(4):
             for i in range(6):
-                p[i] = x[i] + (_OFFSETS[m] * h if i == k else 0.0)
+                p[i] = x[k] + _OFFSETS[m] * h if i == k else x[i]
             _law_at(law, ev, p, tau, command, g)
             for i in range(18):
                 f[m, i] = g[i]

@@ -374,6 +374,10 @@ def zero_order_hold_into(A, B, period_s, Ad, Bd, work):
         for i in range(N):
             col += abs(M[i, j])
         norm1 = max(norm1, col)
+    if not math.isfinite(norm1):  # no exponential to scale: NaN, as LAPACK's solve would not give one
+        Ad[:, :] = np.nan
+        Bd[:, :] = np.nan
+        return
     s = 0
     if norm1 > _THETA13:
         s = int(math.ceil(math.log2(norm1 / _THETA13)))
