@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from numba import njit
 
+from sdre_cli.core.linear import pole_figures
 from sdre_cli.core.poles import real_eigvals, zero_order_hold
 
 eigvals = njit(lambda M: real_eigvals(M))  # real_eigvals has no Python wrapper: called from compiled code
@@ -103,3 +104,13 @@ def test_zero_order_hold_of_a_nonfinite_plant_is_nan_not_a_hang(bad):
     A[1, 4] = bad
     Ad, Bd = zero_order_hold(A, np.ones((6, 3)), 2.0)
     assert np.all(np.isnan(Ad)) and np.all(np.isnan(Bd))
+
+
+def test_pole_figures_against_their_definitions():
+    """Slowest time constant -1/Re s and least damping -Re s/|s| by hand; a sampled loop's z = 0
+    (s = -inf, whose imaginary part is NaN) has damping 1; an unconverged solve's NaN poles give NaN."""
+    s = np.array([-1 + 2j, -1 - 2j, -0.5, complex(-np.inf, np.nan)])
+    slowest, damping = pole_figures(s)
+    assert slowest == pytest.approx(2.0, rel=1e-15) and damping == pytest.approx(1 / np.sqrt(5), rel=1e-15)
+    assert pole_figures(np.array([-1.0 + 0j, 0.5]))[0] == np.inf
+    assert np.isnan(pole_figures(np.array([-1.0 + 0j, complex(np.nan, np.nan)]))).all()

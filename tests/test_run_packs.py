@@ -140,3 +140,39 @@ def test_the_linearisations_pack_reads_the_inertia_rewritten_in_place(paper_cfg,
     assert np.abs(after - before).max() > 1e-6  # another spacecraft: another loop
     set_plant_inertia(plant, first)
     np.testing.assert_array_equal(linearised(pack), before)
+
+
+def test_the_linearisation_of_an_empty_run_starts_at_the_origin(paper_cfg, paper_tables):
+    """No rows of ``sigma`` (the compiled entry does no bounds checks) start the equilibrium's solve at
+    the origin: the very result of the origin given as a row."""
+    from sdre_cli.core.controllers import interp_cache
+    from sdre_cli.core.linear_jit import LINEAR_OUT_SIZE, linearise_loop
+    from sdre_cli.core.linear_pack import linear_pack
+    from sdre_cli.study.simulate import closed_loop_packs
+
+    ctl = make_controller("sdre-table", paper_tables["case2"], paper_cfg.inertia, paper_cfg.case("case2"))
+    scenario = replace(Scenario.from_config(paper_cfg), gravity_gradient=True)
+    law, plant = closed_loop_packs(ctl, scenario, _inertias(paper_cfg)[0].copy())
+    pack = linear_pack(plant, law, interp_cache(law))
+    results = []
+    for start in (np.zeros((1, 3)), np.empty((0, 3))):
+        out = np.empty(LINEAR_OUT_SIZE)
+        results.append(np.concatenate([out, linearise_loop(pack, start, out)]))
+    assert results[0][-4] == 0 and results[0][-1] >= 1  # solved, in steps: gravity gradient moves it
+    np.testing.assert_array_equal(results[1], results[0])
+
+
+def test_an_online_sdre_run_is_the_same_after_another_on_its_thread(paper_cfg):
+    """The online law keeps its CARE's warm start in its state: a run, and its ``cl_`` columns, must not
+    depend on the spacecraft and attitudes the thread's previous run went through."""
+    ctl = make_controller("sdre-online", None, paper_cfg.inertia, paper_cfg.case("case2"))
+    base = Scenario.from_config(paper_cfg)
+    short = replace(base.simulation, horizon_s=300.0)
+    first = replace(base, linearise=True, simulation=short)
+    second = replace(first, sigma0=np.array([0.3, -0.2, 0.25]), gravity_gradient=True)
+    a, b = _inertias(paper_cfg)
+    alone = _in_fresh_thread(lambda: _fingerprint(ctl.simulate(second, b, False)))
+    ctl.simulate(first, a, keep_trajectory=False)
+    after = _fingerprint(ctl.simulate(second, b, False))
+    assert after == alone
+    assert alone[0] == "ok" and "nan" not in alone[5]  # its columns were computed

@@ -151,7 +151,8 @@ def pole_figures(s_poles: np.ndarray) -> tuple[float, float]:
     The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
     loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
     pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
-    The compiled :func:`sdre_cli.core.poles.pole_figures`, which the ``cl_`` columns use.
+    Both are NaN when a pole's real part is NaN. The compiled :func:`sdre_cli.core.poles.pole_figures`,
+    which the ``cl_`` columns use.
     """
     slowest, zeta = _poles.pole_figures(np.ascontiguousarray(s_poles, dtype=np.complex128).ravel())
     return float(slowest), float(zeta)

@@ -484,8 +484,9 @@ def _linearise(plant, law, ev, lw, period, sigma_rows, out):
     that links the law (module docstring)."""
     x, tau, command, gains, step = lw.x, lw.tau, lw.command, lw.gains, lw.unevaluated
     x[:] = 0.0
-    start = sigma_rows[sigma_rows.shape[0] - 1]
-    if abs(start[0]) <= START_RADIUS and abs(start[1]) <= START_RADIUS and abs(start[2]) <= START_RADIUS:
+    rows = sigma_rows.shape[0]  # no bounds checks here: an empty array starts at the origin
+    start = sigma_rows[max(rows - 1, 0)]
+    if rows and abs(start[0]) <= START_RADIUS and abs(start[1]) <= START_RADIUS and abs(start[2]) <= START_RADIUS:
         for i in range(3):  # else (farther, or not finite) the origin
             x[i] = start[i]
     step[:] = 0.0

@@ -369,12 +369,14 @@ def zero_order_hold_into(A, B, period_s, Ad, Bd, work):
         for j in range(N):
             M[i, j] = 0.0 if i >= n else A[i, j] * period_s if j < n else B[i, j - n] * period_s
     norm1 = 0.0
+    finite = True
     for j in range(N):
         col = 0.0
         for i in range(N):
             col += abs(M[i, j])
+        finite = finite and math.isfinite(col)  # max() would pass over a NaN
         norm1 = max(norm1, col)
-    if not math.isfinite(norm1):  # no exponential to scale: NaN, as LAPACK's solve would not give one
+    if not finite:  # no exponential to scale: NaN, as LAPACK's solve would not give one
         Ad[:, :] = np.nan
         Bd[:, :] = np.nan
         return
@@ -441,11 +443,14 @@ def pole_figures(s):
     The time constant of a pole is ``-1 / Re s``; ``inf`` when some pole has ``Re s >= 0`` (the
     loop is not asymptotically stable). The damping ratio is ``-Re s / |s|`` (1 for a real stable
     pole, negative for an unstable one; a pole at ``s = -inf``, a sampled loop's ``z = 0``, has 1).
+    Both are NaN when a pole's real part is NaN (the eigenvalue iteration did not converge).
     """
     slowest = 0.0
     zeta = np.inf
     for i in range(s.size):
         re = s[i].real
+        if math.isnan(re):  # an unconverged eigenvalue solve (z = 0 gives -inf, not NaN): no figures
+            return np.nan, np.nan
         if re >= 0.0:
             slowest = np.inf
         elif slowest < np.inf:

@@ -149,7 +149,7 @@ def build_report(
             # Older versions staged a report beside its directory; a killed one's staging is ours.
             remove_dead_staging(out_dir.parent, prefix=f".{out_dir.name}.staging")
             old = owned_entries(out_dir)
-            if prepare is not None:
+            if prepare is not None:  # after the claim's refusals; holds the study's shared lock through a cold compile
                 prepare()
             staging = staging_dir(out_dir)
             # Only now, the study and the report directory accepted: a refusal is the one line printed.
