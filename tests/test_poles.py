@@ -6,9 +6,10 @@ import pytest
 from numba import njit
 
 from sdre_cli.core.linear import pole_figures
-from sdre_cli.core.poles import real_eigvals, zero_order_hold
+from sdre_cli.core.poles import real_eigvals, solve_into, zero_order_hold
 
 eigvals = njit(lambda M: real_eigvals(M))  # real_eigvals has no Python wrapper: called from compiled code
+solve = njit(lambda P, Q, X: solve_into(P, Q, X))  # nor has solve_into
 
 
 def _matched_error(got: np.ndarray, want: np.ndarray) -> float:
@@ -114,3 +115,21 @@ def test_pole_figures_against_their_definitions():
     assert slowest == pytest.approx(2.0, rel=1e-15) and damping == pytest.approx(1 / np.sqrt(5), rel=1e-15)
     assert pole_figures(np.array([-1.0 + 0j, 0.5]))[0] == np.inf
     assert np.isnan(pole_figures(np.array([-1.0 + 0j, complex(np.nan, np.nan)]))).all()
+
+
+def test_the_elimination_matches_lapacks_solve_and_reports_a_singular_matrix():
+    """``solve_into`` (the hold's quotient and the chord step) against ``numpy.linalg.solve``
+    (LAPACK ``dgesv``) over sizes 1 to 9 and one to nine right-hand sides, to a few units of
+    roundoff times the condition number; a singular matrix is refused, a NaN one solves to NaN."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n, k = int(rng.integers(1, 10)), int(rng.integers(1, 10))
+        P, Q = rng.standard_normal((n, n)), rng.standard_normal((n, k))
+        X = np.empty((n, k))
+        assert solve(P.copy(), Q.copy(), X)
+        want = np.linalg.solve(P, Q)
+        assert np.abs(X - want).max() <= 1e-13 * np.linalg.cond(P) * np.abs(want).max()
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])
+    assert not solve(singular, np.ones((2, 1)), np.empty((2, 1)))
+    X = np.zeros((2, 1))
+    assert solve(np.array([[np.nan, 1.0], [1.0, 2.0]]), np.ones((2, 1)), X) and np.isnan(X).all()

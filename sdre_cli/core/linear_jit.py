@@ -88,7 +88,7 @@ from sdre_cli.core.gain_table import SLOPE_TERMS, axis_cell, interp_cell_slope_t
 from sdre_cli.core.jit import inner_jit
 from sdre_cli.core.linear_pack import linear_pack
 from sdre_cli.core.plant_jacobians import state_jacobians_into
-from sdre_cli.core.poles import continuous_poles_into, eigvals_into, pole_figures, zero_order_hold_into
+from sdre_cli.core.poles import continuous_poles_into, eigvals_into, pole_figures, solve_into, zero_order_hold_into
 
 ONLINE_FD_STEP = 1e-4
 """First step of the central differences of the ``sdre-online`` gain ``K(x)`` (CARE solved to
@@ -308,35 +308,12 @@ def _gain_and_slope_terms_typed(law, ev, x, step, gains, lw):
 
 @_helper_jit
 def _solve3(M, r, out, a):
-    """``M^-1 r`` for a 3x3 ``M`` (Gaussian elimination, partial pivoting) into ``out`` (3); False, and
-    ``out`` undefined, when ``M`` is singular. ``a`` (3x3) is scratch."""
-    v = out
+    """``M^-1 r`` for a 3x3 ``M`` into ``out`` (3; :func:`~sdre_cli.core.poles.solve_into` on a copy of
+    ``M`` in ``a``, 3x3 scratch; ``r`` overwritten); False, and ``out`` undefined, when ``M`` is singular."""
     for i in range(3):
-        v[i] = r[i]
         for j in range(3):
             a[i, j] = M[i, j]
-    for c in range(3):
-        p = c
-        for i in range(c + 1, 3):
-            if abs(a[i, c]) > abs(a[p, c]):
-                p = i
-        if not a[p, c] != 0.0:
-            return False
-        if p != c:
-            for j in range(3):
-                a[c, j], a[p, j] = a[p, j], a[c, j]
-            v[c], v[p] = v[p], v[c]
-        for i in range(c + 1, 3):
-            f = a[i, c] / a[c, c]
-            for j in range(c, 3):
-                a[i, j] -= f * a[c, j]
-            v[i] -= f * v[c]
-    for i in range(2, -1, -1):  # in place: out[j > i] are final, v[i] is read before it is overwritten
-        acc = v[i]
-        for j in range(i + 1, 3):
-            acc -= a[i, j] * out[j]
-        out[i] = acc / a[i, i]
-    return True
+    return solve_into(a, r.reshape((3, 1)), out.reshape((3, 1)))
 
 
 @_helper_jit

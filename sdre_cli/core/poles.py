@@ -325,31 +325,37 @@ def _combine(out, c2, M2, c4, M4, c6, M6, c0):
 
 
 @inner_jit
-def _solve_square(P, Q, X):
-    """``P^-1 Q`` into ``X`` (square, all the same size) by Gaussian elimination with partial pivoting
-    (LAPACK ``dgesv``'s method), ``P`` and ``Q`` overwritten; a singular ``P`` gives inf or NaN."""
-    N = P.shape[0]
+def solve_into(P, Q, X):
+    """``P^-1 Q`` into ``X`` (``P`` n x n; ``Q`` and ``X`` n x k) by Gaussian elimination with partial
+    pivoting (LAPACK ``dgesv``'s method), ``P`` and ``Q`` overwritten; False, and ``X`` undefined,
+    when a pivot is 0 (``P`` singular; a NaN entry gives NaN in ``X``). The one elimination of the linearisation:
+    the hold's Pade quotient here, the chord step of :mod:`sdre_cli.core.linear_jit`."""
+    N, K = P.shape[0], Q.shape[1]
     for c in range(N):
         p = c
         for i in range(c + 1, N):
             if abs(P[i, c]) > abs(P[p, c]):
                 p = i
+        if not P[p, c] != 0.0:
+            return False
         if p != c:
             for j in range(N):
                 P[c, j], P[p, j] = P[p, j], P[c, j]
+            for j in range(K):
                 Q[c, j], Q[p, j] = Q[p, j], Q[c, j]
         for i in range(c + 1, N):
             f = P[i, c] / P[c, c]
             for j in range(c + 1, N):
                 P[i, j] -= f * P[c, j]
-            for j in range(N):
+            for j in range(K):
                 Q[i, j] -= f * Q[c, j]
-    for j in range(N):
+    for j in range(K):
         for i in range(N - 1, -1, -1):
             acc = Q[i, j]
             for k in range(i + 1, N):
                 acc -= P[i, k] * X[k, j]
             X[i, j] = acc / P[i, i]
+    return True
 
 
 @inner_jit
@@ -406,7 +412,10 @@ def zero_order_hold_into(A, B, period_s, Ad, Bd, work):
         for j in range(N):
             M2[i, j] = V[i, j] - T[i, j]
             M4[i, j] = V[i, j] + T[i, j]
-    _solve_square(M2, M4, E)
+    if not solve_into(M2, M4, E):  # the Pade denominator of a finite matrix is not singular: never met
+        Ad[:, :] = np.nan
+        Bd[:, :] = np.nan
+        return
     for _ in range(s):  # squaring: E = E E
         _matmul(E, E, U)
         for i in range(N):
